@@ -1,0 +1,1 @@
+"""Benchmarks of hcci-mpc: timing lives here, never in unit tests."""

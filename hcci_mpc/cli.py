@@ -1,0 +1,186 @@
+"""The ``hcci-mpc`` command: a thin dispatcher over the package's functions.
+
+Subcommands: ``identify`` (experiments, CV, fit, validation, export) and ``engine``
+(run the virtual engine on an input CSV or a built-in A-PRBS).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import io
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from .exceptions import DataFileError, HcciMpcError, InputRangeError
+from .signals import INPUT_NAMES, OUTPUT_NAMES, U_MAX, U_MIN
+
+
+def _on_off(value: str) -> bool:
+    v = value.lower()
+    if v in ("on", "true", "1", "yes"):
+        return True
+    if v in ("off", "false", "0", "no"):
+        return False
+    raise argparse.ArgumentTypeError(f"expected on or off, got {value!r}")
+
+
+def _positive_int(value: str) -> int:
+    try:
+        n = int(value)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {value!r}") from exc
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {value!r}")
+    return n
+
+
+def _sizes(value: str) -> dict:
+    parts = value.split(",")
+    if len(parts) != 3:
+        raise argparse.ArgumentTypeError(f"expected TRAIN,TEST,MSAP cycle counts, got {value!r}")
+    try:
+        n = [int(p) for p in parts]
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(f"expected three integers TRAIN,TEST,MSAP, got {value!r}") from exc
+    return dict(zip(("train", "test", "msap"), n))
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from .experiments import DEFAULT_PROTOCOL, PAPER_SIZES, PROTOCOLS
+
+    p = argparse.ArgumentParser(prog="hcci-mpc", description="MPC bench for a gasoline HCCI engine")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    q = sub.add_parser("identify", help="identify the ELM engine model from A-PRBS experiments")
+    q.add_argument("--out", type=Path, default=Path("identification"), help="output folder (default: ./identification)")
+    q.add_argument("--protocol", choices=PROTOCOLS, default=DEFAULT_PROTOCOL)
+    q.add_argument("--seed", type=int, default=0, help="data-set seed (default 0)")
+    q.add_argument("--elm-seed", type=int, default=0, help="ELM random_state (default 0)")
+    q.add_argument(
+        "--sizes",
+        type=_sizes,
+        default=dict(PAPER_SIZES),
+        help="TRAIN,TEST,MSAP cycles (default: the paper's 16000,7000,2400)",
+    )
+    q.add_argument("--horizon", type=_positive_int, default=600, help="multi-step prediction horizon (default 600)")
+    q.add_argument("--select", choices=("paper", "cv"), default="paper", help="fit the paper's (20, 1e-3, 1) or the CV winner")
+    q.add_argument("--no-data", action="store_true", help="do not write the data sets")
+    q.add_argument("--no-plots", action="store_true", help="do not draw the figures")
+    q.add_argument("--install-default", action="store_true", help="also copy the model files into the package as its default model")
+    q.add_argument("--quiet", action="store_true")
+
+    e = sub.add_parser("engine", help="run the virtual engine on an input sequence")
+    e.add_argument("--input", type=Path, help="CSV with columns FM, EVC, SOI (default: a built-in A-PRBS)")
+    e.add_argument("--out", type=Path, required=True, help="output CSV")
+    e.add_argument("--seed", type=int, default=0)
+    e.add_argument("--cycles", type=_positive_int, default=2000, help="length of the built-in A-PRBS (default 2000)")
+    e.add_argument("--process-noise", type=_on_off, default=True, metavar="on|off")
+    e.add_argument("--measurement-noise", type=_on_off, default=True, metavar="on|off")
+    return p
+
+
+def read_input_csv(path: Path) -> np.ndarray:
+    """Read FM, EVC, SOI columns; errors name the line and column."""
+    try:
+        text = path.read_text()
+    except OSError as exc:
+        raise DataFileError(f"cannot read {path}: {exc.strerror}") from exc
+    reader = csv.reader(io.StringIO(text))
+    try:
+        header = [h.strip() for h in next(reader)]
+    except StopIteration:
+        raise DataFileError(f"{path}: the file is empty; expected a header with {', '.join(INPUT_NAMES)}") from None
+    missing = [n for n in INPUT_NAMES if n not in header]
+    if missing:
+        raise DataFileError(f"{path} line 1: missing column(s) {', '.join(missing)}; header is {header}")
+    cols = [header.index(n) for n in INPUT_NAMES]
+    rows = []
+    for lineno, row in enumerate(reader, start=2):
+        if not row or all(not c.strip() for c in row):
+            continue
+        values = []
+        for j, name in zip(cols, INPUT_NAMES):
+            if j >= len(row):
+                raise DataFileError(f"{path} line {lineno}, column {name}: value missing")
+            try:
+                v = float(row[j])
+            except ValueError:
+                raise DataFileError(f"{path} line {lineno}, column {name}: {row[j]!r} is not a number") from None
+            k = INPUT_NAMES.index(name)
+            if not np.isfinite(v) or not (U_MIN[k] <= v <= U_MAX[k]):
+                raise DataFileError(
+                    f"{path} line {lineno}, column {name}: {row[j].strip()} is outside [{U_MIN[k]:g}, {U_MAX[k]:g}]"
+                )
+            values.append(v)
+        rows.append(values)
+    if not rows:
+        raise DataFileError(f"{path}: no data rows after the header")
+    return np.array(rows)
+
+
+def cmd_engine(args: argparse.Namespace) -> int:
+    from .engine import VirtualEngine
+    from .experiments import aprbs, atomic_write_text
+
+    if args.input is not None:
+        U = read_input_csv(args.input)
+    else:
+        rng = np.random.default_rng(np.random.SeedSequence(args.seed).spawn(2)[1])
+        U = aprbs(args.cycles, U_MIN, U_MAX, 5, 25, rng)
+    eng = VirtualEngine(
+        process_noise=args.process_noise, measurement_noise=args.measurement_noise, seed=args.seed
+    )
+    Z = np.array([eng.step(u) for u in U])
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(list(INPUT_NAMES) + list(OUTPUT_NAMES))
+    for u, z in zip(U, Z):
+        w.writerow([f"{v:.6g}" for v in u] + [f"{v:.6g}" for v in z])
+    atomic_write_text(args.out, buf.getvalue())
+    print(f"wrote {len(U)} cycles to {args.out}", file=sys.stderr)
+    return 0
+
+
+def cmd_identify(args: argparse.Namespace) -> int:
+    from .identify import IdentifySettings, identify, install_default_model
+
+    st = IdentifySettings(
+        protocol=args.protocol,
+        seed=args.seed,
+        elm_seed=args.elm_seed,
+        sizes=args.sizes,
+        horizon=args.horizon,
+        select=args.select,
+    )
+    s = identify(args.out, st, write_data=not args.no_data, plots=not args.no_plots, quiet=args.quiet)
+    if args.install_default:
+        install_default_model(args.out)
+    print(
+        f"one-step RMSE {s['rmse_one_step']:.4f} (paper 0.1085), {st.horizon}-step {s['rmse_600_step']:.4f} "
+        f"(paper 0.1092), ARX {s['rmse_arx_one_step']:.4f} / {s['rmse_arx_600_step']:.4f}, "
+        f"noise floor {s['noise_floor']:.4f}, {s['n_params']} parameters, "
+        f"wall time {s['wall_time_s']:.1f} s; report: {Path(args.out) / 'report.md'}"
+    )
+    return 0
+
+
+COMMANDS = {"identify": cmd_identify, "engine": cmd_engine}
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of the ``hcci-mpc`` console script."""
+    args = build_parser().parse_args(argv)
+    try:
+        return COMMANDS[args.command](args)
+    except HcciMpcError as exc:
+        print(f"hcci-mpc {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
+
+_ = InputRangeError  # re-exported for callers catching CLI errors
