@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .exceptions import DataFileError, HcciMpcError, InputRangeError
+from .exceptions import DataFileError, HcciMpcError
 from .signals import INPUT_NAMES, OUTPUT_NAMES, U_MAX, U_MIN
 
 
@@ -182,5 +182,3 @@ def main(argv: list[str] | None = None) -> int:
 
 if __name__ == "__main__":  # pragma: no cover
     sys.exit(main())
-
-_ = InputRangeError  # re-exported for callers catching CLI errors

@@ -31,7 +31,7 @@ Deviations from the design notes (each needed to make the model well behaved):
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, replace
 from functools import lru_cache
 
 import numpy as np
@@ -167,8 +167,8 @@ class _Geometry:
 
     def volume(self, theta_deg: np.ndarray | float, p: EngineParams) -> np.ndarray:
         th = np.deg2rad(theta_deg)
-        a, l = self.a, p.rod
-        return self.V_c + self.A_p * (l + a - a * np.cos(th) - np.sqrt(l**2 - (a * np.sin(th)) ** 2))
+        a, rod = self.a, p.rod
+        return self.V_c + self.A_p * (rod + a - a * np.cos(th) - np.sqrt(rod**2 - (a * np.sin(th)) ** 2))
 
 
 class VirtualEngine:
@@ -346,18 +346,18 @@ def cycle(
     )
     inv_T0 = 1.0 / (T_ivc * V_ivc ** (p.k_c - 1))  # T_j = T0 / V_j^(k_c-1)
     rate = scale[:, None] * g.V_pig * np.exp(-p.T_A * inv_T0[:, None] * g.V_Tig)
-    I = np.cumsum(rate, axis=1) * p.dtheta
-    B, J = I.shape
+    integral = np.cumsum(rate, axis=1) * p.dtheta  # Livengood-Wu integral I(theta)
+    B, J = integral.shape
     rows = np.arange(B)
-    idx = np.minimum(np.count_nonzero(I < 1.0, axis=1), J - 1)
+    idx = np.minimum(np.count_nonzero(integral < 1.0, axis=1), J - 1)
     i0 = np.maximum(idx - 1, 0)
-    I0, I1 = I[rows, i0], I[rows, idx]
+    I0, I1 = integral[rows, i0], integral[rows, idx]
     frac = np.clip((1.0 - I0) / np.maximum(I1 - I0, 1e-300), 0.0, 1.0)
     ca10 = g.theta[i0] + frac * p.dtheta * (idx > 0)
     r10 = rate[rows, idx]
     T10 = 1.0 / (inv_T0 * g.V_Tig[idx])
     burn = np.clip(1.0 + p.strat * p.T_A / (T10 * r10), p.burn_min, p.burn_max)
-    I_end = I[:, -1]
+    I_end = integral[:, -1]
     partial = (I_end < 1.0) | (ca10 > p.theta_partial)
     I_eff = np.minimum(I_end, 1.0)
     ca10 = np.where(partial, p.theta_partial + p.partial_span * (1.0 - I_eff), ca10)
@@ -471,5 +471,3 @@ __all__ = [
     "steady_state",
     "with_params",
 ]
-
-_ = field  # dataclass helpers imported for users of with_params

@@ -1,0 +1,97 @@
+"""The hcci-mpc command: engine and identify, good and bad input."""
+
+import csv
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from hcci_mpc.cli import main
+from hcci_mpc.signals import OUTPUT_NAMES
+
+
+def write_csv(path, rows, header=("FM", "EVC", "SOI")):
+    path.write_text(",".join(header) + "\n" + "\n".join(",".join(str(v) for v in r) for r in rows) + "\n")
+
+
+def read_csv(path):
+    with open(path) as fh:
+        return list(csv.DictReader(fh))
+
+
+def test_engine_runs_an_input_file(tmp_path):
+    inp, out = tmp_path / "in.csv", tmp_path / "out.csv"
+    write_csv(inp, [[22, -110, 320]] * 5 + [[24, -105, 300]] * 5)
+    assert main(["engine", "--input", str(inp), "--out", str(out), "--process-noise", "off", "--measurement-noise", "off"]) == 0
+    rows = read_csv(out)
+    assert len(rows) == 10
+    assert set(OUTPUT_NAMES) <= rows[0].keys()
+    imep = np.array([float(r["IMEP"]) for r in rows])
+    assert abs(imep[0] - 2.95) < 0.2 and imep[-1] > imep[0]
+
+
+def test_engine_builtin_aprbs_is_seeded(tmp_path):
+    a, b = tmp_path / "a.csv", tmp_path / "b.csv"
+    assert main(["engine", "--out", str(a), "--cycles", "50", "--seed", "3"]) == 0
+    assert main(["engine", "--out", str(b), "--cycles", "50", "--seed", "3"]) == 0
+    assert a.read_bytes() == b.read_bytes() and len(read_csv(a)) == 50
+
+
+@pytest.mark.parametrize(
+    "rows, header, message",
+    [
+        ([[22, -110, 320], [22, "abc", 320]], ("FM", "EVC", "SOI"), "line 3, column EVC: 'abc' is not a number"),
+        ([[22, -110, 320], [30, -110, 320]], ("FM", "EVC", "SOI"), r"line 3, column FM: 30 is outside \[19, 25\]"),
+        ([[22, -110]], ("FM", "EVC"), "line 1: missing column"),
+        ([[22, -110, "nan"]], ("FM", "EVC", "SOI"), "line 2, column SOI"),
+    ],
+)
+def test_engine_bad_file_names_line_and_column_and_keeps_output(tmp_path, capsys, rows, header, message):
+    inp, out = tmp_path / "in.csv", tmp_path / "out.csv"
+    write_csv(inp, rows, header)
+    out.write_text("previous results\n")
+    assert main(["engine", "--input", str(inp), "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "error" in err and __import__("re").search(message, err), err
+    assert "Traceback" not in err
+    assert out.read_text() == "previous results\n"  # nothing already written is lost
+
+
+def test_engine_missing_input_file(tmp_path, capsys):
+    assert main(["engine", "--input", str(tmp_path / "nope.csv"), "--out", str(tmp_path / "o.csv")]) == 2
+    assert "cannot read" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["identify", "--sizes", "100,200"], "TRAIN,TEST,MSAP"),
+        (["identify", "--protocol", "wild"], "invalid choice"),
+        (["engine", "--out", "x.csv", "--process-noise", "maybe"], "on or off"),
+        (["engine", "--out", "x.csv", "--cycles", "0"], "positive integer"),
+    ],
+)
+def test_bad_options_give_clear_messages(argv, message, capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(argv)
+    assert exc.value.code == 2
+    assert message in capsys.readouterr().err
+
+
+def test_identify_cli_small_run(tmp_path):
+    out = tmp_path / "ident"
+    cmd = [sys.executable, "-m", "hcci_mpc.cli", "identify", "--out", str(out), "--sizes", "1000,400,400",
+           "--horizon", "100", "--no-plots", "--quiet"]
+    res = subprocess.run(cmd, capture_output=True, text=True)
+    assert res.returncode == 0, res.stderr
+    assert "one-step RMSE" in res.stdout
+    s = json.loads((out / "identification.json").read_text())
+    assert s["sizes"] == {"train": 1000, "test": 400, "msap": 400} and s["horizon"] == 100
+
+
+def test_identify_cli_bad_value_is_a_clean_error(tmp_path, capsys):
+    assert main(["identify", "--out", str(tmp_path / "x"), "--sizes", "10,400,400", "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert "sizes['train'] must be >= 50" in err

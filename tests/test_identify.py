@@ -1,0 +1,98 @@
+"""End-to-end identification: reduced sizes, and the shipped default model regenerated bit-for-bit."""
+
+import json
+
+import casadi as ca
+import numpy as np
+import pytest
+
+from hcci_mpc.elm import ELM
+from hcci_mpc.exceptions import InputRangeError
+from hcci_mpc.identify import DEFAULT_MODEL_DIR, MODEL_FILES, IdentifySettings, identify, load_default_model
+
+SMALL = IdentifySettings(
+    sizes={"train": 1500, "test": 600, "msap": 600},
+    horizon=200,
+    cv_n_hidden=(10, 20),
+    cv_ridge=(1e-3, 1e-1),
+    cv_order=(1, 2),
+)
+
+REQUIRED_KEYS = {
+    "rmse_one_step", "rmse_600_step", "rmse_arx_one_step", "rmse_arx_600_step", "noise_floor",
+    "n_params", "hyperparameters", "cv_table", "protocol", "seeds", "z_min", "z_max", "u_min", "u_max",
+}
+
+
+@pytest.fixture(scope="module")
+def small_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("ident")
+    s = identify(out, SMALL, quiet=True)
+    return out, s
+
+
+def test_small_identify_writes_everything(small_run):
+    out, s = small_run
+    for name in MODEL_FILES + ("report.md", "plots/msap_1.png", "plots/aprbs_data.png", "data/closed-loop_train.npz"):
+        assert (out / name).exists(), name
+    summary = json.loads((out / "identification.json").read_text())
+    assert REQUIRED_KEYS <= summary.keys()
+    assert summary["n_params"] == 320
+    assert len(summary["cv_table"]) == 8 and sum(r["best"] for r in summary["cv_table"]) == 1
+    assert len(summary["z_min"]) == 6 and len(summary["u_max"]) == 3
+    report = (out / "report.md").read_text()
+    assert "0.1085" in report and "ARX" in report and "noise floor" in report
+    assert len(list((out / "plots").glob("msap_*.png"))) == 3
+
+
+def test_identify_is_deterministic(small_run, tmp_path):
+    out, _ = small_run
+    identify(tmp_path, SMALL, quiet=True, plots=False, write_data=False)
+    for name in MODEL_FILES:
+        assert (tmp_path / name).read_bytes() == (out / name).read_bytes(), name
+
+
+def test_casadi_export_of_identification_matches_json_model(small_run):
+    out, _ = small_run
+    m = ELM.load(out / "elm.json")
+    f = ca.Function.load(str(out / "elm.casadi"))
+    jac = ca.Function.load(str(out / "elm_jacobian.casadi"))
+    z = np.array([2.9, -7.0, 35.0, 2.8, 31.0, 1.2])
+    u = np.array([22.0, -110.0, 320.0])
+    np.testing.assert_allclose(np.array(f(z, u)).ravel(), m.f(z, u), rtol=1e-12)
+    A, B = m.jacobian(z, u)
+    np.testing.assert_allclose(np.array(jac(z, u)[0]), A, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(np.array(jac(z, u)[1]), B, rtol=1e-9, atol=1e-12)
+
+
+@pytest.mark.parametrize(
+    "change, field",
+    [
+        (dict(protocol="x"), "protocol"),
+        (dict(select="best"), "select"),
+        (dict(sizes={"train": 10, "test": 600, "msap": 600}), "sizes"),
+        (dict(horizon=5000), "horizon"),
+        (dict(cv_n_hidden=(10,)), "paper's optimum"),
+    ],
+)
+def test_bad_settings_name_the_field(change, field, tmp_path):
+    from dataclasses import replace
+
+    with pytest.raises(InputRangeError, match=field):
+        identify(tmp_path, replace(SMALL, **change), quiet=True)
+    assert not any(tmp_path.iterdir())  # nothing written
+
+
+def test_shipped_default_model_is_regenerated_bit_for_bit(tmp_path):
+    """Full paper-size identification (about 25 s): the shipped files come back exactly."""
+    s = identify(tmp_path, IdentifySettings(), quiet=True, plots=False, write_data=False)
+    for name in MODEL_FILES:
+        assert (tmp_path / name).read_bytes() == (DEFAULT_MODEL_DIR / name).read_bytes(), name
+    # the requirements of the identification, on the regenerated numbers
+    assert s["rmse_600_step"] <= 1.2 * s["rmse_one_step"]
+    assert s["rmse_one_step"] < s["rmse_arx_one_step"]
+    assert s["rmse_600_step"] < s["rmse_arx_600_step"]
+    assert s["rmse_one_step"] > s["noise_floor"]
+    assert any((r["n_hidden"], r["ridge"], r["order"]) == (20, 1e-3, 1) for r in s["cv_table"])
+    m = load_default_model()
+    assert m.n_params_ == 320 and m.get_params()["n_hidden"] == 20
