@@ -1,0 +1,205 @@
+"""The paper's condensed MPC (section IV-B), derived afresh.
+
+Linear model (paper eq. lin_sys): z(k+1) = A z(k) + B u(k) + d1,  y(k) = C z(k) + d2.
+Moves Delta U = [du(k), ..., du(k+Nu-1)], u(k+i) = u(k-1) + sum_{l <= min(i, Nu-1)} du(k+l).
+With Gamma_j = C (I + A + ... + A^(j-1)) B, the outputs over the horizon j = 1..Ny are
+
+    Y = Z z(k) + U Delta U + V u(k-1) + D1 d1 + D2 d2,
+    Z_j = C A^j,  V_j = Gamma_j,  D1_j = C (I + ... + A^(j-1)),  D2_j = I_p,
+    U_(j,l) = Gamma_(j-l) for l <= j-1 (l = 0..Nu-1), else 0.
+
+(The paper prints Delta U's second block as du(k+2|k) and V's last row as CB + CA^(Ny-1)B;
+both are index slips: the blocks run k, k+1, ... and V_j sums all powers up to j-1.)
+Cost (eq. cost) sum ||r - y||^2_Q1 + sum ||du||^2_Q2 equals 1/2 dU'W1 dU + W2'dU + c0 with
+W1 = 2 (U'Q1 U + Q2), W2 = -2 U'Q1 (R - Y_free), c0 = (R - Y_free)'Q1(R - Y_free).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .mpc_config import MPCConfig
+from .qp import QP, RowBlock
+
+
+@dataclass(frozen=True)
+class Prediction:
+    """The paper's prediction matrices for Y = Z z + U dU + V u_prev + D1 d1 + D2 d2."""
+
+    Z: np.ndarray
+    U: np.ndarray
+    V: np.ndarray
+    D1: np.ndarray
+    D2: np.ndarray
+
+    def outputs(self, z, du, u_prev, d1, d2) -> np.ndarray:
+        """Stacked outputs over the horizon (Ny p,)."""
+        return self.Z @ z + self.U @ du + self.V @ u_prev + self.D1 @ d1 + self.D2 @ d2
+
+
+def prediction_matrices(A: np.ndarray, B: np.ndarray, C: np.ndarray, n_y: int, n_u: int) -> Prediction:
+    """Z, U, V, D1, D2 for general Ny >= Nu >= 1, n states, m inputs, p outputs."""
+    n, m = B.shape
+    p = C.shape[0]
+    Z = np.empty((n_y * p, n))
+    V = np.empty((n_y * p, m))
+    D1 = np.empty((n_y * p, n))
+    gammas = []
+    A_pow = np.eye(n)  # A^(j-1)
+    S = np.zeros((n, n))  # I + A + ... + A^(j-1)
+    for j in range(n_y):
+        S = S + A_pow
+        A_pow = A @ A_pow
+        rows = slice(j * p, (j + 1) * p)
+        Z[rows] = C @ A_pow
+        D1[rows] = C @ S
+        gammas.append(D1[rows] @ B)
+        V[rows] = gammas[-1]
+    U = np.zeros((n_y * p, n_u * m))
+    for j in range(n_y):
+        for l in range(min(j + 1, n_u)):
+            U[j * p : (j + 1) * p, l * m : (l + 1) * m] = gammas[j - l]
+    D2 = np.tile(np.eye(p), (n_y, 1))
+    return Prediction(Z, U, V, D1, D2)
+
+
+class QPBuilder:
+    """Builds the condensed QP of one cycle; everything that does not change is set up once."""
+
+    def __init__(self, config: MPCConfig, n_states: int = 6) -> None:
+        c = config
+        self.config = c
+        self.n = n_states
+        self.m = len(c.u_min)
+        Ny, Nu, m = c.n_y, c.n_u, self.m
+        self.n_du = Nu * m
+        # tracked outputs and constrained states, as rows of the full-state prediction
+        self.signals = list(c.tracked) + list(c.constrained_states)
+        lo = np.array(list(c.y_min) + list(c.x_min), dtype=float)
+        hi = np.array(list(c.y_max) + list(c.x_max), dtype=float)
+        self.q1 = np.tile(np.asarray(c.q1, dtype=float), Ny)
+        self.q2 = np.tile(np.asarray(c.q2, dtype=float), Nu)
+        self.H = np.kron(np.tril(np.ones((Nu, Nu))), np.eye(m))
+        self.du_max = np.tile(c.du_max, Nu)
+        self.du_min = np.tile(c.du_min, Nu)
+        self.u_max = np.tile(c.u_max, Nu)
+        self.u_min = np.tile(c.u_min, Nu)
+        p = len(c.tracked)
+        # bounded rows per stage: (name, signal positions within self.signals, bound values)
+        self.row_sets = []
+        for name, sel, bound, sign in (
+            ("y_max", range(p), hi[:p], 1.0),
+            ("y_min", range(p), lo[:p], -1.0),
+            ("x_max", range(p, len(self.signals)), hi[p:], 1.0),
+            ("x_min", range(p, len(self.signals)), lo[p:], -1.0),
+        ):
+            keep = [i for i, b in zip(sel, bound) if np.isfinite(b)]
+            vals = np.array([b for b in bound if np.isfinite(b)])
+            self.row_sets.append((name, keep, vals, sign))
+        # soft mode: one slack per (stage, signal with a finite bound)
+        bounded = sorted({i for _, keep, _, _ in self.row_sets for i in keep})
+        self.soft = c.mode == "soft"
+        self.slack_signals = bounded
+        self.n_slack = Ny * len(bounded) if self.soft else 0
+        self._layout()
+
+    def _layout(self) -> None:
+        c, m, Nu, Ny = self.config, self.m, self.config.n_u, self.config.n_y
+        nv = self.n_du + self.n_slack
+        blocks, rows = [], 0
+        for name, size, stages in (("du_max", m, Nu), ("du_min", m, Nu), ("u_max", m, Nu), ("u_min", m, Nu)):
+            blocks.append(RowBlock(name, rows, rows + size * stages, stages, size))
+            rows += size * stages
+        for name, keep, _, _ in self.row_sets:
+            blocks.append(RowBlock(name, rows, rows + Ny * len(keep), Ny, len(keep)))
+            rows += Ny * len(keep)
+        if self.soft:
+            blocks.append(RowBlock("slack", rows, rows + self.n_slack, Ny, len(self.slack_signals)))
+            rows += self.n_slack
+        self.blocks = tuple(blocks)
+        self.n_rows, self.n_vars = rows, nv
+        # constant part of G
+        G0 = np.zeros((rows, nv))
+        nd = self.n_du
+        I = np.eye(nd)
+        G0[0:nd, :nd] = I
+        G0[nd : 2 * nd, :nd] = -I
+        G0[2 * nd : 3 * nd, :nd] = self.H
+        G0[3 * nd : 4 * nd, :nd] = -self.H
+        self.signal_rows = []  # per row set: indices into the stacked (Ny * len(signals)) prediction
+        ns = len(self.signals)
+        for (name, keep, _, _), b in zip(self.row_sets, blocks[4:]):
+            idx = np.array([j * ns + i for j in range(Ny) for i in keep], dtype=int)
+            self.signal_rows.append(idx)
+            if self.soft and len(keep):
+                pos = {s: k for k, s in enumerate(self.slack_signals)}
+                for r, (j, i) in enumerate((j, i) for j in range(Ny) for i in keep):
+                    G0[b.start + r, nd + j * len(self.slack_signals) + pos[i]] = -1.0
+        if self.soft:
+            sb = blocks[-1]
+            G0[sb.start : sb.stop, nd:] = -np.eye(self.n_slack)
+        self.G0 = G0
+        self.h_static = np.concatenate([self.du_max, -self.du_min])
+        self.sel_full = None
+
+    def build(
+        self,
+        A: np.ndarray,
+        B: np.ndarray,
+        d1: np.ndarray,
+        z: np.ndarray,
+        u_prev: np.ndarray,
+        reference: np.ndarray,
+    ) -> QP:
+        """The QP at this cycle's linearization (reference: (Ny, p) in physical units)."""
+        c = self.config
+        Ny, Nu, m, n = c.n_y, c.n_u, self.m, self.n
+        sig = self.signals
+        ns = len(sig)
+        # full-state free response and step-response blocks, restricted to the signals
+        gam = []
+        zf = np.empty((Ny, n))
+        zj = z
+        Bu = B @ u_prev + d1
+        S_B = np.zeros((n, m))
+        A_pow_B = B
+        for j in range(Ny):
+            zj = A @ zj + Bu
+            zf[j] = zj
+            S_B = S_B + A_pow_B
+            A_pow_B = A @ A_pow_B
+            gam.append(S_B[sig])
+        Su = np.zeros((Ny * ns, self.n_du))
+        for j in range(Ny):
+            for l in range(min(j + 1, Nu)):
+                Su[j * ns : (j + 1) * ns, l * m : (l + 1) * m] = gam[j - l]
+        free = zf[:, sig].ravel()
+        p = len(c.tracked)
+        track_rows = (np.arange(Ny)[:, None] * ns + np.arange(p)).ravel()
+        Uc = Su[track_rows]
+        e = np.asarray(reference, dtype=float).ravel() - free[track_rows]
+        UQ = Uc.T * self.q1
+        W1 = 2.0 * (UQ @ Uc + np.diag(self.q2))
+        W2 = -2.0 * (UQ @ e)
+        const = float(e @ (self.q1 * e))
+        U_prev = np.tile(u_prev, Nu)
+        h_parts = [self.h_static, self.u_max - U_prev, -(self.u_min - U_prev)]
+        G = self.G0.copy()
+        nd = self.n_du
+        for (name, keep, vals, sign), idx, b in zip(self.row_sets, self.signal_rows, self.blocks[4:]):
+            if not len(keep):
+                continue
+            G[b.rows, :nd] = sign * Su[idx]
+            bound = np.tile(vals, Ny)
+            h_parts.append(sign * (bound - free[idx]))
+        if self.soft:
+            h_parts.append(np.zeros(self.n_slack))
+            P = np.zeros((self.n_vars, self.n_vars))
+            P[:nd, :nd] = W1
+            P[nd:, nd:] = c.soft_l2 * np.eye(self.n_slack)
+            q = np.concatenate([W2, np.full(self.n_slack, c.soft_l1)])
+        else:
+            P, q = W1, W2
+        return QP(P, q, G, np.concatenate(h_parts), self.blocks, nd, const, Nu)
