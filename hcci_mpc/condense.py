@@ -142,7 +142,20 @@ class QPBuilder:
             G0[sb.start : sb.stop, nd:] = -np.eye(self.n_slack)
         self.G0 = G0
         self.h_static = np.concatenate([self.du_max, -self.du_min])
-        self.sel_full = None
+        # per-cycle plan: (G/h rows, rows of the signal prediction, sign, tiled bounds)
+        self._row_plan = [
+            (b.rows, idx, sign, np.tile(vals, Ny))
+            for (name, keep, vals, sign), idx, b in zip(self.row_sets, self.signal_rows, blocks[4:])
+            if len(keep)
+        ]
+        self._sig = np.array(self.signals, dtype=int)
+        p = len(c.tracked)
+        self._track_rows = (np.arange(Ny)[:, None] * len(self.signals) + np.arange(p)).ravel()
+        self._Q2x2 = 2.0 * np.diag(self.q2)
+        if self.soft:
+            self._P_soft = np.zeros((nv, nv))
+            self._P_soft[nd:, nd:] = c.soft_l2 * np.eye(self.n_slack)
+            self._q_slack = np.full(self.n_slack, c.soft_l1)
 
     def build(
         self,
@@ -155,51 +168,43 @@ class QPBuilder:
     ) -> QP:
         """The QP at this cycle's linearization (reference: (Ny, p) in physical units)."""
         c = self.config
-        Ny, Nu, m, n = c.n_y, c.n_u, self.m, self.n
-        sig = self.signals
+        Ny, Nu, m = c.n_y, c.n_u, self.m
+        sig = self._sig
         ns = len(sig)
-        # full-state free response and step-response blocks, restricted to the signals
-        gam = []
-        zf = np.empty((Ny, n))
-        zj = z
+        nd = self.n_du
+        # free response (dU = 0) and step-response blocks Gamma_j, restricted to the signals
+        Su = np.zeros((Ny * ns, nd))
+        free = np.empty(Ny * ns)
         Bu = B @ u_prev + d1
-        S_B = np.zeros((n, m))
-        A_pow_B = B
+        zj, S_B, AB = z, B, B
         for j in range(Ny):
             zj = A @ zj + Bu
-            zf[j] = zj
-            S_B = S_B + A_pow_B
-            A_pow_B = A @ A_pow_B
-            gam.append(S_B[sig])
-        Su = np.zeros((Ny * ns, self.n_du))
-        for j in range(Ny):
-            for l in range(min(j + 1, Nu)):
-                Su[j * ns : (j + 1) * ns, l * m : (l + 1) * m] = gam[j - l]
-        free = zf[:, sig].ravel()
-        p = len(c.tracked)
-        track_rows = (np.arange(Ny)[:, None] * ns + np.arange(p)).ravel()
-        Uc = Su[track_rows]
-        e = np.asarray(reference, dtype=float).ravel() - free[track_rows]
+            free[j * ns : (j + 1) * ns] = zj[sig]
+            g = S_B[sig]
+            for l in range(min(Nu, Ny - j)):  # Gamma_(j+1) sits in block (j + l, l)
+                Su[(j + l) * ns : (j + l + 1) * ns, l * m : (l + 1) * m] = g
+            AB = A @ AB
+            S_B = S_B + AB
+        Uc = Su[self._track_rows]
+        e = reference.ravel() - free[self._track_rows]
         UQ = Uc.T * self.q1
-        W1 = 2.0 * (UQ @ Uc + np.diag(self.q2))
+        W1 = 2.0 * (UQ @ Uc) + self._Q2x2
         W2 = -2.0 * (UQ @ e)
         const = float(e @ (self.q1 * e))
-        U_prev = np.tile(u_prev, Nu)
-        h_parts = [self.h_static, self.u_max - U_prev, -(self.u_min - U_prev)]
+        U_prev = np.concatenate((u_prev,) * Nu)
+        h = np.empty(self.n_rows)
+        h[: 2 * nd] = self.h_static
+        h[2 * nd : 3 * nd] = self.u_max - U_prev
+        h[3 * nd : 4 * nd] = U_prev - self.u_min
         G = self.G0.copy()
-        nd = self.n_du
-        for (name, keep, vals, sign), idx, b in zip(self.row_sets, self.signal_rows, self.blocks[4:]):
-            if not len(keep):
-                continue
-            G[b.rows, :nd] = sign * Su[idx]
-            bound = np.tile(vals, Ny)
-            h_parts.append(sign * (bound - free[idx]))
+        for rows, idx, sign, bound in self._row_plan:
+            G[rows, :nd] = Su[idx] if sign > 0 else -Su[idx]
+            h[rows] = sign * (bound - free[idx])
         if self.soft:
-            h_parts.append(np.zeros(self.n_slack))
-            P = np.zeros((self.n_vars, self.n_vars))
+            h[self.n_rows - self.n_slack :] = 0.0
+            P = self._P_soft.copy()
             P[:nd, :nd] = W1
-            P[nd:, nd:] = c.soft_l2 * np.eye(self.n_slack)
-            q = np.concatenate([W2, np.full(self.n_slack, c.soft_l1)])
+            q = np.concatenate([W2, self._q_slack])
         else:
             P, q = W1, W2
-        return QP(P, q, G, np.concatenate(h_parts), self.blocks, nd, const, Nu)
+        return QP(P, q, G, h, self.blocks, nd, const, Nu)

@@ -193,6 +193,7 @@ class ELM(_SequenceModel):
         """Fit on sequences u (K, m), z (K, n); ``segments`` (start, stop) rows keep pairs from crossing gaps."""
         self._validate_params()
         u, z = _check_sequences(u, z, self.order)
+        self.__dict__.pop("_lin", None)  # cached linearization constants of a previous fit
         self._fit_scaling(u, z)
         X, Y = _pairs(u, z, self.order, segments)
         rng = np.random.default_rng(self.random_state)
@@ -232,6 +233,38 @@ class ELM(_SequenceModel):
         )
         m = self.n_inputs_
         return J[:, m:], J[:, :m]
+
+    def linearize(self, z: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """f(z, u), A = df/dz and B = df/du in one pass (order 1; the MPC's per-cycle call)."""
+        c = self.__dict__.get("_lin")
+        if c is None:
+            self._check_fitted()
+            if self.order != 1:
+                raise ShapeError("linearize(z, u) is defined for order 1")
+            scale = 2.0 / (self.x_max_ - self.x_min_)
+            half = 0.5 * (self.z_max_ - self.z_min_)
+            c = self._lin = (
+                scale,
+                -self.x_min_ * scale - 1.0,
+                self.Wr_,
+                self.br_,
+                self.W_ * half,  # output weights with the de-normalisation built in
+                self.z_min_ + half,
+                self.Wr_.T * scale,
+                self.n_inputs_,
+            )
+        scale, offset, Wr, br, W_half, f0, WrT_scaled, m = c
+        xs = np.concatenate((u, z)) * scale + offset
+        a = xs @ Wr + br
+        if self.activation == "sigmoid":
+            phi = 1.0 / (1.0 + np.exp(-a))
+            dpsi = phi * (1.0 - phi)
+        else:
+            phi = np.tanh(a)
+            dpsi = 1.0 - phi * phi
+        f = f0 + phi @ W_half
+        J = (W_half.T * dpsi) @ WrT_scaled
+        return f, J[:, m:], J[:, :m]
 
     def f(self, z: np.ndarray, u: np.ndarray) -> np.ndarray:
         """One model step z(k+1) = f(z(k), u(k)) in physical units (order 1)."""

@@ -11,7 +11,9 @@ one stage for a warm start.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 
@@ -57,21 +59,19 @@ class QP:
         m = self.G.shape[0]
         if np.shape(self.h) != (m,):
             raise ShapeError(f"QP.h must have shape ({m},), got {np.shape(self.h)}")
-        for name in ("P", "q", "G", "h"):
-            if not np.all(np.isfinite(getattr(self, name))):
-                raise InputRangeError(f"QP.{name} contains NaN or inf")
-        if not np.isfinite(self.const):
-            raise InputRangeError("QP.const must be finite")
-        scale = max(1.0, float(np.max(np.abs(self.P))))
-        if np.max(np.abs(self.P - self.P.T)) > 1e-9 * scale:
+        # one cheap test on the fast path (a NaN or inf anywhere makes the sum non-finite)
+        total = self.P.sum() + self.q.sum() + self.G.sum() + self.h.sum() + self.const
+        if not math.isfinite(total):
+            for name in ("P", "q", "G", "h"):
+                if not np.isfinite(getattr(self, name)).all():
+                    raise InputRangeError(f"QP.{name} contains NaN or inf")
+            if not math.isfinite(self.const):
+                raise InputRangeError("QP.const must be finite")
+            raise InputRangeError("QP data too large: its sum overflows")
+        if np.abs(self.P - self.P.T).max() > 1e-9 * max(1.0, np.abs(self.P).max()):
             raise InputRangeError("QP.P must be symmetric")
         if self.blocks:
-            edges = [b.start for b in self.blocks] + [self.blocks[-1].stop]
-            if edges[0] != 0 or edges[-1] != m or any(b.stop != nxt for b, nxt in zip(self.blocks, edges[1:])):
-                raise ShapeError("QP.blocks must tile the rows of G contiguously")
-            for b in self.blocks:
-                if (b.stop - b.start) != b.n_stages * b.stage_size:
-                    raise ShapeError(f"QP block {b.name!r}: rows != n_stages * stage_size")
+            _check_blocks(self.blocks, m)
         if self.n_du == -1:
             object.__setattr__(self, "n_du", n)
         elif not (1 <= self.n_du <= n):
@@ -108,11 +108,7 @@ class QP:
 
     def shift_duals(self, y: np.ndarray) -> np.ndarray:
         """Multipliers shifted one stage forward (last stage repeated), for next cycle's warm start."""
-        out = np.empty_like(y)
-        for b in self.blocks:
-            yb = y[b.rows].reshape(b.n_stages, b.stage_size)
-            out[b.rows] = np.vstack([yb[1:], yb[-1:]]).ravel() if b.n_stages > 1 else yb.ravel()
-        return out
+        return y[_dual_shift_index(self.blocks, self.m)]
 
     def shift_primal(self, x: np.ndarray) -> np.ndarray:
         """Delta U shifted one stage (last move zero); slacks shifted likewise."""
@@ -124,3 +120,25 @@ class QP:
         if ns:
             out[self.n_du :] = x[self.n_du :]
         return out
+
+
+@lru_cache(maxsize=64)
+def _check_blocks(blocks: tuple[RowBlock, ...], m: int) -> bool:
+    edges = [b.start for b in blocks] + [blocks[-1].stop]
+    if edges[0] != 0 or edges[-1] != m or any(b.stop != nxt for b, nxt in zip(blocks, edges[1:])):
+        raise ShapeError("QP.blocks must tile the rows of G contiguously")
+    for b in blocks:
+        if (b.stop - b.start) != b.n_stages * b.stage_size:
+            raise ShapeError(f"QP block {b.name!r}: rows != n_stages * stage_size")
+    return True
+
+
+@lru_cache(maxsize=64)
+def _dual_shift_index(blocks: tuple[RowBlock, ...], m: int) -> np.ndarray:
+    idx = np.arange(m)
+    if not blocks:
+        return idx
+    for b in blocks:
+        rows = np.arange(b.start, b.stop).reshape(b.n_stages, b.stage_size)
+        idx[b.start : b.stop] = np.vstack([rows[1:], rows[-1:]]).ravel() if b.n_stages > 1 else rows.ravel()
+    return idx

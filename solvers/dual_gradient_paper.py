@@ -1,0 +1,59 @@
+"""The paper's fast QP (section V-A), as published: projected gradient ascent on the dual.
+
+    Lambda1 = -E W1^-1 E',  Lambda2 = -F - E W1^-1 W2
+    lambda <- max(lambda + step (Lambda1 lambda + Lambda2), 0)
+    Delta U = -W1^-1 (W2 + E' lambda)
+
+The paper gives neither the step nor a stopping rule. Our reading, documented here and in
+the README: step = 1/L with L = ||E W1^-1 E'||_2 (the dual gradient's Lipschitz constant;
+any step in (0, 2/L) converges), and stop when the primal infeasibility max(E dU - F)_+
+is at most ``eps_primal`` and the duality gap |lambda'(E dU - F)| is at most
+``eps_gap * max(1, |J|)`` (J = 1/2 dU'W1 dU + W2'dU), or after ``max_iter`` iterations.
+Kept faithful on purpose: it is the baseline the bench measures.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from hcci_mpc.qp import QP
+
+from .base import MAX_ITER, SOLVED, Solution, WarmStart
+
+NAME = "dual-gradient-paper"
+DEFAULTS = {"max_iter": 20000, "eps_primal": 1e-6, "eps_gap": 1e-6}
+
+
+def solve(
+    qp: QP,
+    *,
+    warm_start: WarmStart | None = None,
+    max_iter: int = 20000,
+    eps_primal: float = 1e-6,
+    eps_gap: float = 1e-6,
+    step: float | None = None,
+) -> Solution:
+    """Projected dual gradient ascent in the paper's (Lambda1, Lambda2) form."""
+    t0 = time.perf_counter()
+    W1, W2, E, F = qp.P, qp.q, qp.G, qp.h
+    sol_rhs = np.linalg.solve(W1, np.column_stack([E.T, W2]))
+    W1inv_Et, W1inv_W2 = sol_rhs[:, :-1], sol_rhs[:, -1]
+    Lam1 = -E @ W1inv_Et
+    Lam2 = -F - E @ W1inv_W2
+    L = float(np.linalg.eigvalsh(-Lam1)[-1])
+    s = 1.0 / L if step is None else float(step)
+    lam = np.zeros(qp.m) if warm_start is None or warm_start.y is None else np.maximum(warm_start.y, 0.0)
+    status, it = MAX_ITER, 0
+    for it in range(max_iter + 1):
+        g = Lam1 @ lam + Lam2  # = E dU(lambda) - F, the primal residual
+        x = -(W1inv_W2 + W1inv_Et @ lam)
+        J = 0.5 * (W2 @ x) - 0.5 * (lam @ (g + F))  # stationarity holds exactly in a dual method
+        if np.max(g) <= eps_primal and abs(lam @ g) <= eps_gap * max(1.0, abs(J)):
+            status = SOLVED
+            break
+        if it == max_iter:
+            break
+        lam = np.maximum(lam + s * g, 0.0)
+    return Solution(x, status, iterations=it, solve_time=time.perf_counter() - t0, y=lam, extras={"L": L, "step": s})

@@ -1,0 +1,82 @@
+"""OSQP's own API with setup once and update + warm start per cycle (fixed sparsity).
+
+The condensed QP changes every cycle (P and G with the linearization, q and h with the
+state), but its pattern does not: we set OSQP up once with a dense upper-triangular P
+pattern and a dense G pattern, then per cycle ``update(Px=, Ax=, q=, u=)`` and
+``warm_start(x=, y=)``. OSQP's defaults are kept except ``verbose=False``.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from hcci_mpc.qp import QP
+
+from .base import ERROR, INFEASIBLE, MAX_ITER, SOLVED, Solution, WarmStart
+
+NAME = "osqp-direct"
+
+
+def _status(text: str) -> str:
+    t = text.lower()
+    if t.startswith("solved") and "inaccurate" not in t:
+        return SOLVED
+    if "primal infeasible" in t:
+        return INFEASIBLE
+    if "maximum iterations" in t or "time limit" in t:
+        return MAX_ITER
+    if "inaccurate" in t:
+        return MAX_ITER
+    return ERROR
+
+
+class OSQPSession:
+    """One OSQP workspace per closed loop; the first QP sets the pattern."""
+
+    def __init__(self, **settings) -> None:
+        self.settings = {"verbose": False, **settings}
+        self.solver = None
+        self.shape = None
+
+    def _setup(self, qp: QP) -> None:
+        import osqp
+        import scipy.sparse as sp
+
+        n, m = qp.n, qp.m
+        iu, ju = np.triu_indices(n)
+        order = np.lexsort((iu, ju))  # column-major
+        self.p_rows, self.p_cols = iu[order], ju[order]
+        indptr = np.concatenate([[0], np.cumsum(np.bincount(self.p_cols, minlength=n))])
+        P = sp.csc_matrix((qp.P[self.p_rows, self.p_cols], self.p_rows, indptr), shape=(n, n))
+        A = sp.csc_matrix(
+            (qp.G.ravel(order="F"), np.tile(np.arange(m), n), np.arange(0, m * n + 1, m)), shape=(m, n)
+        )
+        self.solver = osqp.OSQP()
+        self.solver.setup(P, qp.q, A, np.full(m, -np.inf), qp.h, **self.settings)
+        self.shape = (n, m)
+
+    def solve(self, qp: QP, warm_start: WarmStart | None = None) -> Solution:
+        t0 = time.perf_counter()
+        if self.solver is None or self.shape != (qp.n, qp.m):
+            self._setup(qp)
+        else:
+            self.solver.update(
+                q=qp.q, u=qp.h, Px=qp.P[self.p_rows, self.p_cols], Ax=qp.G.ravel(order="F")
+            )
+        if warm_start is not None and (warm_start.x is not None or warm_start.y is not None):
+            self.solver.warm_start(x=warm_start.x, y=warm_start.y)
+        res = self.solver.solve()
+        dt = time.perf_counter() - t0
+        text = str(res.info.status)
+        status = _status(text)
+        x = None if res.x is None or res.x[0] is None else np.array(res.x, dtype=float)
+        y = None if res.y is None else np.maximum(np.array(res.y, dtype=float), 0.0)
+        return Solution(x, status, iterations=int(res.info.iter), solve_time=dt, y=y,
+                        message="" if status == SOLVED else text, extras={"status_text": text})
+
+
+def solve(qp: QP, *, warm_start: WarmStart | None = None, **settings) -> Solution:
+    """Cold solve (a fresh workspace); use a session for setup-once / update."""
+    return OSQPSession(**settings).solve(qp, warm_start)
