@@ -203,7 +203,8 @@ _UMASK = os.umask(0)
 os.umask(_UMASK)
 
 
-def _atomic_write_bytes(path: Path, data: bytes) -> None:
+def atomic_write_bytes(path: Path, data: bytes) -> None:
+    """Write bytes to ``path`` through a temporary file and a rename (readable as the umask allows)."""
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp")
     try:
@@ -218,7 +219,7 @@ def _atomic_write_bytes(path: Path, data: bytes) -> None:
 
 def atomic_write_text(path: Path | str, text: str) -> None:
     """Write text to ``path`` through a temporary file and a rename."""
-    _atomic_write_bytes(Path(path), text.encode())
+    atomic_write_bytes(Path(path), text.encode())
 
 
 def save_dataset(ds: Dataset, path: Path | str) -> tuple[Path, Path]:
@@ -231,7 +232,7 @@ def save_dataset(ds: Dataset, path: Path | str) -> tuple[Path, Path]:
     if ds.reference is not None:
         arrays["reference"] = ds.reference
     np.savez(buf, **arrays)
-    _atomic_write_bytes(base.with_suffix(".npz"), buf.getvalue())
+    atomic_write_bytes(base.with_suffix(".npz"), buf.getvalue())
     sidecar = {
         "format": "hcci-mpc/dataset",
         "format_version": 1,

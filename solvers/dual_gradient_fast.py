@@ -6,11 +6,18 @@
 * Adaptive restart (O'Donoghue & Candes 2015, gradient test) whenever momentum points uphill.
 * Diagonal (Jacobi) preconditioning of the dual: rows of G scaled by diag(G P^-1 G')^-1/2;
   the exact L = lambda_max of the scaled dual Hessian from an n x n eigenproblem.
-* Warm start from given multipliers (the controller passes the previous cycle's, shifted).
+* Warm start from given multipliers (the controller passes the previous cycle's, shifted);
+  cold on a soft QP, the slack rows' multipliers start at the l1 weight (their value at
+  every inactive soft row), instead of climbing there from zero.
 * The same stopping rule as ``dual-gradient-paper`` (primal infeasibility and relative gap),
   and infeasibility detection by a Farkas certificate on the multiplier increments
   (|G'd|_inf <= eps_inf |d|_inf |G|_inf and h'd < -eps_inf |d|_inf (|h|_inf + 1)), so an
   infeasible QP returns ``infeasible`` instead of spinning.
+* Active-set polishing (as OSQP polishes): every ``check_every`` iterations, once the set of
+  positive multipliers has not changed since the last check, solve the equality-constrained
+  QP on that set exactly (a |A| x |A| system) and accept it only if it passes the same
+  stopping test with nonnegative multipliers; otherwise iterate on. ``polish=False`` turns
+  it off (pure GPAD).
 * Fixed-iteration mode (``fixed_iterations=K``): run exactly K iterations and stop, as a
   real-time controller does; the status then says whether the tolerances were met.
 """
@@ -42,6 +49,7 @@ def solve(
     restart: bool = True,
     precondition: bool = True,
     check_every: int = 10,
+    polish: bool = True,
 ) -> Solution:
     """GPAD + restart + Jacobi; returns ``infeasible`` on a Farkas certificate."""
     t0 = time.perf_counter()
@@ -61,7 +69,15 @@ def solve(
     inv_L = 1.0 / L
     G_norm, h_norm = float(np.max(np.abs(G))), float(np.max(np.abs(h))) + 1.0
 
-    y = np.zeros(qp.m) if warm_start is None or warm_start.y is None else np.maximum(warm_start.y, 0.0) / D
+    if warm_start is not None and warm_start.y is not None:
+        y = np.maximum(warm_start.y, 0.0) / D
+    else:
+        y = np.zeros(qp.m)
+        sb = qp.block("slack")
+        if sb is not None and sb.stop - sb.start == qp.n - qp.n_du:
+            # soft QP: at an inactive soft row the slack's own row carries the whole l1
+            # weight (stationarity in the slack: mu = rho), so start those multipliers there
+            y[sb.rows] = np.maximum(q[qp.n_du :], 0.0) / D[sb.rows]
     x = -Pinv_q - Bs @ y
     g = Gs @ x - hs
     y_prev, g_prev = y, g
@@ -74,6 +90,26 @@ def solve(
     def converged(x, y, g) -> bool:
         J = 0.5 * (q @ x) - 0.5 * (y @ (g + hs))
         return np.max(g / D) <= eps_primal and abs(y @ g) <= eps_gap * max(1.0, abs(J))
+
+    def polished(active: np.ndarray):
+        """Exact solve on the identified active set; returned only if it passes the KKT test."""
+        if not 0 < active.size <= qp.n:
+            return None
+        GA = Gs[active]
+        M = GA @ Bs[:, active]
+        try:
+            lam = np.linalg.solve(M, -(hs[active] + GA @ Pinv_q))
+        except np.linalg.LinAlgError:
+            return None
+        if np.min(lam) < 0.0:
+            return None
+        yp = np.zeros(qp.m)
+        yp[active] = lam
+        xp = -Pinv_q - Bs[:, active] @ lam
+        gp = Gs @ xp - hs
+        return (xp, yp, gp) if converged(xp, yp, gp) else None
+
+    last_active = None
 
     if check and converged(x, y, g):
         status = SOLVED
@@ -96,14 +132,30 @@ def solve(
             if converged(x, y, g):
                 status = SOLVED
                 break
+            if polish and it % check_every == 0:
+                active = np.flatnonzero(y > 0.0)
+                if last_active is not None and np.array_equal(active, last_active):
+                    p = polished(active)
+                    if p is not None:
+                        x, y, g = p
+                        status = SOLVED
+                        break
+                last_active = active
             if it % check_every == 0:
                 dl = (y - y_check) * D
                 y_check = y
-                dn = float(np.max(np.abs(dl)))
-                if dn > 0 and it >= 5 * check_every:
-                    if np.max(np.abs(G.T @ dl)) <= eps_inf * dn * G_norm and h @ dl < -eps_inf * dn * h_norm:
-                        status = INFEASIBLE
-                        break
+                d = np.maximum(dl, 0.0)
+                dn = float(np.max(d))
+                # Farkas: d >= 0 (the increment itself, not only its positive part), G'd ~ 0, h'd < 0
+                if (
+                    dn > 0
+                    and it >= 5 * check_every
+                    and -float(np.min(dl)) <= eps_inf * dn
+                    and np.max(np.abs(G.T @ d)) <= eps_inf * dn * G_norm
+                    and h @ d < -eps_inf * dn * h_norm
+                ):
+                    status = INFEASIBLE
+                    break
         if not check and converged(x, y, g):
             status = SOLVED
     return Solution(
