@@ -79,6 +79,25 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--cycles", type=_positive_int, default=2000, help="length of the built-in A-PRBS (default 2000)")
     e.add_argument("--process-noise", type=_on_off, default=True, metavar="on|off")
     e.add_argument("--measurement-noise", type=_on_off, default=True, metavar="on|off")
+    c = sub.add_parser("closed-loop", help="run the paper's closed-loop cases and draw the paper's figures")
+    c.add_argument("--case", choices=("1", "2", "3", "all"), default="all")
+    c.add_argument("--plant", choices=("elm", "engine", "all"), default="all")
+    c.add_argument("--solver", default="daqp-direct", help="solver name (see 'hcci-mpc solvers')")
+    c.add_argument("--cycles", type=_positive_int, default=1200)
+    c.add_argument("--seed", type=int, default=0)
+    c.add_argument("--out", type=Path, default=Path("closed_loop"))
+    c.add_argument("--model", type=Path, default=None, help="model folder (default: the shipped model)")
+
+    x = sub.add_parser("qp-export", help="write the QPs met along a closed-loop run (NPZ test set)")
+    x.add_argument("--case", choices=("1", "2", "3"), required=True)
+    x.add_argument("--cycles", type=_positive_int, required=True)
+    x.add_argument("--out", type=Path, required=True)
+    x.add_argument("--mode", choices=("hard", "soft"), default="hard")
+    x.add_argument("--plant", choices=("elm", "engine"), default="elm")
+    x.add_argument("--seed", type=int, default=0)
+    x.add_argument("--model", type=Path, default=None)
+
+    sub.add_parser("solvers", help="list the QP solvers available here")
     return p
 
 
@@ -167,7 +186,70 @@ def cmd_identify(args: argparse.Namespace) -> int:
     return 0
 
 
-COMMANDS = {"identify": cmd_identify, "engine": cmd_engine}
+def cmd_closed_loop(args: argparse.Namespace) -> int:
+    import solvers
+    from bench.closed_loop_run import metrics, run_case, write_run
+    from .identify import load_default_model
+    from .mpc_config import MPCConfig
+    from .plots import plot_closed_loop_inputs, plot_closed_loop_states
+
+    solvers.get(args.solver)  # unknown names fail before anything runs
+    model = load_default_model(args.model)
+    cases = (1, 2, 3) if args.case == "all" else (int(args.case),)
+    plants = ("elm", "engine") if args.plant == "all" else (args.plant,)
+    print(f"{'run':16s} {'RMSE IMEP':>9s} {'RMSE CA50':>9s} {'settled':>8s} {'Rmax>3.5':>8s} {'fallbacks':>9s} {'step p99 us':>11s}")
+    for case in cases:
+        cfg = MPCConfig.paper(case)
+        for plant in plants:
+            res = run_case(model, case, plant, args.solver, args.cycles, args.seed)
+            m = metrics(res, cfg, stepwise=case in (1, 2))
+            name = f"case{case}_{plant}"
+            write_run(args.out, name, res, {"case": case, "plant": plant, "solver": args.solver, "seed": args.seed,
+                                            "cycles": args.cycles, "metrics": m, "config": cfg.to_dict()})
+            title = f"Case {case}, plant: {plant}, solver: {args.solver}"
+            plot_closed_loop_states({args.solver: res}, args.out / f"{name}_states.png", title, 3.5)
+            plot_closed_loop_inputs({args.solver: res}, args.out / f"{name}_inputs.png", title, cfg.u_min, cfg.u_max)
+            fb = m["counters"]["fallback_soft"] + m["counters"]["fallback_hold"]
+            print(f"{name:16s} {m['rmse_imep']:9.3f} {m['rmse_ca50']:9.2f} {m['steps_settled']:>3d}/{m['steps']:<4d} "
+                  f"{m['rmax_excursions']:8d} {fb:9d} {m['step_us_p99']:11.0f}")
+    print(f"trajectories, metrics and figures in {args.out}")
+    return 0
+
+
+def cmd_qp_export(args: argparse.Namespace) -> int:
+    from bench.qp_set import closed_loop_qps, export_qps
+    from .identify import load_default_model
+    from .mpc_config import MPCConfig
+
+    model = load_default_model(args.model)
+    case = int(args.case)
+    cfg = MPCConfig.paper(case, mode=args.mode)
+    cases = closed_loop_qps(model, case, args.cycles, mode=args.mode, plant=args.plant, seed=args.seed, config=cfg)
+    meta = {"case": case, "mode": args.mode, "plant": args.plant, "seed": args.seed, "cycles": args.cycles,
+            "n_y": cfg.n_y, "n_u": cfg.n_u, "config": cfg.to_dict()}
+    export_qps(cases, args.out, meta)
+    statuses = {}
+    for c in cases:
+        statuses[c.status_star] = statuses.get(c.status_star, 0) + 1
+    print(f"wrote {len(cases)} QPs (n={cases[0].qp.n}, m={cases[0].qp.m}; exact solver: {statuses}) to {args.out}")
+    return 0
+
+
+def cmd_solvers(args: argparse.Namespace) -> int:
+    import solvers
+
+    for name, b in solvers.registry().items():
+        print(f"{name:22s} {b.description}")
+    return 0
+
+
+COMMANDS = {
+    "identify": cmd_identify,
+    "engine": cmd_engine,
+    "closed-loop": cmd_closed_loop,
+    "qp-export": cmd_qp_export,
+    "solvers": cmd_solvers,
+}
 
 
 def main(argv: list[str] | None = None) -> int:

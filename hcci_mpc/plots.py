@@ -61,3 +61,50 @@ def plot_identification_data(ds, path: Path | str, n: int = 1000) -> Path:
     fig.tight_layout()
     _save(fig, Path(path))
     return Path(path)
+
+
+def plot_closed_loop_states(results: dict, path: Path | str, title: str, rmax_limit: float | None = 3.5) -> Path:
+    """State trajectories (IMEP, CA50, Pmax, Rmax, torque, lambda) with references, like the paper's Fig. 8a.
+
+    ``results`` maps a label (e.g. a solver) to a ClosedLoopResult; the first one's reference is drawn.
+    """
+    fig, axes = plt.subplots(len(OUTPUT_NAMES), 1, figsize=(8, 10), sharex=True)
+    first = next(iter(results.values()))
+    k = np.arange(first.z.shape[0])
+    for (label, res), color in zip(results.items(), ("tab:blue", "tab:orange", "tab:green", "tab:purple")):
+        for j, ax in enumerate(axes):
+            ax.plot(k, res.z[:, j], lw=0.7, color=color, label=label)
+    for j in range(2):
+        axes[j].plot(k, first.reference[:, j], "k--", lw=1.0, label="reference")
+    if rmax_limit is not None:
+        axes[3].axhline(rmax_limit, color="red", ls=":", lw=1.2, label=f"Rmax limit {rmax_limit:g}")
+    for j, ax in enumerate(axes):
+        ax.set_ylabel(f"{OUTPUT_NAMES[j]}\n[{OUTPUT_UNITS[j]}]", fontsize=8)
+        ax.tick_params(labelsize=7)
+    axes[0].legend(fontsize=7, loc="upper right", ncol=3)
+    axes[3].legend(fontsize=7, loc="upper right")
+    axes[0].set_title(title, fontsize=9)
+    axes[-1].set_xlabel("cycle")
+    fig.tight_layout()
+    _save(fig, Path(path))
+    return Path(path)
+
+
+def plot_closed_loop_inputs(results: dict, path: Path | str, title: str, u_min, u_max) -> Path:
+    """Control trajectories (FM, EVC, SOI) with the actuator limits dotted red, like the paper's Fig. 8b."""
+    fig, axes = plt.subplots(len(INPUT_NAMES), 1, figsize=(8, 6), sharex=True)
+    for (label, res), color in zip(results.items(), ("tab:blue", "tab:orange", "tab:green", "tab:purple")):
+        k = np.arange(res.u.shape[0])
+        for j, ax in enumerate(axes):
+            ax.plot(k, res.u[:, j], lw=0.8, color=color, label=label)
+    for j, ax in enumerate(axes):
+        ax.axhline(u_min[j], color="red", ls=":", lw=1.2)
+        ax.axhline(u_max[j], color="red", ls=":", lw=1.2)
+        ax.set_ylabel(f"{INPUT_NAMES[j]}\n[{INPUT_UNITS[j]}]", fontsize=8)
+        ax.tick_params(labelsize=7)
+    axes[0].legend(fontsize=7, loc="upper right")
+    axes[0].set_title(title, fontsize=9)
+    axes[-1].set_xlabel("cycle")
+    fig.tight_layout()
+    _save(fig, Path(path))
+    return Path(path)

@@ -1,0 +1,86 @@
+"""The paper's three cases in closed loop (seeded, exact solver): limits, tracking, Rmax, sinusoid."""
+
+import numpy as np
+import pytest
+
+from bench.closed_loop_run import settle_cycles
+from bench.scenarios import case_reference, step_starts
+from hcci_mpc.closed_loop import ELMPlant, EnginePlant, run_closed_loop
+from hcci_mpc.mpc import LinearMPC
+from hcci_mpc.mpc_config import MPCConfig
+
+K = 1200  # 20 reference steps of 60 cycles
+
+
+@pytest.fixture(scope="module")
+def runs(model):
+    out = {}
+    for case in (1, 2, 3):
+        ref = case_reference(case, K, seed=0)
+        for plant in ("elm", "engine"):
+            p = ELMPlant(model, seed=0) if plant == "elm" else EnginePlant(seed=0)
+            out[(case, plant)] = run_closed_loop(p, LinearMPC(model, MPCConfig.paper(case)), ref)
+    return out
+
+
+@pytest.mark.parametrize("case", [1, 2, 3])
+@pytest.mark.parametrize("plant", ["elm", "engine"])
+def test_actuator_and_increment_limits_never_violated(runs, case, plant):
+    res = runs[(case, plant)]
+    cfg = MPCConfig.paper(case)
+    assert np.all(res.u >= np.array(cfg.u_min)) and np.all(res.u <= np.array(cfg.u_max))
+    du = np.diff(np.vstack([np.array([22.0, -110.0, 320.0]), res.u]), axis=0)
+    assert np.all(du >= np.array(cfg.du_min) - 1e-9) and np.all(du <= np.array(cfg.du_max) + 1e-9)
+    assert res.counters["bound_clips"] == 0 and res.counters["fallback_hold"] == 0
+
+
+def test_case1_tracks_the_steps(runs):
+    res = runs[(1, "elm")]
+    starts = step_starts(res.reference)
+    settled = [settle_cycles(res, s) for s in starts]
+    assert len(starts) >= 15
+    assert sum(s is not None for s in settled) >= 0.9 * len(starts)
+
+
+def test_case1_on_the_virtual_engine_tracks_most_steps(runs):
+    res = runs[(1, "engine")]
+    starts = step_starts(res.reference)
+    assert sum(settle_cycles(res, s) is not None for s in starts) >= 0.8 * len(starts)
+
+
+def test_case2_holds_rmax_by_retarding_combustion(runs):
+    r1, r2 = runs[(1, "elm")], runs[(2, "elm")]
+    exc1 = np.sum(r1.z[1:, 3] > 3.5)
+    exc2 = np.sum(r2.z[1:, 3] > 3.5)
+    assert exc1 >= 50  # without the constraint the references drive Rmax above 3.5
+    assert exc2 <= 0.5 * exc1  # with it, only excursions driven by the noisy linearization remain
+    hot = r1.z[1:, 3] > 3.5
+    # the controller moves its inputs to hold Rmax: later EVC (less residual) and later SOI
+    # (less NVO heat release) retard combustion, and a little less fuel
+    du = (r2.u[hot] - r1.u[hot]).mean(axis=0)
+    assert du[1] > 0.5 and du[0] < 0
+    assert (r2.z[1:][hot, 1] - r1.z[1:][hot, 1]).mean() < 0  # CA50 later
+    assert (r2.z[1:][hot, 3] - r1.z[1:][hot, 3]).mean() < 0  # Rmax lower
+
+
+@pytest.mark.parametrize("plant", ["elm", "engine"])
+def test_case3_tracks_the_sinusoid(runs, plant):
+    res = runs[(3, plant)]
+    ma = np.array([res.z[k - 4 : k + 1, :2].mean(axis=0) for k in range(5, K + 1)])
+    err = ma - res.reference[5 : K + 1]
+    rmse = np.sqrt(np.mean(err**2, axis=0))
+    assert rmse[0] <= 0.05 and rmse[1] <= 1.5
+
+
+def test_every_solver_sees_the_same_noise(model):
+    ref = case_reference(1, 120, seed=3)
+    a = run_closed_loop(ELMPlant(model, seed=9), LinearMPC(model, MPCConfig.paper(1), solver="daqp-direct"), ref)
+    b = run_closed_loop(ELMPlant(model, seed=9), LinearMPC(model, MPCConfig.paper(1), solver="qpsolvers-quadprog"), ref)
+    np.testing.assert_allclose(a.z, b.z, atol=1e-8)  # same noise and same (exact) solutions
+
+
+def test_noise_in_state_switch_changes_the_plant(model):
+    ref = case_reference(3, 100, seed=0)
+    off = run_closed_loop(ELMPlant(model, seed=1), LinearMPC(model), ref)
+    on = run_closed_loop(ELMPlant(model, seed=1, noise_in_state=True), LinearMPC(model), ref)
+    assert not np.allclose(off.z, on.z)
