@@ -67,7 +67,7 @@ class OSQPSession:
             )
         if warm_start is not None and (warm_start.x is not None or warm_start.y is not None):
             self.solver.warm_start(x=warm_start.x, y=warm_start.y)
-        res = self.solver.solve()
+        res = self.solver.solve(raise_error=False)  # failures are statuses here
         dt = time.perf_counter() - t0
         text = str(res.info.status)
         status = _status(text)

@@ -95,3 +95,31 @@ def test_identify_cli_bad_value_is_a_clean_error(tmp_path, capsys):
     assert main(["identify", "--out", str(tmp_path / "x"), "--sizes", "10,400,400", "--quiet"]) == 2
     err = capsys.readouterr().err
     assert "sizes['train'] must be >= 50" in err
+
+
+def test_qp_export_round_trip(tmp_path):
+    from bench.qp_set import load_qps
+    import solvers
+
+    out = tmp_path / "qps.npz"
+    assert main(["qp-export", "--case", "2", "--cycles", "40", "--out", str(out)]) == 0
+    qps, meta = load_qps(out)
+    assert len(qps) == 40 and meta["case"] == 2 and meta["n_y"] == 3
+    assert [b.name for b in qps[0].blocks][:4] == ["du_max", "du_min", "u_max", "u_min"]
+    for qp, x_star in zip(qps[:10], meta["x_star"][:10]):
+        sol = solvers.solve(qp, "qpsolvers-quadprog")
+        np.testing.assert_allclose(sol.x, x_star, atol=1e-8)
+
+
+def test_closed_loop_cli_writes_runs_and_figures(tmp_path):
+    out = tmp_path / "cl"
+    assert main(["closed-loop", "--case", "2", "--plant", "elm", "--cycles", "130", "--out", str(out)]) == 0
+    m = json.loads((out / "case2_elm.json").read_text())["metrics"]
+    assert m["steps"] == 2 and m["counters"]["cycles"] == 130
+    assert (out / "case2_elm_states.png").exists() and (out / "case2_elm_inputs.png").exists()
+    assert len(read_csv(out / "case2_elm.csv")) == 131
+
+
+def test_closed_loop_cli_unknown_solver(tmp_path, capsys):
+    assert main(["closed-loop", "--solver", "magic", "--out", str(tmp_path)]) == 2
+    assert "unknown solver 'magic'; available:" in capsys.readouterr().err
