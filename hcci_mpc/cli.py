@@ -9,10 +9,15 @@ from __future__ import annotations
 import argparse
 import csv
 import io
+import os
 import sys
 from pathlib import Path
 
-import numpy as np
+# single-threaded BLAS for timing (set before numpy loads; the bench measures tiny problems)
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
+import numpy as np  # noqa: E402
 
 from .exceptions import DataFileError, HcciMpcError
 from .signals import INPUT_NAMES, OUTPUT_NAMES, U_MAX, U_MIN
@@ -98,6 +103,24 @@ def build_parser() -> argparse.ArgumentParser:
     x.add_argument("--model", type=Path, default=None)
 
     sub.add_parser("solvers", help="list the QP solvers available here")
+
+    b = sub.add_parser("bench", help="compare every method on the paper's cases: accuracy and timing")
+    b.add_argument("--quick", action="store_true", help="short scenarios and a subset of the ladder (< 60 s)")
+    b.add_argument("--solvers", default=None, help="comma-separated methods (default: all available)")
+    b.add_argument("--cases", default="1,2,3", help="comma-separated cases from 1,2,3")
+    b.add_argument("--plant", choices=("elm", "engine", "all"), default=None,
+                   help="plant (default: elm with --quick, all otherwise)")
+    b.add_argument("--seed", type=int, default=0)
+    b.add_argument("--out", type=Path, default=None, help="results folder (default: bench_results or bench_quick)")
+    b.add_argument("--budget-ms", type=float, default=1.0, help="embedded deadline [ms] (default 1)")
+    b.add_argument("--cycles", type=_positive_int, default=None, help="cycles per case (default 180 quick, 600 full)")
+    b.add_argument("--no-ladder", action="store_true", help="default settings only")
+    b.add_argument("--check", type=Path, default=None, metavar="BASELINE", help="rerun the quick bench and compare")
+    b.add_argument("--update-baseline", type=Path, default=None, metavar="BASELINE", help="write a new baseline")
+    b.add_argument("--quiet", action="store_true")
+
+    r = sub.add_parser("report", help="build the Markdown report and plots from saved bench results")
+    r.add_argument("dir", type=Path)
     return p
 
 
@@ -243,7 +266,57 @@ def cmd_solvers(args: argparse.Namespace) -> int:
     return 0
 
 
+def _bench_settings(args: argparse.Namespace):
+    from bench.methods import parse_methods
+    from bench.run import BenchSettings
+    from .exceptions import InputRangeError
+
+    try:
+        cases = tuple(int(c) for c in args.cases.split(","))
+    except ValueError:
+        cases = ()
+    if not cases or any(c not in (1, 2, 3) for c in cases):
+        raise InputRangeError(f"--cases must be a comma-separated list from 1,2,3; got {args.cases!r}")
+    if not (args.budget_ms > 0):
+        raise InputRangeError(f"--budget-ms must be > 0, got {args.budget_ms}")
+    quick = args.quick or args.check is not None or args.update_baseline is not None
+    plant = args.plant or ("elm" if quick else "all")
+    plants = ("elm", "engine") if plant == "all" else (plant,)
+    return BenchSettings(cases=cases, plants=plants, methods=tuple(parse_methods(args.solvers)), quick=quick,
+                         seed=args.seed, budget_ms=args.budget_ms, n_cycles=args.cycles, ladder=not args.no_ladder)
+
+
+def cmd_bench(args: argparse.Namespace) -> int:
+    import time
+
+    from bench.report import write_report
+    from bench.run import run_bench
+    from .identify import load_default_model
+
+    st = _bench_settings(args)
+    if args.check is not None or args.update_baseline is not None:
+        from bench.check import run_check
+
+        return run_check(st, baseline=args.check, update=args.update_baseline, out=args.out, quiet=args.quiet)
+    out = args.out or Path("bench_quick" if st.quick else "bench_results")
+    t0 = time.perf_counter()
+    summary = run_bench(load_default_model(), out, st, quiet=args.quiet)
+    report = write_report(out)
+    print(f"{len(summary['rows'])} summary rows in {out / 'summary.json'}; report {report}; "
+          f"wall time {time.perf_counter() - t0:.1f} s")
+    return 0
+
+
+def cmd_report(args: argparse.Namespace) -> int:
+    from bench.report import write_report
+
+    print(f"report: {write_report(args.dir)}")
+    return 0
+
+
 COMMANDS = {
+    "bench": cmd_bench,
+    "report": cmd_report,
     "identify": cmd_identify,
     "engine": cmd_engine,
     "closed-loop": cmd_closed_loop,

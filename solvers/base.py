@@ -9,6 +9,7 @@ exception, None or NaN from a solver into ``status="error"``, never an exception
 
 from __future__ import annotations
 
+import os
 import time
 from dataclasses import dataclass, field
 from typing import Callable, Protocol
@@ -18,6 +19,22 @@ import numpy as np
 from hcci_mpc.qp import QP
 
 SOLVED, MAX_ITER, INFEASIBLE, ERROR = "solved", "max_iterations", "infeasible", "error"
+
+
+def _parse_slowdown(text: str) -> dict[str, float]:
+    """HCCI_MPC_SLOWDOWN="name=factor[,name=factor]": a test hook that makes solvers slower."""
+    out = {}
+    for part in filter(None, (p.strip() for p in text.split(","))):
+        name, _, factor = part.partition("=")
+        try:
+            out[name.strip()] = float(factor)
+        except ValueError:
+            pass
+    return out
+
+
+#: Injected slowdown per solver name (for the timing-regression check's own test); empty normally.
+SLOWDOWN: dict[str, float] = _parse_slowdown(os.environ.get("HCCI_MPC_SLOWDOWN", ""))
 STATUSES = (SOLVED, MAX_ITER, INFEASIBLE, ERROR)
 
 
@@ -90,6 +107,12 @@ def guarded(name: str, fn: Callable[..., Solution], qp: QP, *args, **kwargs) -> 
         return Solution(None, ERROR, solve_time=time.perf_counter() - t0, message=f"{type(exc).__name__}: {exc}", solver=name)
     if sol is None:
         return Solution(None, ERROR, solve_time=time.perf_counter() - t0, message="solver returned None", solver=name)
+    if SLOWDOWN and name in SLOWDOWN:  # busy-wait so the solve takes `factor` times as long
+        factor = SLOWDOWN[name]
+        end = time.perf_counter() + (factor - 1.0) * sol.solve_time
+        while time.perf_counter() < end:
+            pass
+        sol.solve_time *= factor
     sol.solver = name
     return finalize(qp, sol)
 

@@ -13,7 +13,8 @@
   and infeasibility detection by a Farkas certificate on the multiplier increments
   (|G'd|_inf <= eps_inf |d|_inf |G|_inf and h'd < -eps_inf |d|_inf (|h|_inf + 1)), so an
   infeasible QP returns ``infeasible`` instead of spinning.
-* Active-set polishing (as OSQP polishes): every ``check_every`` iterations, once the set of
+* Active-set polishing (as OSQP polishes): before the first iteration on the warm start's
+  active set (and the unconstrained optimum), then every ``check_every`` iterations once the set of
   positive multipliers has not changed since the last check, solve the equality-constrained
   QP on that set exactly (a |A| x |A| system) and accept it only if it passes the same
   stopping test with nonnegative multipliers; otherwise iterate on. ``polish=False`` turns
@@ -48,7 +49,7 @@ def solve(
     accelerate: bool = True,
     restart: bool = True,
     precondition: bool = True,
-    check_every: int = 10,
+    check_every: int = 5,
     polish: bool = True,
 ) -> Solution:
     """GPAD + restart + Jacobi; returns ``infeasible`` on a Farkas certificate."""
@@ -111,7 +112,21 @@ def solve(
 
     last_active = None
 
-    if check and converged(x, y, g):
+    start = None
+    if check:
+        if converged(x, y, g):
+            start = (x, y, g)
+        elif polish:
+            # the warm start's active set, then the unconstrained optimum, each checked exactly
+            y_ws = np.flatnonzero(y > 0.0)
+            start = polished(y_ws) if y_ws.size else None
+            if start is None:
+                x0 = -Pinv_q
+                g0 = Gs @ x0 - hs
+                y0 = np.zeros(qp.m)
+                start = (x0, y0, g0) if converged(x0, y0, g0) else None
+    if start is not None:
+        x, y, g = start
         status = SOLVED
     else:
         for it in range(1, n_iter + 1):
@@ -141,7 +156,7 @@ def solve(
                         status = SOLVED
                         break
                 last_active = active
-            if it % check_every == 0:
+            if it % (2 * check_every) == 0:
                 dl = (y - y_check) * D
                 y_check = y
                 d = np.maximum(dl, 0.0)

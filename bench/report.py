@@ -1,0 +1,228 @@
+"""``hcci-mpc report DIR``: a Markdown report and PNG plots, built from saved results only.
+
+Reads DIR/summary.json, DIR/rows/*.csv (time distributions) and DIR/reference/*.npz with
+DIR/closed_loop/*.csv (closed-loop figures); writes DIR/report.md and DIR/plots/*.png.
+"""
+
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from hcci_mpc.experiments import atomic_write_text  # noqa: E402
+from hcci_mpc.signals import OUTPUT_NAMES, OUTPUT_UNITS, INPUT_NAMES, INPUT_UNITS, U_MAX, U_MIN  # noqa: E402
+
+from .results import CYCLE_BUDGET_MS, load_summary, shifted_geomean  # noqa: E402
+
+PAPER, FAST, NMPC = "dual-gradient-paper", "dual-gradient-fast", "nmpc-ipopt"
+
+
+def _g(d, k, default=None):
+    v = d.get(k) if isinstance(d, dict) else None
+    return default if v is None else v
+
+
+def _fmt(x, spec=".2e"):
+    return "-" if x is None else format(x, spec)
+
+
+def best_qp_method(rows: list[dict]) -> str | None:
+    """The QP method (not the dual methods, not NMPC) with the lowest p99 step time among truthful, accurate defaults."""
+    cands = [r for r in rows if r["setting"] == "default" and r["method"] not in (PAPER, FAST, NMPC)
+             and r["truthful_rate"] == 1.0 and (_g(r["subopt_qp"], "max", 1.0) or 0) <= 1e-4]
+    if not cands:
+        return None
+    agg: dict[str, list] = {}
+    for r in cands:
+        agg.setdefault(r["method"], []).append(r["step_us"]["p99"])
+    return min(agg, key=lambda m: np.mean(agg[m]))
+
+
+def write_report(out: Path | str) -> Path:
+    """Build DIR/report.md and DIR/plots from the saved results of a bench run."""
+    out = Path(out)
+    s = load_summary(out)
+    hdr, rows = s["header"], s["rows"]
+    plots = out / "plots"
+    plots.mkdir(parents=True, exist_ok=True)
+    budget = hdr["budget_ms"]
+    lines = [
+        "# hcci-mpc bench report",
+        "",
+        f"Commit `{hdr['commit']}`; {hdr['machine']['cpu']}, {hdr['machine']['cores']} cores, {hdr['machine']['platform']}; "
+        f"BLAS threads {hdr['blas_threads']}. Versions: " + ", ".join(f"{k} {v}" for k, v in hdr["versions"].items()) + ".",
+        f"Cases {hdr['cases']}, plants {hdr['plants']}, {hdr['cycles']} cycles each, seed {hdr['seed']}, "
+        f"{'quick' if hdr['quick'] else 'full'} ladder. Budgets: {CYCLE_BUDGET_MS:g} ms (one cycle at 2500 rpm) and "
+        f"{budget:g} ms (embedded). Shifted geometric means use s = {hdr['shift_us']:g} us (1 % of 48 ms).",
+        "",
+        "Suboptimality (J - J*)/max(|J*|, 1e-9): `subopt_qp` against the exact QP optimum (DAQP), `subopt_nl` against "
+        "NMPC (IPOPT, tol 1e-10) on the nonlinear ELM at the same states. Truthful: the share of cycles where a "
+        f"`solved` claim is backed by violation <= {hdr['truthful']['violation']:g} and subopt_qp <= "
+        f"{hdr['truthful']['subopt_qp']:g}. Loss vs NMPC: (J_cl - J_cl,NMPC)/J_cl,NMPC of the method's own closed loop.",
+        "",
+    ]
+    best = best_qp_method(rows)
+    # aggregate over cases and plants (shifted geometric mean of times, max of errors)
+    lines += ["## Summary over all cases and plants", "",
+              "| method | setting | subopt_qp med | subopt_qp max | subopt_nl med | subopt_nl max | violation max | truthful | "
+              "solve med [us] | step p99 [us] (sgm) | step max [us] | budget share | misses 48 ms | misses "
+              f"{budget:g} ms | loss vs NMPC |",
+              "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    groups: dict[tuple, list] = {}
+    for r in rows:
+        groups.setdefault((r["method"], r["setting"]), []).append(r)
+    for (method, setting), rs in groups.items():
+        p99 = shifted_geomean([r["step_us"]["p99"] for r in rs], hdr["shift_us"])
+        loss = [r.get("closed_loop_loss_vs_nmpc") for r in rs if r.get("closed_loop_loss_vs_nmpc") is not None]
+        lines.append(
+            f"| {method} | {setting} | {_fmt(np.median([_g(r['subopt_qp'], 'median', np.nan) for r in rs]))} | "
+            f"{_fmt(max(_g(r['subopt_qp'], 'max', np.nan) for r in rs))} | "
+            f"{_fmt(np.median([_g(r['subopt_nl'], 'median', np.nan) for r in rs]))} | "
+            f"{_fmt(max(_g(r['subopt_nl'], 'max', np.nan) for r in rs))} | "
+            f"{_fmt(max(r['violation_max'] or 0 for r in rs))} | {np.mean([r['truthful_rate'] for r in rs]):.3f} | "
+            f"{np.median([r['solve_us']['median'] for r in rs]):.1f} | {p99:.1f} | {max(r['step_us']['max'] for r in rs):.0f} | "
+            f"{max(r['budget_share'] for r in rs):.4f} | {sum(r['deadline_misses']['48ms'] for r in rs)} | "
+            f"{sum(list(r['deadline_misses'].values())[1] for r in rs)} | {_fmt(np.mean(loss) if loss else None, '+.3f')} |"
+        )
+    lines += ["", f"Best QP method (lowest p99 step time among truthful, exact-to-1e-4 defaults): **{best}**.", ""]
+    # per case/plant table of defaults
+    lines += ["## Default settings per case and plant", "",
+              "| case | plant | method | subopt_qp med/p95/max | subopt_nl med | iterations med/max | solve med [us] | "
+              "step p99 [us] | RMSE IMEP | RMSE CA50 | settled | Rmax>3.5 | fallbacks | loss vs NMPC |",
+              "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        if r["setting"] != "default":
+            continue
+        sq = r["subopt_qp"]
+        lines.append(
+            f"| {r['case']} | {r['plant']} | {r['method']} | {_fmt(sq['median'])}/{_fmt(sq['p95'])}/{_fmt(sq['max'])} | "
+            f"{_fmt(r['subopt_nl']['median'])} | {_fmt(r['iterations']['median'], '.0f')}/{_fmt(r['iterations']['max'], '.0f')} | "
+            f"{r['solve_us']['median']:.1f} | {r['step_us']['p99']:.1f} | {_fmt(r.get('rmse_imep'), '.3f')} | "
+            f"{_fmt(r.get('rmse_ca50'), '.2f')} | {r.get('steps_settled', '-')}/{r.get('steps', '-')} | "
+            f"{r.get('rmax_excursions', '-')} | {r.get('fallbacks', '-')} | {_fmt(r.get('closed_loop_loss_vs_nmpc'), '+.3f')} |"
+        )
+    p1 = plot_accuracy_vs_speed(rows, plots / "accuracy_vs_speed.png", budget, hdr["shift_us"])
+    p2 = plot_time_distributions(out, rows, plots / "time_distributions.png", budget)
+    lines += ["", "## Plots", "", f"![accuracy vs speed]({p1.relative_to(out)})", "",
+              f"![time distributions]({p2.relative_to(out)})", ""]
+    for ref in sorted((out / "reference").glob("*.npz")):
+        name = ref.stem
+        fig_paths = plot_case(out, name, [PAPER, best] if best else [PAPER], plots)
+        lines += [f"### {name}: NMPC, the paper's method and the best QP method", ""]
+        lines += [f"![{p.stem}]({p.relative_to(out)})" for p in fig_paths] + [""]
+    path = out / "report.md"
+    atomic_write_text(path, "\n".join(lines) + "\n")
+    return path
+
+
+def plot_accuracy_vs_speed(rows, path: Path, budget_ms: float, shift_us: float) -> Path:
+    """QP suboptimality (max over cases) against p99 step time, one curve per method along its ladder."""
+    fig, ax = plt.subplots(figsize=(8, 5.5))
+    by_method: dict[str, dict] = {}
+    for r in rows:
+        by_method.setdefault(r["method"], {}).setdefault(r["setting"], []).append(r)
+    for method, settings in by_method.items():
+        pts = []
+        for setting, rs in settings.items():
+            t = shifted_geomean([r["step_us"]["p99"] for r in rs], shift_us)
+            key = "subopt_nl" if method == NMPC else "subopt_qp"
+            e = max((_g(r[key], "p95", np.nan) for r in rs), default=np.nan)
+            pts.append((t, max(abs(e), 1e-16) if np.isfinite(e) else np.nan, setting))
+        pts.sort()
+        t, e = [p[0] for p in pts], [p[1] for p in pts]
+        ax.plot(t, e, marker="o", ms=3, lw=1, label=method)
+    ax.axvline(CYCLE_BUDGET_MS * 1e3, color="red", ls="--", lw=1, label="48 ms (one cycle, 2500 rpm)")
+    ax.axvline(budget_ms * 1e3, color="orange", ls="--", lw=1, label=f"{budget_ms:g} ms embedded budget")
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xlabel("p99 whole-step time [us] (shifted geometric mean over cases)")
+    ax.set_ylabel("suboptimality p95 (QP; NMPC: nonlinear), max over cases")
+    ax.legend(fontsize=6, ncol=2)
+    ax.grid(True, which="both", alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=90, metadata={"Software": None})
+    plt.close(fig)
+    return path
+
+
+def plot_time_distributions(out: Path, rows, path: Path, budget_ms: float) -> Path:
+    """Whole-step time per method (default settings, all cases) against the budgets."""
+    data, labels = [], []
+    for method in sorted({r["method"] for r in rows}):
+        t = []
+        for f in sorted((out / "rows").glob(f"case*-{method}-default.csv")):
+            with open(f) as fh:
+                t += [float(r["step_us"]) for r in csv.DictReader(fh)]
+        if t:
+            data.append(t)
+            labels.append(method)
+    fig, ax = plt.subplots(figsize=(8, 0.35 * len(labels) + 2))
+    if data:
+        ax.boxplot(data, vert=False, whis=(1, 99), showfliers=True, flierprops={"markersize": 2})
+        ax.set_yticks(range(1, len(labels) + 1), labels, fontsize=7)
+    ax.axvline(CYCLE_BUDGET_MS * 1e3, color="red", ls="--", lw=1, label="48 ms")
+    ax.axvline(budget_ms * 1e3, color="orange", ls="--", lw=1, label=f"{budget_ms:g} ms")
+    ax.set_xscale("log")
+    ax.set_xlabel("whole controller step [us] (whiskers 1-99 %)")
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=90, metadata={"Software": None})
+    plt.close(fig)
+    return path
+
+
+def _read_cl(path: Path):
+    with open(path) as fh:
+        rows = list(csv.DictReader(fh))
+    z = np.array([[float(r[n]) for n in OUTPUT_NAMES] for r in rows])
+    u = np.array([[float(r[n]) for n in INPUT_NAMES] for r in rows if r["FM"] != ""])
+    return z, u
+
+
+def plot_case(out: Path, name: str, methods: list[str], plots: Path) -> list[Path]:
+    """The paper's closed-loop figures for one case: NMPC (reference loop) and the given methods overlaid."""
+    with np.load(out / "reference" / f"{name}.npz", allow_pickle=False) as f:
+        series = {"NMPC (IPOPT)": (f["z_cl"], f["u_cl"])}
+        ref = f["ref"]
+    for m in methods:
+        p = out / "closed_loop" / f"{name}-{m}.csv"
+        if p.exists():
+            series[m] = _read_cl(p)
+    k = np.arange(ref.shape[0])
+    fig, axes = plt.subplots(len(OUTPUT_NAMES), 1, figsize=(8, 10), sharex=True)
+    for (label, (z, _)), c in zip(series.items(), ("k", "tab:orange", "tab:blue")):
+        for j, ax in enumerate(axes):
+            ax.plot(k[: len(z)], z[:, j], lw=0.7, color=c, label=label, alpha=0.8)
+    for j in range(2):
+        axes[j].plot(k, ref[:, j], "g--", lw=1, label="reference")
+    axes[3].axhline(3.5, color="red", ls=":", lw=1.2)
+    for j, ax in enumerate(axes):
+        ax.set_ylabel(f"{OUTPUT_NAMES[j]}\n[{OUTPUT_UNITS[j]}]", fontsize=8)
+        ax.tick_params(labelsize=7)
+    axes[0].legend(fontsize=7, ncol=2)
+    axes[0].set_title(f"{name}: states", fontsize=9)
+    fig.tight_layout()
+    p_states = plots / f"{name}_states.png"
+    fig.savefig(p_states, dpi=80, metadata={"Software": None})
+    plt.close(fig)
+    fig, axes = plt.subplots(3, 1, figsize=(8, 6), sharex=True)
+    for (label, (_, u)), c in zip(series.items(), ("k", "tab:orange", "tab:blue")):
+        for j, ax in enumerate(axes):
+            ax.plot(np.arange(len(u)), u[:, j], lw=0.8, color=c, label=label, alpha=0.8)
+    for j, ax in enumerate(axes):
+        ax.axhline(U_MIN[j], color="red", ls=":", lw=1.2)
+        ax.axhline(U_MAX[j], color="red", ls=":", lw=1.2)
+        ax.set_ylabel(f"{INPUT_NAMES[j]}\n[{INPUT_UNITS[j]}]", fontsize=8)
+    axes[0].legend(fontsize=7)
+    axes[0].set_title(f"{name}: inputs (actuator limits dotted red)", fontsize=9)
+    fig.tight_layout()
+    p_inputs = plots / f"{name}_inputs.png"
+    fig.savefig(p_inputs, dpi=80, metadata={"Software": None})
+    plt.close(fig)
+    return [p_states, p_inputs]
