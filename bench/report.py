@@ -18,6 +18,7 @@ import numpy as np  # noqa: E402
 from hcci_mpc.experiments import atomic_write_text  # noqa: E402
 from hcci_mpc.signals import OUTPUT_NAMES, OUTPUT_UNITS, INPUT_NAMES, INPUT_UNITS, U_MAX, U_MIN  # noqa: E402
 
+from .methods import ladder  # noqa: E402
 from .results import CYCLE_BUDGET_MS, load_summary, shifted_geomean  # noqa: E402
 
 PAPER, FAST, NMPC = "dual-gradient-paper", "dual-gradient-fast", "nmpc-ipopt"
@@ -134,15 +135,20 @@ def plot_accuracy_vs_speed(rows, path: Path, budget_ms: float, shift_us: float) 
             key = "subopt_nl" if method == NMPC else "subopt_qp"
             e = max((_g(r[key], "p95", np.nan) for r in rs), default=np.nan)
             pts.append((t, max(abs(e), 1e-16) if np.isfinite(e) else np.nan, setting))
-        pts.sort()
-        t, e = [p[0] for p in pts], [p[1] for p in pts]
-        ax.plot(t, e, marker="o", ms=3, lw=1, label=method)
+        order = list(ladder(method, quick=False))
+        pts.sort(key=lambda p: order.index(p[2]) if p[2] in order else len(order))  # along the ladder
+        lad = [p for p in pts if p[2] != "default"] or pts
+        line = ax.plot([p[0] for p in lad], [p[1] for p in lad], marker="o", ms=3, lw=1, label=method)[0]
+        for p in pts:
+            if p[2] == "default":  # the solver's own defaults: a star on the method's colour
+                ax.plot(p[0], p[1], marker="*", ms=9, color=line.get_color(), ls="none")
     ax.axvline(CYCLE_BUDGET_MS * 1e3, color="red", ls="--", lw=1, label="48 ms (one cycle, 2500 rpm)")
     ax.axvline(budget_ms * 1e3, color="orange", ls="--", lw=1, label=f"{budget_ms:g} ms embedded budget")
     ax.set_xscale("log")
     ax.set_yscale("log")
     ax.set_xlabel("p99 whole-step time [us] (shifted geometric mean over cases)")
     ax.set_ylabel("suboptimality p95 (QP; NMPC: nonlinear), max over cases")
+    ax.set_title("accuracy against speed along each method's ladder (star: default settings)", fontsize=9)
     ax.legend(fontsize=6, ncol=2)
     ax.grid(True, which="both", alpha=0.3)
     fig.tight_layout()

@@ -27,7 +27,7 @@ import platform
 import subprocess
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -36,7 +36,7 @@ import solvers
 from solvers.base import SOLVED, WarmStart
 
 from hcci_mpc import __version__
-from hcci_mpc.closed_loop import ELMPlant, EnginePlant, run_closed_loop
+from hcci_mpc.closed_loop import ClosedLoopResult, ELMPlant, EnginePlant, run_closed_loop
 from hcci_mpc.condense import QPBuilder
 from hcci_mpc.elm import ELM
 from hcci_mpc.mpc import LinearMPC
@@ -66,7 +66,6 @@ class BenchSettings:
     n_cycles: int | None = None  # default: 180 quick (3 reference steps), 600 full (10 steps)
     closed_loop: bool = True
     ladder: bool = True
-    extra: dict = field(default_factory=dict)
 
     @property
     def cycles(self) -> int:
@@ -296,11 +295,7 @@ def closed_loop_metrics(model: ELM, case: int, plant: str, method: str, ref: dic
     J_ref = float(ref["cl_cost"])
     e = z[1:, :2] - r[1:]
 
-    class _R:  # minimal view for settle_cycles
-        pass
-
-    view = _R()
-    view.z, view.reference = z, r
+    view = ClosedLoopResult(z, u, r)
     starts = step_starts(r) if case in (1, 2) else []
     settled = [settle_cycles(view, int(s)) for s in starts]
     return {

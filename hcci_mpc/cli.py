@@ -19,8 +19,8 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
 
 import numpy as np  # noqa: E402
 
-from .exceptions import DataFileError, HcciMpcError
-from .signals import INPUT_NAMES, OUTPUT_NAMES, U_MAX, U_MIN
+from .exceptions import DataFileError, HcciMpcError  # noqa: E402
+from .signals import INPUT_NAMES, OUTPUT_NAMES, U_MAX, U_MIN  # noqa: E402
 
 
 def _on_off(value: str) -> bool:

@@ -1,0 +1,174 @@
+"""Bench: metrics with known answers, a small run with report and resume, the regression check, CLI errors."""
+
+import json
+
+import numpy as np
+import pytest
+
+import solvers
+import solvers.base
+from bench import check as check_mod
+from bench import run as run_mod
+from bench.qp_set import build_qp_at
+from bench.report import write_report
+from bench.results import shifted_geomean
+from bench.run import BenchSettings, run_bench
+from hcci_mpc.cli import main
+from hcci_mpc.mpc_config import MPCConfig
+from hcci_mpc.nmpc import NMPCProblem
+from solvers.base import Solution, SOLVED
+
+Z = np.array([2.9, -7.0, 35.0, 2.8, 31.0, 1.2])
+U = np.array([22.0, -110.0, 320.0])
+R = np.tile([2.95, -7.2], (3, 1))  # close to the state: the QP optimum is interior
+
+SMALL = dict(cases=(1,), plants=("elm",), methods=("daqp-direct", "dual-gradient-fast"), n_cycles=70, ladder=False)
+
+
+@pytest.fixture(scope="module")
+def state(model):
+    cfg = MPCConfig.paper(1)
+    qp = build_qp_at(model, cfg, Z, U, R)
+    x_star = solvers.solve(qp, "daqp-direct").x
+    nl = NMPCProblem(model, cfg)
+    nl_sol = nl.solve(Z, U, R)
+    ref = {
+        "J_qp": np.array([qp.objective(x_star) - qp.const]), "J_nl": np.array([nl_sol.objective]),
+        "J_nl_qp": np.array([nl.objective(x_star, Z, U, R)]), "du_nl": nl_sol.x[None, :9],
+    }
+    return qp, x_star, nl, nl_sol, ref
+
+
+def test_exact_optimum_has_zero_suboptimality(state):
+    qp, x_star, nl, nl_sol, ref = state
+    assert qp.primal_residual(x_star) == 0 and np.max(qp.G @ x_star - qp.h) < -1e-6  # interior optimum
+    row = run_mod._row(1, "elm", "m", "s", 0, Z, U, R, qp, Solution(x_star, SOLVED), ref, nl, 1.0, 1.0)
+    assert abs(row["subopt_qp"]) < 1e-12 and row["violation"] == 0 and row["truthful"] == 1
+    assert row["solver_inexactness"] == pytest.approx(0.0, abs=1e-12)
+    assert row["subopt_nl"] == pytest.approx(row["lin_loss"], rel=1e-12)
+    nrow = run_mod._row(1, "elm", "nmpc-ipopt", "s", 0, Z, U, R, qp, nl_sol, ref, nl, 1.0, 1.0)
+    assert abs(nrow["subopt_nl"]) < 1e-12 and max(nrow[f"first_move_err_{a}"] for a in ("FM", "EVC", "SOI")) < 1e-12
+
+
+def test_known_perturbation_gives_the_known_gap(state):
+    qp, x_star, nl, _, ref = state
+    delta = np.zeros(qp.n)
+    delta[0], delta[4] = 0.01, -0.2  # small moves of FM and EVC, still inside every bound
+    expected = 0.5 * delta @ qp.P @ delta / abs(ref["J_qp"][0])  # the gradient vanishes at an interior optimum
+    row = run_mod._row(1, "elm", "m", "s", 0, Z, U, R, qp, Solution(x_star + delta, SOLVED), ref, nl, 1.0, 1.0)
+    assert row["subopt_qp"] == pytest.approx(expected, rel=1e-8)
+    assert row["first_move_err_FM"] == pytest.approx(abs(x_star[0] + 0.01 - ref["du_nl"][0][0]), rel=1e-9)
+    # a false "solved" claim is untruthful once the gap exceeds the truth threshold
+    big = run_mod._row(1, "elm", "m", "s", 0, Z, U, R, qp, Solution(x_star + 30 * delta, SOLVED), ref, nl, 1.0, 1.0)
+    assert big["subopt_qp"] > run_mod.TRUTH_SUBOPT and big["truthful"] == 0
+    honest = run_mod._row(1, "elm", "m", "s", 0, Z, U, R, qp, Solution(x_star + 30 * delta, "max_iterations"), ref, nl, 1, 1)
+    assert honest["truthful"] == 1
+
+
+def test_shifted_geometric_mean():
+    assert shifted_geomean([1.0, 100.0], 0.0) == pytest.approx(10.0)
+    assert shifted_geomean([1.0, 100.0], 1e9) == pytest.approx(50.5, rel=1e-6)
+    assert shifted_geomean([5.0, 5.0, 5.0], 480.0) == pytest.approx(5.0)
+
+
+@pytest.fixture(scope="module")
+def small_run(model, tmp_path_factory):
+    out = tmp_path_factory.mktemp("bench")
+    summary = run_bench(model, out, BenchSettings(**SMALL), quiet=True)
+    return out, summary
+
+
+def test_small_run_writes_summary_with_documented_fields(small_run):
+    out, summary = small_run
+    doc = json.loads((out / "summary.json").read_text())
+    assert {"machine", "versions", "commit", "budget_ms", "shift_us"} <= doc["header"].keys()
+    assert len(doc["rows"]) == 2
+    need = {"case", "plant", "method", "setting", "subopt_qp", "subopt_nl", "violation_max", "truthful_rate",
+            "iterations", "solve_us", "step_us", "budget_share", "deadline_misses", "closed_loop_loss_vs_nmpc",
+            "rmse_imep", "rmse_ca50", "status_counts"}
+    for r in doc["rows"]:
+        assert need <= r.keys()
+        assert {"median", "p95", "max"} <= r["subopt_qp"].keys() and {"median", "p95", "p99", "max"} <= r["step_us"].keys()
+        assert r["n_cycles"] == 70 and sum(r["status_counts"].values()) == 70
+    daqp = next(r for r in doc["rows"] if r["method"] == "daqp-direct")
+    assert daqp["subopt_qp"]["max"] <= 1e-9 and daqp["truthful_rate"] == 1.0
+    rows = (out / "rows" / "case1-elm-daqp-direct-default.csv").read_text().splitlines()
+    assert len(rows) == 71 and rows[0].startswith("case,plant,method,setting,cycle,IMEP")
+
+
+def test_report_is_built_from_saved_results_only(small_run):
+    out, _ = small_run
+    path = write_report(out)
+    text = path.read_text()
+    assert "| daqp-direct | default |" in text and "accuracy vs speed" in text
+    for name in ("accuracy_vs_speed.png", "time_distributions.png", "case1-elm_states.png", "case1-elm_inputs.png"):
+        assert (out / "plots" / name).exists(), name
+
+
+def test_interrupted_run_resumes_without_redoing_finished_groups(model, tmp_path, monkeypatch):
+    calls = []
+    real = run_mod.run_group
+
+    def flaky(*args, **kw):
+        calls.append(args[3])
+        if len(calls) == 2:
+            raise KeyboardInterrupt  # the run is interrupted in its second group
+        return real(*args, **kw)
+
+    monkeypatch.setattr(run_mod, "run_group", flaky)
+    with pytest.raises(KeyboardInterrupt):
+        run_bench(model, tmp_path, BenchSettings(**SMALL), quiet=True)
+    done = list((tmp_path / "groups").glob("*.json"))
+    assert len(done) == 1  # the finished group is on disk
+    mtime = done[0].stat().st_mtime_ns
+    calls.clear()
+    monkeypatch.setattr(run_mod, "run_group", real)
+    summary = run_bench(model, tmp_path, BenchSettings(**SMALL), quiet=True)
+    assert len(summary["rows"]) == 2 and done[0].stat().st_mtime_ns == mtime
+
+
+def test_regression_check_passes_unchanged_and_fails_on_a_2x_slower_solver(tmp_path, monkeypatch, capsys):
+    st = BenchSettings(**{**SMALL, "ladder": False})
+    base = tmp_path / "baseline.json"
+    assert check_mod.run_check(st, None, base, quiet=True) == 0
+    assert check_mod.run_check(st, base, None, quiet=True) == 0
+    monkeypatch.setattr(solvers.base, "SLOWDOWN", {"dual-gradient-fast": 2.0})
+    assert check_mod.run_check(st, base, None, quiet=True) == check_mod.TIMING_FAIL
+    out = capsys.readouterr().out
+    assert "dual-gradient-fast|default" in out and "FAIL" in out
+
+
+def test_counter_change_fails_the_check(tmp_path, capsys):
+    st = BenchSettings(**SMALL)
+    base = tmp_path / "baseline.json"
+    assert check_mod.run_check(st, None, base, quiet=True) == 0
+    doc = json.loads(base.read_text())
+    key = next(k for k in doc["counters"] if "dual-gradient-fast" in k)
+    doc["counters"][key]["iterations_median"] += 50
+    base.write_text(json.dumps(doc))
+    assert check_mod.run_check(st, base, None, quiet=True) == check_mod.COUNTER_FAIL
+    assert "iterations" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["bench", "--cases", "1,4"], "--cases must be a comma-separated list from 1,2,3"),
+        (["bench", "--solvers", "daqp-direct,cplex"], "unknown method(s) ['cplex']; allowed: dual-gradient-paper"),
+        (["bench", "--budget-ms", "0"], "--budget-ms must be > 0"),
+    ],
+)
+def test_bench_cli_errors(argv, message, capsys):
+    assert main(argv) == 2
+    assert message in capsys.readouterr().err
+
+
+def test_report_cli_on_a_folder_without_results(tmp_path, capsys):
+    assert main(["report", str(tmp_path)]) == 2
+    assert "no bench results" in capsys.readouterr().err
+
+
+def test_bench_cli_rejects_bad_plant(capsys):
+    with pytest.raises(SystemExit):
+        main(["bench", "--plant", "dyno"])
+    assert "invalid choice" in capsys.readouterr().err
