@@ -92,6 +92,13 @@ def write_report(out: Path | str) -> Path:
             f"{sum(list(r['deadline_misses'].values())[1] for r in rs)} | {_fmt(np.mean(loss) if loss else None, '+.3f')} |"
         )
     lines += ["", f"Best QP method (lowest p99 step time among truthful, exact-to-1e-4 defaults): **{best}**.", ""]
+    ms = hdr.get("multistart", [])
+    if ms:
+        n = sum(len(m["sampled_cycles"]) for m in ms)
+        better = sum(m["cycles_with_a_better_start"] for m in ms)
+        lines += [f"NMPC local-minimum check: on {n} sampled cycles, 8 random starts each in the increment box, "
+                  f"a start beat the reference NMPC optimum on {better} cycles (largest relative gain "
+                  f"{max(m['max_relative_gain'] for m in ms):.1e}).", ""]
     # per case/plant table of defaults
     lines += ["## Default settings per case and plant", "",
               "| case | plant | method | subopt_qp med/p95/max | subopt_nl med | iterations med/max | solve med [us] | "

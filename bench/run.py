@@ -22,6 +22,7 @@ failure is never untruthful.
 from __future__ import annotations
 
 import gc
+import json
 import os
 import platform
 import subprocess
@@ -41,7 +42,7 @@ from hcci_mpc.condense import QPBuilder
 from hcci_mpc.elm import ELM
 from hcci_mpc.mpc import LinearMPC
 from hcci_mpc.mpc_config import MPCConfig
-from hcci_mpc.nmpc import NMPCProblem, NonlinearMPC
+from hcci_mpc.nmpc import NMPCProblem, NonlinearMPC, multistart
 from hcci_mpc.signals import U_NOMINAL
 
 from . import methods as M
@@ -185,6 +186,29 @@ def reference(model: ELM, case: int, plant: str, st: BenchSettings, out: Path) -
     np.savez(buf, **data)
     atomic_write_bytes(path, buf.getvalue())
     return data
+
+
+def multistart_sample(model: ELM, case: int, plant: str, ref: dict, st: BenchSettings, out: Path) -> dict:
+    """On a sample of the reference states, multistart IPOPT: did any start beat the reference optimum?"""
+    path = out / "reference" / f"case{case}-{plant}-multistart.json"
+    if path.exists():
+        import json
+
+        return json.loads(path.read_text())
+    prob = NMPCProblem(model, MPCConfig.paper(case))
+    K = ref["z"].shape[0]
+    idx = np.unique(np.linspace(0, K - 1, 4 if st.quick else 12).astype(int))
+    n_better, gains = 0, []
+    for k in idx:
+        ms = multistart(prob, ref["z"][k], ref["u_prev"][k], ref["R"][k], n_starts=8, seed=int(k))
+        J_ref = float(ref["J_nl"][k])
+        gain = (J_ref - ms["best_objective"]) / max(abs(J_ref), 1e-9)
+        gains.append(gain)
+        n_better += int(gain > 1e-8)
+    doc = {"case": case, "plant": plant, "sampled_cycles": [int(k) for k in idx], "starts_per_cycle": 8,
+           "cycles_with_a_better_start": n_better, "max_relative_gain": float(max(gains))}
+    write_json(path, doc)
+    return doc
 
 
 def closed_loop_cost(z, u, ref, cfg: MPCConfig) -> float:
@@ -333,6 +357,8 @@ def run_bench(model: ELM, out: Path, st: BenchSettings, quiet: bool = False) -> 
         if (case, plant) not in refs:
             bar.show(f"case{case}-{plant} NMPC reference closed loop")
             refs[(case, plant)] = reference(model, case, plant, st, out)
+            bar.show(f"case{case}-{plant} NMPC multistart check")
+            hdr.setdefault("multistart", []).append(multistart_sample(model, case, plant, refs[(case, plant)], st, out))
         ref = refs[(case, plant)]
         rows = run_group(model, case, plant, method, setting, settings, ref, st)
         write_rows(out / "rows" / f"{name}.csv", rows)
@@ -344,4 +370,5 @@ def run_bench(model: ELM, out: Path, st: BenchSettings, quiet: bool = False) -> 
         bar.tick()
     bar.show("done")
     bar.close()
+    hdr["multistart"] = [json.loads(p.read_text()) for p in sorted((out / "reference").glob("*-multistart.json"))]
     return assemble(out, hdr)

@@ -22,7 +22,8 @@ Z = np.array([2.9, -7.0, 35.0, 2.8, 31.0, 1.2])
 U = np.array([22.0, -110.0, 320.0])
 R = np.tile([2.95, -7.2], (3, 1))  # close to the state: the QP optimum is interior
 
-SMALL = dict(cases=(1,), plants=("elm",), methods=("daqp-direct", "dual-gradient-fast"), n_cycles=70, ladder=False)
+SMALL = dict(cases=(1,), plants=("elm",), methods=("daqp-direct", "dual-gradient-fast"), n_cycles=70, ladder=False,
+             quick=True)
 
 
 @pytest.fixture(scope="module")
@@ -81,7 +82,10 @@ def small_run(model, tmp_path_factory):
 def test_small_run_writes_summary_with_documented_fields(small_run):
     out, summary = small_run
     doc = json.loads((out / "summary.json").read_text())
-    assert {"machine", "versions", "commit", "budget_ms", "shift_us"} <= doc["header"].keys()
+    assert {"machine", "versions", "commit", "budget_ms", "shift_us", "multistart"} <= doc["header"].keys()
+    ms = doc["header"]["multistart"][0]
+    assert ms["starts_per_cycle"] == 8 and len(ms["sampled_cycles"]) == 4
+    assert 0 <= ms["cycles_with_a_better_start"] <= 4
     assert len(doc["rows"]) == 2
     need = {"case", "plant", "method", "setting", "subopt_qp", "subopt_nl", "violation_max", "truthful_rate",
             "iterations", "solve_us", "step_us", "budget_share", "deadline_misses", "closed_loop_loss_vs_nmpc",
