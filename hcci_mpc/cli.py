@@ -221,10 +221,12 @@ def cmd_closed_loop(args: argparse.Namespace) -> int:
     cases = (1, 2, 3) if args.case == "all" else (int(args.case),)
     plants = ("elm", "engine") if args.plant == "all" else (args.plant,)
     print(f"{'run':16s} {'RMSE IMEP':>9s} {'RMSE CA50':>9s} {'settled':>8s} {'Rmax>3.5':>8s} {'fallbacks':>9s} {'step p99 us':>11s}")
+    runs = {}
     for case in cases:
         cfg = MPCConfig.paper(case)
         for plant in plants:
             res = run_case(model, case, plant, args.solver, args.cycles, args.seed)
+            runs[(case, plant)] = res
             m = metrics(res, cfg, stepwise=case in (1, 2))
             name = f"case{case}_{plant}"
             write_run(args.out, name, res, {"case": case, "plant": plant, "solver": args.solver, "seed": args.seed,
@@ -235,6 +237,16 @@ def cmd_closed_loop(args: argparse.Namespace) -> int:
             fb = m["counters"]["fallback_soft"] + m["counters"]["fallback_hold"]
             print(f"{name:16s} {m['rmse_imep']:9.3f} {m['rmse_ca50']:9.2f} {m['steps_settled']:>3d}/{m['steps']:<4d} "
                   f"{m['rmax_excursions']:8d} {fb:9d} {m['step_us_p99']:11.0f}")
+    for plant in plants:
+        if (1, plant) in runs and (2, plant) in runs:
+            r1, r2 = runs[(1, plant)], runs[(2, plant)]
+            hot = r1.z[1:, 3] > 3.5
+            if hot.any():
+                du = (r2.u[hot] - r1.u[hot]).mean(axis=0)
+                dz = (r2.z[1:][hot] - r1.z[1:][hot]).mean(axis=0)
+                print(f"case 2 vs case 1 ({plant}) over the {int(hot.sum())} cycles where case 1 had Rmax > 3.5: "
+                      f"dFM {du[0]:+.2f} mg, dEVC {du[1]:+.2f} deg, dSOI {du[2]:+.2f} deg -> "
+                      f"CA50 {dz[1]:+.2f} deg, Rmax {dz[3]:+.2f} bar/deg, IMEP {dz[0]:+.3f} bar")
     print(f"trajectories, metrics and figures in {args.out}")
     return 0
 
