@@ -101,10 +101,12 @@ def header(st: BenchSettings, out: Path) -> dict:
     except OSError:
         pass
     versions = {"python": platform.python_version(), "hcci-mpc": __version__}
-    for mod in ("numpy", "casadi", "qpsolvers", "osqp", "clarabel", "proxsuite", "daqp", "quadprog", "piqp", "scipy"):
+    from importlib.metadata import PackageNotFoundError, version
+
+    for dist in ("numpy", "casadi", "qpsolvers", "osqp", "clarabel", "proxsuite", "daqp", "quadprog", "piqp", "scipy"):
         try:
-            versions[mod] = getattr(__import__(mod), "__version__", "?")
-        except ImportError:
+            versions[dist] = version(dist)
+        except PackageNotFoundError:
             pass
     try:
         commit = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True,
