@@ -63,7 +63,8 @@ def write_report(out: Path | str) -> Path:
         f"{budget:g} ms (embedded). Shifted geometric means use s = {hdr['shift_us']:g} us (1 % of 48 ms).",
         "",
         "Suboptimality (J - J*)/max(|J*|, 1e-9): `subopt_qp` against the exact QP optimum (DAQP), `subopt_nl` against "
-        "NMPC (IPOPT, tol 1e-10) on the nonlinear ELM at the same states. Truthful: the share of cycles where a "
+        "NMPC (IPOPT, tol 1e-10) on the nonlinear ELM at the same states; first-move error: largest |du(k) - du*_NMPC(k)| "
+        "over the three actuators, in their units. Truthful: the share of cycles where a "
         f"`solved` claim is backed by violation <= {hdr['truthful']['violation']:g} and subopt_qp <= "
         f"{hdr['truthful']['subopt_qp']:g}. Loss vs NMPC: (J_cl - J_cl,NMPC)/J_cl,NMPC of the method's own closed loop.",
         "",
@@ -101,16 +102,17 @@ def write_report(out: Path | str) -> Path:
                   f"{max(m['max_relative_gain'] for m in ms):.1e}).", ""]
     # per case/plant table of defaults
     lines += ["## Default settings per case and plant", "",
-              "| case | plant | method | subopt_qp med/p95/max | subopt_nl med | iterations med/max | solve med [us] | "
-              "step p99 [us] | RMSE IMEP | RMSE CA50 | settled | Rmax>3.5 | fallbacks | loss vs NMPC |",
-              "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+              "| case | plant | method | subopt_qp med/p95/max | subopt_nl med | first-move err p95 | iterations med/max | "
+              "solve med [us] | step p99 [us] | RMSE IMEP | RMSE CA50 | settled | Rmax>3.5 | fallbacks | loss vs NMPC |",
+              "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         if r["setting"] != "default":
             continue
         sq = r["subopt_qp"]
         lines.append(
             f"| {r['case']} | {r['plant']} | {r['method']} | {_fmt(sq['median'])}/{_fmt(sq['p95'])}/{_fmt(sq['max'])} | "
-            f"{_fmt(r['subopt_nl']['median'])} | {_fmt(r['iterations']['median'], '.0f')}/{_fmt(r['iterations']['max'], '.0f')} | "
+            f"{_fmt(r['subopt_nl']['median'])} | {_fmt(r['first_move_err']['p95'], '.3g')} | "
+            f"{_fmt(r['iterations']['median'], '.0f')}/{_fmt(r['iterations']['max'], '.0f')} | "
             f"{r['solve_us']['median']:.1f} | {r['step_us']['p99']:.1f} | {_fmt(r.get('rmse_imep'), '.3f')} | "
             f"{_fmt(r.get('rmse_ca50'), '.2f')} | {r.get('steps_settled', '-')}/{r.get('steps', '-')} | "
             f"{r.get('rmax_excursions', '-')} | {r.get('fallbacks', '-')} | {_fmt(r.get('closed_loop_loss_vs_nmpc'), '+.3f')} |"

@@ -162,7 +162,9 @@ def reference(model: ELM, case: int, plant: str, st: BenchSettings, out: Path) -
     R = np.stack([padded[k + 1 : k + 1 + Ny] for k in range(K)])
     u_prev = np.vstack([U_NOMINAL, res.u[:-1]])
     prob = ctrl.problem
-    du_nl = np.stack([i["du_full"] for i in res.infos])
+    # NMPC's optimal moves (the soft re-solve where the hard NLP failed; zero moves where it held its input)
+    du_nl = np.stack([i["du_full"] if i["du_full"] is not None and i["fallback"] != "hold" else np.zeros(prob.n_du)
+                      for i in res.infos])
     J_nl = np.array([prob.objective(du_nl[k], res.z[k], u_prev[k], R[k]) for k in range(K)])
     builder = QPBuilder(cfg, model.n_outputs_)
     du_qp, J_qp, J_nl_qp = [], [], []

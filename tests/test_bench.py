@@ -132,7 +132,7 @@ def test_interrupted_run_resumes_without_redoing_finished_groups(model, tmp_path
 
 
 def test_regression_check_passes_unchanged_and_fails_on_a_2x_slower_solver(tmp_path, monkeypatch, capsys):
-    st = BenchSettings(**{**SMALL, "ladder": False})
+    st = BenchSettings(**{**SMALL, "ladder": False, "n_cycles": 120})
     base = tmp_path / "baseline.json"
     assert check_mod.run_check(st, None, base, quiet=True) == 0
     assert check_mod.run_check(st, base, None, quiet=True) == 0
