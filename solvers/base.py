@@ -87,12 +87,14 @@ def finalize(qp: QP, sol: Solution) -> Solution:
         return sol
     sol.x = x
     sol.primal_residual = qp.primal_residual(x)
-    sol.objective = qp.objective(x)
+    xPx = float(x @ (qp.P @ x))  # once: objective and gap both need it (this runs every cycle)
+    qx = float(qp.q @ x)
+    sol.objective = 0.5 * xPx + qx + qp.const
     if sol.y is not None:
         y = np.asarray(sol.y, dtype=float).ravel()
         if y.shape == (qp.m,) and np.all(np.isfinite(y)):
             sol.y = y
-            sol.duality_gap = float(abs(x @ (qp.P @ x) + qp.q @ x + qp.h @ y))
+            sol.duality_gap = float(abs(xPx + qx + qp.h @ y))
         else:
             sol.y = None
     return sol
