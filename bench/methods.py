@@ -8,7 +8,7 @@ tolerances. ``quick`` keeps a subset.
 
 from __future__ import annotations
 
-import solvers
+from hcci_mpc import solvers
 
 from hcci_mpc.exceptions import InputRangeError
 

@@ -34,9 +34,9 @@ def pct(a, q) -> float:
 
 def main(argv: list[str] | None = None) -> int:
     _single_thread_blas()
-    import solvers
-    from bench.qp_set import closed_loop_qps
-    from bench.scenarios import case_reference
+    from hcci_mpc import solvers
+    from hcci_mpc.bench.qp_set import closed_loop_qps
+    from hcci_mpc.bench.scenarios import case_reference
     from hcci_mpc.closed_loop import ELMPlant, run_closed_loop
     from hcci_mpc.experiments import atomic_write_text
     from hcci_mpc.identify import load_default_model

@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-import solvers
+from hcci_mpc import solvers
 from hcci_mpc.closed_loop import ELMPlant, EnginePlant, run_closed_loop
 from hcci_mpc.condense import QPBuilder
 from hcci_mpc.elm import ELM

@@ -33,8 +33,8 @@ from pathlib import Path
 
 import numpy as np
 
-import solvers
-from solvers.base import SOLVED, WarmStart
+from hcci_mpc import solvers
+from hcci_mpc.solvers.base import SOLVED, WarmStart
 
 from hcci_mpc import __version__
 from hcci_mpc.closed_loop import ClosedLoopResult, ELMPlant, EnginePlant, run_closed_loop

@@ -210,8 +210,8 @@ def cmd_identify(args: argparse.Namespace) -> int:
 
 
 def cmd_closed_loop(args: argparse.Namespace) -> int:
-    import solvers
-    from bench.closed_loop_run import metrics, run_case, write_run
+    from hcci_mpc import solvers
+    from hcci_mpc.bench.closed_loop_run import metrics, run_case, write_run
     from .identify import load_default_model
     from .mpc_config import MPCConfig
     from .plots import plot_closed_loop_inputs, plot_closed_loop_states
@@ -252,7 +252,7 @@ def cmd_closed_loop(args: argparse.Namespace) -> int:
 
 
 def cmd_qp_export(args: argparse.Namespace) -> int:
-    from bench.qp_set import closed_loop_qps, export_qps
+    from hcci_mpc.bench.qp_set import closed_loop_qps, export_qps
     from .identify import load_default_model
     from .mpc_config import MPCConfig
 
@@ -271,7 +271,7 @@ def cmd_qp_export(args: argparse.Namespace) -> int:
 
 
 def cmd_solvers(args: argparse.Namespace) -> int:
-    import solvers
+    from hcci_mpc import solvers
 
     for name, b in solvers.registry().items():
         print(f"{name:22s} {b.description}")
@@ -279,8 +279,8 @@ def cmd_solvers(args: argparse.Namespace) -> int:
 
 
 def _bench_settings(args: argparse.Namespace):
-    from bench.methods import parse_methods
-    from bench.run import BenchSettings
+    from hcci_mpc.bench.methods import parse_methods
+    from hcci_mpc.bench.run import BenchSettings
     from .exceptions import InputRangeError
 
     try:
@@ -301,13 +301,13 @@ def _bench_settings(args: argparse.Namespace):
 def cmd_bench(args: argparse.Namespace) -> int:
     import time
 
-    from bench.report import write_report
-    from bench.run import run_bench
+    from hcci_mpc.bench.report import write_report
+    from hcci_mpc.bench.run import run_bench
     from .identify import load_default_model
 
     st = _bench_settings(args)
     if args.check is not None or args.update_baseline is not None:
-        from bench.check import run_check
+        from hcci_mpc.bench.check import run_check
 
         return run_check(st, baseline=args.check, update=args.update_baseline, out=args.out, quiet=args.quiet)
     out = args.out or Path("bench_quick" if st.quick else "bench_results")
@@ -320,7 +320,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
 
 def cmd_report(args: argparse.Namespace) -> int:
-    from bench.report import write_report
+    from hcci_mpc.bench.report import write_report
 
     print(f"report: {write_report(args.dir)}")
     return 0

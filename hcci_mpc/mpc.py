@@ -24,8 +24,8 @@ import time
 
 import numpy as np
 
-import solvers
-from solvers.base import ERROR, INFEASIBLE, MAX_ITER, SOLVED, WarmStart
+from hcci_mpc import solvers
+from hcci_mpc.solvers.base import ERROR, INFEASIBLE, MAX_ITER, SOLVED, WarmStart
 
 from .condense import QPBuilder
 from .elm import ELM

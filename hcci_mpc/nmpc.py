@@ -21,7 +21,7 @@ import time
 
 import numpy as np
 
-from solvers.base import ERROR, INFEASIBLE, MAX_ITER, SOLVED, Solution, WarmStart
+from hcci_mpc.solvers.base import ERROR, INFEASIBLE, MAX_ITER, SOLVED, Solution, WarmStart
 
 from .elm import ELM
 from .exceptions import InputRangeError, ShapeError

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from bench.qp_set import build_qp_at, closed_loop_qps, exact_solve, QPCase
+from hcci_mpc.bench.qp_set import build_qp_at, closed_loop_qps, exact_solve, QPCase
 from hcci_mpc.identify import load_default_model
 from hcci_mpc.mpc_config import MPCConfig
 

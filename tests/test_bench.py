@@ -5,18 +5,18 @@ import json
 import numpy as np
 import pytest
 
-import solvers
-import solvers.base
-from bench import check as check_mod
-from bench import run as run_mod
-from bench.qp_set import build_qp_at
-from bench.report import write_report
-from bench.results import shifted_geomean
-from bench.run import BenchSettings, run_bench
+from hcci_mpc import solvers
+import hcci_mpc.solvers.base
+from hcci_mpc.bench import check as check_mod
+from hcci_mpc.bench import run as run_mod
+from hcci_mpc.bench.qp_set import build_qp_at
+from hcci_mpc.bench.report import write_report
+from hcci_mpc.bench.results import shifted_geomean
+from hcci_mpc.bench.run import BenchSettings, run_bench
 from hcci_mpc.cli import main
 from hcci_mpc.mpc_config import MPCConfig
 from hcci_mpc.nmpc import NMPCProblem
-from solvers.base import Solution, SOLVED
+from hcci_mpc.solvers.base import Solution, SOLVED
 
 Z = np.array([2.9, -7.0, 35.0, 2.8, 31.0, 1.2])
 U = np.array([22.0, -110.0, 320.0])

@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from bench.closed_loop_run import settle_cycles
-from bench.scenarios import case_reference, step_starts
+from hcci_mpc.bench.closed_loop_run import settle_cycles
+from hcci_mpc.bench.scenarios import case_reference, step_starts
 from hcci_mpc.closed_loop import ELMPlant, EnginePlant, run_closed_loop
 from hcci_mpc.mpc import LinearMPC
 from hcci_mpc.mpc_config import MPCConfig

@@ -6,8 +6,8 @@ import pytest
 from hcci_mpc.exceptions import InputRangeError, ShapeError
 from hcci_mpc.mpc import LinearMPC
 from hcci_mpc.mpc_config import MPCConfig
-import solvers
-from solvers.base import Backend, Solution, SOLVED
+from hcci_mpc import solvers
+from hcci_mpc.solvers.base import Backend, Solution, SOLVED
 
 Z = np.array([2.9, -7.0, 35.0, 2.8, 31.0, 1.2])
 U = np.array([22.0, -110.0, 320.0])

@@ -8,7 +8,7 @@ import pytest
 from hcci_mpc.closed_loop import ELMPlant, run_closed_loop
 from hcci_mpc.mpc_config import MPCConfig
 from hcci_mpc.nmpc import NMPCProblem, NonlinearMPC, multistart
-from bench.scenarios import case_reference
+from hcci_mpc.bench.scenarios import case_reference
 
 Z = np.array([2.9, -7.0, 35.0, 3.4, 31.0, 1.2])
 U = np.array([22.0, -110.0, 320.0])
