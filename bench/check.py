@@ -21,7 +21,8 @@ from pathlib import Path
 
 import numpy as np
 
-from hcci_mpc.experiments import atomic_write_text
+from hcci_mpc.identify import load_default_model
+from hcci_mpc.io import atomic_write_text
 
 #: A ratio may grow by this factor before it counts as a regression. Chosen from repeated quick
 #: runs on this 2-core machine (README, "CI timing check"): unchanged trees moved the per-method
@@ -101,8 +102,6 @@ def print_table(moved: list[dict]) -> None:
 
 
 def _quick_run(st, out: Path | None, quiet: bool) -> dict:
-    from hcci_mpc.identify import load_default_model
-
     from .run import run_bench
 
     folder = Path(out) if out is not None else Path(tempfile.mkdtemp(prefix="hcci_mpc_check_"))

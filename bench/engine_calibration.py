@@ -1,6 +1,6 @@
 """Calibration table of the virtual engine against the targets of issue 2.
 
-Run: ``python -m bench.engine_calibration [--out results/engine_calibration.json]``.
+Run: ``python -m hcci_mpc.bench.engine_calibration [--out results/engine_calibration.json]``.
 Seeded; the same numbers come back on every run.
 """
 
@@ -12,7 +12,8 @@ import json
 import numpy as np
 
 from hcci_mpc.engine import VirtualEngine, steady_state
-from hcci_mpc.experiments import aprbs, atomic_write_text
+from hcci_mpc.experiments import aprbs
+from hcci_mpc.io import atomic_write_text
 from hcci_mpc.signals import OUTPUT_NAMES, PAPER_NOISE_STD, U_MAX, U_MIN, U_NOMINAL
 
 

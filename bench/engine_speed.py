@@ -1,6 +1,6 @@
 """Speed of the virtual engine: cycles/s for one engine and cylinder-cycles/s batched.
 
-Run: ``python -m bench.engine_speed [--out results/engine_speed.json]``. Timing uses
+Run: ``python -m hcci_mpc.bench.engine_speed [--out results/engine_speed.json]``. Timing uses
 ``perf_counter_ns`` after a warm-up, with the garbage collector off; the median of
 several repeats is reported (the machines here are shared and noisy).
 """
@@ -17,7 +17,8 @@ import time
 import numpy as np
 
 from hcci_mpc.engine import VirtualEngine
-from hcci_mpc.experiments import aprbs, atomic_write_text
+from hcci_mpc.experiments import aprbs
+from hcci_mpc.io import atomic_write_text
 from hcci_mpc.signals import U_MAX, U_MIN
 
 

@@ -1,56 +1,138 @@
-"""The methods the bench compares and their accuracy ladders (settings pass through unchanged).
+"""The methods the bench compares, registered by name, each with its accuracy ladder.
 
-Each method has a ``default`` setting (the solver's own defaults) and a ladder of named
-settings. Dual methods climb iteration budgets; first-order and interior-point solvers climb
-tolerances; active-set solvers are exact and run at their defaults only; NMPC climbs IPOPT
-tolerances. ``quick`` keeps a subset.
+A method knows how to solve the MPC problem at a given state (:class:`StateSolver`, used on
+the common reference states) and how to make a controller for its own closed loop. Every
+registered QP solver is a method (its ladder comes with its registration in
+``hcci_mpc.solvers``); NMPC with IPOPT is registered here. Adding a method that is not a QP
+solver: one module with a ``Method`` and one ``register`` line in :func:`_register_all`.
 """
 
 from __future__ import annotations
 
-from hcci_mpc import solvers
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any, Protocol
 
+import numpy as np
+
+from hcci_mpc import solvers
+from hcci_mpc.condense import LinearizedQP
+from hcci_mpc.controller import Controller
+from hcci_mpc.elm import ELM
 from hcci_mpc.exceptions import InputRangeError
+from hcci_mpc.mpc import LinearMPC
+from hcci_mpc.mpc_config import MPCConfig
+from hcci_mpc.nmpc import NMPCProblem, NonlinearMPC
+from hcci_mpc.qp import QP, Solution, SolverSession, WarmStart
+from hcci_mpc.registry import Registry, UnknownNameError
+from hcci_mpc.solvers import Ladder
+from hcci_mpc.solvers.ladders import tolerance_ladder
 
 NMPC = "nmpc-ipopt"
-BUDGETS = (5, 10, 20, 50, 100, 200, 500, 1000)
-EPSILONS = (1e-2, 1e-3, 1e-4, 1e-5, 1e-6, 1e-7, 1e-8)
 IPOPT_TOLS = (1e-4, 1e-6, 1e-8)
-QUICK_BUDGETS = (10, 50, 200)
-QUICK_EPSILONS = (1e-3, 1e-6)
 QUICK_IPOPT_TOLS = (1e-6,)
 
 
-def _eps_settings(solver: str, eps: float) -> dict:
-    if "osqp" in solver:
-        return {"eps_abs": eps, "eps_rel": eps}
-    if "clarabel" in solver:
-        return {"tol_gap_abs": eps, "tol_gap_rel": eps, "tol_feas": eps}
-    if "proxqp" in solver:
-        return {"eps_abs": eps}
-    if "piqp" in solver:
-        return {"eps_abs": eps, "eps_rel": eps}
-    raise KeyError(solver)
+class StateSolver(Protocol):
+    """Solves one method's problem at given states, in order, warm-started from its own last solution."""
+
+    def reset(self) -> None: ...
+
+    def solve_at(self, z: np.ndarray, u_prev: np.ndarray, R: np.ndarray) -> tuple[QP, Solution, float]:
+        """(the linear MPC's QP at this state, the method's solution, whole-step time [us])."""
+        ...
 
 
-def ladder(method: str, quick: bool = False) -> dict[str, dict]:
-    """Setting name -> solver settings for one method (``default`` first)."""
-    out: dict[str, dict] = {"default": {}}
-    budgets = QUICK_BUDGETS if quick else BUDGETS
-    eps = QUICK_EPSILONS if quick else EPSILONS
-    if method in ("dual-gradient-paper", "dual-gradient-fast"):
-        # an iteration budget: stop at the tolerance or after k iterations, whichever comes first
-        out.update({f"iter{k}": {"max_iter": k} for k in budgets})
-    elif method == NMPC:
-        out.update({f"tol{t:.0e}": {"tol": t} for t in (QUICK_IPOPT_TOLS if quick else IPOPT_TOLS)})
-    elif any(s in method for s in ("osqp", "clarabel", "proxqp", "piqp")):
-        out.update({f"eps{e:.0e}": _eps_settings(method, e) for e in eps})
-    return out
+@dataclass(frozen=True)
+class Method:
+    """A bench method: its ladder, its state solver and its closed-loop controller."""
+
+    name: str
+    ladder: Ladder
+    state_solver: Callable[[ELM, MPCConfig, dict[str, Any]], StateSolver]
+    controller: Callable[[ELM, MPCConfig], Controller]
+    judged_on_nlp: bool = False  # NMPC's own accuracy is judged on the nonlinear problem
+    distributions: tuple[str, ...] = ()  # whose versions the bench header records
+
+
+class QPStateSolver:
+    """Linearize, build the QP and solve it with one session of a QP backend (the controller's step)."""
+
+    def __init__(self, model: ELM, config: MPCConfig, session: Callable[[], SolverSession]) -> None:
+        self.qp_at = LinearizedQP(model, config)
+        self.make_session = session
+        self.reset()
+
+    def reset(self) -> None:
+        self.session = self.make_session()
+        self.warm: WarmStart | None = None
+
+    def solve_at(self, z: np.ndarray, u_prev: np.ndarray, R: np.ndarray) -> tuple[QP, Solution, float]:
+        t0 = time.perf_counter_ns()
+        qp = self.qp_at.build(z, u_prev, R)
+        sol = self.session.solve(qp, self.warm)
+        t1 = time.perf_counter_ns()
+        self.warm = (WarmStart(qp.shift_primal(sol.x), None if sol.y is None else qp.shift_duals(sol.y))
+                     if sol.x is not None else None)
+        return qp, sol, (t1 - t0) / 1e3
+
+
+class NMPCStateSolver:
+    """IPOPT on the nonlinear ELM; its step time is the NLP solve (no linearization needed)."""
+
+    def __init__(self, model: ELM, config: MPCConfig, settings: dict[str, Any]) -> None:
+        self.qp_at = LinearizedQP(model, config)  # for the QP metrics of NMPC's moves
+        self.problem = NMPCProblem(model, config, **settings)
+        self.reset()
+
+    def reset(self) -> None:
+        self.warm: WarmStart | None = None
+
+    def solve_at(self, z: np.ndarray, u_prev: np.ndarray, R: np.ndarray) -> tuple[QP, Solution, float]:
+        qp = self.qp_at.build(z, u_prev, R)
+        t0 = time.perf_counter_ns()
+        sol = self.problem.solve(z, u_prev, R, self.warm)
+        t1 = time.perf_counter_ns()
+        self.warm = WarmStart(self.problem.shift(sol.x), sol.y) if sol.x is not None else None
+        return qp, sol, (t1 - t0) / 1e3
+
+
+def qp_method(backend: solvers.Backend) -> Method:
+    """The bench method of a registered QP backend."""
+    return Method(
+        backend.name, backend.ladder,
+        lambda model, cfg, settings: QPStateSolver(model, cfg, backend.session_factory(**settings)),
+        lambda model, cfg: LinearMPC(model, cfg, backend.session_factory()),
+        distributions=backend.distributions,
+    )
+
+
+NMPC_METHOD = Method(
+    NMPC, tolerance_ladder(lambda tol: {"tol": tol}, IPOPT_TOLS, QUICK_IPOPT_TOLS, prefix="tol"),
+    lambda model, cfg, settings: NMPCStateSolver(model, cfg, settings),
+    lambda model, cfg: NonlinearMPC(model, cfg),
+    judged_on_nlp=True, distributions=("casadi",),
+)
+
+
+#: Methods that are not QP solvers (every registered QP solver is a method by itself).
+OTHER_METHODS: Registry[Method] = Registry("method")
+OTHER_METHODS.register(NMPC, NMPC_METHOD)
 
 
 def all_methods() -> list[str]:
-    """Every method that can run here: the QP solvers, then NMPC."""
-    return list(solvers.available()) + [NMPC]
+    """Every method that can run here: the QP solvers, then the others (NMPC)."""
+    return solvers.available() + [str(n) for n in OTHER_METHODS.names()]
+
+
+def get_method(name: str) -> Method:
+    """The method called ``name``; unknown names list the known ones."""
+    if name in solvers.registry():
+        return qp_method(solvers.get(name))
+    if name in OTHER_METHODS:
+        return OTHER_METHODS.get(name)
+    raise UnknownNameError(f"unknown method {name!r}; available: {', '.join(all_methods())}")
 
 
 def parse_methods(text: str | None) -> list[str]:

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import csv
 from pathlib import Path
+from typing import Any
 
 import matplotlib
 
@@ -15,13 +16,14 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from hcci_mpc.experiments import atomic_write_text  # noqa: E402
-from hcci_mpc.signals import OUTPUT_NAMES, OUTPUT_UNITS, INPUT_NAMES, INPUT_UNITS, U_MAX, U_MIN  # noqa: E402
+from hcci_mpc.io import atomic_write_text  # noqa: E402
+from hcci_mpc.plots import Series, plot_closed_loop  # noqa: E402
+from hcci_mpc.signals import INPUT_NAMES, OUTPUT_NAMES, RMAX_LIMIT  # noqa: E402
 
-from .methods import ladder  # noqa: E402
+from .methods import NMPC, all_methods, get_method  # noqa: E402
 from .results import CYCLE_BUDGET_MS, load_summary, shifted_geomean  # noqa: E402
 
-PAPER, FAST, NMPC = "dual-gradient-paper", "dual-gradient-fast", "nmpc-ipopt"
+PAPER, FAST = "dual-gradient-paper", "dual-gradient-fast"
 
 
 def _g(d, k, default=None):
@@ -45,15 +47,13 @@ def best_qp_method(rows: list[dict]) -> str | None:
     return min(agg, key=lambda m: np.mean(agg[m]))
 
 
-def write_report(out: Path | str) -> Path:
-    """Build DIR/report.md and DIR/plots from the saved results of a bench run."""
-    out = Path(out)
-    s = load_summary(out)
-    hdr, rows = s["header"], s["rows"]
-    plots = out / "plots"
-    plots.mkdir(parents=True, exist_ok=True)
+def _known() -> set[str]:
+    return set(all_methods())
+
+
+def _intro(hdr: dict[str, Any]) -> list[str]:
     budget = hdr["budget_ms"]
-    lines = [
+    return [
         "# hcci-mpc bench report",
         "",
         f"Commit `{hdr['commit']}`; {hdr['machine']['cpu']}, {hdr['machine']['cores']} cores, {hdr['machine']['platform']}; "
@@ -69,45 +69,61 @@ def write_report(out: Path | str) -> Path:
         f"{hdr['truthful']['subopt_qp']:g}. Loss vs NMPC: (J_cl - J_cl,NMPC)/J_cl,NMPC of the method's own closed loop.",
         "",
     ]
-    best = best_qp_method(rows)
-    # aggregate over cases and plants (shifted geometric mean of times, max of errors)
-    lines += ["## Summary over all cases and plants", "",
-              "| method | setting | subopt_qp med | subopt_qp max | subopt_nl med | subopt_nl max | violation max | truthful | "
-              "solve med [us] | step p99 [us] (sgm) | step max [us] | budget share | misses 48 ms | misses "
-              f"{budget:g} ms | loss vs NMPC |",
-              "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
-    groups: dict[tuple, list] = {}
+
+
+def _misses(r: dict[str, Any], budget_ms: float) -> int:
+    return int(r["deadline_misses"].get(f"{budget_ms:g}ms", r["deadline_misses"]["48ms"]))
+
+
+def _summary_line(method: str, setting: str, rs: list[dict[str, Any]], hdr: dict[str, Any]) -> str:
+    """One row of the summary table: a method x setting aggregated over cases and plants."""
+    p99 = shifted_geomean([r["step_us"]["p99"] for r in rs], hdr["shift_us"])
+    loss = [r.get("closed_loop_loss_vs_nmpc") for r in rs if r.get("closed_loop_loss_vs_nmpc") is not None]
+    return (
+        f"| {method} | {setting} | {_fmt(np.median([_g(r['subopt_qp'], 'median', np.nan) for r in rs]))} | "
+        f"{_fmt(max(_g(r['subopt_qp'], 'max', np.nan) for r in rs))} | "
+        f"{_fmt(np.median([_g(r['subopt_nl'], 'median', np.nan) for r in rs]))} | "
+        f"{_fmt(max(_g(r['subopt_nl'], 'max', np.nan) for r in rs))} | "
+        f"{_fmt(max(r['violation_max'] or 0 for r in rs))} | {np.mean([r['truthful_rate'] for r in rs]):.3f} | "
+        f"{np.median([r['solve_us']['median'] for r in rs]):.1f} | {p99:.1f} | {max(r['step_us']['max'] for r in rs):.0f} | "
+        f"{max(r['budget_share'] for r in rs):.4f} | {sum(r['deadline_misses']['48ms'] for r in rs)} | "
+        f"{sum(_misses(r, hdr['budget_ms']) for r in rs)} | {_fmt(np.mean(loss) if loss else None, '+.3f')} |"
+    )
+
+
+def _summary_table(rows: list[dict[str, Any]], hdr: dict[str, Any]) -> list[str]:
+    """Aggregate over cases and plants (shifted geometric mean of times, max of errors)."""
+    lines = ["## Summary over all cases and plants", "",
+             "| method | setting | subopt_qp med | subopt_qp max | subopt_nl med | subopt_nl max | violation max | truthful | "
+             "solve med [us] | step p99 [us] (sgm) | step max [us] | budget share | misses 48 ms | misses "
+             f"{hdr['budget_ms']:g} ms | loss vs NMPC |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    groups: dict[tuple[str, str], list[dict[str, Any]]] = {}
     for r in rows:
         groups.setdefault((r["method"], r["setting"]), []).append(r)
-    for (method, setting), rs in groups.items():
-        p99 = shifted_geomean([r["step_us"]["p99"] for r in rs], hdr["shift_us"])
-        loss = [r.get("closed_loop_loss_vs_nmpc") for r in rs if r.get("closed_loop_loss_vs_nmpc") is not None]
-        lines.append(
-            f"| {method} | {setting} | {_fmt(np.median([_g(r['subopt_qp'], 'median', np.nan) for r in rs]))} | "
-            f"{_fmt(max(_g(r['subopt_qp'], 'max', np.nan) for r in rs))} | "
-            f"{_fmt(np.median([_g(r['subopt_nl'], 'median', np.nan) for r in rs]))} | "
-            f"{_fmt(max(_g(r['subopt_nl'], 'max', np.nan) for r in rs))} | "
-            f"{_fmt(max(r['violation_max'] or 0 for r in rs))} | {np.mean([r['truthful_rate'] for r in rs]):.3f} | "
-            f"{np.median([r['solve_us']['median'] for r in rs]):.1f} | {p99:.1f} | {max(r['step_us']['max'] for r in rs):.0f} | "
-            f"{max(r['budget_share'] for r in rs):.4f} | {sum(r['deadline_misses']['48ms'] for r in rs)} | "
-            f"{sum(list(r['deadline_misses'].values())[1] for r in rs)} | {_fmt(np.mean(loss) if loss else None, '+.3f')} |"
-        )
-    lines += ["", f"Best QP method (lowest p99 step time among truthful, exact-to-1e-4 defaults): **{best}**.", ""]
+    return lines + [_summary_line(method, setting, rs, hdr) for (method, setting), rs in groups.items()]
+
+
+def _multistart_text(hdr: dict[str, Any]) -> list[str]:
     ms = hdr.get("multistart", [])
-    if ms:
-        n = sum(len(m["sampled_cycles"]) for m in ms)
-        better = sum(m["cycles_with_a_better_start"] for m in ms)
-        lines += [f"NMPC local-minimum check: on {n} sampled cycles, 8 random starts each in the increment box, "
-                  f"a start beat the reference NMPC optimum on {better} cycles (largest relative gain "
-                  f"{max(m['max_relative_gain'] for m in ms):.1e}).", ""]
-    # per case/plant table of defaults
-    lines += ["## Default settings per case and plant", "",
-              "| case | plant | method | subopt_qp med/p95/max | subopt_nl med | first-move err p95 | iterations med/max | "
-              "solve med [us] | step p99 [us] | RMSE IMEP | RMSE CA50 | settled | Rmax>3.5 | fallbacks | loss vs NMPC |",
-              "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
-    for r in rows:
-        if r["setting"] != "default":
-            continue
+    if not ms:
+        return []
+    n = sum(len(m["sampled_cycles"]) for m in ms)
+    better = sum(m["cycles_with_a_better_start"] for m in ms)
+    starts = ms[0].get("starts_per_cycle", 8)
+    return [f"NMPC local-minimum check: on {n} sampled cycles, {starts} random starts each in the increment box, "
+            f"a start beat the reference NMPC optimum on {better} cycles (largest relative gain "
+            f"{max(m['max_relative_gain'] for m in ms):.1e}).", ""]
+
+
+def _defaults_table(rows: list[dict[str, Any]]) -> list[str]:
+    """Default settings per case and plant, with the closed-loop figures."""
+    lines = ["## Default settings per case and plant", "",
+             "| case | plant | method | subopt_qp med/p95/max | subopt_nl med | first-move err p95 | iterations med/max | "
+             f"solve med [us] | step p99 [us] | RMSE IMEP | RMSE CA50 | settled | Rmax>{RMAX_LIMIT:g} | fallbacks | "
+             "loss vs NMPC |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for r in (r for r in rows if r["setting"] == "default"):
         sq = r["subopt_qp"]
         lines.append(
             f"| {r['case']} | {r['plant']} | {r['method']} | {_fmt(sq['median'])}/{_fmt(sq['p95'])}/{_fmt(sq['max'])} | "
@@ -117,15 +133,32 @@ def write_report(out: Path | str) -> Path:
             f"{_fmt(r.get('rmse_ca50'), '.2f')} | {r.get('steps_settled', '-')}/{r.get('steps', '-')} | "
             f"{r.get('rmax_excursions', '-')} | {r.get('fallbacks', '-')} | {_fmt(r.get('closed_loop_loss_vs_nmpc'), '+.3f')} |"
         )
-    p1 = plot_accuracy_vs_speed(rows, plots / "accuracy_vs_speed.png", budget, hdr["shift_us"])
-    p2 = plot_time_distributions(out, rows, plots / "time_distributions.png", budget)
-    lines += ["", "## Plots", "", f"![accuracy vs speed]({p1.relative_to(out)})", "",
-              f"![time distributions]({p2.relative_to(out)})", ""]
+    return lines
+
+
+def _plots_section(out: Path, rows: list[dict[str, Any]], hdr: dict[str, Any], best: str | None) -> list[str]:
+    plots = out / "plots"
+    plots.mkdir(parents=True, exist_ok=True)
+    p1 = plot_accuracy_vs_speed(rows, plots / "accuracy_vs_speed.png", hdr["budget_ms"], hdr["shift_us"])
+    p2 = plot_time_distributions(out, rows, plots / "time_distributions.png", hdr["budget_ms"])
+    lines = ["", "## Plots", "", f"![accuracy vs speed]({p1.relative_to(out)})", "",
+             f"![time distributions]({p2.relative_to(out)})", ""]
     for ref in sorted((out / "reference").glob("*.npz")):
-        name = ref.stem
-        fig_paths = plot_case(out, name, [PAPER, best] if best else [PAPER], plots)
-        lines += [f"### {name}: NMPC, the paper's method and the best QP method", ""]
+        fig_paths = plot_case(out, ref.stem, [PAPER, best] if best else [PAPER], plots)
+        lines += [f"### {ref.stem}: NMPC, the paper's method and the best QP method", ""]
         lines += [f"![{p.stem}]({p.relative_to(out)})" for p in fig_paths] + [""]
+    return lines
+
+
+def write_report(out: Path | str) -> Path:
+    """Build DIR/report.md and DIR/plots from the saved results of a bench run."""
+    out = Path(out)
+    s = load_summary(out)
+    hdr, rows = s["header"], s["rows"]
+    best = best_qp_method(rows)
+    lines = _intro(hdr) + _summary_table(rows, hdr)
+    lines += ["", f"Best QP method (lowest p99 step time among truthful, exact-to-1e-4 defaults): **{best}**.", ""]
+    lines += _multistart_text(hdr) + _defaults_table(rows) + _plots_section(out, rows, hdr, best)
     path = out / "report.md"
     atomic_write_text(path, "\n".join(lines) + "\n")
     return path
@@ -144,7 +177,7 @@ def plot_accuracy_vs_speed(rows, path: Path, budget_ms: float, shift_us: float) 
             key = "subopt_nl" if method == NMPC else "subopt_qp"
             e = max((_g(r[key], "p95", np.nan) for r in rs), default=np.nan)
             pts.append((t, max(abs(e), 1e-16) if np.isfinite(e) else np.nan, setting))
-        order = list(ladder(method, quick=False))
+        order = get_method(method).ladder.order() if method in _known() else []
         pts.sort(key=lambda p: order.index(p[2]) if p[2] in order else len(order))  # along the ladder
         lad = [p for p in pts if p[2] != "default"] or pts
         line = ax.plot([p[0] for p in lad], [p[1] for p in lad], marker="o", ms=3, lw=1, label=method)[0]
@@ -179,7 +212,7 @@ def plot_time_distributions(out: Path, rows, path: Path, budget_ms: float) -> Pa
             labels.append(method)
     fig, ax = plt.subplots(figsize=(8, 0.35 * len(labels) + 2))
     if data:
-        ax.boxplot(data, vert=False, whis=(1, 99), showfliers=True, flierprops={"markersize": 2})
+        ax.boxplot(data, orientation="horizontal", whis=(1, 99), showfliers=True, flierprops={"markersize": 2})
         ax.set_yticks(range(1, len(labels) + 1), labels, fontsize=7)
     ax.axvline(CYCLE_BUDGET_MS * 1e3, color="red", ls="--", lw=1, label="48 ms")
     ax.axvline(budget_ms * 1e3, color="orange", ls="--", lw=1, label=f"{budget_ms:g} ms")
@@ -192,52 +225,22 @@ def plot_time_distributions(out: Path, rows, path: Path, budget_ms: float) -> Pa
     return path
 
 
-def _read_cl(path: Path):
+def _read_cl(path: Path) -> tuple[np.ndarray, np.ndarray]:
     with open(path) as fh:
         rows = list(csv.DictReader(fh))
     z = np.array([[float(r[n]) for n in OUTPUT_NAMES] for r in rows])
-    u = np.array([[float(r[n]) for n in INPUT_NAMES] for r in rows if r["FM"] != ""])
+    u = np.array([[float(r[n]) for n in INPUT_NAMES] for r in rows if r[INPUT_NAMES[0]] != ""])
     return z, u
 
 
 def plot_case(out: Path, name: str, methods: list[str], plots: Path) -> list[Path]:
     """The paper's closed-loop figures for one case: NMPC (reference loop) and the given methods overlaid."""
     with np.load(out / "reference" / f"{name}.npz", allow_pickle=False) as f:
-        series = {"NMPC (IPOPT)": (f["z_cl"], f["u_cl"])}
+        series: Series = {"NMPC (IPOPT)": (f["z_cl"], f["u_cl"])}
         ref = f["ref"]
     for m in methods:
         p = out / "closed_loop" / f"{name}-{m}.csv"
         if p.exists():
             series[m] = _read_cl(p)
-    k = np.arange(ref.shape[0])
-    fig, axes = plt.subplots(len(OUTPUT_NAMES), 1, figsize=(8, 10), sharex=True)
-    for (label, (z, _)), c in zip(series.items(), ("k", "tab:orange", "tab:blue")):
-        for j, ax in enumerate(axes):
-            ax.plot(k[: len(z)], z[:, j], lw=0.7, color=c, label=label, alpha=0.8)
-    for j in range(2):
-        axes[j].plot(k, ref[:, j], "g--", lw=1, label="reference")
-    axes[3].axhline(3.5, color="red", ls=":", lw=1.2)
-    for j, ax in enumerate(axes):
-        ax.set_ylabel(f"{OUTPUT_NAMES[j]}\n[{OUTPUT_UNITS[j]}]", fontsize=8)
-        ax.tick_params(labelsize=7)
-    axes[0].legend(fontsize=7, ncol=2)
-    axes[0].set_title(f"{name}: states", fontsize=9)
-    fig.tight_layout()
-    p_states = plots / f"{name}_states.png"
-    fig.savefig(p_states, dpi=80, metadata={"Software": None})
-    plt.close(fig)
-    fig, axes = plt.subplots(3, 1, figsize=(8, 6), sharex=True)
-    for (label, (_, u)), c in zip(series.items(), ("k", "tab:orange", "tab:blue")):
-        for j, ax in enumerate(axes):
-            ax.plot(np.arange(len(u)), u[:, j], lw=0.8, color=c, label=label, alpha=0.8)
-    for j, ax in enumerate(axes):
-        ax.axhline(U_MIN[j], color="red", ls=":", lw=1.2)
-        ax.axhline(U_MAX[j], color="red", ls=":", lw=1.2)
-        ax.set_ylabel(f"{INPUT_NAMES[j]}\n[{INPUT_UNITS[j]}]", fontsize=8)
-    axes[0].legend(fontsize=7)
-    axes[0].set_title(f"{name}: inputs (actuator limits dotted red)", fontsize=9)
-    fig.tight_layout()
-    p_inputs = plots / f"{name}_inputs.png"
-    fig.savefig(p_inputs, dpi=80, metadata={"Software": None})
-    plt.close(fig)
-    return [p_states, p_inputs]
+    paths = plot_closed_loop(series, ref, plots / f"{name}_states.png", plots / f"{name}_inputs.png", name)
+    return list(paths)

@@ -19,7 +19,9 @@ nl_violation_max, truthful_rate, iterations ({median, p95, max}), solve_us and s
 status_counts, kernel_us (median of the calibration kernel timed in the same loop), solve_ratio
 (median solve_us / kernel_us), and for default settings the closed-loop figures rmse_imep,
 rmse_ca50, closed_loop_cost, closed_loop_loss_vs_nmpc, steps_settled, steps, rmax_excursions,
-fallbacks. Suboptimality: (J(dU) - J*) / max(|J*|, 1e-9) as in shared/design/bench_metrics.md.
+fallbacks. Suboptimality: (J(dU) - J*) / max(|J*|, 1e-9). Per-cycle rows also carry ``exact_status``:
+the exact reference solver's status at that state (``solved``, ``solved-disputed`` when DAQP and quadprog
+disagree, or ``infeasible`` for a hard QP with no feasible point, where the QP metrics are empty).
 """
 
 from __future__ import annotations
@@ -31,7 +33,8 @@ from pathlib import Path
 
 import numpy as np
 
-from hcci_mpc.experiments import atomic_write_text
+from hcci_mpc.exceptions import DataFileError
+from hcci_mpc.io import atomic_write_text, write_json
 
 CYCLE_BUDGET_MS = 48.0  # one engine cycle at 2500 rpm
 ROW_FIELDS = [
@@ -39,7 +42,7 @@ ROW_FIELDS = [
     "IMEP", "CA50", "Pmax", "Rmax", "torque", "lambda", "FM_prev", "EVC_prev", "SOI_prev", "IMEP_ref", "CA50_ref",
     "dFM", "dEVC", "dSOI", "J_NL", "J_NL_star", "J_QP", "J_QP_star", "subopt_qp", "subopt_nl", "lin_loss",
     "solver_inexactness", "violation", "nl_violation", "first_move_err_FM", "first_move_err_EVC", "first_move_err_SOI",
-    "status", "truthful", "iterations", "solve_us", "step_us", "kernel_us",
+    "status", "truthful", "iterations", "solve_us", "step_us", "kernel_us", "exact_status",
 ]
 
 
@@ -109,39 +112,12 @@ def summarize(rows: list[dict], budget_ms: float) -> dict:
     }
 
 
-def write_json(path: Path, obj) -> None:
-    """JSON with NaN and inf written as null (valid JSON for any reader)."""
-    atomic_write_text(path, json.dumps(_finite(obj), indent=1, default=_json_default))
-
-
-def _finite(o):
-    if isinstance(o, dict):
-        return {k: _finite(v) for k, v in o.items()}
-    if isinstance(o, (list, tuple)):
-        return [_finite(v) for v in o]
-    if isinstance(o, (float, np.floating)):
-        return float(o) if np.isfinite(o) else None
-    return o
-
-
-def _json_default(o):
-    if isinstance(o, (np.integer,)):
-        return int(o)
-    if isinstance(o, (np.floating,)):
-        return float(o)
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    raise TypeError(type(o))
-
-
 def load_summary(out: Path) -> dict:
     """DIR/summary.json as written by the runner (header and rows)."""
     p = Path(out) / "summary.json"
     try:
         return json.loads(p.read_text())
     except FileNotFoundError as exc:
-        from hcci_mpc.exceptions import DataFileError
-
         raise DataFileError(f"no bench results in {out}: {p} is missing (run 'hcci-mpc bench --out {out}' first)") from exc
 
 

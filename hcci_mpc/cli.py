@@ -1,7 +1,10 @@
 """The ``hcci-mpc`` command: a thin dispatcher over the package's functions.
 
-Subcommands: ``identify`` (experiments, CV, fit, validation, export) and ``engine``
-(run the virtual engine on an input CSV or a built-in A-PRBS).
+Subcommands: ``identify`` (experiments, CV, fit, validation, export), ``engine`` (run the
+virtual engine on an input CSV or a built-in A-PRBS), ``closed-loop`` (the paper's cases and
+figures), ``qp-export`` (the QPs of a closed loop as a test set), ``solvers`` (list them),
+``bench`` (accuracy and timing of every method, the CI timing check) and ``report``. The CLI is
+the one place that composes the layers: it looks solvers up by name and dispatches to the bench.
 """
 
 from __future__ import annotations
@@ -11,7 +14,9 @@ import csv
 import io
 import os
 import sys
+import time
 from pathlib import Path
+from typing import Any
 
 # single-threaded BLAS for timing (set before numpy loads; the bench measures tiny problems)
 for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
@@ -19,8 +24,11 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
 
 import numpy as np  # noqa: E402
 
-from .exceptions import DataFileError, HcciMpcError  # noqa: E402
-from .signals import INPUT_NAMES, OUTPUT_NAMES, U_MAX, U_MIN  # noqa: E402
+from .cases import case_numbers, get_case  # noqa: E402
+from .exceptions import DataFileError, HcciMpcError, InputRangeError  # noqa: E402
+from .mpc_config import CONSTRAINT_MODES  # noqa: E402
+from .plants import plant_names  # noqa: E402
+from .signals import CA50, EVC, FM, IMEP, INPUT_NAMES, OUTPUT_NAMES, RMAX, RMAX_LIMIT, SOI, U_MAX, U_MIN  # noqa: E402
 
 
 def _on_off(value: str) -> bool:
@@ -42,7 +50,7 @@ def _positive_int(value: str) -> int:
     return n
 
 
-def _sizes(value: str) -> dict:
+def _sizes(value: str) -> dict[str, int]:
     parts = value.split(",")
     if len(parts) != 3:
         raise argparse.ArgumentTypeError(f"expected TRAIN,TEST,MSAP cycle counts, got {value!r}")
@@ -53,23 +61,16 @@ def _sizes(value: str) -> dict:
     return dict(zip(("train", "test", "msap"), n))
 
 
-def build_parser() -> argparse.ArgumentParser:
+def _add_identify(sub: Any) -> None:
     from .experiments import DEFAULT_PROTOCOL, PAPER_SIZES, PROTOCOLS
-
-    p = argparse.ArgumentParser(prog="hcci-mpc", description="MPC bench for a gasoline HCCI engine")
-    sub = p.add_subparsers(dest="command", required=True)
 
     q = sub.add_parser("identify", help="identify the ELM engine model from A-PRBS experiments")
     q.add_argument("--out", type=Path, default=Path("identification"), help="output folder (default: ./identification)")
     q.add_argument("--protocol", choices=PROTOCOLS, default=DEFAULT_PROTOCOL)
     q.add_argument("--seed", type=int, default=0, help="data-set seed (default 0)")
     q.add_argument("--elm-seed", type=int, default=0, help="ELM random_state (default 0)")
-    q.add_argument(
-        "--sizes",
-        type=_sizes,
-        default=dict(PAPER_SIZES),
-        help="TRAIN,TEST,MSAP cycles (default: the paper's 16000,7000,2400)",
-    )
+    q.add_argument("--sizes", type=_sizes, default=dict(PAPER_SIZES),
+                   help="TRAIN,TEST,MSAP cycles (default: the paper's 16000,7000,2400)")
     q.add_argument("--horizon", type=_positive_int, default=600, help="multi-step prediction horizon (default 600)")
     q.add_argument("--select", choices=("paper", "cv"), default="paper", help="fit the paper's (20, 1e-3, 1) or the CV winner")
     q.add_argument("--no-data", action="store_true", help="do not write the data sets")
@@ -77,6 +78,8 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--install-default", action="store_true", help="also copy the model files into the package as its default model")
     q.add_argument("--quiet", action="store_true")
 
+
+def _add_engine(sub: Any) -> None:
     e = sub.add_parser("engine", help="run the virtual engine on an input sequence")
     e.add_argument("--input", type=Path, help="CSV with columns FM, EVC, SOI (default: a built-in A-PRBS)")
     e.add_argument("--out", type=Path, required=True, help="output CSV")
@@ -84,31 +87,37 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--cycles", type=_positive_int, default=2000, help="length of the built-in A-PRBS (default 2000)")
     e.add_argument("--process-noise", type=_on_off, default=True, metavar="on|off")
     e.add_argument("--measurement-noise", type=_on_off, default=True, metavar="on|off")
+
+
+def _add_closed_loop(sub: Any) -> None:
+    cases, plants = [str(c) for c in case_numbers()], plant_names()
     c = sub.add_parser("closed-loop", help="run the paper's closed-loop cases and draw the paper's figures")
-    c.add_argument("--case", choices=("1", "2", "3", "all"), default="all")
-    c.add_argument("--plant", choices=("elm", "engine", "all"), default="all")
+    c.add_argument("--case", choices=cases + ["all"], default="all")
+    c.add_argument("--plant", choices=plants + ["all"], default="all")
     c.add_argument("--solver", default="daqp-direct", help="solver name (see 'hcci-mpc solvers')")
     c.add_argument("--cycles", type=_positive_int, default=1200)
     c.add_argument("--seed", type=int, default=0)
     c.add_argument("--out", type=Path, default=Path("closed_loop"))
     c.add_argument("--model", type=Path, default=None, help="model folder (default: the shipped model)")
 
+
+def _add_qp_export(sub: Any) -> None:
     x = sub.add_parser("qp-export", help="write the QPs met along a closed-loop run (NPZ test set)")
-    x.add_argument("--case", choices=("1", "2", "3"), required=True)
+    x.add_argument("--case", choices=[str(c) for c in case_numbers()], required=True)
     x.add_argument("--cycles", type=_positive_int, required=True)
     x.add_argument("--out", type=Path, required=True)
-    x.add_argument("--mode", choices=("hard", "soft"), default="hard")
-    x.add_argument("--plant", choices=("elm", "engine"), default="elm")
+    x.add_argument("--mode", choices=CONSTRAINT_MODES, default="hard")
+    x.add_argument("--plant", choices=plant_names(), default="elm")
     x.add_argument("--seed", type=int, default=0)
     x.add_argument("--model", type=Path, default=None)
 
-    sub.add_parser("solvers", help="list the QP solvers available here")
 
+def _add_bench(sub: Any) -> None:
     b = sub.add_parser("bench", help="compare every method on the paper's cases: accuracy and timing")
     b.add_argument("--quick", action="store_true", help="short scenarios and a subset of the ladder (< 60 s)")
     b.add_argument("--solvers", default=None, help="comma-separated methods (default: all available)")
-    b.add_argument("--cases", default="1,2,3", help="comma-separated cases from 1,2,3")
-    b.add_argument("--plant", choices=("elm", "engine", "all"), default=None,
+    b.add_argument("--cases", default=",".join(str(c) for c in case_numbers()), help="comma-separated case numbers")
+    b.add_argument("--plant", choices=plant_names() + ["all"], default=None,
                    help="plant (default: elm with --quick, all otherwise)")
     b.add_argument("--seed", type=int, default=0)
     b.add_argument("--out", type=Path, default=None, help="results folder (default: bench_results or bench_quick)")
@@ -119,6 +128,16 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--update-baseline", type=Path, default=None, metavar="BASELINE", help="write a new baseline")
     b.add_argument("--quiet", action="store_true")
 
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="hcci-mpc", description="MPC bench for a gasoline HCCI engine")
+    sub = p.add_subparsers(dest="command", required=True)
+    _add_identify(sub)
+    _add_engine(sub)
+    _add_closed_loop(sub)
+    _add_qp_export(sub)
+    sub.add_parser("solvers", help="list the QP solvers available here")
+    _add_bench(sub)
     r = sub.add_parser("report", help="build the Markdown report and plots from saved bench results")
     r.add_argument("dir", type=Path)
     return p
@@ -165,7 +184,8 @@ def read_input_csv(path: Path) -> np.ndarray:
 
 def cmd_engine(args: argparse.Namespace) -> int:
     from .engine import VirtualEngine
-    from .experiments import aprbs, atomic_write_text
+    from .experiments import aprbs
+    from .io import atomic_write_text
 
     if args.input is not None:
         U = read_input_csv(args.input)
@@ -209,61 +229,68 @@ def cmd_identify(args: argparse.Namespace) -> int:
     return 0
 
 
-def cmd_closed_loop(args: argparse.Namespace) -> int:
-    from hcci_mpc import solvers
-    from hcci_mpc.bench.closed_loop_run import metrics, run_case, write_run
-    from .identify import load_default_model
-    from .mpc_config import MPCConfig
-    from .plots import plot_closed_loop_inputs, plot_closed_loop_states
+def _print_case2_moves(runs: dict[tuple[int, str], Any], plants: tuple[str, ...]) -> None:
+    """How case 2 moves the inputs, where case 1 (no constraint) exceeded the Rmax limit."""
+    for plant in plants:
+        if (1, plant) not in runs or (2, plant) not in runs:
+            continue
+        r1, r2 = runs[(1, plant)], runs[(2, plant)]
+        hot = r1.z[1:, RMAX] > RMAX_LIMIT
+        if hot.any():
+            du = (r2.u[hot] - r1.u[hot]).mean(axis=0)
+            dz = (r2.z[1:][hot] - r1.z[1:][hot]).mean(axis=0)
+            print(f"case 2 vs case 1 ({plant}) over the {int(hot.sum())} cycles where case 1 had Rmax > {RMAX_LIMIT:g}: "
+                  f"dFM {du[FM]:+.2f} mg, dEVC {du[EVC]:+.2f} deg, dSOI {du[SOI]:+.2f} deg -> "
+                  f"CA50 {dz[CA50]:+.2f} deg, Rmax {dz[RMAX]:+.2f} bar/deg, IMEP {dz[IMEP]:+.3f} bar")
 
-    solvers.get(args.solver)  # unknown names fail before anything runs
+
+def cmd_closed_loop(args: argparse.Namespace) -> int:
+    from . import solvers
+    from .bench.closed_loop_run import run_case, write_run
+    from .identify import load_default_model
+    from .metrics import closed_loop_metrics, solver_metrics
+    from .plots import plot_closed_loop
+
+    session = solvers.get(args.solver).session_factory()  # unknown names fail before anything runs
     model = load_default_model(args.model)
-    cases = (1, 2, 3) if args.case == "all" else (int(args.case),)
-    plants = ("elm", "engine") if args.plant == "all" else (args.plant,)
-    print(f"{'run':16s} {'RMSE IMEP':>9s} {'RMSE CA50':>9s} {'settled':>8s} {'Rmax>3.5':>8s} {'fallbacks':>9s} {'step p99 us':>11s}")
+    cases = tuple(case_numbers()) if args.case == "all" else (int(args.case),)
+    plants = tuple(plant_names()) if args.plant == "all" else (args.plant,)
+    print(f"{'run':16s} {'RMSE IMEP':>9s} {'RMSE CA50':>9s} {'settled':>8s} {'Rmax>' + format(RMAX_LIMIT, 'g'):>8s} "
+          f"{'fallbacks':>9s} {'step p99 us':>11s}")
     runs = {}
     for case in cases:
-        cfg = MPCConfig.paper(case)
+        cfg = get_case(case).config()
         for plant in plants:
-            res = run_case(model, case, plant, args.solver, args.cycles, args.seed)
+            res = run_case(model, case, plant, session, args.cycles, args.seed)
             runs[(case, plant)] = res
-            m = metrics(res, cfg, stepwise=case in (1, 2))
+            m = {**closed_loop_metrics(res.z, res.u, res.reference, cfg, get_case(case).stepwise), **solver_metrics(res)}
             name = f"case{case}_{plant}"
             write_run(args.out, name, res, {"case": case, "plant": plant, "solver": args.solver, "seed": args.seed,
                                             "cycles": args.cycles, "metrics": m, "config": cfg.to_dict()})
-            title = f"Case {case}, plant: {plant}, solver: {args.solver}"
-            plot_closed_loop_states({args.solver: res}, args.out / f"{name}_states.png", title, 3.5)
-            plot_closed_loop_inputs({args.solver: res}, args.out / f"{name}_inputs.png", title, cfg.u_min, cfg.u_max)
-            fb = m["counters"]["fallback_soft"] + m["counters"]["fallback_hold"]
+            plot_closed_loop({args.solver: (res.z, res.u)}, res.reference, args.out / f"{name}_states.png",
+                             args.out / f"{name}_inputs.png", f"Case {case}, plant: {plant}, solver: {args.solver}",
+                             u_min=cfg.u_min, u_max=cfg.u_max)
             print(f"{name:16s} {m['rmse_imep']:9.3f} {m['rmse_ca50']:9.2f} {m['steps_settled']:>3d}/{m['steps']:<4d} "
-                  f"{m['rmax_excursions']:8d} {fb:9d} {m['step_us_p99']:11.0f}")
-    for plant in plants:
-        if (1, plant) in runs and (2, plant) in runs:
-            r1, r2 = runs[(1, plant)], runs[(2, plant)]
-            hot = r1.z[1:, 3] > 3.5
-            if hot.any():
-                du = (r2.u[hot] - r1.u[hot]).mean(axis=0)
-                dz = (r2.z[1:][hot] - r1.z[1:][hot]).mean(axis=0)
-                print(f"case 2 vs case 1 ({plant}) over the {int(hot.sum())} cycles where case 1 had Rmax > 3.5: "
-                      f"dFM {du[0]:+.2f} mg, dEVC {du[1]:+.2f} deg, dSOI {du[2]:+.2f} deg -> "
-                      f"CA50 {dz[1]:+.2f} deg, Rmax {dz[3]:+.2f} bar/deg, IMEP {dz[0]:+.3f} bar")
+                  f"{m['rmax_excursions']:8d} {m['fallbacks']:9d} {m['step_us_p99']:11.0f}")
+    _print_case2_moves(runs, plants)
     print(f"trajectories, metrics and figures in {args.out}")
     return 0
 
 
 def cmd_qp_export(args: argparse.Namespace) -> int:
-    from hcci_mpc.bench.qp_set import closed_loop_qps, export_qps
+    from . import solvers
     from .identify import load_default_model
-    from .mpc_config import MPCConfig
+    from .qp_set import closed_loop_qps, export_qps
 
     model = load_default_model(args.model)
     case = int(args.case)
-    cfg = MPCConfig.paper(case, mode=args.mode)
-    cases = closed_loop_qps(model, case, args.cycles, mode=args.mode, plant=args.plant, seed=args.seed, config=cfg)
+    cfg = get_case(case).config(mode=args.mode)
+    cases = closed_loop_qps(model, case, args.cycles, session=solvers.get("daqp-direct").session_factory(),
+                            exact=solvers.exact_solve, plant=args.plant, seed=args.seed, config=cfg)
     meta = {"case": case, "mode": args.mode, "plant": args.plant, "seed": args.seed, "cycles": args.cycles,
             "n_y": cfg.n_y, "n_u": cfg.n_u, "config": cfg.to_dict()}
     export_qps(cases, args.out, meta)
-    statuses = {}
+    statuses: dict[str, int] = {}
     for c in cases:
         statuses[c.status_star] = statuses.get(c.status_star, 0) + 1
     print(f"wrote {len(cases)} QPs (n={cases[0].qp.n}, m={cases[0].qp.m}; exact solver: {statuses}) to {args.out}")
@@ -271,43 +298,41 @@ def cmd_qp_export(args: argparse.Namespace) -> int:
 
 
 def cmd_solvers(args: argparse.Namespace) -> int:
-    from hcci_mpc import solvers
+    from . import solvers
 
     for name, b in solvers.registry().items():
-        print(f"{name:22s} {b.description}")
+        print(f"{name!s:22s} {b.description}")
     return 0
 
 
-def _bench_settings(args: argparse.Namespace):
-    from hcci_mpc.bench.methods import parse_methods
-    from hcci_mpc.bench.run import BenchSettings
-    from .exceptions import InputRangeError
+def _bench_settings(args: argparse.Namespace) -> Any:
+    from .bench.methods import parse_methods
+    from .bench.run import BenchSettings
 
+    known = case_numbers()
     try:
         cases = tuple(int(c) for c in args.cases.split(","))
     except ValueError:
         cases = ()
-    if not cases or any(c not in (1, 2, 3) for c in cases):
-        raise InputRangeError(f"--cases must be a comma-separated list from 1,2,3; got {args.cases!r}")
+    if not cases or any(c not in known for c in cases):
+        raise InputRangeError(f"--cases must be a comma-separated list from {','.join(map(str, known))}; got {args.cases!r}")
     if not (args.budget_ms > 0):
         raise InputRangeError(f"--budget-ms must be > 0, got {args.budget_ms}")
     quick = args.quick or args.check is not None or args.update_baseline is not None
     plant = args.plant or ("elm" if quick else "all")
-    plants = ("elm", "engine") if plant == "all" else (plant,)
+    plants = tuple(plant_names()) if plant == "all" else (plant,)
     return BenchSettings(cases=cases, plants=plants, methods=tuple(parse_methods(args.solvers)), quick=quick,
                          seed=args.seed, budget_ms=args.budget_ms, n_cycles=args.cycles, ladder=not args.no_ladder)
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
-    import time
-
-    from hcci_mpc.bench.report import write_report
-    from hcci_mpc.bench.run import run_bench
+    from .bench.report import write_report
+    from .bench.run import run_bench
     from .identify import load_default_model
 
     st = _bench_settings(args)
     if args.check is not None or args.update_baseline is not None:
-        from hcci_mpc.bench.check import run_check
+        from .bench.check import run_check
 
         return run_check(st, baseline=args.check, update=args.update_baseline, out=args.out, quiet=args.quiet)
     out = args.out or Path("bench_quick" if st.quick else "bench_results")

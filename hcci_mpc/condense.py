@@ -16,7 +16,9 @@ W1 = 2 (U'Q1 U + Q2), W2 = -2 U'Q1 (R - Y_free), c0 = (R - Y_free)'Q1(R - Y_free
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -71,7 +73,6 @@ class QPBuilder:
     def __init__(self, config: MPCConfig, n_states: int = 6) -> None:
         c = config
         self.config = c
-        self.n = n_states
         self.m = len(c.u_min)
         Ny, Nu, m = c.n_y, c.n_u, self.m
         self.n_du = Nu * m
@@ -208,3 +209,30 @@ class QPBuilder:
         else:
             P, q = W1, W2
         return QP(P, q, G, h, self.blocks, nd, const, Nu)
+
+
+class LinearizedQP:
+    """The controller's QP at a state: linearize the model at (z(k), u(k-1)), then condense.
+
+    A, B from the analytic Jacobian, d1 = f(z0, u0) - A z0 - B u0 (the paper linearizes at the
+    measurement); one builder per configuration, set up once. ``model`` is anything with
+    ``linearize(z, u) -> (f, A, B)`` and ``n_outputs_`` (the ELM).
+    """
+
+    def __init__(self, model: Any, config: MPCConfig) -> None:
+        self.model = model
+        self.builder = QPBuilder(config, n_states=model.n_outputs_)
+
+    def build(self, z: np.ndarray, u_prev: np.ndarray, reference: np.ndarray) -> QP:
+        """The QP of one cycle (reference: (Ny, p) in physical units)."""
+        return self.build_timed(z, u_prev, reference)[0]
+
+    def build_timed(self, z: np.ndarray, u_prev: np.ndarray, reference: np.ndarray) -> tuple[QP, dict[str, float]]:
+        """The QP and how long linearizing and building took [us]."""
+        t0 = time.perf_counter_ns()
+        f0, A, B = self.model.linearize(z, u_prev)
+        d1 = f0 - A @ z - B @ u_prev
+        t1 = time.perf_counter_ns()
+        qp = self.builder.build(A, B, d1, z, u_prev, reference)
+        t2 = time.perf_counter_ns()
+        return qp, {"t_linearize_us": (t1 - t0) / 1e3, "t_build_us": (t2 - t1) / 1e3}

@@ -319,7 +319,7 @@ class ELM(_SequenceModel):
 
     def save(self, path: Path | str, **extra) -> None:
         """Write the model as JSON (atomically); ``extra`` adds fields such as seeds and data hash."""
-        from .experiments import atomic_write_text
+        from .io import atomic_write_text
 
         atomic_write_text(path, json.dumps(self.to_dict(**extra), indent=1))
 

@@ -19,8 +19,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -29,6 +27,7 @@ import numpy as np
 from . import __version__
 from .engine import EngineParams, VirtualEngine
 from .exceptions import DataFileError, InputRangeError
+from .io import atomic_write_npz, atomic_write_text
 from .signals import INPUT_NAMES, INPUT_UNITS, OUTPUT_NAMES, OUTPUT_UNITS, U_MAX, U_MIN, U_NOMINAL
 
 PROTOCOLS = ("closed-loop", "open-loop")
@@ -199,40 +198,13 @@ def make_datasets(
 
 
 # ---------------------------------------------------------------- file I/O
-_UMASK = os.umask(0)
-os.umask(_UMASK)
-
-
-def atomic_write_bytes(path: Path, data: bytes) -> None:
-    """Write bytes to ``path`` through a temporary file and a rename (readable as the umask allows)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-        os.chmod(tmp, 0o666 & ~_UMASK)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
-def atomic_write_text(path: Path | str, text: str) -> None:
-    """Write text to ``path`` through a temporary file and a rename."""
-    atomic_write_bytes(Path(path), text.encode())
-
-
 def save_dataset(ds: Dataset, path: Path | str) -> tuple[Path, Path]:
     """Save as ``path.npz`` (arrays) plus ``path.json`` (seed, protocol, columns, hash)."""
     base = Path(path).with_suffix("")
-    import io
-
-    buf = io.BytesIO()
     arrays = {"u": ds.u, "z": ds.z}
     if ds.reference is not None:
         arrays["reference"] = ds.reference
-    np.savez(buf, **arrays)
-    atomic_write_bytes(base.with_suffix(".npz"), buf.getvalue())
+    atomic_write_npz(base.with_suffix(".npz"), arrays)
     sidecar = {
         "format": "hcci-mpc/dataset",
         "format_version": 1,

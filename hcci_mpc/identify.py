@@ -22,7 +22,8 @@ from . import __version__
 from .elm import ARX, ELM, rmse_scaled
 from .engine import EngineParams
 from .exceptions import InputRangeError
-from .experiments import DEFAULT_PROTOCOL, PAPER_SIZES, PROTOCOLS, Dataset, atomic_write_text, make_datasets, save_dataset
+from .experiments import DEFAULT_PROTOCOL, PAPER_SIZES, PROTOCOLS, Dataset, make_datasets, save_dataset
+from .io import atomic_write_text
 from .signals import INPUT_NAMES, OUTPUT_NAMES
 
 PAPER_RMSE = {"one_step": 0.1085, "600_step": 0.1092}

@@ -3,8 +3,9 @@
 Defaults are the paper's section V: Ny = Nu = 3, Q1 = diag(500, 1) per step on (IMEP, CA50),
 Q2 = diag(20, 1, 1) per step on (dFM, dEVC, dSOI), the actuator box, increment limits,
 output bounds, the Rmax bound of case 2 and the measurement-noise variances.
-Change any of it with keyword arguments (``MPCConfig(rmax_max=3.2)``,
-``config.replace(n_y=5)``) or a TOML file (:meth:`MPCConfig.from_toml`).
+Change any of it with keyword arguments (``MPCConfig(n_y=5)``, ``config.replace(mode="soft")``)
+or a TOML file (:meth:`MPCConfig.from_toml`). The paper's three cases are registered in
+:mod:`hcci_mpc.cases` (``get_case(2).config()`` adds Rmax <= 3.5 bar/deg).
 """
 
 from __future__ import annotations
@@ -12,9 +13,10 @@ from __future__ import annotations
 import math
 from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
+from typing import Any
 
 from .exceptions import InputRangeError
-from .signals import N_INPUTS, N_OUTPUTS, OUTPUT_NAMES
+from .signals import N_INPUTS, N_OUTPUTS, OUTPUT_NAMES, PAPER_NOISE_VAR, U_MAX, U_MIN
 
 CONSTRAINT_MODES = ("hard", "soft")
 
@@ -27,8 +29,8 @@ class MPCConfig:
     n_u: int = 3  # control horizon Nu [cycles], 1 <= Nu <= Ny
     q1: tuple[float, ...] = (500.0, 1.0)  # weights per step on the tracked outputs (IMEP, CA50)
     q2: tuple[float, ...] = (20.0, 1.0, 1.0)  # weights per step on (dFM, dEVC, dSOI)
-    u_min: tuple[float, ...] = (19.0, -121.0, 272.0)
-    u_max: tuple[float, ...] = (25.0, -100.0, 375.0)
+    u_min: tuple[float, ...] = tuple(float(v) for v in U_MIN)  # the paper's actuator box
+    u_max: tuple[float, ...] = tuple(float(v) for v in U_MAX)
     du_min: tuple[float, ...] = (-6.0, -22.0, -103.0)
     du_max: tuple[float, ...] = (6.0, 22.0, 103.0)
     tracked: tuple[int, ...] = (0, 1)  # indices of z tracked as y (C selects IMEP and CA50)
@@ -40,7 +42,7 @@ class MPCConfig:
     mode: str = "hard"  # "hard" (the paper's) or "soft" (slacks on output and state rows)
     soft_l1: float = 1e4  # exact l1 penalty per unit of slack (per bar, deg, bar/deg)
     soft_l2: float = 10.0  # small quadratic slack term (makes the QP strictly convex in the slacks)
-    noise_var: tuple[float, ...] = (0.0012, 1.76)  # measurement-noise variances of IMEP, CA50
+    noise_var: tuple[float, ...] = (PAPER_NOISE_VAR["IMEP"], PAPER_NOISE_VAR["CA50"])  # [bar^2, deg^2] on tracked outputs
 
     def __post_init__(self) -> None:
         self._validate()
@@ -93,15 +95,7 @@ class MPCConfig:
             bad("noise_var", "variances must be finite and >= 0")
 
     # ----------------------------------------------------------- constructors
-    @classmethod
-    def paper(cls, case: int = 1, **changes) -> "MPCConfig":
-        """The paper's configuration of case 1, 2 (adds Rmax <= 3.5 bar/deg) or 3."""
-        if case not in (1, 2, 3):
-            raise InputRangeError(f"case must be 1, 2 or 3, got {case!r}")
-        base = {"constrained_states": (3,), "x_min": (-math.inf,), "x_max": (3.5,)} if case == 2 else {}
-        return cls(**{**base, **changes})
-
-    def replace(self, **changes) -> "MPCConfig":
+    def replace(self, **changes: Any) -> MPCConfig:
         """A validated copy with some fields changed; unknown names are an error."""
         unknown = set(changes) - {f.name for f in fields(self)}
         if unknown:
@@ -109,8 +103,8 @@ class MPCConfig:
         return replace(self, **{k: _as_field(v) for k, v in changes.items()})
 
     @classmethod
-    def from_toml(cls, path: Path | str, case: int | None = None) -> "MPCConfig":
-        """Read fields from a TOML file (top-level keys named as the fields; 'inf' allowed)."""
+    def from_toml(cls, path: Path | str, base: MPCConfig | None = None) -> MPCConfig:
+        """Read fields from a TOML file (top-level keys named as the fields; 'inf' allowed) over ``base``."""
         try:
             import tomllib
         except ModuleNotFoundError:  # Python 3.10
@@ -121,8 +115,7 @@ class MPCConfig:
             raise InputRangeError(f"cannot read MPC config {path}: {exc.strerror}") from exc
         except tomllib.TOMLDecodeError as exc:
             raise InputRangeError(f"MPC config {path} is not valid TOML: {exc}") from exc
-        base = cls.paper(case) if case else cls()
-        return base.replace(**data)
+        return (base or cls()).replace(**data)
 
     def to_dict(self) -> dict:
         """Plain dict (JSON-ready; infinities as strings)."""

@@ -11,21 +11,21 @@ same l1 + small quadratic penalty as the linear MPC.
 
 The NLP is built once per configuration (``nlpsol`` with parameters [z(k), u(k-1), R]) and
 warm-started from the previous cycle's shifted solution and multipliers; IPOPT's output is
-silenced; its return status maps onto the statuses of :mod:`solvers.base`.
+silenced; its return status maps onto the statuses of :mod:`hcci_mpc.qp`.
 """
 
 from __future__ import annotations
 
 import math
 import time
+from typing import Any
 
 import numpy as np
 
-from hcci_mpc.solvers.base import ERROR, INFEASIBLE, MAX_ITER, SOLVED, Solution, WarmStart
-
+from .controller import Attempt, Controller
 from .elm import ELM
-from .exceptions import InputRangeError, ShapeError
 from .mpc_config import MPCConfig
+from .qp import ERROR, INFEASIBLE, MAX_ITER, SOLVED, Solution, WarmStart
 
 IPOPT_STATUS = {
     "Solve_Succeeded": SOLVED,
@@ -42,32 +42,44 @@ class NMPCProblem:
     """The NLP of one configuration, built once; ``solve(z, u_prev, R, warm_start)`` per cycle."""
 
     def __init__(self, model: ELM, config: MPCConfig, tol: float = DEFAULT_TOL, max_iter: int = 500,
-                 extra_options: dict | None = None) -> None:
+                 extra_options: dict[str, Any] | None = None) -> None:
         import casadi as ca
 
-        self.model, self.config = model, config
+        self.model, self.config, self.tol = model, config, tol
         c = config
-        n, m = model.n_outputs_, model.n_inputs_
-        Ny, Nu = c.n_y, c.n_u
-        p = len(c.tracked)
-        f, _ = model.to_casadi()
-        self.n_du = Nu * m
-        signals = list(c.tracked) + list(c.constrained_states)
+        n, m, p = model.n_outputs_, model.n_inputs_, len(c.tracked)
+        self.n_du = c.n_u * m
         lo = list(c.y_min) + list(c.x_min)
         hi = list(c.y_max) + list(c.x_max)
-        bounded = [i for i, (a, b) in enumerate(zip(lo, hi)) if math.isfinite(a) or math.isfinite(b)]
+        self._signals = list(c.tracked) + list(c.constrained_states)
+        self._lo, self._hi = lo, hi
+        self._bounded = [i for i, (a, b) in enumerate(zip(lo, hi)) if math.isfinite(a) or math.isfinite(b)]
         self.soft = c.mode == "soft"
-        self.n_slack = Ny * len(bounded) if self.soft else 0
+        self.n_slack = c.n_y * len(self._bounded) if self.soft else 0
         dU = ca.SX.sym("dU", self.n_du + self.n_slack)
-        par = ca.SX.sym("p", n + m + Ny * p)
-        z0, u_prev, R = par[:n], par[n : n + m], ca.reshape(par[n + m :], p, Ny).T
+        par = ca.SX.sym("p", n + m + c.n_y * p)
+        J, g, g_lo, g_hi = self._cost_and_constraints(ca, dU, par, n, m, p)
+        self.lbg, self.ubg = np.array(g_lo, dtype=float), np.array(g_hi, dtype=float)
+        self.lbx = np.concatenate([np.tile(c.du_min, c.n_u), np.zeros(self.n_slack)])
+        self.ubx = np.concatenate([np.tile(c.du_max, c.n_u), np.full(self.n_slack, np.inf)])
+        nlp = {"x": dU, "p": par, "f": J, "g": ca.vertcat(*g)}
+        self.solver = ca.nlpsol("nmpc", "ipopt", nlp, _ipopt_options(tol, max_iter, extra_options))
+        self.cost = ca.Function("J", [dU, par], [J])
+        self.constraints = ca.Function("g", [dU, par], [ca.vertcat(*g)])
+
+    def _cost_and_constraints(self, ca: Any, dU: Any, par: Any, n: int, m: int, p: int) -> tuple[Any, list, list, list]:
+        """The paper's cost over the horizon and the rows g(dU) with their bounds (single shooting)."""
+        c = self.config
+        f, _ = self.model.to_casadi()
+        z, u_prev, R = par[:n], par[n : n + m], ca.reshape(par[n + m :], p, c.n_y).T
         q1, q2 = np.asarray(c.q1, dtype=float), np.asarray(c.q2, dtype=float)
-        J = 0
+        J: Any = 0
         u = u_prev
-        z = z0
-        g, g_lo, g_hi = [], [], []
-        for j in range(Ny):
-            if j < Nu:
+        g: list = []
+        g_lo: list[float] = []
+        g_hi: list[float] = []
+        for j in range(c.n_y):
+            if j < c.n_u:
                 du = dU[j * m : (j + 1) * m]
                 u = u + du
                 J += ca.sum1(q2 * du**2)
@@ -77,42 +89,26 @@ class NMPCProblem:
             z = f(z, u)
             y = ca.vertcat(*[z[i] for i in c.tracked])
             J += ca.sum1(q1 * (R[j, :].T - y) ** 2)
-            for k, s in enumerate(bounded):
-                val = z[signals[s]]
-                if self.soft:
-                    eps = dU[self.n_du + j * len(bounded) + k]
-                    g += [val - eps, val + eps]
-                    g_lo += [-ca.inf, lo[s] if math.isfinite(lo[s]) else -ca.inf]
-                    g_hi += [hi[s] if math.isfinite(hi[s]) else ca.inf, ca.inf]
-                else:
-                    g.append(val)
-                    g_lo.append(lo[s])
-                    g_hi.append(hi[s])
+            self._signal_rows(ca, dU, z, j, g, g_lo, g_hi)
         if self.soft:
             eps = dU[self.n_du :]
             J += c.soft_l1 * ca.sum1(eps) + 0.5 * c.soft_l2 * ca.sum1(eps**2)
-        self.lbg, self.ubg = np.array(g_lo, dtype=float), np.array(g_hi, dtype=float)
-        self.lbx = np.concatenate([np.tile(c.du_min, Nu), np.zeros(self.n_slack)])
-        self.ubx = np.concatenate([np.tile(c.du_max, Nu), np.full(self.n_slack, np.inf)])
-        opts = {
-            "ipopt.tol": tol,
-            "ipopt.constr_viol_tol": max(tol, 1e-12),
-            "ipopt.max_iter": max_iter,
-            "ipopt.print_level": 0,
-            "ipopt.sb": "yes",
-            "print_time": False,
-            "ipopt.warm_start_init_point": "yes",
-            "ipopt.warm_start_bound_push": 1e-9,
-            "ipopt.warm_start_mult_bound_push": 1e-9,
-            "ipopt.mu_init": 1e-4,
-            "error_on_fail": False,
-            **(extra_options or {}),
-        }
-        nlp = {"x": dU, "p": par, "f": J, "g": ca.vertcat(*g)}
-        self.solver = ca.nlpsol("nmpc", "ipopt", nlp, opts)
-        self.cost = ca.Function("J", [dU, par], [J])
-        self.constraints = ca.Function("g", [dU, par], [ca.vertcat(*g)])
-        self.tol = tol
+        return J, g, g_lo, g_hi
+
+    def _signal_rows(self, ca: Any, dU: Any, z: Any, j: int, g: list, g_lo: list, g_hi: list) -> None:
+        """Rows of stage j for the bounded tracked outputs and states (with slacks in soft mode)."""
+        lo, hi, nb = self._lo, self._hi, len(self._bounded)
+        for k, s in enumerate(self._bounded):
+            val = z[self._signals[s]]
+            if self.soft:
+                eps = dU[self.n_du + j * nb + k]
+                g += [val - eps, val + eps]
+                g_lo += [-ca.inf, lo[s] if math.isfinite(lo[s]) else -ca.inf]
+                g_hi += [hi[s] if math.isfinite(hi[s]) else ca.inf, ca.inf]
+            else:
+                g.append(val)
+                g_lo.append(lo[s])
+                g_hi.append(hi[s])
 
     def params(self, z, u_prev, R) -> np.ndarray:
         return np.concatenate([z, u_prev, np.asarray(R, dtype=float).ravel()])
@@ -187,65 +183,41 @@ def multistart(problem: NMPCProblem, z, u_prev, R, n_starts: int = 8, seed: int 
     return {"base_objective": base.objective, "best_objective": best, "n_better": better, "base_status": base.status}
 
 
-class NonlinearMPC:
-    """NMPC with IPOPT behind the same ``step(z, u_prev, reference) -> (u, info)`` as LinearMPC."""
+def _ipopt_options(tol: float, max_iter: int, extra: dict[str, Any] | None) -> dict[str, Any]:
+    """IPOPT silenced, warm-startable, failures as statuses (``error_on_fail`` off)."""
+    return {
+        "ipopt.tol": tol,
+        "ipopt.constr_viol_tol": max(tol, 1e-12),
+        "ipopt.max_iter": max_iter,
+        "ipopt.print_level": 0,
+        "ipopt.sb": "yes",
+        "print_time": False,
+        "ipopt.warm_start_init_point": "yes",
+        "ipopt.warm_start_bound_push": 1e-9,
+        "ipopt.warm_start_mult_bound_push": 1e-9,
+        "ipopt.mu_init": 1e-4,
+        "error_on_fail": False,
+        **(extra or {}),
+    }
 
-    def __init__(self, model: ELM, config: MPCConfig | None = None, tol: float = DEFAULT_TOL, warm_start: bool = True,
-                 **options) -> None:
+
+class NonlinearMPC(Controller):
+    """NMPC with IPOPT behind the shared controller contract (:class:`~hcci_mpc.controller.Controller`)."""
+
+    def __init__(self, model: ELM, config: MPCConfig, tol: float = DEFAULT_TOL, warm_start: bool = True,
+                 **options: Any) -> None:
+        super().__init__(config, model.n_outputs_, warm_start=warm_start)
         self.model = model
-        self.config = config or MPCConfig()
-        self.problem = NMPCProblem(model, self.config, tol=tol, **options)
-        self.soft_problem = self.problem if self.config.mode == "soft" else NMPCProblem(
-            model, self.config.replace(mode="soft"), tol=tol, **options)
-        self.use_warm_start = warm_start
-        self.u_min = np.asarray(self.config.u_min, dtype=float)
-        self.u_max = np.asarray(self.config.u_max, dtype=float)
-        self.solver_name = "nmpc-ipopt"
+        self.problem = NMPCProblem(model, config, tol=tol, **options)
+        self.soft_problem = self.problem if config.mode == "soft" else NMPCProblem(
+            model, config.replace(mode="soft"), tol=tol, **options)
         self.reset()
 
-    def reset(self) -> None:
-        self._warm: WarmStart | None = None
-        self.counters = {"cycles": 0, "fallback_soft": 0, "fallback_hold": 0, "bound_clips": 0, "inexact": 0}
+    def _solve(self, z: np.ndarray, u_prev: np.ndarray, r: np.ndarray, soft: bool,
+               warm: WarmStart | None) -> Attempt:
+        return Attempt((self.soft_problem if soft else self.problem).solve(z, u_prev, r, warm))
 
-    def step(self, z: np.ndarray, u_prev: np.ndarray, reference: np.ndarray) -> tuple[np.ndarray, dict]:
-        """One cycle of NMPC (same contract and fallback policy as LinearMPC.step)."""
-        t0 = time.perf_counter_ns()
-        c = self.config
-        z = np.asarray(z, dtype=float)
-        u_prev = np.asarray(u_prev, dtype=float)
-        r = np.broadcast_to(np.asarray(reference, dtype=float), (c.n_y, len(c.tracked)))
-        if z.shape != (self.model.n_outputs_,) or not np.all(np.isfinite(z)):
-            raise ShapeError(f"z must be finite with shape ({self.model.n_outputs_},)")
-        if u_prev.shape != self.u_min.shape or np.any(u_prev < self.u_min - 1e-9) or np.any(u_prev > self.u_max + 1e-9):
-            raise InputRangeError(f"u_prev = {u_prev.tolist()} must be inside [{list(c.u_min)}, {list(c.u_max)}]")
-        sol = self.problem.solve(z, u_prev, r, self._warm if self.use_warm_start else None)
-        fallback, used = None, sol
-        if sol.status not in (SOLVED, MAX_ITER) or sol.x is None:
-            if c.mode == "hard":
-                soft = self.soft_problem.solve(z, u_prev, r)
-                if soft.status in (SOLVED, MAX_ITER) and soft.x is not None:
-                    fallback, used = "soft", soft
-            if fallback is None:
-                fallback = "hold"
-        m = len(u_prev)
-        du = np.zeros(m) if fallback == "hold" else used.x[:m]
-        if used is sol and fallback is None:
-            self._warm = WarmStart(self.problem.shift(sol.x), sol.y)
-        else:
-            self._warm = None
-        u_raw = u_prev + du
-        u = np.clip(u_raw, self.u_min, self.u_max)
-        clip = float(np.max(np.abs(u - u_raw)))
-        self.counters["cycles"] += 1
-        if clip > 1e-9:
-            self.counters["bound_clips"] += 1
-        if fallback:
-            self.counters[f"fallback_{fallback}"] += 1
-        t1 = time.perf_counter_ns()
-        return u, {
-            "status": sol.status, "message": sol.message, "fallback": fallback, "iterations": sol.iterations,
-            "du": du, "du_full": None if used.x is None else used.x[: self.problem.n_du], "u_raw": u_raw,
-            "bound_clip": clip, "objective": sol.objective, "primal_residual": float("nan"),
-            "duality_gap": float("nan"), "t_linearize_us": 0.0, "t_build_us": 0.0,
-            "t_solve_us": sol.solve_time * 1e6, "t_step_us": (t1 - t0) / 1e3,
-        }
+    def _next_warm(self, attempt: Attempt) -> WarmStart:
+        sol = attempt.solution
+        assert sol.x is not None
+        return WarmStart(self.problem.shift(sol.x), sol.y)

@@ -1,8 +1,9 @@
-"""Figures (PNG, matplotlib Agg) of the identification: data and multi-step predictions."""
+"""Figures (PNG, matplotlib Agg): identification data, multi-step predictions, closed loops."""
 
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import matplotlib
 
@@ -10,7 +11,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from .signals import INPUT_NAMES, INPUT_UNITS, OUTPUT_NAMES, OUTPUT_UNITS  # noqa: E402
+from .signals import INPUT_NAMES, INPUT_UNITS, OUTPUT_NAMES, OUTPUT_UNITS, RMAX, RMAX_LIMIT, U_MAX, U_MIN  # noqa: E402
 
 
 def _save(fig, path: Path) -> None:
@@ -63,48 +64,53 @@ def plot_identification_data(ds, path: Path | str, n: int = 1000) -> Path:
     return Path(path)
 
 
-def plot_closed_loop_states(results: dict, path: Path | str, title: str, rmax_limit: float | None = 3.5) -> Path:
-    """State trajectories (IMEP, CA50, Pmax, Rmax, torque, lambda) with references, like the paper's Fig. 8a.
+#: Closed-loop series by label: (z (K+1, 6) measured outputs, u (K, 3) applied inputs).
+Series = dict[str, tuple[np.ndarray, np.ndarray]]
+COLORS = ("k", "tab:orange", "tab:blue", "tab:green", "tab:purple")
 
-    ``results`` maps a label (e.g. a solver) to a ClosedLoopResult; the first one's reference is drawn.
-    """
+
+def plot_closed_loop(series: Series, reference: np.ndarray, states_path: Path | str, inputs_path: Path | str,
+                     title: str, rmax_limit: float | None = RMAX_LIMIT, u_min: Any = U_MIN,
+                     u_max: Any = U_MAX) -> tuple[Path, Path]:
+    """The paper's closed-loop figures (Fig. 8a states with references, Fig. 8b inputs with limits)."""
+    return (_plot_states(series, reference, Path(states_path), title, rmax_limit),
+            _plot_inputs(series, Path(inputs_path), title, u_min, u_max))
+
+
+def _plot_states(series: Series, reference: np.ndarray, path: Path, title: str, rmax_limit: float | None) -> Path:
     fig, axes = plt.subplots(len(OUTPUT_NAMES), 1, figsize=(8, 10), sharex=True)
-    first = next(iter(results.values()))
-    k = np.arange(first.z.shape[0])
-    for (label, res), color in zip(results.items(), ("tab:blue", "tab:orange", "tab:green", "tab:purple")):
+    for (label, (z, _)), color in zip(series.items(), COLORS):
         for j, ax in enumerate(axes):
-            ax.plot(k, res.z[:, j], lw=0.7, color=color, label=label)
-    for j in range(2):
-        axes[j].plot(k, first.reference[:, j], "k--", lw=1.0, label="reference")
+            ax.plot(np.arange(len(z)), z[:, j], lw=0.7, color=color, label=label, alpha=0.8)
+    k = np.arange(reference.shape[0])
+    for j in range(reference.shape[1]):
+        axes[j].plot(k, reference[:, j], "g--", lw=1.0, label="reference")
     if rmax_limit is not None:
-        axes[3].axhline(rmax_limit, color="red", ls=":", lw=1.2, label=f"Rmax limit {rmax_limit:g}")
+        axes[RMAX].axhline(rmax_limit, color="red", ls=":", lw=1.2, label=f"Rmax limit {rmax_limit:g}")
     for j, ax in enumerate(axes):
         ax.set_ylabel(f"{OUTPUT_NAMES[j]}\n[{OUTPUT_UNITS[j]}]", fontsize=8)
         ax.tick_params(labelsize=7)
     axes[0].legend(fontsize=7, loc="upper right", ncol=3)
-    axes[3].legend(fontsize=7, loc="upper right")
-    axes[0].set_title(title, fontsize=9)
+    axes[0].set_title(f"{title}: states", fontsize=9)
     axes[-1].set_xlabel("cycle")
     fig.tight_layout()
-    _save(fig, Path(path))
-    return Path(path)
+    _save(fig, path)
+    return path
 
 
-def plot_closed_loop_inputs(results: dict, path: Path | str, title: str, u_min, u_max) -> Path:
-    """Control trajectories (FM, EVC, SOI) with the actuator limits dotted red, like the paper's Fig. 8b."""
+def _plot_inputs(series: Series, path: Path, title: str, u_min: Any, u_max: Any) -> Path:
     fig, axes = plt.subplots(len(INPUT_NAMES), 1, figsize=(8, 6), sharex=True)
-    for (label, res), color in zip(results.items(), ("tab:blue", "tab:orange", "tab:green", "tab:purple")):
-        k = np.arange(res.u.shape[0])
+    for (label, (_, u)), color in zip(series.items(), COLORS):
         for j, ax in enumerate(axes):
-            ax.plot(k, res.u[:, j], lw=0.8, color=color, label=label)
+            ax.plot(np.arange(len(u)), u[:, j], lw=0.8, color=color, label=label, alpha=0.8)
     for j, ax in enumerate(axes):
         ax.axhline(u_min[j], color="red", ls=":", lw=1.2)
         ax.axhline(u_max[j], color="red", ls=":", lw=1.2)
         ax.set_ylabel(f"{INPUT_NAMES[j]}\n[{INPUT_UNITS[j]}]", fontsize=8)
         ax.tick_params(labelsize=7)
     axes[0].legend(fontsize=7, loc="upper right")
-    axes[0].set_title(title, fontsize=9)
+    axes[0].set_title(f"{title}: inputs (actuator limits dotted red)", fontsize=9)
     axes[-1].set_xlabel("cycle")
     fig.tight_layout()
-    _save(fig, Path(path))
-    return Path(path)
+    _save(fig, path)
+    return path

@@ -1,4 +1,6 @@
-"""The condensed MPC QP as a validated, frozen dataclass (qpsolvers' convention).
+"""The QP problem and result types every layer shares: ``QP``, ``Solution``, ``WarmStart``, statuses.
+
+The condensed MPC QP is a validated, frozen dataclass (qpsolvers' convention):
 
     minimize    1/2 x' P x + q' x (+ const)
     subject to  G x <= h
@@ -12,12 +14,19 @@ one stage for a warm start.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from functools import lru_cache
+from typing import Any, Protocol
 
 import numpy as np
 
-from .exceptions import ShapeError, InputRangeError
+from .exceptions import InputRangeError, ShapeError
+
+#: Solver statuses: every backend and controller reports one of these. ``inaccurate``: the solver
+#: stopped on its own with a solution it says misses the requested accuracy (OSQP's "solved
+#: inaccurate"); ``max_iterations``: the iteration (or time) budget ran out.
+SOLVED, MAX_ITER, INACCURATE, INFEASIBLE, ERROR = "solved", "max_iterations", "inaccurate", "infeasible", "error"
+STATUSES = (SOLVED, MAX_ITER, INACCURATE, INFEASIBLE, ERROR)
 
 
 @dataclass(frozen=True)
@@ -111,7 +120,7 @@ class QP:
         return y[_dual_shift_index(self.blocks, self.m)]
 
     def shift_primal(self, x: np.ndarray) -> np.ndarray:
-        """Delta U shifted one stage (last move zero); slacks shifted likewise."""
+        """Delta U shifted one stage (last move zero); slacks copied as they are (next cycle's guess)."""
         out = np.zeros_like(x)
         nu = self.n_stages_du
         m = self.n_du // nu
@@ -120,6 +129,37 @@ class QP:
         if ns:
             out[self.n_du :] = x[self.n_du :]
         return out
+
+
+@dataclass(frozen=True)
+class WarmStart:
+    """Primal and/or dual starting point (dual: multipliers of the rows of G)."""
+
+    x: np.ndarray | None = None
+    y: np.ndarray | None = None
+
+
+@dataclass
+class Solution:
+    """Result of one QP (or NLP) solve, qpsolvers-like."""
+
+    x: np.ndarray | None
+    status: str
+    iterations: int = 0
+    solve_time: float = 0.0  # s, the solver call alone
+    y: np.ndarray | None = None  # multipliers of G x <= h (>= 0) where the method has them
+    primal_residual: float = float("nan")  # max(0, max(Gx - h))
+    duality_gap: float = float("nan")  # |x'Px + q'x + h'y| (qpsolvers' definition)
+    objective: float = float("nan")  # 1/2 x'Px + q'x + const
+    message: str = ""
+    solver: str = ""
+    extras: dict[str, Any] = field(default_factory=dict)
+
+
+class SolverSession(Protocol):
+    """A solver object kept for one closed loop (set up once, updated per cycle)."""
+
+    def solve(self, qp: QP, warm_start: WarmStart | None = None) -> Solution: ...
 
 
 @lru_cache(maxsize=64)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from .experiments import atomic_write_text
+from .io import atomic_write_text
 
 
 def _f(x: float, nd: int = 4) -> str:

@@ -24,17 +24,14 @@ U_MAX = np.array([25.0, -100.0, 375.0])
 #: Nominal operating point of the design notes.
 U_NOMINAL = np.array([22.0, -110.0, 320.0])
 
-#: Measurement-noise standard deviations observed on the real engine (paper
-#: variances 0.0012 bar^2 and 1.76 deg^2). They are the *total* variability.
-PAPER_NOISE_STD = {"IMEP": float(np.sqrt(0.0012)), "CA50": float(np.sqrt(1.76))}
+#: Measurement-noise variances observed on the real engine (paper section V-B): IMEP [bar^2],
+#: CA50 [deg^2]. They are the *total* cycle-to-cycle variability at the nominal point.
+PAPER_NOISE_VAR = {"IMEP": 0.0012, "CA50": 1.76}
+
+#: Ringing limit of the paper's case 2: Rmax <= 3.5 bar/deg.
+RMAX_LIMIT = 3.5
+#: The same noise as standard deviations [bar], [deg].
+PAPER_NOISE_STD = {k: float(np.sqrt(v)) for k, v in PAPER_NOISE_VAR.items()}
 
 IMEP, CA50, PMAX, RMAX, TORQUE, LAMBDA = range(N_OUTPUTS)
 FM, EVC, SOI = range(N_INPUTS)
-
-
-def describe_inputs() -> str:
-    """Human-readable list of the inputs with units and box."""
-    return ", ".join(
-        f"{n} [{lo:g}, {hi:g}] {unit}"
-        for n, unit, lo, hi in zip(INPUT_NAMES, INPUT_UNITS, U_MIN, U_MAX)
-    )

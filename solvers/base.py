@@ -9,16 +9,16 @@ exception, None or NaN from a solver into ``status="error"``, never an exception
 
 from __future__ import annotations
 
+import functools
 import os
 import time
-from dataclasses import dataclass, field
-from typing import Callable, Protocol
+from typing import Any, Callable
 
 import numpy as np
 
-from hcci_mpc.qp import QP
+from hcci_mpc.qp import ERROR, SOLVED, QP, Solution, SolverSession, WarmStart
 
-SOLVED, MAX_ITER, INFEASIBLE, ERROR = "solved", "max_iterations", "infeasible", "error"
+from .ladders import EXACT, Ladder
 
 
 def _parse_slowdown(text: str) -> dict[str, float]:
@@ -35,43 +35,6 @@ def _parse_slowdown(text: str) -> dict[str, float]:
 
 #: Injected slowdown per solver name (for the timing-regression check's own test); empty normally.
 SLOWDOWN: dict[str, float] = _parse_slowdown(os.environ.get("HCCI_MPC_SLOWDOWN", ""))
-STATUSES = (SOLVED, MAX_ITER, INFEASIBLE, ERROR)
-
-
-@dataclass(frozen=True)
-class WarmStart:
-    """Primal and/or dual starting point (dual: multipliers of the rows of G)."""
-
-    x: np.ndarray | None = None
-    y: np.ndarray | None = None
-
-
-@dataclass
-class Solution:
-    """Result of one QP solve (qpsolvers-like)."""
-
-    x: np.ndarray | None
-    status: str
-    iterations: int = 0
-    solve_time: float = 0.0  # s, the solver call alone
-    y: np.ndarray | None = None  # multipliers of G x <= h (>= 0) where the method has them
-    primal_residual: float = float("nan")  # max(0, max(Gx - h))
-    duality_gap: float = float("nan")  # |x'Px + q'x + h'y| (qpsolvers' definition)
-    objective: float = float("nan")  # 1/2 x'Px + q'x + const
-    message: str = ""
-    solver: str = ""
-    extras: dict = field(default_factory=dict)
-
-    @property
-    def found(self) -> bool:
-        return self.status == SOLVED and self.x is not None
-
-    def warm_start(self) -> WarmStart:
-        return WarmStart(self.x, self.y)
-
-
-class Session(Protocol):
-    def solve(self, qp: QP, warm_start: WarmStart | None = None) -> Solution: ...
 
 
 def finalize(qp: QP, sol: Solution) -> Solution:
@@ -100,7 +63,7 @@ def finalize(qp: QP, sol: Solution) -> Solution:
     return sol
 
 
-def guarded(name: str, fn: Callable[..., Solution], qp: QP, *args, **kwargs) -> Solution:
+def guarded(name: str, fn: Callable[..., Solution | None], qp: QP, *args: Any, **kwargs: Any) -> Solution:
     """Call a backend; exceptions, None and NaN come back as ``status="error"`` with the message."""
     t0 = time.perf_counter()
     try:
@@ -122,7 +85,7 @@ def guarded(name: str, fn: Callable[..., Solution], qp: QP, *args, **kwargs) -> 
 class FunctionSession:
     """Session for a stateless backend: settings fixed, warm start passed through."""
 
-    def __init__(self, backend: "Backend", settings: dict) -> None:
+    def __init__(self, backend: Backend, settings: dict[str, Any]) -> None:
         self.backend, self.settings = backend, settings
 
     def solve(self, qp: QP, warm_start: WarmStart | None = None) -> Solution:
@@ -130,47 +93,46 @@ class FunctionSession:
 
 
 class Backend:
-    """A named solver: ``solve`` (cold) and ``session`` (stateful per closed loop)."""
+    """A named solver: ``solve`` (cold), ``session`` (stateful per closed loop), its accuracy ladder
+    and the distributions whose versions the bench header records."""
 
     def __init__(
         self,
         name: str,
         solve_fn: Callable[..., Solution],
-        session_cls: type | None = None,
+        session_cls: Callable[..., Any] | None = None,
         description: str = "",
-        default_settings: dict | None = None,
+        ladder: Ladder = EXACT,
+        distributions: tuple[str, ...] = (),
     ) -> None:
         self.name = name
         self._solve = solve_fn
         self._session_cls = session_cls
         self.description = description
-        self.default_settings = dict(default_settings or {})
+        self.ladder = ladder
+        self.distributions = distributions
 
-    def solve(self, qp: QP, *, warm_start: WarmStart | None = None, **settings) -> Solution:
+    def solve(self, qp: QP, *, warm_start: WarmStart | None = None, **settings: Any) -> Solution:
         """One solve; settings pass through unchanged to the solver."""
-        return guarded(self.name, self._solve, qp, warm_start=warm_start, **{**self.default_settings, **settings})
+        return guarded(self.name, self._solve, qp, warm_start=warm_start, **settings)
 
-    def session(self, **settings):
+    def session(self, **settings: Any) -> SolverSession:
         """A per-closed-loop solver object with ``solve(qp, warm_start=None)``."""
-        merged = {**self.default_settings, **settings}
         if self._session_cls is None:
-            return FunctionSession(self, merged)
-        return _GuardedSession(self.name, self._session_cls(**merged))
+            return FunctionSession(self, settings)
+        return _GuardedSession(self.name, self._session_cls(**settings))
+
+    def session_factory(self, **settings: Any) -> Callable[[], SolverSession]:
+        """A zero-argument factory of sessions with these settings (what a controller receives)."""
+        return functools.partial(self.session, **settings)
 
     def __repr__(self) -> str:
         return f"Backend({self.name!r})"
 
 
 class _GuardedSession:
-    def __init__(self, name: str, inner) -> None:
+    def __init__(self, name: str, inner: SolverSession) -> None:
         self.name, self.inner = name, inner
 
     def solve(self, qp: QP, warm_start: WarmStart | None = None) -> Solution:
         return guarded(self.name, self.inner.solve, qp, warm_start=warm_start)
-
-
-def timed(fn: Callable, *args, **kwargs):
-    """(result, seconds) of one call."""
-    t0 = time.perf_counter()
-    out = fn(*args, **kwargs)
-    return out, time.perf_counter() - t0

@@ -14,12 +14,14 @@ import contextlib
 import os
 import sys
 import time
+from collections.abc import Callable, Iterator
+from typing import Any
 
 import numpy as np
 
-from hcci_mpc.qp import QP
+from hcci_mpc.qp import ERROR, INFEASIBLE, MAX_ITER, QP, SOLVED, Solution, WarmStart
 
-from .base import ERROR, INFEASIBLE, MAX_ITER, SOLVED, Solution, WarmStart
+from .daqp_direct import exitflag_status
 
 PLUGINS = ("qpoases", "daqp")
 BASE_OPTIONS = {
@@ -61,13 +63,10 @@ def _libc_fflush() -> None:
         pass
 
 
-DAQP_FLAGS = {"1": SOLVED, "2": SOLVED, "-1": INFEASIBLE, "-4": MAX_ITER, "-7": MAX_ITER}
-
-
 def _status(stats: dict) -> tuple[str, str]:
     text = str(stats.get("return_status", ""))
     if text.lstrip("-").isdigit():  # the daqp plugin reports DAQP's exit flag
-        return DAQP_FLAGS.get(text, ERROR), f"DAQP exitflag {text}"
+        return exitflag_status(int(text)), f"DAQP exitflag {text}"
     unified = str(stats.get("unified_return_status", ""))
     if stats.get("success", False):
         return SOLVED, text
@@ -125,8 +124,8 @@ class ConicSession:
                         message="" if status == SOLVED else text, extras={"status_text": text})
 
 
-def make_solve(plugin: str):
-    def solve(qp: QP, *, warm_start: WarmStart | None = None, **options) -> Solution:
+def make_solve(plugin: str) -> Callable[..., Solution]:
+    def solve(qp: QP, *, warm_start: WarmStart | None = None, **options: Any) -> Solution:
         return ConicSession(plugin, **options).solve(qp, warm_start)
 
     solve.__name__ = f"solve_casadi_{plugin}"

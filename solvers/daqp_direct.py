@@ -8,18 +8,22 @@ A warm start passes the previous multipliers as ``dual_start`` (sets the initial
 from __future__ import annotations
 
 import time
+from typing import Any
 
 import numpy as np
 
-from hcci_mpc.qp import QP
-
-from .base import ERROR, INFEASIBLE, MAX_ITER, SOLVED, Solution, WarmStart
+from hcci_mpc.qp import ERROR, INFEASIBLE, MAX_ITER, QP, SOLVED, Solution, WarmStart
 
 NAME = "daqp-direct"
 EXITFLAGS = {1: SOLVED, 2: SOLVED, -1: INFEASIBLE, -4: MAX_ITER, -7: MAX_ITER}
 
 
-def solve(qp: QP, *, warm_start: WarmStart | None = None, **settings) -> Solution:
+def exitflag_status(flag: int) -> str:
+    """Our status for one of DAQP's exit flags (used here and by CasADi's daqp plugin)."""
+    return EXITFLAGS.get(int(flag), ERROR)
+
+
+def solve(qp: QP, *, warm_start: WarmStart | None = None, **settings: Any) -> Solution:
     """One DAQP solve of min 1/2 x'Px + q'x s.t. Gx <= h."""
     import daqp
 
@@ -32,7 +36,7 @@ def solve(qp: QP, *, warm_start: WarmStart | None = None, **settings) -> Solutio
         np.ascontiguousarray(qp.h), np.full(qp.m, -1e30), np.zeros(qp.m, dtype=np.int32), **kw,
     )
     dt = time.perf_counter() - t0
-    status = EXITFLAGS.get(int(flag), ERROR)
+    status = exitflag_status(flag)
     return Solution(
         np.array(x, dtype=float) if status == SOLVED else None,
         status,

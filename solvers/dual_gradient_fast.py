@@ -29,12 +29,9 @@ import time
 
 import numpy as np
 
-from hcci_mpc.qp import QP
-
-from .base import INFEASIBLE, MAX_ITER, SOLVED, Solution, WarmStart
+from hcci_mpc.qp import INFEASIBLE, MAX_ITER, QP, SOLVED, Solution, WarmStart
 
 NAME = "dual-gradient-fast"
-DEFAULTS = {"max_iter": 5000, "eps_primal": 1e-6, "eps_gap": 1e-6}
 
 
 def solve(

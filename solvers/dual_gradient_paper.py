@@ -18,12 +18,9 @@ import time
 
 import numpy as np
 
-from hcci_mpc.qp import QP
-
-from .base import MAX_ITER, SOLVED, Solution, WarmStart
+from hcci_mpc.qp import MAX_ITER, QP, SOLVED, Solution, WarmStart
 
 NAME = "dual-gradient-paper"
-DEFAULTS = {"max_iter": 20000, "eps_primal": 1e-6, "eps_gap": 1e-6}
 
 
 def solve(

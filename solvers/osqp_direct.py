@@ -9,33 +9,36 @@ pattern and a dense G pattern, then per cycle ``update(Px=, Ax=, q=, u=)`` and
 from __future__ import annotations
 
 import time
+from typing import Any
 
 import numpy as np
 
-from hcci_mpc.qp import QP
+from hcci_mpc.qp import ERROR, INACCURATE, INFEASIBLE, MAX_ITER, QP, SOLVED, Solution, WarmStart
 
-from .base import ERROR, INFEASIBLE, MAX_ITER, SOLVED, Solution, WarmStart
+from .ladders import tolerance_ladder
 
 NAME = "osqp-direct"
+LADDER = tolerance_ladder(lambda eps: {"eps_abs": eps, "eps_rel": eps})
 
 
-def _status(text: str) -> str:
+def status_of(text: str) -> str:
+    """Our status for OSQP's status text (also used for OSQP reached through qpsolvers)."""
     t = text.lower()
-    if t.startswith("solved") and "inaccurate" not in t:
-        return SOLVED
     if "primal infeasible" in t:
         return INFEASIBLE
     if "maximum iterations" in t or "time limit" in t:
         return MAX_ITER
-    if "inaccurate" in t:
-        return MAX_ITER
+    if "inaccurate" in t:  # "solved inaccurate" (and "dual infeasible inaccurate"): not what was asked
+        return INACCURATE
+    if t.startswith("solved"):
+        return SOLVED
     return ERROR
 
 
 class OSQPSession:
     """One OSQP workspace per closed loop; the first QP sets the pattern."""
 
-    def __init__(self, **settings) -> None:
+    def __init__(self, **settings: Any) -> None:
         self.settings = {"verbose": False, **settings}
         self.solver = None
         self.shape = None
@@ -70,7 +73,7 @@ class OSQPSession:
         res = self.solver.solve(raise_error=False)  # failures are statuses here
         dt = time.perf_counter() - t0
         text = str(res.info.status)
-        status = _status(text)
+        status = status_of(text)
         x = None if res.x is None or res.x[0] is None else np.array(res.x, dtype=float)
         y = None if res.y is None else np.maximum(np.array(res.y, dtype=float), 0.0)
         return Solution(x, status, iterations=int(res.info.iter), solve_time=dt, y=y,

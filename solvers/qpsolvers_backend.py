@@ -10,14 +10,32 @@ from __future__ import annotations
 
 import time
 import warnings
+from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 
-from hcci_mpc.qp import QP
+from hcci_mpc.qp import ERROR, INACCURATE, INFEASIBLE, MAX_ITER, QP, SOLVED, Solution, WarmStart
 
-from .base import ERROR, INFEASIBLE, MAX_ITER, SOLVED, Solution, WarmStart
+from .ladders import EXACT, Ladder, Settings, tolerance_ladder
 
 CANDIDATES = ("osqp", "clarabel", "proxqp", "daqp", "quadprog", "piqp")
+#: The distribution (PyPI name) behind each qpsolvers backend, for the bench's versions header.
+DISTRIBUTIONS = {"osqp": "osqp", "clarabel": "clarabel", "proxqp": "proxsuite", "daqp": "daqp",
+                 "quadprog": "quadprog", "piqp": "piqp"}
+#: Each iterative backend's own tolerance settings at one accuracy eps (active-set ones have none).
+TOLERANCE_SETTINGS: dict[str, Callable[[float], Settings]] = {
+    "osqp": lambda eps: {"eps_abs": eps, "eps_rel": eps},
+    "clarabel": lambda eps: {"tol_gap_abs": eps, "tol_gap_rel": eps, "tol_feas": eps},
+    "proxqp": lambda eps: {"eps_abs": eps},
+    "piqp": lambda eps: {"eps_abs": eps, "eps_rel": eps},
+}
+
+
+def ladder(solver: str) -> Ladder:
+    """The tolerance ladder of an iterative backend; active-set backends are exact."""
+    fn = TOLERANCE_SETTINGS.get(solver)
+    return EXACT if fn is None else tolerance_ladder(fn)
 
 
 def available() -> list[str]:
@@ -29,7 +47,7 @@ def available() -> list[str]:
     return [s for s in CANDIDATES if s in qpsolvers.available_solvers]
 
 
-def _status_text(extras: dict) -> str:
+def _status_text(extras: dict[str, Any]) -> str:
     if not extras:
         return ""
     if "status" in extras:
@@ -40,7 +58,7 @@ def _status_text(extras: dict) -> str:
     return ""
 
 
-def _iterations(extras: dict) -> int:
+def _iterations(extras: dict[str, Any]) -> int:
     info = extras.get("info") if extras else None
     for attr in ("iter", "iterations"):
         if info is not None and hasattr(info, attr):
@@ -57,15 +75,17 @@ def _map_status(found: bool, text: str) -> str:
         return INFEASIBLE
     if "iter" in t or "max" in t:
         return MAX_ITER
+    if "inaccurate" in t:
+        return INACCURATE
     if found:
         return SOLVED
     return ERROR
 
 
-def make_solve(solver: str):
+def make_solve(solver: str) -> Callable[..., Solution]:
     """A ``solve(qp, *, warm_start=None, **settings)`` for one qpsolvers backend."""
 
-    def solve(qp: QP, *, warm_start: WarmStart | None = None, **settings) -> Solution:
+    def solve(qp: QP, *, warm_start: WarmStart | None = None, **settings: Any) -> Solution:
         from qpsolvers import Problem, solve_problem
 
         init = None if warm_start is None else warm_start.x
@@ -77,7 +97,7 @@ def make_solve(solver: str):
         extras = dict(res.extras or {})
         text = _status_text(extras)
         status = _map_status(bool(res.found), text)
-        x = res.x if status == SOLVED else (res.x if res.x is not None else None)
+        x = res.x if status in (SOLVED, MAX_ITER, INACCURATE) else None  # no x from a failed solve
         msg = "" if status == SOLVED else (text or "qpsolvers reported found=False without a reason")
         return Solution(x, status, iterations=_iterations(extras), solve_time=dt, y=res.z, message=msg,
                         extras={"status_text": text})

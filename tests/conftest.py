@@ -1,11 +1,15 @@
 """Shared fixtures: the shipped ELM and QP sets sampled from seeded closed loops."""
 
 import numpy as np
+
+from hcci_mpc.cases import get_case
 import pytest
 
-from hcci_mpc.bench.qp_set import build_qp_at, closed_loop_qps, exact_solve, QPCase
+from hcci_mpc import solvers
+from hcci_mpc.condense import LinearizedQP
+from hcci_mpc.qp_set import QPCase, closed_loop_qps
+from hcci_mpc.solvers import exact_solve
 from hcci_mpc.identify import load_default_model
-from hcci_mpc.mpc_config import MPCConfig
 
 
 @pytest.fixture(scope="session")
@@ -16,7 +20,8 @@ def model():
 @pytest.fixture(scope="session")
 def hard_qps(model):
     """About 300 hard-mode case-2 QPs: every one with an active constraint, plus every 10th other."""
-    cases = closed_loop_qps(model, 2, 1200, mode="hard", seed=0)
+    cases = closed_loop_qps(model, 2, 1200, session=solvers.get("daqp-direct").session_factory(),
+                            exact=exact_solve, seed=0)
     active = [c for c in cases if c.x_star is not None and np.max(c.qp.G @ c.x_star - c.qp.h) > -1e-7]
     rest = [c for c in cases if c not in active][::10]
     return active + rest
@@ -25,10 +30,10 @@ def hard_qps(model):
 @pytest.fixture(scope="session")
 def soft_qps(model, hard_qps):
     """Soft-mode QPs at 60 of the same states (some with active Rmax rows)."""
-    cfg = MPCConfig.paper(2, mode="soft")
+    cfg = get_case(2).config(mode="soft")
     out = []
     for c in hard_qps[::5][:60]:
-        qp = build_qp_at(model, cfg, c.z, c.u_prev, c.reference)
+        qp = LinearizedQP(model, cfg).build(c.z, c.u_prev, c.reference)
         x, st = exact_solve(qp)
         out.append(QPCase(qp, c.z, c.u_prev, c.reference, x, st))
     return out
@@ -37,11 +42,11 @@ def soft_qps(model, hard_qps):
 @pytest.fixture(scope="session")
 def infeasible_qps(model, hard_qps):
     """Hard QPs made infeasible: IMEP must reach [3.5, 3.55] bar next cycles while Rmax <= 2 bar/deg."""
-    cfg = MPCConfig.paper(2, y_min=(3.5, -14.0), x_max=(2.0,))
+    cfg = get_case(2).config(y_min=(3.5, -14.0), x_max=(2.0,))
     out = []
     for c in hard_qps[::15][:20]:
         ref = np.clip(c.reference, [3.5, -14.0], [3.55, -2.0])
-        qp = build_qp_at(model, cfg, c.z, c.u_prev, ref)
+        qp = LinearizedQP(model, cfg).build(c.z, c.u_prev, ref)
         x, st = exact_solve(qp)
         out.append(QPCase(qp, c.z, c.u_prev, ref, x, st))
     return out

@@ -3,24 +3,27 @@
 import json
 
 import numpy as np
+
+from hcci_mpc.cases import get_case
 import pytest
 
 from hcci_mpc import solvers
 import hcci_mpc.solvers.base
 from hcci_mpc.bench import check as check_mod
 from hcci_mpc.bench import run as run_mod
-from hcci_mpc.bench.qp_set import build_qp_at
+from hcci_mpc.condense import LinearizedQP
 from hcci_mpc.bench.report import write_report
 from hcci_mpc.bench.results import shifted_geomean
-from hcci_mpc.bench.run import BenchSettings, run_bench
+from hcci_mpc.bench.run import BenchSettings, GroupKey, cycle_row, run_bench
 from hcci_mpc.cli import main
 from hcci_mpc.mpc_config import MPCConfig
 from hcci_mpc.nmpc import NMPCProblem
-from hcci_mpc.solvers.base import Solution, SOLVED
+from hcci_mpc.qp import Solution, SOLVED
 
 Z = np.array([2.9, -7.0, 35.0, 2.8, 31.0, 1.2])
 U = np.array([22.0, -110.0, 320.0])
 R = np.tile([2.95, -7.2], (3, 1))  # close to the state: the QP optimum is interior
+KEY = GroupKey(1, "elm", "m", "s")
 
 SMALL = dict(cases=(1,), plants=("elm",), methods=("daqp-direct", "dual-gradient-fast"), n_cycles=70, ladder=False,
              quick=True)
@@ -28,12 +31,13 @@ SMALL = dict(cases=(1,), plants=("elm",), methods=("daqp-direct", "dual-gradient
 
 @pytest.fixture(scope="module")
 def state(model):
-    cfg = MPCConfig.paper(1)
-    qp = build_qp_at(model, cfg, Z, U, R)
+    cfg = get_case(1).config()
+    qp = LinearizedQP(model, cfg).build(Z, U, R)
     x_star = solvers.solve(qp, "daqp-direct").x
     nl = NMPCProblem(model, cfg)
     nl_sol = nl.solve(Z, U, R)
     ref = {
+        "z": Z[None, :], "u_prev": U[None, :], "R": R[None, :, :],
         "J_qp": np.array([qp.objective(x_star) - qp.const]), "J_nl": np.array([nl_sol.objective]),
         "J_nl_qp": np.array([nl.objective(x_star, Z, U, R)]), "du_nl": nl_sol.x[None, :9],
     }
@@ -43,11 +47,11 @@ def state(model):
 def test_exact_optimum_has_zero_suboptimality(state):
     qp, x_star, nl, nl_sol, ref = state
     assert qp.primal_residual(x_star) == 0 and np.max(qp.G @ x_star - qp.h) < -1e-6  # interior optimum
-    row = run_mod._row(1, "elm", "m", "s", 0, Z, U, R, qp, Solution(x_star, SOLVED), ref, nl, 1.0, 1.0)
+    row = cycle_row(KEY, 0, ref, qp, Solution(x_star, SOLVED), nl, 1.0, 1.0)
     assert abs(row["subopt_qp"]) < 1e-12 and row["violation"] == 0 and row["truthful"] == 1
     assert row["solver_inexactness"] == pytest.approx(0.0, abs=1e-12)
     assert row["subopt_nl"] == pytest.approx(row["lin_loss"], rel=1e-12)
-    nrow = run_mod._row(1, "elm", "nmpc-ipopt", "s", 0, Z, U, R, qp, nl_sol, ref, nl, 1.0, 1.0)
+    nrow = cycle_row(GroupKey(1, "elm", "nmpc-ipopt", "s"), 0, ref, qp, nl_sol, nl, 1.0, 1.0, judged_on_nlp=True)
     assert abs(nrow["subopt_nl"]) < 1e-12 and max(nrow[f"first_move_err_{a}"] for a in ("FM", "EVC", "SOI")) < 1e-12
 
 
@@ -56,13 +60,13 @@ def test_known_perturbation_gives_the_known_gap(state):
     delta = np.zeros(qp.n)
     delta[0], delta[4] = 0.01, -0.2  # small moves of FM and EVC, still inside every bound
     expected = 0.5 * delta @ qp.P @ delta / abs(ref["J_qp"][0])  # the gradient vanishes at an interior optimum
-    row = run_mod._row(1, "elm", "m", "s", 0, Z, U, R, qp, Solution(x_star + delta, SOLVED), ref, nl, 1.0, 1.0)
+    row = cycle_row(KEY, 0, ref, qp, Solution(x_star + delta, SOLVED), nl, 1.0, 1.0)
     assert row["subopt_qp"] == pytest.approx(expected, rel=1e-8)
     assert row["first_move_err_FM"] == pytest.approx(abs(x_star[0] + 0.01 - ref["du_nl"][0][0]), rel=1e-9)
     # a false "solved" claim is untruthful once the gap exceeds the truth threshold
-    big = run_mod._row(1, "elm", "m", "s", 0, Z, U, R, qp, Solution(x_star + 30 * delta, SOLVED), ref, nl, 1.0, 1.0)
+    big = cycle_row(KEY, 0, ref, qp, Solution(x_star + 30 * delta, SOLVED), nl, 1.0, 1.0)
     assert big["subopt_qp"] > run_mod.TRUTH_SUBOPT and big["truthful"] == 0
-    honest = run_mod._row(1, "elm", "m", "s", 0, Z, U, R, qp, Solution(x_star + 30 * delta, "max_iterations"), ref, nl, 1, 1)
+    honest = cycle_row(KEY, 0, ref, qp, Solution(x_star + 30 * delta, "max_iterations"), nl, 1.0, 1.0)
     assert honest["truthful"] == 1
 
 
@@ -114,7 +118,7 @@ def test_interrupted_run_resumes_without_redoing_finished_groups(model, tmp_path
     real = run_mod.run_group
 
     def flaky(*args, **kw):
-        calls.append(args[3])
+        calls.append(args[1].method)
         if len(calls) == 2:
             raise KeyboardInterrupt  # the run is interrupted in its second group
         return real(*args, **kw)

@@ -98,7 +98,7 @@ def test_identify_cli_bad_value_is_a_clean_error(tmp_path, capsys):
 
 
 def test_qp_export_round_trip(tmp_path):
-    from hcci_mpc.bench.qp_set import load_qps
+    from hcci_mpc.qp_set import load_qps
     from hcci_mpc import solvers
 
     out = tmp_path / "qps.npz"

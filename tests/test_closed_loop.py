@@ -3,23 +3,27 @@
 import numpy as np
 import pytest
 
-from hcci_mpc.bench.closed_loop_run import settle_cycles
-from hcci_mpc.bench.scenarios import case_reference, step_starts
-from hcci_mpc.closed_loop import ELMPlant, EnginePlant, run_closed_loop
+from hcci_mpc.metrics import settle_cycles
+from hcci_mpc import solvers
+from hcci_mpc.cases import get_case, step_starts
+from hcci_mpc.closed_loop import run_closed_loop
+from hcci_mpc.plants import ELMPlant, EnginePlant
 from hcci_mpc.mpc import LinearMPC
 from hcci_mpc.mpc_config import MPCConfig
 
 K = 1200  # 20 reference steps of 60 cycles
+
+DAQP = solvers.get("daqp-direct").session_factory()
 
 
 @pytest.fixture(scope="module")
 def runs(model):
     out = {}
     for case in (1, 2, 3):
-        ref = case_reference(case, K, seed=0)
+        ref = get_case(case).reference(K, seed=0)
         for plant in ("elm", "engine"):
             p = ELMPlant(model, seed=0) if plant == "elm" else EnginePlant(seed=0)
-            out[(case, plant)] = run_closed_loop(p, LinearMPC(model, MPCConfig.paper(case)), ref)
+            out[(case, plant)] = run_closed_loop(p, LinearMPC(model, get_case(case).config(), DAQP), ref)
     return out
 
 
@@ -27,7 +31,7 @@ def runs(model):
 @pytest.mark.parametrize("plant", ["elm", "engine"])
 def test_actuator_and_increment_limits_never_violated(runs, case, plant):
     res = runs[(case, plant)]
-    cfg = MPCConfig.paper(case)
+    cfg = get_case(case).config()
     assert np.all(res.u >= np.array(cfg.u_min)) and np.all(res.u <= np.array(cfg.u_max))
     du = np.diff(np.vstack([np.array([22.0, -110.0, 320.0]), res.u]), axis=0)
     assert np.all(du >= np.array(cfg.du_min) - 1e-9) and np.all(du <= np.array(cfg.du_max) + 1e-9)
@@ -37,7 +41,7 @@ def test_actuator_and_increment_limits_never_violated(runs, case, plant):
 def test_case1_tracks_the_steps(runs):
     res = runs[(1, "elm")]
     starts = step_starts(res.reference)
-    settled = [settle_cycles(res, s) for s in starts]
+    settled = [settle_cycles(res.z, res.reference, s) for s in starts]
     assert len(starts) >= 15
     assert sum(s is not None for s in settled) >= 0.9 * len(starts)
 
@@ -45,7 +49,7 @@ def test_case1_tracks_the_steps(runs):
 def test_case1_on_the_virtual_engine_tracks_most_steps(runs):
     res = runs[(1, "engine")]
     starts = step_starts(res.reference)
-    assert sum(settle_cycles(res, s) is not None for s in starts) >= 0.8 * len(starts)
+    assert sum(settle_cycles(res.z, res.reference, s) is not None for s in starts) >= 0.8 * len(starts)
 
 
 def test_case2_holds_rmax_by_retarding_combustion(runs):
@@ -73,14 +77,14 @@ def test_case3_tracks_the_sinusoid(runs, plant):
 
 
 def test_every_solver_sees_the_same_noise(model):
-    ref = case_reference(1, 120, seed=3)
-    a = run_closed_loop(ELMPlant(model, seed=9), LinearMPC(model, MPCConfig.paper(1), solver="daqp-direct"), ref)
-    b = run_closed_loop(ELMPlant(model, seed=9), LinearMPC(model, MPCConfig.paper(1), solver="qpsolvers-quadprog"), ref)
+    ref = get_case(1).reference(120, seed=3)
+    a = run_closed_loop(ELMPlant(model, seed=9), LinearMPC(model, get_case(1).config(), DAQP), ref)
+    b = run_closed_loop(ELMPlant(model, seed=9), LinearMPC(model, get_case(1).config(), solvers.get("qpsolvers-quadprog").session_factory()), ref)
     np.testing.assert_allclose(a.z, b.z, atol=1e-8)  # same noise and same (exact) solutions
 
 
 def test_noise_in_state_switch_changes_the_plant(model):
-    ref = case_reference(3, 100, seed=0)
-    off = run_closed_loop(ELMPlant(model, seed=1), LinearMPC(model), ref)
-    on = run_closed_loop(ELMPlant(model, seed=1, noise_in_state=True), LinearMPC(model), ref)
+    ref = get_case(3).reference(100, seed=0)
+    off = run_closed_loop(ELMPlant(model, seed=1), LinearMPC(model, MPCConfig(), DAQP), ref)
+    on = run_closed_loop(ELMPlant(model, seed=1, noise_in_state=True), LinearMPC(model, MPCConfig(), DAQP), ref)
     assert not np.allclose(off.z, on.z)

@@ -3,6 +3,8 @@
 import math
 
 import numpy as np
+
+from hcci_mpc.cases import get_case
 import pytest
 from hypothesis import given, settings, strategies as st
 
@@ -58,7 +60,7 @@ def random_linear_model(rng, n=6, m=3):
 @pytest.mark.parametrize("mode", ["hard", "soft"])
 @pytest.mark.parametrize("case", [1, 2])
 def test_builder_qp_cost_and_rows_equal_the_paper_on_the_linear_prediction(mode, case):
-    cfg = MPCConfig.paper(case, mode=mode, n_y=4, n_u=2)
+    cfg = get_case(case).config(mode=mode, n_y=4, n_u=2)
     rng = np.random.default_rng(case)
     A, B, d1 = random_linear_model(rng)
     z = np.array([2.9, -7.0, 35.0, 2.8, 31.0, 1.2])
@@ -89,7 +91,7 @@ def test_builder_qp_cost_and_rows_equal_the_paper_on_the_linear_prediction(mode,
 
 
 def test_soft_mode_is_feasible_where_hard_mode_is_not():
-    cfg = MPCConfig.paper(2, y_min=(3.4, -14.0))  # impossible: IMEP must jump above 3.4 bar
+    cfg = get_case(2).config(y_min=(3.4, -14.0))  # impossible: IMEP must jump above 3.4 bar
     rng = np.random.default_rng(0)
     A, B, d1 = random_linear_model(rng)
     z = np.array([2.6, -7.0, 35.0, 2.8, 31.0, 1.2])
@@ -115,7 +117,7 @@ def test_qp_validation_names_the_problem():
 
 
 def test_dual_shift_moves_stages_forward():
-    cfg = MPCConfig.paper(1)
+    cfg = get_case(1).config()
     rng = np.random.default_rng(1)
     qp = QPBuilder(cfg).build(*random_linear_model(rng), np.zeros(6) + 1, np.array([22.0, -110, 320]), np.tile([3.0, -6.0], (3, 1)))
     y = np.arange(qp.m, dtype=float)
@@ -157,4 +159,4 @@ def test_config_from_toml_and_replace(tmp_path):
     p.write_text("n_y = [\n")
     with pytest.raises(InputRangeError, match="not valid TOML"):
         MPCConfig.from_toml(p)
-    assert MPCConfig.paper(2).x_max == (3.5,)
+    assert get_case(2).config().x_max == (3.5,)

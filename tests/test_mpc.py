@@ -1,21 +1,25 @@
 """LinearMPC.step: inputs checked, failures handled by the documented fallback, never raised."""
 
 import numpy as np
+
+from hcci_mpc.cases import get_case
 import pytest
 
 from hcci_mpc.exceptions import InputRangeError, ShapeError
 from hcci_mpc.mpc import LinearMPC
 from hcci_mpc.mpc_config import MPCConfig
 from hcci_mpc import solvers
-from hcci_mpc.solvers.base import Backend, Solution, SOLVED
+from hcci_mpc.solvers import Backend
+from hcci_mpc.qp import Solution, SOLVED
 
+DAQP = solvers.get("daqp-direct").session_factory()
 Z = np.array([2.9, -7.0, 35.0, 2.8, 31.0, 1.2])
 U = np.array([22.0, -110.0, 320.0])
 R = np.array([3.0, -6.5])
 
 
 def test_step_applies_first_move_within_limits(model):
-    ctrl = LinearMPC(model, MPCConfig.paper(1))
+    ctrl = LinearMPC(model, get_case(1).config(), DAQP)
     u, info = ctrl.step(Z, U, R)
     assert info["status"] == SOLVED and info["fallback"] is None
     np.testing.assert_allclose(u, U + info["du"])
@@ -39,53 +43,52 @@ def test_step_applies_first_move_within_limits(model):
     ],
 )
 def test_bad_inputs_raise_clear_errors_and_keep_state(model, z, u_prev, ref, error, field):
-    ctrl = LinearMPC(model, MPCConfig.paper(1))
+    ctrl = LinearMPC(model, get_case(1).config(), DAQP)
     ctrl.step(Z, U, R)
-    warm, counters = ctrl._warm, dict(ctrl.counters)
+    warm, counters = ctrl.warm_start(), dict(ctrl.counters)
     with pytest.raises(error, match=field):
         ctrl.step(z, u_prev, ref)
-    assert ctrl._warm is warm and ctrl.counters == counters  # nothing already done is lost
+    assert ctrl.warm_start() is warm and ctrl.counters == counters  # nothing already done is lost
 
 
 def test_infeasible_hard_qp_falls_back_to_the_soft_resolve(model):
-    cfg = MPCConfig.paper(2, y_min=(3.5, -14.0), x_max=(2.0,))
-    ctrl = LinearMPC(model, cfg)
+    cfg = get_case(2).config(y_min=(3.5, -14.0), x_max=(2.0,))
+    ctrl = LinearMPC(model, cfg, DAQP)
     u, info = ctrl.step(Z, U, [3.52, -6.5])
     assert info["status"] == "infeasible" and info["fallback"] == "soft"
     assert ctrl.counters["fallback_soft"] == 1
     assert np.all(u >= ctrl.u_min) and np.all(u <= ctrl.u_max)
 
 
-def test_solver_error_is_a_status_and_holds_the_input(model, monkeypatch):
+def test_solver_error_is_a_status_and_holds_the_input(model):
     broken = Backend("broken", lambda qp, **kw: (_ for _ in ()).throw(ValueError("singular")))
-    monkeypatch.setitem(solvers.registry(), "broken", broken)
-    ctrl = LinearMPC(model, MPCConfig.paper(1), solver="broken")
+    ctrl = LinearMPC(model, get_case(1).config(), broken.session_factory())
     u, info = ctrl.step(Z, U, R)
     assert info["status"] == "error" and "singular" in info["message"]
     assert info["fallback"] == "hold" and np.array_equal(u, U)
     assert ctrl.counters["fallback_hold"] == 1
 
 
-def test_inexact_solution_outside_the_box_is_clipped_and_counted(model, monkeypatch):
+def test_inexact_solution_outside_the_box_is_clipped_and_counted(model):
     def overshoot(qp, **kw):
         x = np.zeros(qp.n)
         x[0] = 100.0  # FM + 100 mg: far outside the box
         return Solution(x, SOLVED)
 
-    monkeypatch.setitem(solvers.registry(), "overshoot", Backend("overshoot", overshoot))
-    ctrl = LinearMPC(model, MPCConfig.paper(1), solver="overshoot")
+    ctrl = LinearMPC(model, get_case(1).config(), Backend("overshoot", overshoot).session_factory())
     u, info = ctrl.step(Z, U, R)
     assert u[0] == ctrl.u_max[0] and info["bound_clip"] == pytest.approx(U[0] + 100 - ctrl.u_max[0])
     assert ctrl.counters["bound_clips"] == 1
 
 
-def test_unknown_solver_name_lists_available(model):
+def test_unknown_solver_name_lists_available():
     with pytest.raises(solvers.SolverNotFound, match="available: dual-gradient-paper"):
-        LinearMPC(model, solver="nope")
+        solvers.get("nope")
 
 
 def test_warm_start_is_shifted_between_cycles(model):
-    ctrl = LinearMPC(model, MPCConfig.paper(2), solver="dual-gradient-fast")
+    ctrl = LinearMPC(model, get_case(2).config(), solvers.get("dual-gradient-fast").session_factory())
     ctrl.step(Z, U, R)
-    assert ctrl._warm is not None and ctrl._warm.y is not None
-    assert ctrl._warm.y.shape == (ctrl.builder.n_rows,)
+    warm = ctrl.warm_start()
+    assert warm is not None and warm.y is not None
+    assert warm.y.shape == (ctrl.qp_at.builder.n_rows,)

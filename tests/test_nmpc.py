@@ -3,12 +3,14 @@
 import itertools
 
 import numpy as np
+
+from hcci_mpc.cases import get_case
 import pytest
 
-from hcci_mpc.closed_loop import ELMPlant, run_closed_loop
+from hcci_mpc.closed_loop import run_closed_loop
+from hcci_mpc.plants import ELMPlant
 from hcci_mpc.mpc_config import MPCConfig
 from hcci_mpc.nmpc import NMPCProblem, NonlinearMPC, multistart
-from hcci_mpc.bench.scenarios import case_reference
 
 Z = np.array([2.9, -7.0, 35.0, 3.4, 31.0, 1.2])
 U = np.array([22.0, -110.0, 320.0])
@@ -30,7 +32,7 @@ def brute_force(problem, z, u_prev, R, n=21):
 
 @pytest.mark.parametrize("case", [1, 2])
 def test_nmpc_is_at_least_as_good_as_brute_force(model, case):
-    cfg = MPCConfig.paper(case, n_y=2, n_u=1)
+    cfg = get_case(case).config(n_y=2, n_u=1)
     prob = NMPCProblem(model, cfg)
     R = np.tile([3.1, -5.0], (2, 1))
     sol = prob.solve(Z, U, R)
@@ -42,7 +44,7 @@ def test_nmpc_is_at_least_as_good_as_brute_force(model, case):
 
 
 def test_multistart_finds_no_better_local_minimum(model):
-    prob = NMPCProblem(model, MPCConfig.paper(2))
+    prob = NMPCProblem(model, get_case(2).config())
     R = np.tile([3.15, -4.5], (3, 1))
     ms = multistart(prob, Z, U, R, n_starts=6, seed=1)
     assert ms["base_status"] == "solved"
@@ -50,7 +52,7 @@ def test_multistart_finds_no_better_local_minimum(model):
 
 
 def test_infeasible_hard_nmpc_reports_a_status_and_the_controller_falls_back(model):
-    cfg = MPCConfig.paper(2, y_min=(3.5, -14.0), x_max=(2.0,))
+    cfg = get_case(2).config(y_min=(3.5, -14.0), x_max=(2.0,))
     prob = NMPCProblem(model, cfg)
     sol = prob.solve(Z, U, np.tile([3.52, -6.0], (3, 1)))
     assert sol.status in ("infeasible", "error", "max_iterations") and sol.status != "solved"
@@ -60,9 +62,9 @@ def test_infeasible_hard_nmpc_reports_a_status_and_the_controller_falls_back(mod
 
 
 def test_nmpc_controller_in_closed_loop_respects_limits(model):
-    ref = case_reference(2, 120, seed=0)
-    res = run_closed_loop(ELMPlant(model, seed=0), NonlinearMPC(model, MPCConfig.paper(2)), ref)
-    cfg = MPCConfig.paper(2)
+    ref = get_case(2).reference(120, seed=0)
+    res = run_closed_loop(ELMPlant(model, seed=0), NonlinearMPC(model, get_case(2).config()), ref)
+    cfg = get_case(2).config()
     assert res.statuses() == {"solved": 120}
     assert np.all(res.u >= np.array(cfg.u_min)) and np.all(res.u <= np.array(cfg.u_max))
     du = np.diff(np.vstack([U, res.u]), axis=0)

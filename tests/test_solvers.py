@@ -6,7 +6,8 @@ from hypothesis import given, settings, strategies as st
 
 from hcci_mpc import solvers
 from hcci_mpc.qp import QP
-from hcci_mpc.solvers.base import Backend, ERROR, INFEASIBLE, MAX_ITER, SOLVED, Solution, WarmStart
+from hcci_mpc.solvers import Backend
+from hcci_mpc.qp import ERROR, INFEASIBLE, MAX_ITER, SOLVED, Solution, WarmStart
 
 # accurate settings for the agreement test (each solver's own names), and the x tolerance
 # (relative to max(1, |x*|_inf)) that those settings promise

@@ -17,24 +17,29 @@ so an outside solver or NMPC can be checked at the same states.
 
 from __future__ import annotations
 
-import io
 import json
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
-from hcci_mpc import solvers
-from hcci_mpc.closed_loop import ELMPlant, EnginePlant, run_closed_loop
-from hcci_mpc.condense import QPBuilder
-from hcci_mpc.elm import ELM
-from hcci_mpc.experiments import atomic_write_bytes
-from hcci_mpc.mpc import LinearMPC
-from hcci_mpc.mpc_config import MPCConfig
-from hcci_mpc.qp import QP
-from hcci_mpc.signals import INPUT_NAMES, OUTPUT_NAMES, U_NOMINAL
+from .cases import get_case
+from .closed_loop import horizon_windows, run_closed_loop
+from .controller import SessionFactory
+from .elm import ELM
+from .exceptions import InputRangeError
+from .io import atomic_write_npz
+from .mpc import LinearMPC
+from .mpc_config import MPCConfig
+from .plants import make_plant
+from .qp import QP, RowBlock
+from .signals import INPUT_NAMES, OUTPUT_NAMES, U_NOMINAL
 
-from .scenarios import case_reference
+#: An exact QP solver: QP -> (x* or None, status); e.g. ``hcci_mpc.solvers.exact_solve``.
+ExactSolver = Callable[[QP], tuple["np.ndarray | None", str]]
+INPUT_BLOCKS = ("du_max", "du_min", "u_max", "u_min")  # row blocks with Nu stages (the rest have Ny)
 
 
 @dataclass
@@ -49,59 +54,31 @@ class QPCase:
     status_star: str
 
 
-def exact_solve(qp: QP) -> tuple[np.ndarray | None, str]:
-    """DAQP to tight tolerance, cross-checked against quadprog through qpsolvers when it is available."""
-    ref = solvers.solve(qp, "daqp-direct", primal_tol=1e-10)
-    if ref.status != solvers.SOLVED:
-        return None, ref.status
-    if "qpsolvers-quadprog" in solvers.available():
-        chk = solvers.solve(qp, "qpsolvers-quadprog")
-        if chk.x is not None and np.max(np.abs(chk.x - ref.x)) > 1e-6 * max(1.0, np.max(np.abs(ref.x))):
-            return ref.x, "solved-disputed"
-    return ref.x, solvers.SOLVED
+def closed_loop_qps(model: ELM, case: int, n_cycles: int, *, session: SessionFactory, exact: ExactSolver,
+                    plant: str = "elm", seed: int = 0, config: MPCConfig | None = None) -> list[QPCase]:
+    """Run the case's closed loop with the given solver sessions; every QP met, with its exact solution.
 
-
-def closed_loop_qps(
-    model: ELM,
-    case: int,
-    n_cycles: int,
-    *,
-    mode: str = "hard",
-    plant: str = "elm",
-    seed: int = 0,
-    config: MPCConfig | None = None,
-) -> list[QPCase]:
-    """Run the case's closed loop with DAQP and return every QP met, with its exact solution.
-
-    The QP kept for a cycle is the controller's primary (``mode``) QP, so infeasible hard
-    QPs (where the loop fell back to the soft re-solve) are kept and labelled too.
+    The QP kept for a cycle is the controller's primary QP, so infeasible hard QPs (where the
+    loop fell back to the soft re-solve) are kept and labelled too.
     """
-    cfg = config or MPCConfig.paper(case, mode=mode)
-    ref = case_reference(case, n_cycles, seed)
-    ctrl = LinearMPC(model, cfg, solver="daqp-direct", keep_qp=True)
-    pl = ELMPlant(model, seed=seed) if plant == "elm" else EnginePlant(seed=seed)
-    res = run_closed_loop(pl, ctrl, ref)
+    cfg = config or get_case(case).config()
+    ref = get_case(case).reference(n_cycles, seed)
+    ctrl = LinearMPC(model, cfg, session, keep_qp=True)
+    res = run_closed_loop(make_plant(plant, model, cfg, seed), ctrl, ref)
+    windows = horizon_windows(ref, cfg.n_y)
     out = []
-    Ny = cfg.n_y
-    padded = np.vstack([ref, np.repeat(ref[-1:], Ny, axis=0)])
     for k, info in enumerate(res.infos):
         qp = info["qp"]
-        x_star, st = exact_solve(qp)
+        x_star, st = exact(qp)
         u_prev = res.u[k - 1] if k else U_NOMINAL
-        out.append(QPCase(qp, res.z[k].copy(), np.array(u_prev), padded[k + 1 : k + 1 + Ny].copy(), x_star, st))
+        out.append(QPCase(qp, res.z[k].copy(), np.array(u_prev), windows[k].copy(), x_star, st))
     return out
 
 
-def build_qp_at(model: ELM, cfg: MPCConfig, z: np.ndarray, u_prev: np.ndarray, reference: np.ndarray) -> QP:
-    """The controller's QP at a given state (same linearization as ``LinearMPC.step``)."""
-    f0, A, B = model.linearize(z, u_prev)
-    return QPBuilder(cfg, model.n_outputs_).build(A, B, f0 - A @ z - B @ u_prev, z, u_prev, reference)
-
-
-def export_qps(cases: list[QPCase], path, meta: dict) -> None:
+def export_qps(cases: list[QPCase], path: Path | str, meta: dict[str, Any]) -> None:
     """Write QP cases in the NPZ layout of this module's docstring (atomically)."""
     if not cases:
-        raise ValueError("no QPs to export")
+        raise InputRangeError("no QPs to export")
     qp0 = cases[0].qp
     n, m = qp0.n, qp0.m
     nan = np.full(n, np.nan)
@@ -122,24 +99,21 @@ def export_qps(cases: list[QPCase], path, meta: dict) -> None:
         "meta_json": np.array(json.dumps({**meta, "n": n, "m": m, "z_columns": list(OUTPUT_NAMES),
                                           "u_columns": list(INPUT_NAMES), "layout": __doc__})),
     }
-    buf = io.BytesIO()
-    np.savez_compressed(buf, **arrays)
-    atomic_write_bytes(Path(path), buf.getvalue())
+    atomic_write_npz(path, arrays, compressed=True)
 
 
-def load_qps(path) -> tuple[list[QP], dict]:
+def load_qps(path: Path | str) -> tuple[list[QP], dict[str, Any]]:
     """Read an exported file back into QP objects (and its metadata)."""
-    from hcci_mpc.qp import RowBlock
-
     with np.load(path, allow_pickle=False) as f:
         meta = json.loads(str(f["meta_json"]))
         blocks = []
         for name, a, b in zip(f["block_names"], f["block_starts"], f["block_stops"]):
             a, b = int(a), int(b)
-            stages = meta["n_y"] if name not in ("du_max", "du_min", "u_max", "u_min") else meta["n_u"]
-            blocks.append(RowBlock(str(name), a, b, stages if b > a else stages, (b - a) // stages))
+            stages = meta["n_u"] if name in INPUT_BLOCKS else meta["n_y"]
+            blocks.append(RowBlock(str(name), a, b, stages, (b - a) // stages))
+        n_du = meta["n_u"] * len(INPUT_NAMES)
         qps = [
-            QP(f["P"][i], f["q"][i], f["G"][i], f["h"][i], tuple(blocks), meta["n_u"] * 3, float(f["const"][i]), meta["n_u"])
+            QP(f["P"][i], f["q"][i], f["G"][i], f["h"][i], tuple(blocks), n_du, float(f["const"][i]), meta["n_u"])
             for i in range(f["P"].shape[0])
         ]
         meta["x_star"] = f["x_star"]

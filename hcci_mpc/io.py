@@ -1,0 +1,69 @@
+"""File output that never leaves a half-written file: atomic writes (temporary file + rename)."""
+
+from __future__ import annotations
+
+import io
+import json
+import math
+import os
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+_UMASK = os.umask(0)
+os.umask(_UMASK)
+
+
+def atomic_write_bytes(path: Path | str, data: bytes) -> None:
+    """Write bytes to ``path`` through a temporary file and a rename (readable as the umask allows)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(data)
+        os.chmod(tmp, 0o666 & ~_UMASK)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def atomic_write_text(path: Path | str, text: str) -> None:
+    """Write text to ``path`` through a temporary file and a rename."""
+    atomic_write_bytes(Path(path), text.encode())
+
+
+def atomic_write_npz(path: Path | str, arrays: dict[str, np.ndarray], compressed: bool = False) -> None:
+    """Write arrays as an NPZ file, atomically."""
+    buf = io.BytesIO()
+    (np.savez_compressed if compressed else np.savez)(buf, **arrays)
+    atomic_write_bytes(Path(path), buf.getvalue())
+
+
+def write_json(path: Path | str, obj: Any) -> None:
+    """JSON with NaN and inf written as null (valid JSON for any reader), atomically."""
+    atomic_write_text(path, json.dumps(finite(obj), indent=1, default=_json_default))
+
+
+def finite(o: Any) -> Any:
+    """A copy of a JSON-like object with non-finite floats replaced by None."""
+    if isinstance(o, dict):
+        return {k: finite(v) for k, v in o.items()}
+    if isinstance(o, (list, tuple)):
+        return [finite(v) for v in o]
+    if isinstance(o, (float, np.floating)):
+        return float(o) if math.isfinite(o) else None
+    return o
+
+
+def _json_default(o: Any) -> Any:
+    if isinstance(o, np.integer):
+        return int(o)
+    if isinstance(o, np.floating):
+        return float(o)
+    if isinstance(o, np.ndarray):
+        return finite(o.tolist())
+    raise TypeError(type(o))

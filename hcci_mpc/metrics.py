@@ -1,0 +1,74 @@
+"""Closed-loop metrics, computed one way for every consumer (the closed-loop command and the bench).
+
+Tracking RMSE [bar, deg] of the tracked outputs; settling after each reference step (both
+5-cycle moving averages within 0.05 bar and 1.5 deg of the new reference, within 20 cycles);
+Rmax excursions above the ringing limit (count and largest, bar/deg); the closed-loop cost
+sum ||y(k+1) - r(k+1)||^2_Q1 + ||du(k)||^2_Q2 of the measured outputs and applied moves.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from .cases import step_starts
+from .closed_loop import ClosedLoopResult
+from .mpc_config import MPCConfig
+from .signals import RMAX, RMAX_LIMIT, U_NOMINAL
+
+SETTLE_TOL = (0.05, 1.5)  # bar, deg: 5-cycle moving-average band after a step
+SETTLE_HORIZON = 20  # cycles
+SETTLE_WINDOW = 5  # cycles of the moving average
+
+
+def settle_cycles(z: np.ndarray, reference: np.ndarray, s: int) -> int | None:
+    """Cycles after the step at ``s`` until both moving averages are in band, or None."""
+    w = SETTLE_WINDOW
+    for k in range(s + w - 1, min(s + SETTLE_HORIZON, z.shape[0] - 1) + 1):
+        ma = z[k - w + 1 : k + 1, :2].mean(axis=0)
+        if abs(ma[0] - reference[s, 0]) <= SETTLE_TOL[0] and abs(ma[1] - reference[s, 1]) <= SETTLE_TOL[1]:
+            return k - s
+    return None
+
+
+def closed_loop_cost(z: np.ndarray, u: np.ndarray, reference: np.ndarray, config: MPCConfig,
+                     u0: np.ndarray = U_NOMINAL) -> float:
+    """Sum over the run of ||y(k+1) - r(k+1)||^2_Q1 + ||du(k)||^2_Q2 (measured outputs; u(-1) = u0)."""
+    q1, q2 = np.asarray(config.q1), np.asarray(config.q2)
+    e = z[1:, list(config.tracked)] - reference[1:]
+    du = np.diff(np.vstack([u0, u]), axis=0)
+    return float(np.sum(e**2 * q1) + np.sum(du**2 * q2))
+
+
+def closed_loop_metrics(z: np.ndarray, u: np.ndarray, reference: np.ndarray, config: MPCConfig,
+                        stepwise: bool = True) -> dict[str, Any]:
+    """Tracking, settling (step references only), Rmax excursions and cost of one run."""
+    e = z[1:, list(config.tracked)] - reference[1:]
+    starts = step_starts(reference) if stepwise else []
+    settled = [t for t in (settle_cycles(z, reference, int(s)) for s in starts) if t is not None]
+    over = z[1:, RMAX][z[1:, RMAX] > RMAX_LIMIT] - RMAX_LIMIT
+    return {
+        "rmse_imep": float(np.sqrt(np.mean(e[:, 0] ** 2))),
+        "rmse_ca50": float(np.sqrt(np.mean(e[:, 1] ** 2))),
+        "steps": len(starts),
+        "steps_settled": len(settled),
+        "settle_cycles_median": float(np.median(settled)) if settled else None,
+        "settle_cycles_max": int(max(settled)) if settled else None,
+        "rmax_excursions": int(over.size),
+        "rmax_excursion_max": float(over.max()) if over.size else 0.0,
+        "closed_loop_cost": closed_loop_cost(z, u, reference, config),
+    }
+
+
+def solver_metrics(res: ClosedLoopResult) -> dict[str, Any]:
+    """Statuses, counters and whole-step times [us] of a controller's run."""
+    t = res.times_us()
+    return {
+        "status_counts": res.statuses(),
+        "counters": res.counters,
+        "fallbacks": int(res.counters.get("fallback_soft", 0) + res.counters.get("fallback_hold", 0)),
+        "step_us_median": float(np.median(t)),
+        "step_us_p99": float(np.percentile(t, 99)),
+        "u_mean": res.u.mean(axis=0).tolist(),
+    }

@@ -1,0 +1,80 @@
+"""Registries by name: the one extension mechanism for solvers, methods, plants and cases.
+
+A registry maps a name to an entry (a factory or a small dataclass). Looking up an unknown
+name raises :class:`UnknownNameError` listing the known names, so a typo never silently
+becomes a default. Entries are registered with one line where they are defined or in the
+package's registration module; a test registers a toy entry with :meth:`Registry.temporary`.
+"""
+
+from __future__ import annotations
+
+import contextlib
+from collections.abc import Callable, Hashable, Iterator
+from typing import Generic, TypeVar
+
+from .exceptions import HcciMpcError
+
+T = TypeVar("T")
+
+
+class UnknownNameError(HcciMpcError, KeyError):
+    """A name that is not in a registry (the message lists the known names)."""
+
+    def __str__(self) -> str:  # KeyError would quote the message
+        return str(self.args[0])
+
+
+class Registry(Generic[T]):
+    """An ordered name -> entry map; ``loader`` fills it on first use (for optional imports)."""
+
+    def __init__(self, kind: str, loader: Callable[[Registry[T]], None] | None = None,
+                 error: type[UnknownNameError] = UnknownNameError) -> None:
+        self.kind = kind
+        self._entries: dict[Hashable, T] = {}
+        self._loader = loader
+        self._error = error
+
+    def _loaded(self) -> dict[Hashable, T]:
+        if self._loader is not None:
+            loader, self._loader = self._loader, None
+            loader(self)
+        return self._entries
+
+    def register(self, name: Hashable, entry: T) -> T:
+        """Add ``entry`` under ``name`` (a second entry of the same name is an error)."""
+        entries = self._loaded()
+        if name in entries:
+            raise HcciMpcError(f"{self.kind} {name!r} is registered twice")
+        entries[name] = entry
+        return entry
+
+    def get(self, name: Hashable) -> T:
+        entries = self._loaded()
+        if name not in entries:
+            known = ", ".join(str(k) for k in entries)
+            raise self._error(f"unknown {self.kind} {name!r}; available: {known}")
+        return entries[name]
+
+    def names(self) -> list[Hashable]:
+        return list(self._loaded())
+
+    def items(self) -> list[tuple[Hashable, T]]:
+        return list(self._loaded().items())
+
+    def __contains__(self, name: object) -> bool:
+        return name in self._loaded()
+
+    def __iter__(self) -> Iterator[Hashable]:
+        return iter(list(self._loaded()))
+
+    def __len__(self) -> int:
+        return len(self._loaded())
+
+    @contextlib.contextmanager
+    def temporary(self, name: Hashable, entry: T) -> Iterator[T]:
+        """Register ``entry`` for the duration of a ``with`` block (tests, experiments)."""
+        self.register(name, entry)
+        try:
+            yield entry
+        finally:
+            self._entries.pop(name, None)
