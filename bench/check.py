@@ -18,11 +18,14 @@ import math
 import sys
 import tempfile
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from hcci_mpc.identify import load_default_model
 from hcci_mpc.io import atomic_write_text
+
+from .run import BenchSettings, run_bench
 
 #: A ratio may grow by this factor before it counts as a regression. Chosen from repeated quick
 #: runs on this 2-core machine (README, "CI timing check"): unchanged trees moved the per-method
@@ -101,8 +104,7 @@ def print_table(moved: list[dict]) -> None:
         print(f"{m['what'][:58]:58s} {m['kind']:18s} {fmt(m['baseline'])} {fmt(m['now'])} {ch}  {'FAIL' if m['fail'] else 'ok'}")
 
 
-def _quick_run(st, out: Path | None, quiet: bool) -> dict:
-    from .run import run_bench
+def _quick_run(st: BenchSettings, out: Path | None, quiet: bool) -> dict[str, Any]:
 
     folder = Path(out) if out is not None else Path(tempfile.mkdtemp(prefix="hcci_mpc_check_"))
     if out is not None and (folder / "summary.json").exists():
@@ -112,8 +114,8 @@ def _quick_run(st, out: Path | None, quiet: bool) -> dict:
     return run_bench(load_default_model(), folder, st, quiet=quiet)
 
 
-def run_check(st, baseline: Path | None, update: Path | None, out: Path | None = None, quiet: bool = False,
-              retries: int = 1) -> int:
+def run_check(st: BenchSettings, baseline: Path | None, update: Path | None, out: Path | None = None,
+              quiet: bool = False, retries: int = 1) -> int:
     """Update or check a baseline; returns the process exit code."""
     cur = extract(_quick_run(st, out, quiet))
     if update is not None:
@@ -128,6 +130,9 @@ def run_check(st, baseline: Path | None, update: Path | None, out: Path | None =
         atomic_write_text(update, json.dumps(doc, indent=1))
         print(f"baseline written: {update} ({len(cur['timing_ratio'])} timing ratios, {len(cur['counters'])} counter sets)")
         return 0
+    if baseline is None:
+        print("hcci-mpc bench --check: no baseline file given", file=sys.stderr)
+        return 2
     try:
         base = json.loads(Path(baseline).read_text())
     except (OSError, json.JSONDecodeError) as exc:

@@ -14,7 +14,7 @@ import numpy as np
 from hcci_mpc.engine import VirtualEngine, steady_state
 from hcci_mpc.experiments import aprbs
 from hcci_mpc.io import atomic_write_text
-from hcci_mpc.signals import OUTPUT_NAMES, PAPER_NOISE_STD, U_MAX, U_MIN, U_NOMINAL
+from hcci_mpc.signals import OUTPUT_NAMES, PAPER_NOISE_STD, RMAX, RMAX_LIMIT, U_MAX, U_MIN, U_NOMINAL
 
 
 def calibration(seed: int = 0) -> dict:
@@ -29,11 +29,11 @@ def calibration(seed: int = 0) -> dict:
     B, K = 8, 2000
     U = aprbs(B * K, U_MIN, U_MAX, 5, 25, rng).reshape(K, B, 3)
     eng = VirtualEngine(batch=B, seed=seed)
-    Z, partial = [], 0
+    steps, partial = [], 0
     for u in U:
-        Z.append(eng.step(u))
+        steps.append(eng.step(u))
         partial += int(eng.last_info["partial"].sum())
-    Z = np.array(Z).reshape(-1, 6)
+    Z = np.array(steps).reshape(-1, 6)
     p5, p95 = np.percentile(Z, [5, 95], axis=0)
     eng = VirtualEngine(seed=seed + 1)
     Zn = np.array([eng.step(U_NOMINAL) for _ in range(4000)])[200:]
@@ -46,7 +46,7 @@ def calibration(seed: int = 0) -> dict:
             "cycles": B * K,
             "p5": dict(zip(OUTPUT_NAMES, map(float, p5))),
             "p95": dict(zip(OUTPUT_NAMES, map(float, p95))),
-            "share_rmax_above_3.5": float(np.mean(Z[:, 3] > 3.5)),
+            "share_rmax_above_3.5": float(np.mean(Z[:, RMAX] > RMAX_LIMIT)),
             "share_partial_burns": partial / (B * K),
         },
         "noise_at_nominal": {

@@ -19,7 +19,6 @@ import gc
 import json
 import os
 import time
-
 from typing import Any
 
 for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):  # before numpy loads
@@ -117,7 +116,8 @@ def agreement(sample: list[QPCase]) -> dict[str, Any]:
     table = {}
     for name in solvers.available():
         sess = solvers.get(name).session()
-        errs, prs, gaps, st = [], [], [], {}
+        errs, prs, gaps = [], [], []
+        st: dict[str, int] = {}
         for c in sample:
             s = sess.solve(c.qp)
             st[s.status] = st.get(s.status, 0) + 1

@@ -78,7 +78,7 @@ def _misses(r: dict[str, Any], budget_ms: float) -> int:
 def _summary_line(method: str, setting: str, rs: list[dict[str, Any]], hdr: dict[str, Any]) -> str:
     """One row of the summary table: a method x setting aggregated over cases and plants."""
     p99 = shifted_geomean([r["step_us"]["p99"] for r in rs], hdr["shift_us"])
-    loss = [r.get("closed_loop_loss_vs_nmpc") for r in rs if r.get("closed_loop_loss_vs_nmpc") is not None]
+    loss = [float(r["closed_loop_loss_vs_nmpc"]) for r in rs if r.get("closed_loop_loss_vs_nmpc") is not None]
     return (
         f"| {method} | {setting} | {_fmt(np.median([_g(r['subopt_qp'], 'median', np.nan) for r in rs]))} | "
         f"{_fmt(max(_g(r['subopt_qp'], 'max', np.nan) for r in rs))} | "

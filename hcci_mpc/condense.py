@@ -61,8 +61,8 @@ def prediction_matrices(A: np.ndarray, B: np.ndarray, C: np.ndarray, n_y: int, n
         V[rows] = gammas[-1]
     U = np.zeros((n_y * p, n_u * m))
     for j in range(n_y):
-        for l in range(min(j + 1, n_u)):
-            U[j * p : (j + 1) * p, l * m : (l + 1) * m] = gammas[j - l]
+        for i in range(min(j + 1, n_u)):
+            U[j * p : (j + 1) * p, i * m : (i + 1) * m] = gammas[j - i]
     D2 = np.tile(np.eye(p), (n_y, 1))
     return Prediction(Z, U, V, D1, D2)
 
@@ -124,14 +124,14 @@ class QPBuilder:
         # constant part of G
         G0 = np.zeros((rows, nv))
         nd = self.n_du
-        I = np.eye(nd)
-        G0[0:nd, :nd] = I
-        G0[nd : 2 * nd, :nd] = -I
+        eye = np.eye(nd)
+        G0[0:nd, :nd] = eye
+        G0[nd : 2 * nd, :nd] = -eye
         G0[2 * nd : 3 * nd, :nd] = self.H
         G0[3 * nd : 4 * nd, :nd] = -self.H
         self.signal_rows = []  # per row set: indices into the stacked (Ny * len(signals)) prediction
         ns = len(self.signals)
-        for (name, keep, _, _), b in zip(self.row_sets, blocks[4:]):
+        for (_, keep, _, _), b in zip(self.row_sets, blocks[4:]):
             idx = np.array([j * ns + i for j in range(Ny) for i in keep], dtype=int)
             self.signal_rows.append(idx)
             if self.soft and len(keep):
@@ -182,8 +182,8 @@ class QPBuilder:
             zj = A @ zj + Bu
             free[j * ns : (j + 1) * ns] = zj[sig]
             g = S_B[sig]
-            for l in range(min(Nu, Ny - j)):  # Gamma_(j+1) sits in block (j + l, l)
-                Su[(j + l) * ns : (j + l + 1) * ns, l * m : (l + 1) * m] = g
+            for i in range(min(Nu, Ny - j)):  # Gamma_(j+1) sits in block (j + i, i)
+                Su[(j + i) * ns : (j + i + 1) * ns, i * m : (i + 1) * m] = g
             AB = A @ AB
             S_B = S_B + AB
         Uc = Su[self._track_rows]

@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from . import __version__
-from .exceptions import ModelFormatError, NotFittedError, ShapeError, InputRangeError
+from .exceptions import InputRangeError, ModelFormatError, NotFittedError, ShapeError
 
 ACTIVATIONS = ("sigmoid", "tanh")
 MODEL_FORMAT = "hcci-mpc/elm"
@@ -189,7 +189,7 @@ class ELM(_SequenceModel):
     def _forward_scaled(self, Xs: np.ndarray) -> np.ndarray:
         return self._hidden(Xs) @ self.W_
 
-    def fit(self, u: np.ndarray, z: np.ndarray, segments: list[tuple[int, int]] | None = None) -> "ELM":
+    def fit(self, u: np.ndarray, z: np.ndarray, segments: list[tuple[int, int]] | None = None) -> ELM:
         """Fit on sequences u (K, m), z (K, n); ``segments`` (start, stop) rows keep pairs from crossing gaps."""
         self._validate_params()
         u, z = _check_sequences(u, z, self.order)
@@ -324,7 +324,7 @@ class ELM(_SequenceModel):
         atomic_write_text(path, json.dumps(self.to_dict(**extra), indent=1))
 
     @classmethod
-    def from_dict(cls, d: dict) -> "ELM":
+    def from_dict(cls, d: dict) -> ELM:
         """Rebuild a fitted model from :meth:`to_dict` output, checking format and shapes."""
         if not isinstance(d, dict) or d.get("format") != MODEL_FORMAT:
             raise ModelFormatError(f"not an hcci-mpc ELM model (format={d.get('format') if isinstance(d, dict) else None!r})")
@@ -362,7 +362,7 @@ class ELM(_SequenceModel):
         return model
 
     @classmethod
-    def load(cls, path: Path | str) -> "ELM":
+    def load(cls, path: Path | str) -> ELM:
         """Load a JSON model written by :meth:`save`."""
         try:
             d = json.loads(Path(path).read_text())
@@ -383,7 +383,7 @@ class ARX(_SequenceModel):
     def _forward_scaled(self, Xs: np.ndarray) -> np.ndarray:
         return Xs @ self.Theta_[:-1] + self.Theta_[-1]
 
-    def fit(self, u: np.ndarray, z: np.ndarray, segments: list[tuple[int, int]] | None = None) -> "ARX":
+    def fit(self, u: np.ndarray, z: np.ndarray, segments: list[tuple[int, int]] | None = None) -> ARX:
         """Fit on sequences (same convention as :class:`ELM`)."""
         u, z = _check_sequences(u, z, self.order)
         self._fit_scaling(u, z)

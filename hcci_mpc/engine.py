@@ -450,8 +450,8 @@ def steady_state(u: np.ndarray, params: EngineParams | None = None, n_cycles: in
     params = params or EngineParams()
     eng = VirtualEngine(params, batch=np.atleast_2d(u).shape[0], process_noise=False, measurement_noise=False)
     u2 = np.atleast_2d(np.asarray(u, dtype=float))
-    z = None
-    for _ in range(n_cycles):
+    z = eng.step(u2)
+    for _ in range(n_cycles - 1):
         z = eng.step(u2)
     return z[0] if np.ndim(u) == 1 else z
 

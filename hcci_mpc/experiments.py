@@ -23,6 +23,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from . import __version__
 from .engine import EngineParams, VirtualEngine
@@ -38,8 +39,8 @@ PAPER_SIZES = {"train": 16000, "test": 7000, "msap": 2400}
 
 def aprbs(
     n_cycles: int,
-    lo: np.ndarray,
-    hi: np.ndarray,
+    lo: ArrayLike,
+    hi: ArrayLike,
     hold_min: int,
     hold_max: int,
     rng: np.random.Generator,
@@ -103,7 +104,7 @@ class Dataset:
         h.update(np.ascontiguousarray(self.z, dtype=np.float64).tobytes())
         return h.hexdigest()
 
-    def segment(self, start: int, stop: int) -> "Dataset":
+    def segment(self, start: int, stop: int) -> Dataset:
         """Rows [start, stop) as a new data set (same metadata)."""
         ref = None if self.reference is None else self.reference[start:stop]
         return Dataset(self.u[start:stop], self.z[start:stop], dict(self.meta), ref)
@@ -129,8 +130,8 @@ def run_experiment(
     engine_seed = int(ss_engine.generate_state(1)[0])
     rng = np.random.default_rng(ss_signal)
     eng = VirtualEngine(params, process_noise=process_noise, measurement_noise=measurement_noise, seed=engine_seed)
-    z = None
-    for _ in range(max(1, warmup)):
+    z = eng.step(U_NOMINAL)
+    for _ in range(max(1, warmup) - 1):
         z = eng.step(U_NOMINAL)
     U = np.empty((n_cycles, 3))
     Z = np.empty((n_cycles, 6))

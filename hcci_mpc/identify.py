@@ -12,9 +12,10 @@ import json
 import shutil
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Callable
+from typing import Any
 
 import numpy as np
 
@@ -160,7 +161,8 @@ def identify(
     log("cross-validation")
     cv = cross_validate(train, st, log)
     best = next(r for r in cv if r["best"])
-    hp = dict(PAPER_HYPERPARAMETERS) if st.select == "paper" else {k: best[k] for k in ("n_hidden", "ridge", "order")}
+    hp: dict[str, Any] = (dict(PAPER_HYPERPARAMETERS) if st.select == "paper"
+                          else {k: best[k] for k in ("n_hidden", "ridge", "order")})
 
     log(f"final fit {hp}")
     model = ELM(**hp, random_state=st.elm_seed).fit(train.u, train.z)

@@ -39,7 +39,10 @@ def atomic_write_text(path: Path | str, text: str) -> None:
 def atomic_write_npz(path: Path | str, arrays: dict[str, np.ndarray], compressed: bool = False) -> None:
     """Write arrays as an NPZ file, atomically."""
     buf = io.BytesIO()
-    (np.savez_compressed if compressed else np.savez)(buf, **arrays)
+    if compressed:
+        np.savez_compressed(buf, **arrays)  # type: ignore[arg-type]  # numpy's stub types the kwargs as bool
+    else:
+        np.savez(buf, **arrays)  # type: ignore[arg-type]
     atomic_write_bytes(Path(path), buf.getvalue())
 
 

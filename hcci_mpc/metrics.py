@@ -45,7 +45,7 @@ def closed_loop_metrics(z: np.ndarray, u: np.ndarray, reference: np.ndarray, con
                         stepwise: bool = True) -> dict[str, Any]:
     """Tracking, settling (step references only), Rmax excursions and cost of one run."""
     e = z[1:, list(config.tracked)] - reference[1:]
-    starts = step_starts(reference) if stepwise else []
+    starts = step_starts(reference) if stepwise else np.array([], dtype=int)
     settled = [t for t in (settle_cycles(z, reference, int(s)) for s in starts) if t is not None]
     over = z[1:, RMAX][z[1:, RMAX] > RMAX_LIMIT] - RMAX_LIMIT
     return {

@@ -11,6 +11,7 @@ or a TOML file (:meth:`MPCConfig.from_toml`). The paper's three cases are regist
 from __future__ import annotations
 
 import math
+import sys
 from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 from typing import Any
@@ -105,10 +106,10 @@ class MPCConfig:
     @classmethod
     def from_toml(cls, path: Path | str, base: MPCConfig | None = None) -> MPCConfig:
         """Read fields from a TOML file (top-level keys named as the fields; 'inf' allowed) over ``base``."""
-        try:
+        if sys.version_info >= (3, 11):
             import tomllib
-        except ModuleNotFoundError:  # Python 3.10
-            import tomli as tomllib  # type: ignore[no-redef]
+        else:  # Python 3.10
+            import tomli as tomllib
         try:
             data = tomllib.loads(Path(path).read_text())
         except OSError as exc:

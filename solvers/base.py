@@ -12,11 +12,12 @@ from __future__ import annotations
 import functools
 import os
 import time
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 
-from hcci_mpc.qp import ERROR, SOLVED, QP, Solution, SolverSession, WarmStart
+from hcci_mpc.qp import ERROR, QP, SOLVED, Solution, SolverSession, WarmStart
 
 from .ladders import EXACT, Ladder
 

@@ -14,7 +14,7 @@ import contextlib
 import os
 import sys
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -24,7 +24,7 @@ from hcci_mpc.qp import ERROR, INFEASIBLE, MAX_ITER, QP, SOLVED, Solution, WarmS
 from .daqp_direct import exitflag_status
 
 PLUGINS = ("qpoases", "daqp")
-BASE_OPTIONS = {
+BASE_OPTIONS: dict[str, dict[str, Any]] = {
     "qpoases": {"printLevel": "none", "print_time": False, "error_on_fail": False},
     "daqp": {"print_time": False, "error_on_fail": False},
 }
@@ -81,11 +81,12 @@ def _status(stats: dict) -> tuple[str, str]:
 class ConicSession:
     """One CasADi conic Function per closed loop (hot start for qpOASES)."""
 
-    def __init__(self, plugin: str, **options) -> None:
+    def __init__(self, plugin: str, **options: Any) -> None:
         self.plugin = plugin
-        self.options = {**BASE_OPTIONS.get(plugin, {"print_time": False, "error_on_fail": False}), **options}
-        self.S = None
-        self.shape = None
+        base: dict[str, Any] = BASE_OPTIONS.get(plugin, {"print_time": False, "error_on_fail": False})
+        self.options = {**base, **options}
+        self.S: Any = None
+        self.shape: tuple[int, int] | None = None
 
     def _build(self, qp: QP) -> None:
         import casadi as ca

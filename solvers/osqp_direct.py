@@ -40,8 +40,8 @@ class OSQPSession:
 
     def __init__(self, **settings: Any) -> None:
         self.settings = {"verbose": False, **settings}
-        self.solver = None
-        self.shape = None
+        self.solver: Any = None
+        self.shape: tuple[int, int] | None = None
 
     def _setup(self, qp: QP) -> None:
         import osqp

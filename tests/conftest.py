@@ -1,15 +1,14 @@
 """Shared fixtures: the shipped ELM and QP sets sampled from seeded closed loops."""
 
 import numpy as np
-
-from hcci_mpc.cases import get_case
 import pytest
 
 from hcci_mpc import solvers
+from hcci_mpc.cases import get_case
 from hcci_mpc.condense import LinearizedQP
+from hcci_mpc.identify import load_default_model
 from hcci_mpc.qp_set import QPCase, closed_loop_qps
 from hcci_mpc.solvers import exact_solve
-from hcci_mpc.identify import load_default_model
 
 
 @pytest.fixture(scope="session")

@@ -3,22 +3,19 @@
 import json
 
 import numpy as np
-
-from hcci_mpc.cases import get_case
 import pytest
 
 from hcci_mpc import solvers
-import hcci_mpc.solvers.base
 from hcci_mpc.bench import check as check_mod
 from hcci_mpc.bench import run as run_mod
-from hcci_mpc.condense import LinearizedQP
 from hcci_mpc.bench.report import write_report
 from hcci_mpc.bench.results import shifted_geomean
 from hcci_mpc.bench.run import BenchSettings, GroupKey, cycle_row, run_bench
+from hcci_mpc.cases import get_case
 from hcci_mpc.cli import main
-from hcci_mpc.mpc_config import MPCConfig
+from hcci_mpc.condense import LinearizedQP
 from hcci_mpc.nmpc import NMPCProblem
-from hcci_mpc.qp import Solution, SOLVED
+from hcci_mpc.qp import SOLVED, Solution
 
 Z = np.array([2.9, -7.0, 35.0, 2.8, 31.0, 1.2])
 U = np.array([22.0, -110.0, 320.0])

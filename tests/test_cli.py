@@ -98,8 +98,8 @@ def test_identify_cli_bad_value_is_a_clean_error(tmp_path, capsys):
 
 
 def test_qp_export_round_trip(tmp_path):
-    from hcci_mpc.qp_set import load_qps
     from hcci_mpc import solvers
+    from hcci_mpc.qp_set import load_qps
 
     out = tmp_path / "qps.npz"
     assert main(["qp-export", "--case", "2", "--cycles", "40", "--out", str(out)]) == 0

@@ -3,13 +3,13 @@
 import numpy as np
 import pytest
 
-from hcci_mpc.metrics import settle_cycles
 from hcci_mpc import solvers
 from hcci_mpc.cases import get_case, step_starts
 from hcci_mpc.closed_loop import run_closed_loop
-from hcci_mpc.plants import ELMPlant, EnginePlant
+from hcci_mpc.metrics import settle_cycles
 from hcci_mpc.mpc import LinearMPC
 from hcci_mpc.mpc_config import MPCConfig
+from hcci_mpc.plants import ELMPlant, EnginePlant
 
 K = 1200  # 20 reference steps of 60 cycles
 
@@ -79,7 +79,8 @@ def test_case3_tracks_the_sinusoid(runs, plant):
 def test_every_solver_sees_the_same_noise(model):
     ref = get_case(1).reference(120, seed=3)
     a = run_closed_loop(ELMPlant(model, seed=9), LinearMPC(model, get_case(1).config(), DAQP), ref)
-    b = run_closed_loop(ELMPlant(model, seed=9), LinearMPC(model, get_case(1).config(), solvers.get("qpsolvers-quadprog").session_factory()), ref)
+    quadprog = solvers.get("qpsolvers-quadprog").session_factory()
+    b = run_closed_loop(ELMPlant(model, seed=9), LinearMPC(model, get_case(1).config(), quadprog), ref)
     np.testing.assert_allclose(a.z, b.z, atol=1e-8)  # same noise and same (exact) solutions
 
 

@@ -3,11 +3,11 @@
 import math
 
 import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from hcci_mpc.cases import get_case
-import pytest
-from hypothesis import given, settings, strategies as st
-
 from hcci_mpc.condense import QPBuilder, prediction_matrices
 from hcci_mpc.exceptions import InputRangeError, ShapeError
 from hcci_mpc.mpc_config import MPCConfig

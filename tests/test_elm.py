@@ -7,10 +7,11 @@ import sys
 import casadi as ca
 import numpy as np
 import pytest
-from hypothesis import given, settings, strategies as st
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
-from hcci_mpc.elm import ARX, ELM, features, rmse_scaled, ridge_solve
-from hcci_mpc.exceptions import ModelFormatError, NotFittedError, ShapeError, InputRangeError
+from hcci_mpc.elm import ARX, ELM, features, ridge_solve, rmse_scaled
+from hcci_mpc.exceptions import InputRangeError, ModelFormatError, NotFittedError, ShapeError
 
 
 def toy_system(K=3000, seed=0):

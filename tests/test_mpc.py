@@ -1,16 +1,14 @@
 """LinearMPC.step: inputs checked, failures handled by the documented fallback, never raised."""
 
 import numpy as np
-
-from hcci_mpc.cases import get_case
 import pytest
 
+from hcci_mpc import solvers
+from hcci_mpc.cases import get_case
 from hcci_mpc.exceptions import InputRangeError, ShapeError
 from hcci_mpc.mpc import LinearMPC
-from hcci_mpc.mpc_config import MPCConfig
-from hcci_mpc import solvers
+from hcci_mpc.qp import SOLVED, Solution
 from hcci_mpc.solvers import Backend
-from hcci_mpc.qp import Solution, SOLVED
 
 DAQP = solvers.get("daqp-direct").session_factory()
 Z = np.array([2.9, -7.0, 35.0, 2.8, 31.0, 1.2])

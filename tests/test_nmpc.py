@@ -3,14 +3,12 @@
 import itertools
 
 import numpy as np
-
-from hcci_mpc.cases import get_case
 import pytest
 
+from hcci_mpc.cases import get_case
 from hcci_mpc.closed_loop import run_closed_loop
-from hcci_mpc.plants import ELMPlant
-from hcci_mpc.mpc_config import MPCConfig
 from hcci_mpc.nmpc import NMPCProblem, NonlinearMPC, multistart
+from hcci_mpc.plants import ELMPlant
 
 Z = np.array([2.9, -7.0, 35.0, 3.4, 31.0, 1.2])
 U = np.array([22.0, -110.0, 320.0])

@@ -2,12 +2,12 @@
 
 import numpy as np
 import pytest
-from hypothesis import given, settings, strategies as st
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from hcci_mpc import solvers
-from hcci_mpc.qp import QP
+from hcci_mpc.qp import ERROR, INFEASIBLE, MAX_ITER, QP, SOLVED, Solution, WarmStart
 from hcci_mpc.solvers import Backend
-from hcci_mpc.qp import ERROR, INFEASIBLE, MAX_ITER, SOLVED, Solution, WarmStart
 
 # accurate settings for the agreement test (each solver's own names), and the x tolerance
 # (relative to max(1, |x*|_inf)) that those settings promise
