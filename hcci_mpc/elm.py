@@ -18,7 +18,9 @@ u[k] and the pre-cycle output z[k]; predictions are aligned with ``z[order:]``.
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -28,6 +30,16 @@ from .exceptions import InputRangeError, ModelFormatError, NotFittedError, Shape
 ACTIVATIONS = ("sigmoid", "tanh")
 MODEL_FORMAT = "hcci-mpc/elm"
 MODEL_FORMAT_VERSION = 1
+
+
+def activation(a: Any, kind: str, exp: Callable[[Any], Any] = np.exp, tanh: Callable[[Any], Any] = np.tanh) -> Any:
+    """The hidden activation psi(a): sigmoid 1 / (1 + e^-a) or tanh (numpy, or CasADi with ``exp``/``tanh``)."""
+    return 1.0 / (1.0 + exp(-a)) if kind == "sigmoid" else tanh(a)
+
+
+def activation_derivative(phi: np.ndarray, kind: str) -> np.ndarray:
+    """psi'(a) from phi = psi(a): phi (1 - phi) for the sigmoid, 1 - phi^2 for tanh."""
+    return phi * (1.0 - phi) if kind == "sigmoid" else 1.0 - phi * phi
 
 
 def features(u: np.ndarray, z: np.ndarray, order: int) -> np.ndarray:
@@ -181,10 +193,8 @@ class ELM(_SequenceModel):
             raise InputRangeError(f"activation must be one of {list(ACTIVATIONS)}, got {self.activation!r}")
 
     def _hidden(self, Xs: np.ndarray) -> np.ndarray:
-        a = Xs @ self.Wr_ + self.br_
-        if self.activation == "sigmoid":
-            return 1.0 / (1.0 + np.exp(-a))
-        return np.tanh(a)
+        out: np.ndarray = activation(Xs @ self.Wr_ + self.br_, self.activation)
+        return out
 
     def _forward_scaled(self, Xs: np.ndarray) -> np.ndarray:
         return self._hidden(Xs) @ self.W_
@@ -222,12 +232,8 @@ class ELM(_SequenceModel):
         if self.order != 1:
             raise ShapeError("jacobian(z, u) is defined for order 1 (the MPC's state-space form)")
         x = np.concatenate([np.asarray(u, dtype=float), np.asarray(z, dtype=float)])
-        a = self._scale_x(x) @ self.Wr_ + self.br_
-        if self.activation == "sigmoid":
-            s = 1.0 / (1.0 + np.exp(-a))
-            dpsi = s * (1.0 - s)
-        else:
-            dpsi = 1.0 - np.tanh(a) ** 2
+        phi = activation(self._scale_x(x) @ self.Wr_ + self.br_, self.activation)
+        dpsi = activation_derivative(phi, self.activation)
         J = (0.5 * (self.z_max_ - self.z_min_))[:, None] * ((self.W_.T * dpsi) @ self.Wr_.T) * (
             2.0 / (self.x_max_ - self.x_min_)
         )
@@ -255,13 +261,8 @@ class ELM(_SequenceModel):
             )
         scale, offset, Wr, br, W_half, f0, WrT_scaled, m = c
         xs = np.concatenate((u, z)) * scale + offset
-        a = xs @ Wr + br
-        if self.activation == "sigmoid":
-            phi = 1.0 / (1.0 + np.exp(-a))
-            dpsi = phi * (1.0 - phi)
-        else:
-            phi = np.tanh(a)
-            dpsi = 1.0 - phi * phi
+        phi = activation(xs @ Wr + br, self.activation)
+        dpsi = activation_derivative(phi, self.activation)
         f = f0 + phi @ W_half
         J = (W_half.T * dpsi) @ WrT_scaled
         return f, J[:, m:], J[:, :m]
@@ -288,7 +289,7 @@ class ELM(_SequenceModel):
         x = ca.vertcat(u, z)
         xs = 2.0 * (x - ca.DM(self.x_min_)) / ca.DM(self.x_max_ - self.x_min_) - 1.0
         a = ca.mtimes(ca.DM(self.Wr_.T), xs) + ca.DM(self.br_)
-        phi = 1.0 / (1.0 + ca.exp(-a)) if self.activation == "sigmoid" else ca.tanh(a)
+        phi = activation(a, self.activation, ca.exp, ca.tanh)
         zn = ca.DM(self.z_min_) + 0.5 * ca.DM(self.z_max_ - self.z_min_) * (1.0 + ca.mtimes(ca.DM(self.W_.T), phi))
         f = ca.Function(name, [z, u], [zn], ["z", "u"], ["z_next"])
         jac = ca.Function(

@@ -31,7 +31,7 @@ Deviations from the design notes (each needed to make the model well behaved):
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass
 from functools import lru_cache
 
 import numpy as np
@@ -39,7 +39,13 @@ import numpy as np
 from .exceptions import InputRangeError, ShapeError
 from .signals import INPUT_NAMES, INPUT_UNITS, N_INPUTS, N_OUTPUTS, U_MAX, U_MIN, U_NOMINAL
 
-ATM = 101325.0  # Pa
+ATM = 101325.0  # Pa, the reference pressure of the ignition-delay correlation
+M_O2, M_AIR = 32.0, 28.9  # g/mol, molar masses of O2 and of air (for the O2 mole percent)
+# Wiebe burn x_b = 1 - exp(-a y^3), y = (theta - theta_0) / duration: a = 6.908 burns 99.9 % by y = 1;
+# x_b = 10 %, 50 % at y = 0.2479, 0.4645, and the 10-90 % duration is 0.4455 of the whole.
+WIEBE_A, WIEBE_Y10, WIEBE_Y50, WIEBE_Y10_90 = 6.908, 0.2479, 0.4645, 0.4455
+#: A warm, burning starting state (T_bd K, m_u kg, y_O2 -, m_c kg) from which the nominal state settles.
+INITIAL_STATE = (900.0, 3e-7, 0.05, 4e-4)
 
 
 @dataclass(frozen=True)
@@ -285,66 +291,69 @@ def _geometry(params: EngineParams) -> _Geometry:
     return _Geometry(params)
 
 
-def cycle(
-    p: EngineParams,
-    g: _Geometry,
-    u: np.ndarray,
-    state: np.ndarray,
-    fuel_noise: np.ndarray | None = None,
-    at_noise: np.ndarray | None = None,
-    atau_noise: np.ndarray | None = None,
-) -> tuple[np.ndarray, np.ndarray, dict]:
-    """One engine cycle for a batch: (u (B,3), state (B,5)) -> (z_true (B,6), state', info)."""
-    FM, EVC, SOI = u[:, 0], u[:, 1], u[:, 2]
-    T_bd, m_u, y_O2, m_c_prev, T_w = state.T
-    m_f = p.kappa_fm * 1e-6 * FM
-    if fuel_noise is not None:
-        m_f = m_f * (1.0 + fuel_noise)
-    th_evc = 360.0 + EVC
-    th_evo = th_evc - p.cam_duration
-    V_evc = g.volume(th_evc, p)
-    V_evo = g.volume(th_evo, p)
+class _Cycle:
+    """The arrays of one batched cycle, filled phase by phase (units as in :class:`EngineParams`)."""
+
+    def __init__(self, **arrays: np.ndarray) -> None:
+        self.__dict__.update(arrays)
+
+    def __getattr__(self, name: str) -> np.ndarray:  # for the type checker: every attribute is an array
+        raise AttributeError(name)
+
+    def __setattr__(self, name: str, value: np.ndarray) -> None:
+        self.__dict__[name] = value
+
+
+def _nvo(p: EngineParams, g: _Geometry, c: _Cycle) -> None:
+    """1) EVC and the NVO recompression: trapped residual, its fuel and O2, heat released during NVO."""
+    c.th_evc = 360.0 + c.EVC
+    V_evc = g.volume(c.th_evc, p)
+    c.V_evo = g.volume(c.th_evc - p.cam_duration, p)
     if p.symmetric_nvo:
-        V_ivc = g.volume(p.cam_duration - EVC - 360.0, p)
+        c.V_ivc = g.volume(p.cam_duration - c.EVC - 360.0, p)
     else:
-        V_ivc = np.full_like(FM, g.volume(p.ivc_fixed, p))
-
-    # 1) EVC and NVO recompression heat release
-    T_evc = T_w + p.a_ex * (T_bd - T_w)
-    m_r = p.p_em * V_evc / (p.R * T_evc)
-    m_fu_r = m_u * np.minimum(1.0, m_r / m_c_prev)
-    m_O2_r = y_O2 * m_r
-    f_inj = p.f_max * (1.0 - np.exp(-np.maximum(0.0, p.soi_ref - SOI) / p.theta_tau))
+        c.V_ivc = np.full_like(c.FM, g.volume(p.ivc_fixed, p))
+    c.V_evc = V_evc
+    T_evc = c.T_w + p.a_ex * (c.T_bd - c.T_w)
+    c.m_r = p.p_em * V_evc / (p.R * T_evc)
+    m_fu_r = c.m_u * np.minimum(1.0, c.m_r / c.m_c_prev)
+    m_O2_r = c.y_O2 * c.m_r
+    f_inj = p.f_max * (1.0 - np.exp(-np.maximum(0.0, p.soi_ref - c.SOI) / p.theta_tau))
     g_T = 1.0 / (1.0 + np.exp(-(T_evc - p.gate_T) / p.gate_width))
-    D = g_T * (f_inj * m_f + p.eta_u * m_fu_r)
+    D = g_T * (f_inj * c.m_f + p.eta_u * m_fu_r)
     C = m_O2_r / p.o2_per_fuel
-    m_nvo = D * C / np.maximum(D + C, 1e-12)
-    Q_nvo = p.LHV * m_nvo
-    T_r = T_w + p.a_nvo * (T_evc - T_w) + p.eps_nvo * Q_nvo / (m_r * p.c_v_r)
-    m_f_main = m_f + m_fu_r - m_nvo
+    c.m_nvo = D * C / np.maximum(D + C, 1e-12)
+    c.Q_nvo = p.LHV * c.m_nvo
+    c.T_r = c.T_w + p.a_nvo * (T_evc - c.T_w) + p.eps_nvo * c.Q_nvo / (c.m_r * p.c_v_r)
+    c.m_f_main = c.m_f + m_fu_r - c.m_nvo
+    c.m_O2_r = m_O2_r
 
-    # 2) adiabatic mixing at IVC (closed form)
-    T_a = p.T_im + p.eps_w * (T_w - p.T_im)
+
+def _mixing(p: EngineParams, c: _Cycle, at_noise: np.ndarray | None) -> None:
+    """2) Adiabatic mixing of fresh charge and residual at IVC (closed form)."""
+    T_a = p.T_im + p.eps_w * (c.T_w - p.T_im)
     if at_noise is not None:
         T_a = T_a + at_noise
-    N = p.p_ivc * V_ivc / p.R
-    m_a = np.maximum((N - m_r * T_r + m_f * p.h_fg / p.c_p) / T_a, 0.02 * N / T_a)
-    m_c = m_a + m_r
-    T_ivc = N / m_c
-    lam = m_a / (p.afr_stoich * m_f)
-    m_O2 = p.y_o2_air * m_a + m_O2_r - p.o2_per_fuel * m_nvo
-    chi_O2 = 100.0 * (m_O2 / 32.0) / (m_c / 28.9)  # mole percent
-    phi = p.o2_per_fuel * m_f_main / m_O2
+    N = p.p_ivc * c.V_ivc / p.R
+    c.m_a = np.maximum((N - c.m_r * c.T_r + c.m_f * p.h_fg / p.c_p) / T_a, 0.02 * N / T_a)
+    c.m_c = c.m_a + c.m_r
+    c.T_ivc = N / c.m_c
+    c.lam = c.m_a / (p.afr_stoich * c.m_f)
+    c.m_O2 = p.y_o2_air * c.m_a + c.m_O2_r - p.o2_per_fuel * c.m_nvo
+    c.chi_O2 = 100.0 * (c.m_O2 / M_O2) / (c.m_c / M_AIR)  # mole percent
+    c.phi = p.o2_per_fuel * c.m_f_main / c.m_O2
 
-    # 3) compression and ignition: rate = dI/dtheta [1/deg]
+
+def _ignition(p: EngineParams, g: _Geometry, c: _Cycle, atau_noise: np.ndarray | None) -> None:
+    """3) Compression and ignition: the Livengood-Wu integral of dI/dtheta [1/deg], CA10 and the burn duration."""
     A_tau = p.A_tau if atau_noise is None else p.A_tau * np.exp(atau_noise)
     scale = (
-        (p.p_ivc * V_ivc**p.k_c / ATM) ** p.p_exp
-        * phi**p.phi_exp
-        * chi_O2**p.chi_exp
+        (p.p_ivc * c.V_ivc**p.k_c / ATM) ** p.p_exp
+        * c.phi**p.phi_exp
+        * c.chi_O2**p.chi_exp
         / (A_tau * p.tau_ref * 6.0 * p.rpm)
     )
-    inv_T0 = 1.0 / (T_ivc * V_ivc ** (p.k_c - 1))  # T_j = T0 / V_j^(k_c-1)
+    inv_T0 = 1.0 / (c.T_ivc * c.V_ivc ** (p.k_c - 1))  # T_j = T0 / V_j^(k_c-1)
     rate = scale[:, None] * g.V_pig * np.exp(-p.T_A * inv_T0[:, None] * g.V_Tig)
     integral = np.cumsum(rate, axis=1) * p.dtheta  # Livengood-Wu integral I(theta)
     B, J = integral.shape
@@ -354,86 +363,107 @@ def cycle(
     I0, I1 = integral[rows, i0], integral[rows, idx]
     frac = np.clip((1.0 - I0) / np.maximum(I1 - I0, 1e-300), 0.0, 1.0)
     ca10 = g.theta[i0] + frac * p.dtheta * (idx > 0)
-    r10 = rate[rows, idx]
     T10 = 1.0 / (inv_T0 * g.V_Tig[idx])
-    burn = np.clip(1.0 + p.strat * p.T_A / (T10 * r10), p.burn_min, p.burn_max)
+    burn = np.clip(1.0 + p.strat * p.T_A / (T10 * rate[rows, idx]), p.burn_min, p.burn_max)
     I_end = integral[:, -1]
-    partial = (I_end < 1.0) | (ca10 > p.theta_partial)
-    I_eff = np.minimum(I_end, 1.0)
-    ca10 = np.where(partial, p.theta_partial + p.partial_span * (1.0 - I_eff), ca10)
-    burn = np.where(partial, p.partial_burn, burn)
+    c.partial = (I_end < 1.0) | (ca10 > p.theta_partial)
+    c.I_eff = np.minimum(I_end, 1.0)
+    c.ca10 = np.where(c.partial, p.theta_partial + p.partial_span * (1.0 - c.I_eff), ca10)
+    c.burn = np.where(c.partial, p.partial_burn, burn)
 
-    # 4) Wiebe burn and 5) combustion efficiency
-    dth_b = burn / 0.4455
-    th0 = ca10 - 0.2479 * dth_b
-    th50 = th0 + 0.4645 * dth_b
-    eta = p.eta_max / (1.0 + np.exp((th50 - p.theta_eta) / p.eta_width))
-    eta_partial = eta * I_eff**2
-    guard = partial & (eta_partial < p.eta_guard)
-    eta = np.where(partial, np.maximum(eta_partial, np.minimum(eta, p.eta_guard)), eta)
-    eta = np.minimum(eta, np.maximum(m_O2, 0.0) / (p.o2_per_fuel * np.maximum(m_f_main, 1e-12)))
-    Q_c = eta * m_f_main * p.LHV
-    y = np.maximum(g.theta[None, :] - th0[:, None], 0.0) / dth_b[:, None]
-    x_b = 1.0 - np.exp(-6.908 * y**3)
-    dQ_c = Q_c[:, None] * np.diff(x_b, axis=1, prepend=0.0)
-    Q_late = Q_c * (1.0 - x_b[:, -1])
 
-    # 6) pressure by the exact integrating factor d(pV^g) = (g-1) V^(g-1) dQ, two passes
-    p_start = p.p_ivc * (V_ivc / g.V[0]) ** p.k_c
-    K0 = p_start * g.V_gam[0]
+def _burn(p: EngineParams, g: _Geometry, c: _Cycle) -> None:
+    """4) Wiebe burn from CA10 and the 10-90 duration, 5) combustion efficiency (with the misfire guard)."""
+    dth_b = c.burn / WIEBE_Y10_90
+    c.th0 = c.ca10 - WIEBE_Y10 * dth_b
+    c.th50 = c.th0 + WIEBE_Y50 * dth_b
+    eta = p.eta_max / (1.0 + np.exp((c.th50 - p.theta_eta) / p.eta_width))
+    eta_partial = eta * c.I_eff**2
+    c.guard = c.partial & (eta_partial < p.eta_guard)
+    eta = np.where(c.partial, np.maximum(eta_partial, np.minimum(eta, p.eta_guard)), eta)
+    c.eta = np.minimum(eta, np.maximum(c.m_O2, 0.0) / (p.o2_per_fuel * np.maximum(c.m_f_main, 1e-12)))
+    Q_c = c.eta * c.m_f_main * p.LHV
+    y = np.maximum(g.theta[None, :] - c.th0[:, None], 0.0) / dth_b[:, None]
+    x_b = 1.0 - np.exp(-WIEBE_A * y**3)
+    c.dQ_c = Q_c[:, None] * np.diff(x_b, axis=1, prepend=0.0)
+    c.Q_late = Q_c * (1.0 - x_b[:, -1])
+
+
+def _pressure(p: EngineParams, g: _Geometry, c: _Cycle) -> None:
+    """6) Pressure by the exact integrating factor d(pV^g) = (g-1) V^(g-1) dQ, two passes (Woschni heat loss)."""
+    c.p_start = p.p_ivc * (c.V_ivc / g.V[0]) ** p.k_c
+    K0 = c.p_start * g.V_gam[0]
     gm1 = p.gamma - 1.0
     p_mot = K0[:, None] / g.V_gam
-    p_ad = (K0[:, None] + gm1 * np.cumsum(g.V_gam1 * dQ_c, axis=1)) / g.V_gam
-    w = p.woschni_C1 * g.S_p + p.woschni_C2 * (g.V_d * T_ivc / (p.p_ivc * V_ivc))[:, None] * (p_ad - p_mot)
-    T_gas = p_ad * g.V / (m_c * p.R)[:, None]
+    p_ad = (K0[:, None] + gm1 * np.cumsum(g.V_gam1 * c.dQ_c, axis=1)) / g.V_gam
+    w = p.woschni_C1 * g.S_p + p.woschni_C2 * (g.V_d * c.T_ivc / (p.p_ivc * c.V_ivc))[:, None] * (p_ad - p_mot)
+    T_gas = p_ad * g.V / (c.m_c * p.R)[:, None]
     h = p.woschni_C * p.bore**-0.2 * np.exp(
         0.8 * np.log(p_ad * 1e-3) - 0.55 * np.log(T_gas) + 0.8 * np.log(w)
     )
-    dQ_ht = h * g.A_wall * (T_gas - T_w[:, None]) * g.dt
-    pr = (K0[:, None] + gm1 * np.cumsum(g.V_gam1 * (dQ_c - dQ_ht), axis=1)) / g.V_gam
-    Pmax = pr.max(axis=1) * 1e-5
-    Rmax = np.diff(pr, axis=1).max(axis=1) / p.dtheta * 1e-5
+    c.dQ_ht = h * g.A_wall * (T_gas - c.T_w[:, None]) * g.dt
+    c.pr = (K0[:, None] + gm1 * np.cumsum(g.V_gam1 * (c.dQ_c - c.dQ_ht), axis=1)) / g.V_gam
 
-    # 7) work, IMEP, torque
-    W_comp = (p.p_ivc * V_ivc - p_start * g.V[0]) / (p.k_c - 1.0)
-    W_grid = 0.5 * (pr[:, 1:] + pr[:, :-1]) @ g.dV
-    p_end = pr[:, -1]
-    p_evo = p_end * (g.V[-1] / V_evo) ** p.k_e
-    W_exp = (p_end * g.V[-1] - p_evo * V_evo) / (p.k_e - 1.0)
-    W_pump = -(p.p_em - p.p_ivc) * (V_evo - V_evc) - p.zeta_nvo * (1.0 - p.eps_nvo) * Q_nvo
-    imep_pa = (W_comp + W_grid + W_exp + W_pump) / g.V_d
-    torque = p.n_cylinders * (imep_pa - p.fmep) * g.V_d / (4.0 * np.pi)
 
-    # 8) states for the next cycle
-    T_evo = p_evo * V_evo / (m_c * p.R)
-    T_bd_new = T_evo * (p.p_em / p_evo) ** ((p.k_bd - 1.0) / p.k_bd) + Q_late / (m_c * p.c_p)
-    m_u_new = (1.0 - eta) * m_f_main
-    y_O2_new = np.maximum(m_O2 - p.o2_per_fuel * eta * m_f_main, 0.0) / m_c
-    Q_loss_w = dQ_ht.sum(axis=1) * p.rpm / 120.0  # W (one cycle every 2 revolutions)
-    T_w_ss = p.T_w0 + p.R_th * (Q_loss_w - p.Q_ref)
-    T_w_new = T_w + (T_w_ss - T_w) / p.wall_tau
-    new_state = np.stack([T_bd_new, m_u_new, y_O2_new, m_c, T_w_new], axis=1)
+def _work(p: EngineParams, g: _Geometry, c: _Cycle) -> None:
+    """7) Work of compression, the resolved window, expansion to EVO and pumping: IMEP [Pa] and brake torque [N m]."""
+    W_comp = (p.p_ivc * c.V_ivc - c.p_start * g.V[0]) / (p.k_c - 1.0)
+    W_grid = 0.5 * (c.pr[:, 1:] + c.pr[:, :-1]) @ g.dV
+    p_end = c.pr[:, -1]
+    c.p_evo = p_end * (g.V[-1] / c.V_evo) ** p.k_e
+    W_exp = (p_end * g.V[-1] - c.p_evo * c.V_evo) / (p.k_e - 1.0)
+    W_pump = -(p.p_em - p.p_ivc) * (c.V_evo - c.V_evc) - p.zeta_nvo * (1.0 - p.eps_nvo) * c.Q_nvo
+    c.imep_pa = (W_comp + W_grid + W_exp + W_pump) / g.V_d
+    c.torque = p.n_cylinders * (c.imep_pa - p.fmep) * g.V_d / (4.0 * np.pi)
 
-    z = np.stack([imep_pa * 1e-5, -th50, Pmax, Rmax, torque, lam], axis=1)
-    info = {
-        "T_ivc": T_ivc,
-        "x_r": m_r / m_c,
-        "eta_c": eta,
-        "burn_10_90": burn,
-        "ca10": ca10,
-        "partial": partial,
-        "guard": guard,
-        "Q_nvo": Q_nvo,
-        "T_w": T_w_new,
-        "Q_loss_W": Q_loss_w,
-    }
+
+def _next_state(p: EngineParams, c: _Cycle) -> np.ndarray:
+    """8) The carried states for the next cycle (B, 5), in the order of STATE_NAMES."""
+    T_evo = c.p_evo * c.V_evo / (c.m_c * p.R)
+    T_bd_new = T_evo * (p.p_em / c.p_evo) ** ((p.k_bd - 1.0) / p.k_bd) + c.Q_late / (c.m_c * p.c_p)
+    m_u_new = (1.0 - c.eta) * c.m_f_main
+    y_O2_new = np.maximum(c.m_O2 - p.o2_per_fuel * c.eta * c.m_f_main, 0.0) / c.m_c
+    c.Q_loss_w = c.dQ_ht.sum(axis=1) * p.rpm / 120.0  # W (one cycle every 2 revolutions)
+    T_w_ss = p.T_w0 + p.R_th * (c.Q_loss_w - p.Q_ref)
+    c.T_w_new = c.T_w + (T_w_ss - c.T_w) / p.wall_tau
+    return np.stack([T_bd_new, m_u_new, y_O2_new, c.m_c, c.T_w_new], axis=1)
+
+
+def cycle(
+    p: EngineParams,
+    g: _Geometry,
+    u: np.ndarray,
+    state: np.ndarray,
+    fuel_noise: np.ndarray | None = None,
+    at_noise: np.ndarray | None = None,
+    atau_noise: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray, dict[str, np.ndarray]]:
+    """One engine cycle for a batch: (u (B,3), state (B,5)) -> (z_true (B,6), state', info)."""
+    T_bd, m_u, y_O2, m_c_prev, T_w = state.T
+    FM = u[:, 0]
+    m_f = p.kappa_fm * 1e-6 * FM
+    if fuel_noise is not None:
+        m_f = m_f * (1.0 + fuel_noise)
+    c = _Cycle(FM=FM, EVC=u[:, 1], SOI=u[:, 2], T_bd=T_bd, m_u=m_u, y_O2=y_O2, m_c_prev=m_c_prev, T_w=T_w, m_f=m_f)
+    _nvo(p, g, c)
+    _mixing(p, c, at_noise)
+    _ignition(p, g, c, atau_noise)
+    _burn(p, g, c)
+    _pressure(p, g, c)
+    Pmax = c.pr.max(axis=1) * 1e-5
+    Rmax = np.diff(c.pr, axis=1).max(axis=1) / p.dtheta * 1e-5
+    _work(p, g, c)
+    new_state = _next_state(p, c)
+    z = np.stack([c.imep_pa * 1e-5, -c.th50, Pmax, Rmax, c.torque, c.lam], axis=1)
+    info = {"T_ivc": c.T_ivc, "x_r": c.m_r / c.m_c, "eta_c": c.eta, "burn_10_90": c.burn, "ca10": c.ca10,
+            "partial": c.partial, "guard": c.guard, "Q_nvo": c.Q_nvo, "T_w": c.T_w_new, "Q_loss_W": c.Q_loss_w}
     return z, new_state, info
 
 
 @lru_cache(maxsize=16)
 def _nominal_state_cached(params: EngineParams, n_cycles: int) -> tuple[float, ...]:
     g = _geometry(params)
-    s = np.array([[900.0, 3e-7, 0.05, 4e-4, params.T_w0]])
+    s = np.array([[*INITIAL_STATE, params.T_w0]])
     u = U_NOMINAL[None, :]
     for _ in range(n_cycles):
         _, s, _ = cycle(params, g, u, s)
@@ -456,11 +486,6 @@ def steady_state(u: np.ndarray, params: EngineParams | None = None, n_cycles: in
     return z[0] if np.ndim(u) == 1 else z
 
 
-def with_params(params: EngineParams, **changes) -> EngineParams:
-    """A copy of ``params`` with some fields changed (a thin, typed ``replace``)."""
-    return replace(params, **changes)
-
-
 __all__ = [
     "EngineParams",
     "VirtualEngine",
@@ -469,5 +494,4 @@ __all__ = [
     "cycle",
     "nominal_state",
     "steady_state",
-    "with_params",
 ]

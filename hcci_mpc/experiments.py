@@ -29,7 +29,21 @@ from . import __version__
 from .engine import EngineParams, VirtualEngine
 from .exceptions import DataFileError, InputRangeError
 from .io import atomic_write_npz, atomic_write_text
-from .signals import INPUT_NAMES, INPUT_UNITS, OUTPUT_NAMES, OUTPUT_UNITS, U_MAX, U_MIN, U_NOMINAL
+from .signals import (
+    CA50,
+    EVC,
+    FM,
+    IMEP,
+    INPUT_NAMES,
+    INPUT_UNITS,
+    N_INPUTS,
+    N_OUTPUTS,
+    OUTPUT_NAMES,
+    OUTPUT_UNITS,
+    U_MAX,
+    U_MIN,
+    U_NOMINAL,
+)
 
 PROTOCOLS = ("closed-loop", "open-loop")
 DEFAULT_PROTOCOL = "closed-loop"
@@ -133,40 +147,10 @@ def run_experiment(
     z = eng.step(U_NOMINAL)
     for _ in range(max(1, warmup) - 1):
         z = eng.step(U_NOMINAL)
-    U = np.empty((n_cycles, 3))
-    Z = np.empty((n_cycles, 6))
-    ref = None
     if protocol == "open-loop":
-        U[:] = aprbs(n_cycles, U_MIN, U_MAX, st.hold_min, st.hold_max, rng)
-        for k in range(n_cycles):
-            Z[k] = z
-            z = eng.step(U[k])
+        U, Z, ref = _open_loop(eng, z, n_cycles, st, rng)
     else:
-        ref = aprbs(
-            n_cycles,
-            [st.imep_ref[0], st.ca50_ref[0]],
-            [st.imep_ref[1], st.ca50_ref[1]],
-            st.ref_hold[0],
-            st.ref_hold[1],
-            rng,
-        )
-        soi = aprbs(n_cycles, st.soi_dither[0], st.soi_dither[1], st.hold_min, st.hold_max, rng)[:, 0]
-        integ = np.array(U_NOMINAL[:2], dtype=float)  # integrator states, FM and EVC
-        for k in range(n_cycles):
-            Z[k] = z
-            e_imep = ref[k, 0] - z[0]
-            e_ca50 = ref[k, 1] - z[1]
-            fm = integ[0] + st.kp_fm * e_imep
-            evc = integ[1] + st.kp_evc * e_ca50
-            u = np.array([fm, evc, soi[k]])
-            u_sat = np.clip(u, U_MIN, U_MAX)
-            # conditional integration (anti-windup): integrate only while unsaturated
-            if u_sat[0] == u[0]:
-                integ[0] = np.clip(integ[0] + st.ki_fm * e_imep, U_MIN[0], U_MAX[0])
-            if u_sat[1] == u[1]:
-                integ[1] = np.clip(integ[1] + st.ki_evc * e_ca50, U_MIN[1], U_MAX[1])
-            U[k] = u_sat
-            z = eng.step(u_sat)
+        U, Z, ref = _closed_loop(eng, z, n_cycles, st, rng)
     meta = {
         "protocol": protocol,
         "seed": int(seed),
@@ -178,6 +162,42 @@ def run_experiment(
         "protocol_settings": _settings_dict(st),
     }
     return Dataset(U, Z, meta, ref)
+
+
+def _open_loop(eng: VirtualEngine, z: np.ndarray, n_cycles: int, st: ProtocolSettings,
+               rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, None]:
+    """A-PRBS on all three actuators over the box."""
+    U = aprbs(n_cycles, U_MIN, U_MAX, st.hold_min, st.hold_max, rng)
+    Z = np.empty((n_cycles, N_OUTPUTS))
+    for k in range(n_cycles):
+        Z[k] = z
+        z = eng.step(U[k])
+    return U, Z, None
+
+
+def _closed_loop(eng: VirtualEngine, z: np.ndarray, n_cycles: int, st: ProtocolSettings,
+                 rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A-PRBS references of IMEP and CA50 to PI loops (FM, EVC; anti-windup), SOI an A-PRBS dither."""
+    ref = aprbs(n_cycles, [st.imep_ref[0], st.ca50_ref[0]], [st.imep_ref[1], st.ca50_ref[1]],
+                st.ref_hold[0], st.ref_hold[1], rng)
+    soi = aprbs(n_cycles, st.soi_dither[0], st.soi_dither[1], st.hold_min, st.hold_max, rng)[:, 0]
+    U = np.empty((n_cycles, N_INPUTS))
+    Z = np.empty((n_cycles, N_OUTPUTS))
+    integ = np.array(U_NOMINAL[:2], dtype=float)  # integrator states, FM and EVC
+    for k in range(n_cycles):
+        Z[k] = z
+        e_imep = ref[k, 0] - z[IMEP]
+        e_ca50 = ref[k, 1] - z[CA50]
+        u = np.array([integ[0] + st.kp_fm * e_imep, integ[1] + st.kp_evc * e_ca50, soi[k]])
+        u_sat = np.clip(u, U_MIN, U_MAX)
+        # conditional integration (anti-windup): integrate only while unsaturated
+        if u_sat[FM] == u[FM]:
+            integ[0] = np.clip(integ[0] + st.ki_fm * e_imep, U_MIN[FM], U_MAX[FM])
+        if u_sat[EVC] == u[EVC]:
+            integ[1] = np.clip(integ[1] + st.ki_evc * e_ca50, U_MIN[EVC], U_MAX[EVC])
+        U[k] = u_sat
+        z = eng.step(u_sat)
+    return U, Z, ref
 
 
 def _settings_dict(st: ProtocolSettings) -> dict:

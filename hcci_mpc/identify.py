@@ -124,24 +124,9 @@ def _log(msg: str, t0: float) -> None:
     print(f"[identify {time.perf_counter() - t0:6.1f} s] {msg}", file=sys.stderr, flush=True)
 
 
-def identify(
-    out_dir: Path | str,
-    settings: IdentifySettings | None = None,
-    *,
-    params: EngineParams | None = None,
-    write_data: bool = True,
-    plots: bool = True,
-    quiet: bool = False,
-) -> dict:
-    """Run the whole identification and write its files into ``out_dir``; returns the summary dict."""
-    st = settings or IdentifySettings()
-    st.validate()
-    params = params or EngineParams()
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    t0 = time.perf_counter()
-    log = (lambda m: None) if quiet else (lambda m: _log(m, t0))
-
+def _experiments(st: IdentifySettings, params: EngineParams, out: Path, write_data: bool,
+                 log: Callable[[str], None]) -> dict[str, dict[str, Dataset]]:
+    """The data sets of the chosen protocol (and of the other one, for the comparison), written if asked."""
     protocols = [st.protocol] + ([p for p in PROTOCOLS if p != st.protocol] if st.compare_protocols else [])
     data: dict[str, dict[str, Dataset]] = {}
     for i, prot in enumerate(protocols):
@@ -150,74 +135,130 @@ def identify(
         # the window before it, so the MSAP run has max(order) more rows than predicted cycles
         sizes = {**st.sizes, "msap": int(st.sizes["msap"]) + max(st.cv_order)}
         data[prot] = make_datasets(prot, st.seed + 10 * i, sizes, params=params)
-    d = data[st.protocol]
-    train, test, msap = d["train"], d["test"], d["msap"]
     if write_data:
         for prot, sets in data.items():
             for name, ds in sets.items():
                 save_dataset(ds, out / "data" / f"{prot}_{name}")
         log(f"data sets written to {out / 'data'}")
+    return data
 
+
+def _validate(model: ELM, arx: ARX, d: dict[str, Dataset], horizon: int, sigma: np.ndarray) -> dict[str, Any]:
+    """One-step and multi-step RMSE of the ELM and the ARX baseline, and the measurement-noise floor."""
+    test, msap = d["test"], d["msap"]
+    r600, windows = multistep_rmse(model, msap, horizon)
+    return {
+        "rmse_one_step": model.score(test.u, test.z),
+        "rmse_600_step": r600,
+        "rmse_arx_one_step": rmse_scaled(test.z[arx.order :], arx.predict(test.u, test.z), model.z_min_, model.z_max_),
+        "rmse_arx_600_step": multistep_rmse(arx, msap, horizon, model.z_min_, model.z_max_)[0],
+        "noise_floor": noise_floor(sigma, model.z_min_, model.z_max_),
+        "windows": windows,
+    }
+
+
+def _protocol_comparison(model: ELM, hp: dict[str, Any], data: dict[str, dict[str, Dataset]],
+                         st: IdentifySettings) -> list[dict[str, Any]]:
+    """Each protocol's model on each protocol's test and MSAP sets (scaled like the chosen model)."""
+    out = []
+    for prot in data:
+        m = model if prot == st.protocol else ELM(**hp, random_state=st.elm_seed).fit(data[prot]["train"].u,
+                                                                                         data[prot]["train"].z)
+        for tp in data:
+            te, ms = data[tp]["test"], data[tp]["msap"]
+            out.append({
+                "trained_on": prot,
+                "tested_on": tp,
+                "rmse_one_step": rmse_scaled(te.z[m.order :], m.predict(te.u, te.z), model.z_min_, model.z_max_),
+                "rmse_600_step": multistep_rmse(m, ms, st.horizon, model.z_min_, model.z_max_)[0],
+            })
+    return out
+
+
+def _export(model: ELM, out: Path, data: dict[str, dict[str, Dataset]], st: IdentifySettings) -> dict[str, Any]:
+    """elm.json (with seeds and the training-data hash) and the two CasADi files; returns the seeds."""
+    seeds = {
+        "datasets": {prot: {name: ds.meta["seed"] for name, ds in sets.items()} for prot, sets in data.items()},
+        "elm_random_state": st.elm_seed,
+    }
+    model.save(out / "elm.json", seeds=seeds, train_data_sha256=data[st.protocol]["train"].content_hash(),
+               protocol=st.protocol)
+    f, jac = model.to_casadi()
+    f.save(str(out / "elm.casadi"))
+    jac.save(str(out / "elm_jacobian.casadi"))
+    return seeds
+
+
+def identify(
+    out_dir: Path | str,
+    settings: IdentifySettings | None = None,
+    *,
+    params: EngineParams | None = None,
+    write_data: bool = True,
+    plots: bool = True,
+    quiet: bool = False,
+) -> dict[str, Any]:
+    """Run the whole identification and write its files into ``out_dir``; returns the summary dict."""
+    st = settings or IdentifySettings()
+    st.validate()
+    params = params or EngineParams()
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    log: Callable[[str], None] = (lambda m: None) if quiet else (lambda m: _log(m, t0))
+    data = _experiments(st, params, out, write_data, log)
+    train = data[st.protocol]["train"]
     log("cross-validation")
     cv = cross_validate(train, st, log)
     best = next(r for r in cv if r["best"])
     hp: dict[str, Any] = (dict(PAPER_HYPERPARAMETERS) if st.select == "paper"
                           else {k: best[k] for k in ("n_hidden", "ridge", "order")})
-
     log(f"final fit {hp}")
     model = ELM(**hp, random_state=st.elm_seed).fit(train.u, train.z)
     arx = ARX(order=hp["order"]).fit(train.u, train.z)
-    sigma = np.asarray(params.sigma_meas)
-
-    r1 = model.score(test.u, test.z)
-    r600, windows = multistep_rmse(model, msap, st.horizon)
-    a1 = rmse_scaled(test.z[arx.order :], arx.predict(test.u, test.z), model.z_min_, model.z_max_)
-    a600, _ = multistep_rmse(arx, msap, st.horizon, model.z_min_, model.z_max_)
-    floor = noise_floor(sigma, model.z_min_, model.z_max_)
-
+    v = _validate(model, arx, data[st.protocol], st.horizon, np.asarray(params.sigma_meas))
+    windows = v.pop("windows")
     comparison = []
     if st.compare_protocols:
         log("protocol comparison")
-        for prot in protocols:
-            m = model if prot == st.protocol else ELM(**hp, random_state=st.elm_seed).fit(data[prot]["train"].u, data[prot]["train"].z)
-            for tp in protocols:
-                te = data[tp]["test"]
-                ms = data[tp]["msap"]
-                comparison.append(
-                    {
-                        "trained_on": prot,
-                        "tested_on": tp,
-                        "rmse_one_step": rmse_scaled(te.z[m.order :], m.predict(te.u, te.z), model.z_min_, model.z_max_),
-                        "rmse_600_step": multistep_rmse(m, ms, st.horizon, model.z_min_, model.z_max_)[0],
-                    }
-                )
-
+        comparison = _protocol_comparison(model, hp, data, st)
     log("export: JSON model and CasADi functions")
-    data_hash = train.content_hash()
-    seeds = {
-        "datasets": {prot: {name: ds.meta["seed"] for name, ds in sets.items()} for prot, sets in data.items()},
-        "elm_random_state": st.elm_seed,
-    }
-    model.save(out / "elm.json", seeds=seeds, train_data_sha256=data_hash, protocol=st.protocol)
-    f, jac = model.to_casadi()
-    f.save(str(out / "elm.casadi"))
-    jac.save(str(out / "elm_jacobian.casadi"))
+    seeds = _export(model, out, data, st)
+    summary = _summary(st, params, model, hp, cv, best, v, comparison, seeds, train.content_hash())
+    atomic_write_text(out / "identification.json", json.dumps(summary, indent=1))
+    if plots:
+        log("plots and report")
+        from .plots import plot_identification_data, plot_multistep
 
-    summary = {
+        plot_multistep(windows, out / "plots", model.order)
+        plot_identification_data(train, out / "plots" / "aprbs_data.png")
+    from .report_identification import write_report
+
+    write_report(summary, out / "report.md", with_plots=plots)
+    summary["wall_time_s"] = time.perf_counter() - t0
+    log(f"done in {summary['wall_time_s']:.1f} s: {out}")
+    return summary
+
+
+def _summary(st: IdentifySettings, params: EngineParams, model: ELM, hp: dict[str, Any], cv: list[dict[str, Any]],
+             best: dict[str, Any], v: dict[str, Any], comparison: list[dict[str, Any]], seeds: dict[str, Any],
+             data_hash: str) -> dict[str, Any]:
+    """identification.json: figures, CV table, seeds, scaling bounds, files (key order is the file's)."""
+    return {
         "package_version": __version__,
         "protocol": st.protocol,
         "seeds": seeds,
-        "sizes": {k: int(v) for k, v in st.sizes.items()},
+        "sizes": {k: int(x) for k, x in st.sizes.items()},
         "horizon": st.horizon,
         "hyperparameters": {**hp, "activation": "sigmoid", "selected_by": st.select},
         "cv_best": {k: best[k] for k in ("n_hidden", "ridge", "order", "rmse_cv")},
         "cv_table": cv,
-        "rmse_one_step": r1,
-        "rmse_600_step": r600,
-        "rmse_ratio_600_to_one_step": r600 / r1,
-        "rmse_arx_one_step": a1,
-        "rmse_arx_600_step": a600,
-        "noise_floor": floor,
+        "rmse_one_step": v["rmse_one_step"],
+        "rmse_600_step": v["rmse_600_step"],
+        "rmse_ratio_600_to_one_step": v["rmse_600_step"] / v["rmse_one_step"],
+        "rmse_arx_one_step": v["rmse_arx_one_step"],
+        "rmse_arx_600_step": v["rmse_arx_600_step"],
+        "noise_floor": v["noise_floor"],
         "paper": {"rmse_one_step": PAPER_RMSE["one_step"], "rmse_600_step": PAPER_RMSE["600_step"], "n_params": 320},
         "n_params": model.n_params_,
         "protocol_comparison": comparison,
@@ -233,19 +274,6 @@ def identify(
         "engine_params": params.to_dict(),
         "settings": _settings_json(st),
     }
-    atomic_write_text(out / "identification.json", json.dumps(summary, indent=1))
-    if plots:
-        log("plots and report")
-        from .plots import plot_identification_data, plot_multistep
-
-        plot_multistep(windows, out / "plots", model.order)
-        plot_identification_data(train, out / "plots" / "aprbs_data.png")
-    from .report_identification import write_report
-
-    write_report(summary, out / "report.md", with_plots=plots)
-    summary["wall_time_s"] = time.perf_counter() - t0
-    log(f"done in {summary['wall_time_s']:.1f} s: {out}")
-    return summary
 
 
 def _settings_json(st: IdentifySettings) -> dict:

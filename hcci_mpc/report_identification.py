@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 from .io import atomic_write_text
 
@@ -11,10 +12,10 @@ def _f(x: float, nd: int = 4) -> str:
     return f"{x:.{nd}f}"
 
 
-def write_report(s: dict, path: Path | str, with_plots: bool = True) -> None:
-    """Write ``report.md`` from an :func:`hcci_mpc.identify.identify` summary."""
+def _accuracy(s: dict[str, Any]) -> list[str]:
+    """Title, model and the prediction-accuracy table beside the paper's figures."""
     hp = s["hyperparameters"]
-    lines = [
+    return [
         "# ELM identification of the virtual HCCI engine",
         "",
         f"Package {s['package_version']}; protocol **{s['protocol']}**; sizes {s['sizes']} cycles; "
@@ -38,6 +39,12 @@ def write_report(s: dict, path: Path | str, with_plots: bool = True) -> None:
         "so the reachable floor lies above it. The paper's figures are on real-engine data with its "
         "own scaling ranges, so they are reference points, not targets.",
         "",
+    ]
+
+
+def _tables(s: dict[str, Any]) -> list[str]:
+    """Protocol comparison, cross-validation table and scaling bounds."""
+    lines = [
         "## Protocols compared (same hyper-parameters; scaled with the default model's training ranges)",
         "",
         "| trained on | tested on | one-step | multi-step |",
@@ -68,6 +75,12 @@ def write_report(s: dict, path: Path | str, with_plots: bool = True) -> None:
         lines.append(f"| {n} | {lo:.4g} | {hi:.4g} |")
     for n, lo, hi in zip(s["output_names"], s["z_min"], s["z_max"]):
         lines.append(f"| {n} | {lo:.4g} | {hi:.4g} |")
+    return lines
+
+
+def write_report(s: dict[str, Any], path: Path | str, with_plots: bool = True) -> None:
+    """Write ``report.md`` from an :func:`hcci_mpc.identify.identify` summary."""
+    lines = _accuracy(s) + _tables(s)
     if with_plots:
         lines += ["", "## Figures", "", "![identification data](plots/aprbs_data.png)", ""]
         n_windows = s["sizes"]["msap"] // s["horizon"]

@@ -32,6 +32,136 @@ import numpy as np
 from hcci_mpc.qp import INFEASIBLE, MAX_ITER, QP, SOLVED, Solution, WarmStart
 
 NAME = "dual-gradient-fast"
+Iterate = tuple[np.ndarray, np.ndarray, np.ndarray]  # (x, scaled multipliers y, scaled residual g = Gs x - hs)
+
+
+class _ScaledDual:
+    """Setup: the Jacobi-scaled dual of one QP, and the tests every phase uses."""
+
+    def __init__(self, qp: QP, precondition: bool, eps_primal: float, eps_gap: float, eps_inf: float) -> None:
+        self.qp = qp
+        P, q, G, h = qp.P, qp.q, qp.G, qp.h
+        Lc = np.linalg.cholesky(P)
+        rhs = np.linalg.solve(P, np.column_stack([G.T, q]))
+        PinvGt, self.Pinv_q = rhs[:, :-1], rhs[:, -1]
+        if precondition:
+            d = np.einsum("ij,ji->i", G, PinvGt)
+            self.D = 1.0 / np.sqrt(np.maximum(d, 1e-300))
+        else:
+            self.D = np.ones(qp.m)
+        self.Gs, self.hs = G * self.D[:, None], h * self.D
+        self.Bs = PinvGt * self.D  # P^-1 Gs'
+        K = np.linalg.solve(Lc, self.Gs.T)  # L^-1 Gs', so Gs P^-1 Gs' = K'K
+        self.L = float(np.linalg.eigvalsh(K @ K.T)[-1])
+        self.G_norm, self.h_norm = float(np.max(np.abs(G))), float(np.max(np.abs(h))) + 1.0
+        self.eps_primal, self.eps_gap, self.eps_inf = eps_primal, eps_gap, eps_inf
+
+    def primal(self, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """x(y) = -P^-1 (q + Gs'y) and its scaled residual."""
+        x = -self.Pinv_q - self.Bs @ y
+        return x, self.Gs @ x - self.hs
+
+    def converged(self, x: np.ndarray, y: np.ndarray, g: np.ndarray) -> bool:
+        """The stopping rule of the paper's method: primal infeasibility and relative duality gap."""
+        J = 0.5 * (self.qp.q @ x) - 0.5 * (y @ (g + self.hs))
+        return bool(np.max(g / self.D) <= self.eps_primal and abs(y @ g) <= self.eps_gap * max(1.0, abs(J)))
+
+    def initial_y(self, warm_start: WarmStart | None) -> np.ndarray:
+        """Warm multipliers (scaled), or zeros with a soft QP's slack rows at their l1 weight."""
+        qp = self.qp
+        if warm_start is not None and warm_start.y is not None:
+            return np.maximum(warm_start.y, 0.0) / self.D
+        y = np.zeros(qp.m)
+        sb = qp.block("slack")
+        if sb is not None and sb.stop - sb.start == qp.n - qp.n_du:
+            # soft QP: at an inactive soft row the slack's own row carries the whole l1
+            # weight (stationarity in the slack: mu = rho), so start those multipliers there
+            y[sb.rows] = np.maximum(qp.q[qp.n_du :], 0.0) / self.D[sb.rows]
+        return y
+
+    def polished(self, active: np.ndarray) -> Iterate | None:
+        """Polish: an exact solve on an identified active set, returned only if it passes the KKT test."""
+        if not 0 < active.size <= self.qp.n:
+            return None
+        GA = self.Gs[active]
+        try:
+            lam = np.linalg.solve(GA @ self.Bs[:, active], -(self.hs[active] + GA @ self.Pinv_q))
+        except np.linalg.LinAlgError:
+            return None
+        if np.min(lam) < 0.0:
+            return None
+        yp = np.zeros(self.qp.m)
+        yp[active] = lam
+        xp = -self.Pinv_q - self.Bs[:, active] @ lam
+        gp = self.Gs @ xp - self.hs
+        return (xp, yp, gp) if self.converged(xp, yp, gp) else None
+
+    def warm_polish(self, x: np.ndarray, y: np.ndarray, g: np.ndarray, polish: bool) -> Iterate | None:
+        """Before iterating: the start itself, the warm start's active set, then the unconstrained optimum."""
+        if self.converged(x, y, g):
+            return x, y, g
+        if not polish:
+            return None
+        y_ws = np.flatnonzero(y > 0.0)
+        start = self.polished(y_ws) if y_ws.size else None
+        if start is None:
+            x0 = -self.Pinv_q
+            g0 = self.Gs @ x0 - self.hs
+            y0 = np.zeros(self.qp.m)
+            start = (x0, y0, g0) if self.converged(x0, y0, g0) else None
+        return start
+
+    def infeasible(self, dl: np.ndarray, it: int, check_every: int) -> bool:
+        """Certificate: a Farkas direction d >= 0 (the increment itself, not only its positive part), G'd ~ 0, h'd < 0."""
+        d = np.maximum(dl, 0.0)
+        dn = float(np.max(d))
+        return bool(
+            dn > 0
+            and it >= 5 * check_every
+            and -float(np.min(dl)) <= self.eps_inf * dn
+            and np.max(np.abs(self.qp.G.T @ d)) <= self.eps_inf * dn * self.G_norm
+            and self.qp.h @ d < -self.eps_inf * dn * self.h_norm
+        )
+
+
+def _iterate(sd: _ScaledDual, x: np.ndarray, y: np.ndarray, g: np.ndarray, n_iter: int, check: bool,
+             accelerate: bool, restart: bool, polish: bool, check_every: int) -> tuple[Iterate, str, int, int]:
+    """Iterate: GPAD with adaptive restart, periodic polishing and the infeasibility test."""
+    inv_L = 1.0 / sd.L
+    y_prev, g_prev, y_check = y, g, y
+    theta = theta_prev = 1.0
+    status, it, restarts, last_active = MAX_ITER, 0, 0, None
+    for it in range(1, n_iter + 1):
+        beta = theta * (1.0 / theta_prev - 1.0) if accelerate else 0.0
+        w = y + beta * (y - y_prev)
+        gw = g + beta * (g - g_prev)  # x(w), g(w) are affine in w
+        y_new = np.maximum(w + inv_L * gw, 0.0)
+        x_new, g_new = sd.primal(y_new)
+        if accelerate and restart and (y_new - w) @ (y_new - y) < 0.0:
+            theta = theta_prev = 1.0
+            restarts += 1
+        else:
+            theta_prev, theta = theta, 0.5 * (np.sqrt(theta**4 + 4.0 * theta**2) - theta**2)
+        y_prev, g_prev, y, g, x = y, g, y_new, g_new, x_new
+        if not check:
+            continue
+        if sd.converged(x, y, g):
+            return (x, y, g), SOLVED, it, restarts
+        if polish and it % check_every == 0:
+            active = np.flatnonzero(y > 0.0)
+            if last_active is not None and np.array_equal(active, last_active):
+                p = sd.polished(active)
+                if p is not None:
+                    return p, SOLVED, it, restarts
+            last_active = active
+        if it % (2 * check_every) == 0:
+            dl = (y - y_check) * sd.D
+            y_check = y
+            if sd.infeasible(dl, it, check_every):
+                return (x, y, g), INFEASIBLE, it, restarts
+    if not check and sd.converged(x, y, g):
+        status = SOLVED
+    return (x, y, g), status, it, restarts
 
 
 def solve(
@@ -51,130 +181,15 @@ def solve(
 ) -> Solution:
     """GPAD + restart + Jacobi; returns ``infeasible`` on a Farkas certificate."""
     t0 = time.perf_counter()
-    P, q, G, h = qp.P, qp.q, qp.G, qp.h
-    Lc = np.linalg.cholesky(P)
-    rhs = np.linalg.solve(P, np.column_stack([G.T, q]))
-    PinvGt, Pinv_q = rhs[:, :-1], rhs[:, -1]
-    if precondition:
-        d = np.einsum("ij,ji->i", G, PinvGt)
-        D = 1.0 / np.sqrt(np.maximum(d, 1e-300))
-    else:
-        D = np.ones(qp.m)
-    Gs, hs = G * D[:, None], h * D
-    Bs = PinvGt * D  # P^-1 Gs'
-    K = np.linalg.solve(Lc, Gs.T)  # L^-1 Gs', so Gs P^-1 Gs' = K'K
-    L = float(np.linalg.eigvalsh(K @ K.T)[-1])
-    inv_L = 1.0 / L
-    G_norm, h_norm = float(np.max(np.abs(G))), float(np.max(np.abs(h))) + 1.0
-
-    if warm_start is not None and warm_start.y is not None:
-        y = np.maximum(warm_start.y, 0.0) / D
-    else:
-        y = np.zeros(qp.m)
-        sb = qp.block("slack")
-        if sb is not None and sb.stop - sb.start == qp.n - qp.n_du:
-            # soft QP: at an inactive soft row the slack's own row carries the whole l1
-            # weight (stationarity in the slack: mu = rho), so start those multipliers there
-            y[sb.rows] = np.maximum(q[qp.n_du :], 0.0) / D[sb.rows]
-    x = -Pinv_q - Bs @ y
-    g = Gs @ x - hs
-    y_prev, g_prev = y, g
-    theta = theta_prev = 1.0
-    n_iter = max_iter if fixed_iterations is None else int(fixed_iterations)
+    sd = _ScaledDual(qp, precondition, eps_primal, eps_gap, eps_inf)
+    y = sd.initial_y(warm_start)
+    x, g = sd.primal(y)
     check = fixed_iterations is None
-    y_check = y
-    status, it, restarts = MAX_ITER, 0, 0
-
-    def converged(x, y, g) -> bool:
-        J = 0.5 * (q @ x) - 0.5 * (y @ (g + hs))
-        return np.max(g / D) <= eps_primal and abs(y @ g) <= eps_gap * max(1.0, abs(J))
-
-    def polished(active: np.ndarray):
-        """Exact solve on the identified active set; returned only if it passes the KKT test."""
-        if not 0 < active.size <= qp.n:
-            return None
-        GA = Gs[active]
-        M = GA @ Bs[:, active]
-        try:
-            lam = np.linalg.solve(M, -(hs[active] + GA @ Pinv_q))
-        except np.linalg.LinAlgError:
-            return None
-        if np.min(lam) < 0.0:
-            return None
-        yp = np.zeros(qp.m)
-        yp[active] = lam
-        xp = -Pinv_q - Bs[:, active] @ lam
-        gp = Gs @ xp - hs
-        return (xp, yp, gp) if converged(xp, yp, gp) else None
-
-    last_active = None
-
-    start = None
-    if check:
-        if converged(x, y, g):
-            start = (x, y, g)
-        elif polish:
-            # the warm start's active set, then the unconstrained optimum, each checked exactly
-            y_ws = np.flatnonzero(y > 0.0)
-            start = polished(y_ws) if y_ws.size else None
-            if start is None:
-                x0 = -Pinv_q
-                g0 = Gs @ x0 - hs
-                y0 = np.zeros(qp.m)
-                start = (x0, y0, g0) if converged(x0, y0, g0) else None
+    n_iter = max_iter if fixed_iterations is None else int(fixed_iterations)
+    start = sd.warm_polish(x, y, g, polish) if check else None
     if start is not None:
-        x, y, g = start
-        status = SOLVED
+        (x, y, g), status, it, restarts = start, SOLVED, 0, 0
     else:
-        for it in range(1, n_iter + 1):
-            beta = theta * (1.0 / theta_prev - 1.0) if accelerate else 0.0
-            w = y + beta * (y - y_prev)
-            gw = g + beta * (g - g_prev)  # x(w), g(w) are affine in w
-            y_new = np.maximum(w + inv_L * gw, 0.0)
-            x_new = -Pinv_q - Bs @ y_new
-            g_new = Gs @ x_new - hs
-            if accelerate and restart and (y_new - w) @ (y_new - y) < 0.0:
-                theta = theta_prev = 1.0
-                restarts += 1
-            else:
-                theta_prev, theta = theta, 0.5 * (np.sqrt(theta**4 + 4.0 * theta**2) - theta**2)
-            y_prev, g_prev, y, g, x = y, g, y_new, g_new, x_new
-            if not check:
-                continue
-            if converged(x, y, g):
-                status = SOLVED
-                break
-            if polish and it % check_every == 0:
-                active = np.flatnonzero(y > 0.0)
-                if last_active is not None and np.array_equal(active, last_active):
-                    p = polished(active)
-                    if p is not None:
-                        x, y, g = p
-                        status = SOLVED
-                        break
-                last_active = active
-            if it % (2 * check_every) == 0:
-                dl = (y - y_check) * D
-                y_check = y
-                d = np.maximum(dl, 0.0)
-                dn = float(np.max(d))
-                # Farkas: d >= 0 (the increment itself, not only its positive part), G'd ~ 0, h'd < 0
-                if (
-                    dn > 0
-                    and it >= 5 * check_every
-                    and -float(np.min(dl)) <= eps_inf * dn
-                    and np.max(np.abs(G.T @ d)) <= eps_inf * dn * G_norm
-                    and h @ d < -eps_inf * dn * h_norm
-                ):
-                    status = INFEASIBLE
-                    break
-        if not check and converged(x, y, g):
-            status = SOLVED
-    return Solution(
-        x,
-        status,
-        iterations=it,
-        solve_time=time.perf_counter() - t0,
-        y=y * D,
-        extras={"L": L, "restarts": restarts},
-    )
+        (x, y, g), status, it, restarts = _iterate(sd, x, y, g, n_iter, check, accelerate, restart, polish, check_every)
+    return Solution(x, status, iterations=it, solve_time=time.perf_counter() - t0, y=y * sd.D,
+                    extras={"L": sd.L, "restarts": restarts})
