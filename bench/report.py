@@ -52,12 +52,13 @@ def _known() -> set[str]:
 
 
 def _intro(hdr: dict[str, Any]) -> list[str]:
-    budget = hdr["budget_ms"]
+    budget, machine = hdr["budget_ms"], hdr["machine"]
+    versions = ", ".join(f"{k} {v}" for k, v in hdr["versions"].items())
+    setup = f"{machine['cpu']}, {machine['cores']} cores, {machine['platform']}; BLAS threads {hdr['blas_threads']}"
     return [
         "# hcci-mpc bench report",
         "",
-        f"Commit `{hdr['commit']}`; {hdr['machine']['cpu']}, {hdr['machine']['cores']} cores, {hdr['machine']['platform']}; "
-        f"BLAS threads {hdr['blas_threads']}. Versions: " + ", ".join(f"{k} {v}" for k, v in hdr["versions"].items()) + ".",
+        f"Commit `{hdr['commit']}`; {setup}. Versions: {versions}.",
         f"Cases {hdr['cases']}, plants {hdr['plants']}, {hdr['cycles']} cycles each, seed {hdr['seed']}, "
         f"{'quick' if hdr['quick'] else 'full'} ladder. Budgets: {CYCLE_BUDGET_MS:g} ms (one cycle at 2500 rpm) and "
         f"{budget:g} ms (embedded). Shifted geometric means use s = {hdr['shift_us']:g} us (1 % of 48 ms).",

@@ -26,6 +26,7 @@ import numpy as np
 
 from . import __version__
 from .exceptions import InputRangeError, ModelFormatError, NotFittedError, ShapeError
+from .io import atomic_write_text, read_text
 
 ACTIVATIONS = ("sigmoid", "tanh")
 MODEL_FORMAT = "hcci-mpc/elm"
@@ -318,10 +319,8 @@ class ELM(_SequenceModel):
             **extra,
         }
 
-    def save(self, path: Path | str, **extra) -> None:
+    def save(self, path: Path | str, **extra: Any) -> None:
         """Write the model as JSON (atomically); ``extra`` adds fields such as seeds and data hash."""
-        from .io import atomic_write_text
-
         atomic_write_text(path, json.dumps(self.to_dict(**extra), indent=1))
 
     @classmethod
@@ -365,10 +364,9 @@ class ELM(_SequenceModel):
     @classmethod
     def load(cls, path: Path | str) -> ELM:
         """Load a JSON model written by :meth:`save`."""
+        text = read_text(path, "ELM model", ModelFormatError)
         try:
-            d = json.loads(Path(path).read_text())
-        except OSError as exc:
-            raise ModelFormatError(f"cannot read ELM model {path}: {exc}") from exc
+            d = json.loads(text)
         except json.JSONDecodeError as exc:
             raise ModelFormatError(f"ELM model {path} is not valid JSON: {exc}") from exc
         return cls.from_dict(d)

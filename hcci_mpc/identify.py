@@ -175,17 +175,22 @@ def _protocol_comparison(model: ELM, hp: dict[str, Any], data: dict[str, dict[st
     return out
 
 
+def export_model(model: ELM, out: Path | str, seeds: dict[str, Any], train_data_sha256: str, protocol: str) -> None:
+    """elm.json (with the seeds and the training-data hash) and the two CasADi files (CasADi's serialization)."""
+    out = Path(out)
+    model.save(out / "elm.json", seeds=seeds, train_data_sha256=train_data_sha256, protocol=protocol)
+    f, jac = model.to_casadi()
+    f.save(str(out / "elm.casadi"))
+    jac.save(str(out / "elm_jacobian.casadi"))
+
+
 def _export(model: ELM, out: Path, data: dict[str, dict[str, Dataset]], st: IdentifySettings) -> dict[str, Any]:
-    """elm.json (with seeds and the training-data hash) and the two CasADi files; returns the seeds."""
+    """Export the model with the seeds of every data set; returns the seeds."""
     seeds = {
         "datasets": {prot: {name: ds.meta["seed"] for name, ds in sets.items()} for prot, sets in data.items()},
         "elm_random_state": st.elm_seed,
     }
-    model.save(out / "elm.json", seeds=seeds, train_data_sha256=data[st.protocol]["train"].content_hash(),
-               protocol=st.protocol)
-    f, jac = model.to_casadi()
-    f.save(str(out / "elm.casadi"))
-    jac.save(str(out / "elm_jacobian.casadi"))
+    export_model(model, out, seeds, data[st.protocol]["train"].content_hash(), st.protocol)
     return seeds
 
 

@@ -36,6 +36,14 @@ def atomic_write_text(path: Path | str, text: str) -> None:
     atomic_write_bytes(Path(path), text.encode())
 
 
+def read_text(path: Path | str, what: str, error: type[Exception]) -> str:
+    """The text of a user's file; an unreadable file raises ``error`` naming what it is and why."""
+    try:
+        return Path(path).read_text()
+    except OSError as exc:
+        raise error(f"cannot read {what} {path}: {exc.strerror or exc}") from exc
+
+
 def atomic_write_npz(path: Path | str, arrays: dict[str, np.ndarray], compressed: bool = False) -> None:
     """Write arrays as an NPZ file, atomically."""
     buf = io.BytesIO()

@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Any
 
 from .exceptions import InputRangeError
+from .io import read_text
 from .signals import N_INPUTS, N_OUTPUTS, OUTPUT_NAMES, PAPER_NOISE_VAR, U_MAX, U_MIN
 
 CONSTRAINT_MODES = ("hard", "soft")
@@ -110,10 +111,9 @@ class MPCConfig:
             import tomllib
         else:  # Python 3.10
             import tomli as tomllib
+        text = read_text(path, "MPC config", InputRangeError)
         try:
-            data = tomllib.loads(Path(path).read_text())
-        except OSError as exc:
-            raise InputRangeError(f"cannot read MPC config {path}: {exc.strerror}") from exc
+            data = tomllib.loads(text)
         except tomllib.TOMLDecodeError as exc:
             raise InputRangeError(f"MPC config {path} is not valid TOML: {exc}") from exc
         return (base or cls()).replace(**data)

@@ -20,6 +20,23 @@ def _save(fig, path: Path) -> None:
     plt.close(fig)
 
 
+def _finish(fig: Any, axes: Any, title: str, path: Path, legend: dict[str, Any] | None = None) -> Path:
+    """The common end of every figure: tick size, legend (``legend=None``: none), title, cycle axis, PNG."""
+    for ax in axes:
+        ax.tick_params(labelsize=7)
+    if legend is not None:
+        axes[0].legend(fontsize=7, loc="upper right", **legend)
+    axes[0].set_title(title, fontsize=9)
+    axes[-1].set_xlabel("cycle")
+    fig.tight_layout()
+    _save(fig, path)
+    return path
+
+
+def _ylabel(ax: Any, name: str, unit: str) -> None:
+    ax.set_ylabel(f"{name}\n[{unit}]", fontsize=8)
+
+
 def plot_multistep(windows: list, out_dir: Path | str, order: int = 1) -> list[Path]:
     """One figure per multi-step window: measured (blue) and predicted (red) outputs, like the paper's Fig. 5."""
     paths = []
@@ -29,15 +46,9 @@ def plot_multistep(windows: list, out_dir: Path | str, order: int = 1) -> list[P
         for j, ax in enumerate(axes):
             ax.plot(k, zt[:, j], color="tab:blue", lw=0.7, label="data")
             ax.plot(k, zp[:, j], color="tab:red", lw=0.9, label=f"{len(zt)}-step prediction")
-            ax.set_ylabel(f"{OUTPUT_NAMES[j]}\n[{OUTPUT_UNITS[j]}]", fontsize=8)
-            ax.tick_params(labelsize=7)
-        axes[0].legend(fontsize=7, loc="upper right")
-        axes[0].set_title(f"Multi-step prediction of the ELM, unseen MSAP set {i + 1}", fontsize=9)
-        axes[-1].set_xlabel("cycle")
-        fig.tight_layout()
-        p = Path(out_dir) / f"msap_{i + 1}.png"
-        _save(fig, p)
-        paths.append(p)
+            _ylabel(ax, OUTPUT_NAMES[j], OUTPUT_UNITS[j])
+        title = f"Multi-step prediction of the ELM, unseen MSAP set {i + 1}"
+        paths.append(_finish(fig, axes, title, Path(out_dir) / f"msap_{i + 1}.png", legend={}))
     return paths
 
 
@@ -48,20 +59,15 @@ def plot_identification_data(ds, path: Path | str, n: int = 1000) -> Path:
     k = np.arange(n)
     for j, name in enumerate(INPUT_NAMES):
         axes[j].plot(k, ds.u[:n, j], color="tab:green", lw=0.8)
-        axes[j].set_ylabel(f"{name}\n[{INPUT_UNITS[j]}]", fontsize=8)
+        _ylabel(axes[j], name, INPUT_UNITS[j])
     for j, name in enumerate(OUTPUT_NAMES):
         ax = axes[len(INPUT_NAMES) + j]
         ax.plot(k, ds.z[:n, j], color="tab:blue", lw=0.6)
         if ds.reference is not None and j < 2:
             ax.plot(k, ds.reference[:n, j], color="k", lw=0.8, ls="--", label="reference")
-        ax.set_ylabel(f"{name}\n[{OUTPUT_UNITS[j]}]", fontsize=8)
-    for ax in axes:
-        ax.tick_params(labelsize=7)
-    axes[0].set_title(f"Identification data ({ds.meta.get('protocol', '?')} protocol), first {n} cycles", fontsize=9)
-    axes[-1].set_xlabel("cycle")
-    fig.tight_layout()
-    _save(fig, Path(path))
-    return Path(path)
+        _ylabel(ax, name, OUTPUT_UNITS[j])
+    title = f"Identification data ({ds.meta.get('protocol', '?')} protocol), first {n} cycles"
+    return _finish(fig, axes, title, Path(path))
 
 
 #: Closed-loop series by label: (z (K+1, 6) measured outputs, u (K, 3) applied inputs).
@@ -88,14 +94,8 @@ def _plot_states(series: Series, reference: np.ndarray, path: Path, title: str, 
     if rmax_limit is not None:
         axes[RMAX].axhline(rmax_limit, color="red", ls=":", lw=1.2, label=f"Rmax limit {rmax_limit:g}")
     for j, ax in enumerate(axes):
-        ax.set_ylabel(f"{OUTPUT_NAMES[j]}\n[{OUTPUT_UNITS[j]}]", fontsize=8)
-        ax.tick_params(labelsize=7)
-    axes[0].legend(fontsize=7, loc="upper right", ncol=3)
-    axes[0].set_title(f"{title}: states", fontsize=9)
-    axes[-1].set_xlabel("cycle")
-    fig.tight_layout()
-    _save(fig, path)
-    return path
+        _ylabel(ax, OUTPUT_NAMES[j], OUTPUT_UNITS[j])
+    return _finish(fig, axes, f"{title}: states", path, legend={"ncol": 3})
 
 
 def _plot_inputs(series: Series, path: Path, title: str, u_min: Any, u_max: Any) -> Path:
@@ -106,11 +106,5 @@ def _plot_inputs(series: Series, path: Path, title: str, u_min: Any, u_max: Any)
     for j, ax in enumerate(axes):
         ax.axhline(u_min[j], color="red", ls=":", lw=1.2)
         ax.axhline(u_max[j], color="red", ls=":", lw=1.2)
-        ax.set_ylabel(f"{INPUT_NAMES[j]}\n[{INPUT_UNITS[j]}]", fontsize=8)
-        ax.tick_params(labelsize=7)
-    axes[0].legend(fontsize=7, loc="upper right")
-    axes[0].set_title(f"{title}: inputs (actuator limits dotted red)", fontsize=9)
-    axes[-1].set_xlabel("cycle")
-    fig.tight_layout()
-    _save(fig, path)
-    return path
+        _ylabel(ax, INPUT_NAMES[j], INPUT_UNITS[j])
+    return _finish(fig, axes, f"{title}: inputs (actuator limits dotted red)", path, legend={})

@@ -13,6 +13,7 @@ import functools
 import os
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -93,35 +94,27 @@ class FunctionSession:
         return self.backend.solve(qp, warm_start=warm_start, **self.settings)
 
 
+@dataclass(frozen=True, repr=False)
 class Backend:
     """A named solver: ``solve`` (cold), ``session`` (stateful per closed loop), its accuracy ladder
     and the distributions whose versions the bench header records."""
 
-    def __init__(
-        self,
-        name: str,
-        solve_fn: Callable[..., Solution],
-        session_cls: Callable[..., Any] | None = None,
-        description: str = "",
-        ladder: Ladder = EXACT,
-        distributions: tuple[str, ...] = (),
-    ) -> None:
-        self.name = name
-        self._solve = solve_fn
-        self._session_cls = session_cls
-        self.description = description
-        self.ladder = ladder
-        self.distributions = distributions
+    name: str
+    solve_fn: Callable[..., Solution]
+    session_cls: Callable[..., Any] | None = None  # a stateful session class (setup once, update per cycle)
+    description: str = ""
+    ladder: Ladder = EXACT
+    distributions: tuple[str, ...] = ()
 
     def solve(self, qp: QP, *, warm_start: WarmStart | None = None, **settings: Any) -> Solution:
         """One solve; settings pass through unchanged to the solver."""
-        return guarded(self.name, self._solve, qp, warm_start=warm_start, **settings)
+        return guarded(self.name, self.solve_fn, qp, warm_start=warm_start, **settings)
 
     def session(self, **settings: Any) -> SolverSession:
         """A per-closed-loop solver object with ``solve(qp, warm_start=None)``."""
-        if self._session_cls is None:
+        if self.session_cls is None:
             return FunctionSession(self, settings)
-        return _GuardedSession(self.name, self._session_cls(**settings))
+        return _GuardedSession(self.name, self.session_cls(**settings))
 
     def session_factory(self, **settings: Any) -> Callable[[], SolverSession]:
         """A zero-argument factory of sessions with these settings (what a controller receives)."""

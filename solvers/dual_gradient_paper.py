@@ -27,10 +27,10 @@ def solve(
     qp: QP,
     *,
     warm_start: WarmStart | None = None,
+    step: float | None = None,
     max_iter: int = 20000,
     eps_primal: float = 1e-6,
     eps_gap: float = 1e-6,
-    step: float | None = None,
 ) -> Solution:
     """Projected dual gradient ascent in the paper's (Lambda1, Lambda2) form."""
     t0 = time.perf_counter()

@@ -132,15 +132,21 @@ def test_interrupted_run_resumes_without_redoing_finished_groups(model, tmp_path
     assert len(summary["rows"]) == 2 and done[0].stat().st_mtime_ns == mtime
 
 
-def test_regression_check_passes_unchanged_and_fails_on_a_2x_slower_solver(tmp_path, monkeypatch, capsys):
-    st = BenchSettings(**{**SMALL, "ladder": False, "n_cycles": 120})
-    base = tmp_path / "baseline.json"
-    assert check_mod.run_check(st, None, base, quiet=True) == 0
-    assert check_mod.run_check(st, base, None, quiet=True) == 0
-    monkeypatch.setattr(solvers.base, "SLOWDOWN", {"dual-gradient-fast": 2.0})
-    assert check_mod.run_check(st, base, None, quiet=True) == check_mod.TIMING_FAIL
-    out = capsys.readouterr().out
-    assert "dual-gradient-fast|default" in out and "FAIL" in out
+def _doc(ratio, iterations=10.0):
+    return {"timing_ratio": {"m|default": ratio},
+            "counters": {"case1|elm|m|default": {"iterations_median": iterations, "status_counts": {"solved": 100},
+                                                 "subopt_qp_median": 0.0, "n_cycles": 100}}}
+
+
+def test_check_compares_timing_ratios_against_the_tolerance():
+    """The decision logic on known numbers (the real timing check, both directions, runs in .ci/run)."""
+    moved, t_fail, c_fail = check_mod.compare(_doc(1.0), _doc(1.2))
+    assert not t_fail and not c_fail and [m["kind"] for m in moved] == ["timing ratio"]  # moved > 15 %, within 1.5x
+    _, t_fail, c_fail = check_mod.compare(_doc(1.0), _doc(2.0))
+    assert t_fail and not c_fail
+    _, t_fail, c_fail = check_mod.compare(_doc(1.0), _doc(1.0, iterations=20.0))
+    assert c_fail and not t_fail
+    assert check_mod.compare(_doc(1.0), _doc(1.0)) == ([], False, False)
 
 
 def test_counter_change_fails_the_check(tmp_path, capsys):

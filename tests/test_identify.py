@@ -8,7 +8,16 @@ import pytest
 
 from hcci_mpc.elm import ELM
 from hcci_mpc.exceptions import InputRangeError
-from hcci_mpc.identify import DEFAULT_MODEL_DIR, MODEL_FILES, IdentifySettings, identify, load_default_model
+from hcci_mpc.experiments import run_experiment
+from hcci_mpc.identify import (
+    DEFAULT_MODEL_DIR,
+    MODEL_FILES,
+    IdentifySettings,
+    cross_validate,
+    export_model,
+    identify,
+    load_default_model,
+)
 
 SMALL = IdentifySettings(
     sizes={"train": 1500, "test": 600, "msap": 600},
@@ -83,16 +92,36 @@ def test_bad_settings_name_the_field(change, field, tmp_path):
     assert not any(tmp_path.iterdir())  # nothing written
 
 
-def test_shipped_default_model_is_regenerated_bit_for_bit(tmp_path):
-    """Full paper-size identification (about 25 s): the shipped files come back exactly."""
-    s = identify(tmp_path, IdentifySettings(), quiet=True, plots=False, write_data=False)
-    for name in MODEL_FILES:
+def test_shipped_default_model_is_regenerated_bit_for_bit_stage_by_stage(tmp_path):
+    """The shipped model files come back exactly from the code and the seeds, stage by stage (about 8 s).
+
+    Stage 1, data: the training set regenerated from its recorded seed has the recorded SHA-256.
+    Stage 2, fit and export: the ELM fitted on it exports to the same bytes (JSON and both CasADi files).
+    Stage 3, validation: the regenerated test set gives the recorded one-step RMSE exactly, and the CV of
+    the paper's triple gives its recorded row exactly. (The whole pipeline, CV table and protocol
+    comparison included, is regenerated and compared byte by byte by ``.ci/run``.)
+    """
+    shipped = json.loads((DEFAULT_MODEL_DIR / "identification.json").read_text())
+    st = IdentifySettings()
+    assert shipped["sizes"] == st.sizes and shipped["protocol"] == st.protocol  # made with the defaults
+    seeds = shipped["seeds"]["datasets"][st.protocol]
+    train = run_experiment(st.protocol, st.sizes["train"], seeds["train"])
+    assert train.content_hash() == shipped["train_data_sha256"]
+    hp = {k: shipped["hyperparameters"][k] for k in ("n_hidden", "ridge", "order")}
+    model = ELM(**hp, random_state=shipped["seeds"]["elm_random_state"]).fit(train.u, train.z)
+    export_model(model, tmp_path, shipped["seeds"], train.content_hash(), st.protocol)
+    for name in ("elm.json", "elm.casadi", "elm_jacobian.casadi"):
         assert (tmp_path / name).read_bytes() == (DEFAULT_MODEL_DIR / name).read_bytes(), name
-    # the requirements of the identification, on the regenerated numbers
-    assert s["rmse_600_step"] <= 1.2 * s["rmse_one_step"]
-    assert s["rmse_one_step"] < s["rmse_arx_one_step"]
-    assert s["rmse_600_step"] < s["rmse_arx_600_step"]
-    assert s["rmse_one_step"] > s["noise_floor"]
-    assert any((r["n_hidden"], r["ridge"], r["order"]) == (20, 1e-3, 1) for r in s["cv_table"])
+    test = run_experiment(st.protocol, st.sizes["test"], seeds["test"])
+    assert model.score(test.u, test.z) == shipped["rmse_one_step"]
+    paper_cv = IdentifySettings(cv_n_hidden=(20,), cv_ridge=(1e-3,), cv_order=(1,))
+    row = cross_validate(train, paper_cv)[0]
+    stored = next(r for r in shipped["cv_table"] if (r["n_hidden"], r["ridge"], r["order"]) == (20, 1e-3, 1))
+    assert (row["rmse_cv"], row["rmse_cv_std"]) == (stored["rmse_cv"], stored["rmse_cv_std"])
+    # the requirements of the identification, on the shipped numbers
+    assert shipped["rmse_600_step"] <= 1.2 * shipped["rmse_one_step"]
+    assert shipped["rmse_one_step"] < shipped["rmse_arx_one_step"]
+    assert shipped["rmse_600_step"] < shipped["rmse_arx_600_step"]
+    assert shipped["rmse_one_step"] > shipped["noise_floor"]
     m = load_default_model()
     assert m.n_params_ == 320 and m.get_params()["n_hidden"] == 20

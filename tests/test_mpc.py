@@ -7,6 +7,7 @@ from hcci_mpc import solvers
 from hcci_mpc.cases import get_case
 from hcci_mpc.exceptions import InputRangeError, ShapeError
 from hcci_mpc.mpc import LinearMPC
+from hcci_mpc.nmpc import NonlinearMPC
 from hcci_mpc.qp import SOLVED, Solution
 from hcci_mpc.solvers import Backend
 
@@ -90,3 +91,42 @@ def test_warm_start_is_shifted_between_cycles(model):
     warm = ctrl.warm_start()
     assert warm is not None and warm.y is not None
     assert warm.y.shape == (ctrl.qp_at.builder.n_rows,)
+
+
+# ------------------------------------------------------------------ one contract for every controller
+def _controllers(model, cfg):
+    return [LinearMPC(model, cfg, DAQP), NonlinearMPC(model, cfg)]
+
+
+def test_every_controller_checks_the_reference_against_the_output_bounds(model):
+    for ctrl in _controllers(model, get_case(1).config()):
+        with pytest.raises(InputRangeError, match="reference"):
+            ctrl.step(Z, U, [4.0, -6.5])  # IMEP above its 3.55 bar bound
+        assert ctrl.counters["cycles"] == 0, type(ctrl).__name__
+
+
+def test_every_controller_falls_back_the_same_way_and_restarts_cold(model):
+    """Infeasible hard problem: soft re-solve applied, counted; the primary's next warm start is cold,
+    the soft problem's is the shifted soft solution."""
+    cfg = get_case(2).config(y_min=(3.5, -14.0), x_max=(2.0,))
+    for ctrl in _controllers(model, cfg):
+        u, info = ctrl.step(Z, U, [3.52, -6.5])
+        name = type(ctrl).__name__
+        assert info["status"] == "infeasible" and info["fallback"] == "soft", name
+        assert ctrl.counters["fallback_soft"] == 1 and ctrl.counters["cycles"] == 1, name
+        assert ctrl.warm_start(soft=False) is None and ctrl.warm_start(soft=True) is not None, name
+        assert np.all(u >= ctrl.u_min) and np.all(u <= ctrl.u_max), name
+        assert set(info) >= {"status", "fallback", "du", "du_full", "u_raw", "bound_clip", "iterations",
+                             "t_linearize_us", "t_build_us", "t_solve_us", "t_step_us"}, name
+
+
+def test_every_controller_counts_an_inexact_solution(model):
+    def budget_out(qp, **kw):
+        return Solution(np.zeros(qp.n), "max_iterations")
+
+    linear = LinearMPC(model, get_case(1).config(), Backend("budget-out", budget_out).session_factory())
+    nonlinear = NonlinearMPC(model, get_case(1).config(), max_iter=1)  # IPOPT stops after one iteration
+    for ctrl in (linear, nonlinear):
+        _, info = ctrl.step(Z, U, R)
+        assert info["status"] == "max_iterations" and info["fallback"] is None, type(ctrl).__name__
+        assert ctrl.counters["inexact"] == 1, type(ctrl).__name__

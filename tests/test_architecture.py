@@ -1,0 +1,108 @@
+"""The structure the code promises: imports point one way, registries extend by one entry, short functions."""
+
+import ast
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from hcci_mpc import solvers
+from hcci_mpc.bench.run import BenchSettings, run_bench
+from hcci_mpc.cases import CASES, START_LEVEL, Case
+from hcci_mpc.plants import PLANTS, ELMPlant, PlantSpec
+from hcci_mpc.solvers import Backend, Ladder
+from hcci_mpc.solvers import dual_gradient_fast as dgf
+
+ROOT = Path(__file__).resolve().parents[1]
+LAYERS = {"hcci_mpc": ROOT / "hcci_mpc", "solvers": ROOT / "solvers", "bench": ROOT / "bench"}
+MAX_FUNCTION_LINES = 60
+
+
+def _sources(folder: Path) -> list[Path]:
+    return sorted(p for p in folder.glob("*.py"))  # the symlinked subpackages are scanned as their own layer
+
+
+def _imports(path: Path, package: str) -> set[str]:
+    """Absolute names of the modules a file imports (relative imports resolved within ``package``)."""
+    out = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Import):
+            out |= {a.name for a in node.names}
+        elif isinstance(node, ast.ImportFrom):
+            base = node.module or ""
+            if node.level:
+                parts = package.split(".")[: len(package.split(".")) - node.level + 1]
+                base = ".".join(parts + ([base] if base else []))
+            out |= {f"{base}.{a.name}" for a in node.names} | {base}
+    return out
+
+
+def test_imports_point_one_way():
+    """The package imports neither solvers nor bench, except its CLI (the composition root); the solvers
+    never import the bench. So hcci_mpc (core) <- solvers <- bench, and only the CLI sees all three."""
+    bad = []
+    for layer, folder in LAYERS.items():
+        package = "hcci_mpc" if layer == "hcci_mpc" else f"hcci_mpc.{layer}"
+        for path in _sources(folder):
+            names = _imports(path, package)
+            if layer == "hcci_mpc" and path.name != "cli.py":
+                bad += [f"{path.name} -> {n}" for n in names if n.startswith(("hcci_mpc.solvers", "hcci_mpc.bench"))]
+            if layer == "solvers":
+                bad += [f"solvers/{path.name} -> {n}" for n in names if n.startswith("hcci_mpc.bench")]
+    assert bad == []
+
+
+def test_solvers_import_nothing_but_the_core_types():
+    allowed = ("hcci_mpc.qp", "hcci_mpc.exceptions", "hcci_mpc.registry", "hcci_mpc.solvers")
+    for path in _sources(LAYERS["solvers"]):
+        for name in _imports(path, "hcci_mpc.solvers"):
+            if name.startswith("hcci_mpc") and name != "hcci_mpc":
+                assert name.startswith(allowed), f"{path.name} imports {name}"
+
+
+def test_no_generic_top_level_names_are_installed(tmp_path):
+    code = ("import importlib.util as u; import hcci_mpc.solvers, hcci_mpc.bench.run; "
+            "print(u.find_spec('solvers') is None, u.find_spec('bench') is None)")
+    out = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True, check=True)
+    assert out.stdout.split() == ["True", "True"], out.stdout + out.stderr
+
+
+def test_functions_are_short():
+    long = []
+    for folder in LAYERS.values():
+        for path in _sources(folder):
+            for node in ast.walk(ast.parse(path.read_text())):
+                if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                    n = node.end_lineno - node.lineno + 1
+                    if n > MAX_FUNCTION_LINES:
+                        long.append(f"{path.relative_to(ROOT)}:{node.lineno} {node.name} ({n} lines)")
+    assert long == []
+
+
+# ------------------------------------------------------------------ a toy of each extension point
+def toy_solve(qp, *, warm_start=None, budget=20):
+    """A toy solver: the fast dual method run for exactly ``budget`` iterations."""
+    return dgf.solve(qp, warm_start=warm_start, fixed_iterations=budget)
+
+
+TOY_SOLVER = Backend("toy-fixed-dual", toy_solve, ladder=Ladder((("k5", {"budget": 5}), ("k50", {"budget": 50})), ("k50",)),
+                     description="a toy for the registry test")
+TOY_PLANT = PlantSpec("toy-noiseless-elm", "the ELM without measurement noise",
+                      lambda model, cfg, seed: ELMPlant(model, noise=False, seed=seed))
+TOY_CASE = Case(9, "a constant reference", lambda n, rng: np.tile(START_LEVEL, (n + 1, 1)), stepwise=False)
+
+
+def test_a_toy_solver_plant_and_case_run_through_the_quick_bench(model, tmp_path):
+    with (solvers.registry().temporary(TOY_SOLVER.name, TOY_SOLVER), PLANTS.temporary(TOY_PLANT.name, TOY_PLANT),
+          CASES.temporary(TOY_CASE.number, TOY_CASE)):
+        st = BenchSettings(cases=(9,), plants=(TOY_PLANT.name,), methods=(TOY_SOLVER.name, "daqp-direct"),
+                           n_cycles=30, quick=True)
+        summary = run_bench(model, tmp_path, st, quiet=True)
+    rows = {(r["method"], r["setting"]): r for r in summary["rows"]}
+    assert set(rows) == {("toy-fixed-dual", "default"), ("toy-fixed-dual", "k50"), ("daqp-direct", "default")}
+    toy, exact = rows[("toy-fixed-dual", "k50")], rows[("daqp-direct", "default")]
+    assert toy["n_cycles"] == 30 and toy["iterations"]["max"] == 50  # the ladder's setting reached the solver
+    assert exact["subopt_qp"]["max"] <= 1e-9 and toy["subopt_qp"]["median"] >= 0
+    assert rows[("toy-fixed-dual", "default")]["rmse_imep"] >= 0  # its own closed loop ran on the toy plant
+    assert TOY_SOLVER.name not in solvers.available() and 9 not in CASES and TOY_PLANT.name not in PLANTS
