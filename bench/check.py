@@ -28,8 +28,8 @@ from hcci_mpc.io import atomic_write_text
 from .run import BenchSettings, run_bench
 
 #: A ratio may grow by this factor before it counts as a regression. Chosen from repeated quick
-#: runs on this 2-core machine (README, "CI timing check"): unchanged trees moved the per-method
-#: ratios by at most about 1.25x, and an injected 2x slowdown moves its method by 2x.
+#: runs on this 2-core machine (README, "CI timing check"): the tree against the committed baseline
+#: moved the per-method ratios by 0.97x-1.08x, and an injected 2x slowdown moves its method by 2x.
 TIMING_TOLERANCE = 1.5
 ITER_TOL_REL, ITER_TOL_ABS = 0.2, 2  # median iterations
 STATUS_TOL = 0.02  # share of cycles whose status may change

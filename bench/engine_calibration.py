@@ -14,7 +14,7 @@ import numpy as np
 from hcci_mpc.engine import VirtualEngine, steady_state
 from hcci_mpc.experiments import aprbs
 from hcci_mpc.io import atomic_write_text
-from hcci_mpc.signals import OUTPUT_NAMES, PAPER_NOISE_STD, RMAX, RMAX_LIMIT, U_MAX, U_MIN, U_NOMINAL
+from hcci_mpc.signals import CA50, IMEP, OUTPUT_NAMES, PAPER_NOISE_STD, RMAX, RMAX_LIMIT, U_MAX, U_MIN, U_NOMINAL
 
 
 def calibration(seed: int = 0) -> dict:
@@ -50,10 +50,10 @@ def calibration(seed: int = 0) -> dict:
             "share_partial_burns": partial / (B * K),
         },
         "noise_at_nominal": {
-            "std_total": {"IMEP": float(Zn[:, 0].std()), "CA50": float(Zn[:, 1].std())},
-            "std_process_only": {"IMEP": float(Zp[:, 0].std()), "CA50": float(Zp[:, 1].std())},
+            "std_total": {"IMEP": float(Zn[:, IMEP].std()), "CA50": float(Zn[:, CA50].std())},
+            "std_process_only": {"IMEP": float(Zp[:, IMEP].std()), "CA50": float(Zp[:, CA50].std())},
             "paper_std": PAPER_NOISE_STD,
-            "lag1_autocorrelation_CA50": float(np.corrcoef(Zn[1:, 1], Zn[:-1, 1])[0, 1]),
+            "lag1_autocorrelation_CA50": float(np.corrcoef(Zn[1:, CA50], Zn[:-1, CA50])[0, 1]),
         },
     }
 

@@ -1,7 +1,7 @@
 """Virtual gasoline HCCI engine: a cycle-to-cycle recompression (NVO) model.
 
 It plays the test bench of the paper (there are no engine data here). The model is
-the one of ``shared/design/virtual_engine.md``: five states carried from cycle to
+the project's design: five states carried from cycle to
 cycle (blowdown temperature, unburned fuel, residual O2, trapped mass, wall
 temperature), NVO heat release set by SOI, adiabatic mixing at IVC, ignition by an
 Arrhenius (Livengood-Wu, He-form) threshold integral, a Wiebe burn whose duration

@@ -15,7 +15,7 @@ import numpy as np
 from .cases import step_starts
 from .closed_loop import ClosedLoopResult
 from .mpc_config import MPCConfig
-from .signals import RMAX, RMAX_LIMIT, U_NOMINAL
+from .signals import CA50, IMEP, RMAX, RMAX_LIMIT, U_NOMINAL
 
 SETTLE_TOL = (0.05, 1.5)  # bar, deg: 5-cycle moving-average band after a step
 SETTLE_HORIZON = 20  # cycles
@@ -26,7 +26,7 @@ def settle_cycles(z: np.ndarray, reference: np.ndarray, s: int) -> int | None:
     """Cycles after the step at ``s`` until both moving averages are in band, or None."""
     w = SETTLE_WINDOW
     for k in range(s + w - 1, min(s + SETTLE_HORIZON, z.shape[0] - 1) + 1):
-        ma = z[k - w + 1 : k + 1, :2].mean(axis=0)
+        ma = z[k - w + 1 : k + 1, [IMEP, CA50]].mean(axis=0)
         if abs(ma[0] - reference[s, 0]) <= SETTLE_TOL[0] and abs(ma[1] - reference[s, 1]) <= SETTLE_TOL[1]:
             return k - s
     return None
