@@ -117,7 +117,8 @@ NMPC_METHOD = Method(
 
 
 #: Methods that are not QP solvers (every registered QP solver is a method by itself).
-OTHER_METHODS: Registry[Method] = Registry("method")
+OTHER_MODULES: tuple[str, ...] = ()  # extension modules with register(registry), e.g. RTI controllers
+OTHER_METHODS: Registry[Method] = Registry("method", modules=OTHER_MODULES)
 OTHER_METHODS.register(NMPC, NMPC_METHOD)
 
 

@@ -5,8 +5,9 @@
 * case 2: the same references with Rmax <= 3.5 bar/deg (``signals.RMAX_LIMIT``);
 * case 3: slowly varying sinusoidal IMEP and CA50 references.
 
-References are seeded. Adding a case: a :class:`Case` (its reference function and its
-changes to the MPC configuration) and one ``CASES.register(...)`` line (CONTRIBUTING.md).
+References are seeded. Adding a case: a module with a :class:`Case` (its reference function and
+its changes to the MPC configuration) and a ``register(registry)`` function, named once in
+``CASE_MODULES`` (CONTRIBUTING.md).
 """
 
 from __future__ import annotations
@@ -68,7 +69,10 @@ def sinusoids(n_cycles: int, rng: np.random.Generator) -> np.ndarray:
     return np.column_stack([imep, ca50])
 
 
-CASES: Registry[Case] = Registry("case")
+#: Extension modules, each with ``register(registry)``: adding a case is one file and one line here.
+CASE_MODULES: tuple[str, ...] = ()
+
+CASES: Registry[Case] = Registry("case", modules=CASE_MODULES)
 CASES.register(1, Case(1, "random IMEP/CA50 steps", random_steps))
 CASES.register(2, Case(2, "random steps with Rmax <= 3.5 bar/deg", random_steps,
                        {"constrained_states": (RMAX,), "x_min": (-math.inf,), "x_max": (RMAX_LIMIT,)}))

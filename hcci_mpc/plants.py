@@ -10,8 +10,9 @@ Engine plant (not in the paper): the virtual engine with its own process and mea
 noise, while the controller keeps the ELM: a model-mismatch test.
 
 Every random draw is seeded and independent of the inputs, so every controller sees the
-same noise sequence. Adding a plant: a class with ``reset(u0) -> z`` and ``step(u) -> z``
-and one ``PLANTS.register(...)`` line (CONTRIBUTING.md).
+same noise sequence. Adding a plant: a module with a class that has ``reset(u0) -> z`` and
+``step(u) -> z`` and a ``register(registry)`` function, named once in ``PLANT_MODULES``
+(CONTRIBUTING.md).
 """
 
 from __future__ import annotations
@@ -98,7 +99,10 @@ class PlantSpec:
     make: Callable[[ELM, MPCConfig, int], Plant]
 
 
-PLANTS: Registry[PlantSpec] = Registry("plant")
+#: Extension modules, each with ``register(registry)``: adding a plant is one file and one line here.
+PLANT_MODULES: tuple[str, ...] = ()
+
+PLANTS: Registry[PlantSpec] = Registry("plant", modules=PLANT_MODULES)
 PLANTS.register("elm", PlantSpec("elm", "the identified ELM with the paper's measurement noise (the paper's set-up)",
                                  lambda model, cfg, seed: ELMPlant(model, cfg.noise_var, cfg.tracked, seed=seed)))
 PLANTS.register("engine", PlantSpec("engine", "the virtual engine (the controller keeps the ELM: model mismatch)",

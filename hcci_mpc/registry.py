@@ -2,13 +2,16 @@
 
 A registry maps a name to an entry (a factory or a small dataclass). Looking up an unknown
 name raises :class:`UnknownNameError` listing the known names, so a typo never silently
-becomes a default. Entries are registered with one line where they are defined or in the
-package's registration module; a test registers a toy entry with :meth:`Registry.temporary`.
+becomes a default. Built-in entries are registered where they are defined; an extension is a
+module with a ``register(registry)`` function, named once in the registry's ``modules``
+(imported on first lookup, so optional dependencies load only when used). A test registers a
+toy entry with :meth:`Registry.temporary`.
 """
 
 from __future__ import annotations
 
 import contextlib
+import importlib
 from collections.abc import Callable, Hashable, Iterator
 from typing import Generic, TypeVar
 
@@ -27,25 +30,26 @@ class UnknownNameError(HcciMpcError, KeyError):
 class Registry(Generic[T]):
     """An ordered name -> entry map; ``loader`` fills it on first use (for optional imports)."""
 
-    def __init__(self, kind: str, loader: Callable[[Registry[T]], None] | None = None,
+    def __init__(self, kind: str, modules: tuple[str, ...] = (),
                  error: type[UnknownNameError] = UnknownNameError) -> None:
         self.kind = kind
         self._entries: dict[Hashable, T] = {}
-        self._loader = loader
+        self._modules = modules  # extension modules, each with register(registry); loaded on first lookup
         self._error = error
 
     def _loaded(self) -> dict[Hashable, T]:
-        if self._loader is not None:
-            loader, self._loader = self._loader, None
-            loader(self)
+        if self._modules:
+            modules, self._modules = self._modules, ()
+            for name in modules:
+                loader: Callable[[Registry[T]], None] = importlib.import_module(name).register
+                loader(self)
         return self._entries
 
     def register(self, name: Hashable, entry: T) -> T:
         """Add ``entry`` under ``name`` (a second entry of the same name is an error)."""
-        entries = self._loaded()
-        if name in entries:
+        if name in self._entries:
             raise HcciMpcError(f"{self.kind} {name!r} is registered twice")
-        entries[name] = entry
+        self._entries[name] = entry
         return entry
 
     def get(self, name: Hashable) -> T:
@@ -73,6 +77,7 @@ class Registry(Generic[T]):
     @contextlib.contextmanager
     def temporary(self, name: Hashable, entry: T) -> Iterator[T]:
         """Register ``entry`` for the duration of a ``with`` block (tests, experiments)."""
+        self._loaded()
         self.register(name, entry)
         try:
             yield entry

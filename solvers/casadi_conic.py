@@ -15,12 +15,15 @@ import os
 import sys
 import time
 from collections.abc import Callable
+from functools import partial
 from typing import Any
 
 import numpy as np
 
 from hcci_mpc.qp import ERROR, INFEASIBLE, MAX_ITER, QP, SOLVED, Solution, WarmStart
+from hcci_mpc.registry import Registry
 
+from .base import Backend
 from .daqp_direct import exitflag_status
 
 PLUGINS = ("qpoases", "daqp")
@@ -131,3 +134,11 @@ def make_solve(plugin: str) -> Callable[..., Solution]:
 
     solve.__name__ = f"solve_casadi_{plugin}"
     return solve
+
+
+def register(reg: Registry[Backend]) -> None:
+    """One backend per CasADi conic plugin present here, named ``casadi-<plugin>``."""
+    for p in available():
+        reg.register(f"casadi-{p}", Backend(f"casadi-{p}", make_solve(p), partial(ConicSession, p),
+                                            distributions=("casadi",),
+                                            description=f"CasADi conic plugin {p}" + (" (hot start)" if p == "qpoases" else "")))

@@ -13,6 +13,9 @@ from typing import Any
 import numpy as np
 
 from hcci_mpc.qp import ERROR, INFEASIBLE, MAX_ITER, QP, SOLVED, Solution, WarmStart
+from hcci_mpc.registry import Registry
+
+from .base import Backend
 
 NAME = "daqp-direct"
 EXITFLAGS = {1: SOLVED, 2: SOLVED, -1: INFEASIBLE, -4: MAX_ITER, -7: MAX_ITER}
@@ -46,3 +49,7 @@ def solve(qp: QP, *, warm_start: WarmStart | None = None, **settings: Any) -> So
         message="" if status == SOLVED else f"DAQP exitflag {int(flag)}",
         extras={"exitflag": int(flag), "daqp_solve_time": info.get("solve_time")},
     )
+
+
+def register(reg: Registry[Backend]) -> None:
+    reg.register(NAME, Backend(NAME, solve, distributions=("daqp",), description="DAQP's own API"))

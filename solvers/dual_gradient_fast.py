@@ -30,6 +30,10 @@ import time
 import numpy as np
 
 from hcci_mpc.qp import INFEASIBLE, MAX_ITER, QP, SOLVED, Solution, WarmStart
+from hcci_mpc.registry import Registry
+
+from .base import Backend
+from .ladders import iteration_ladder
 
 NAME = "dual-gradient-fast"
 Iterate = tuple[np.ndarray, np.ndarray, np.ndarray]  # (x, scaled multipliers y, scaled residual g = Gs x - hs)
@@ -193,3 +197,8 @@ def solve(
         (x, y, g), status, it, restarts = _iterate(sd, x, y, g, n_iter, check, accelerate, restart, polish, check_every)
     return Solution(x, status, iterations=it, solve_time=time.perf_counter() - t0, y=y * sd.D,
                     extras={"L": sd.L, "restarts": restarts})
+
+
+def register(reg: Registry[Backend]) -> None:
+    reg.register(NAME, Backend(NAME, solve, ladder=iteration_ladder(),
+                               description="GPAD + restart + Jacobi + warm start + infeasibility detection"))

@@ -19,6 +19,10 @@ import time
 import numpy as np
 
 from hcci_mpc.qp import MAX_ITER, QP, SOLVED, Solution, WarmStart
+from hcci_mpc.registry import Registry
+
+from .base import Backend
+from .ladders import iteration_ladder
 
 NAME = "dual-gradient-paper"
 
@@ -54,3 +58,8 @@ def solve(
             break
         lam = np.maximum(lam + s * g, 0.0)
     return Solution(x, status, iterations=it, solve_time=time.perf_counter() - t0, y=lam, extras={"L": L, "step": s})
+
+
+def register(reg: Registry[Backend]) -> None:
+    reg.register(NAME, Backend(NAME, solve, ladder=iteration_ladder(),
+                               description="the paper's projected dual gradient, as published"))

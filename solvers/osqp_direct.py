@@ -14,7 +14,9 @@ from typing import Any
 import numpy as np
 
 from hcci_mpc.qp import ERROR, INACCURATE, INFEASIBLE, MAX_ITER, QP, SOLVED, Solution, WarmStart
+from hcci_mpc.registry import Registry
 
+from .base import Backend
 from .ladders import tolerance_ladder
 
 NAME = "osqp-direct"
@@ -83,3 +85,8 @@ class OSQPSession:
 def solve(qp: QP, *, warm_start: WarmStart | None = None, **settings) -> Solution:
     """Cold solve (a fresh workspace); use a session for setup-once / update."""
     return OSQPSession(**settings).solve(qp, warm_start)
+
+
+def register(reg: Registry[Backend]) -> None:
+    reg.register(NAME, Backend(NAME, solve, OSQPSession, ladder=LADDER, distributions=("osqp",),
+                               description="OSQP setup once, update + warm start per cycle"))

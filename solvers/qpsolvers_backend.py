@@ -16,7 +16,9 @@ from typing import Any
 import numpy as np
 
 from hcci_mpc.qp import ERROR, INACCURATE, INFEASIBLE, MAX_ITER, QP, SOLVED, Solution, WarmStart
+from hcci_mpc.registry import Registry
 
+from .base import Backend
 from .ladders import EXACT, Ladder, Settings, tolerance_ladder
 
 CANDIDATES = ("osqp", "clarabel", "proxqp", "daqp", "quadprog", "piqp")
@@ -104,3 +106,11 @@ def make_solve(solver: str) -> Callable[..., Solution]:
 
     solve.__name__ = f"solve_{solver}"
     return solve
+
+
+def register(reg: Registry[Backend]) -> None:
+    """One backend per solver qpsolvers can import here, named ``qpsolvers-<solver>``."""
+    for s in available():
+        reg.register(f"qpsolvers-{s}", Backend(f"qpsolvers-{s}", make_solve(s), ladder=ladder(s),
+                                               distributions=("qpsolvers", DISTRIBUTIONS[s]),
+                                               description=f"{s} through qpsolvers"))
