@@ -18,7 +18,7 @@ import numpy as np
 
 from hcci_mpc import solvers
 from hcci_mpc.condense import LinearizedQP
-from hcci_mpc.controller import Controller
+from hcci_mpc.controller import Controller, solve_budget_s
 from hcci_mpc.elm import ELM
 from hcci_mpc.exceptions import InputRangeError
 from hcci_mpc.mpc import LinearMPC
@@ -103,7 +103,7 @@ def qp_method(backend: solvers.Backend) -> Method:
     return Method(
         backend.name, backend.ladder,
         lambda model, cfg, settings: QPStateSolver(model, cfg, backend.session_factory(**settings)),
-        lambda model, cfg: LinearMPC(model, cfg, backend.session_factory()),
+        lambda model, cfg: LinearMPC(model, cfg, backend.session_factory(budget_s=solve_budget_s())),
         distributions=backend.distributions,
     )
 

@@ -35,8 +35,8 @@ import numpy as np
 
 from hcci_mpc.exceptions import DataFileError
 from hcci_mpc.io import atomic_write_text, write_json
+from hcci_mpc.signals import CYCLE_BUDGET_MS
 
-CYCLE_BUDGET_MS = 48.0  # one engine cycle at 2500 rpm
 ROW_FIELDS = [
     "case", "plant", "method", "setting", "cycle",
     "IMEP", "CA50", "Pmax", "Rmax", "torque", "lambda", "FM_prev", "EVC_prev", "SOI_prev", "IMEP_ref", "CA50_ref",

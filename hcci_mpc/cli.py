@@ -25,6 +25,7 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
 import numpy as np  # noqa: E402
 
 from .cases import case_numbers, get_case  # noqa: E402
+from .controller import solve_budget_s  # noqa: E402
 from .exceptions import DataFileError, HcciMpcError, InputRangeError  # noqa: E402
 from .mpc_config import CONSTRAINT_MODES  # noqa: E402
 from .plants import plant_names  # noqa: E402
@@ -251,7 +252,7 @@ def cmd_closed_loop(args: argparse.Namespace) -> int:
     from .metrics import closed_loop_metrics, solver_metrics
     from .plots import plot_closed_loop
 
-    session = solvers.get(args.solver).session_factory()  # unknown names fail before anything runs
+    session = solvers.get(args.solver).session_factory(budget_s=solve_budget_s())  # unknown names fail first
     model = load_default_model(args.model)
     cases = tuple(case_numbers()) if args.case == "all" else (int(args.case),)
     plants = tuple(plant_names()) if args.plant == "all" else (args.plant,)

@@ -7,13 +7,21 @@ warm start. The base does everything else the same way for all of them:
 
 * input validation, fast path first; a bad input raises an error naming the field and its
   allowed range, and changes nothing (counters and warm starts are kept);
-* the failure policy: ``solved``, ``max_iterations`` and ``inaccurate`` solutions are
-  applied (an embedded solver applies its last iterate when its budget runs out; the status
-  says so, counted as ``inexact``); ``infeasible`` or ``error`` in hard mode re-solve the
+* verification, never trust: a ``solved``, ``max_iterations`` or ``inaccurate`` solution is
+  a candidate only; it is applied if its moves satisfy the problem it came from (the QP's rows,
+  or the NLP's constraints) and the hard increment and input bounds over the whole horizon, to
+  the solver's stated feasibility tolerance (``Solution.primal_tol``) plus 1e-9 of the bounds'
+  size. A candidate that fails is ``rejected`` (counted) and treated as a failure;
+* the failure policy: a verified ``max_iterations``/``inaccurate`` solution is applied and
+  counted as ``inexact``; a failed or rejected solve in hard mode re-solves the
   soft-constrained problem of the same cycle (``fallback_soft``); if that fails too, or in
   soft mode, the previous input is held (``fallback_hold``);
-* an applied input outside the actuator box is clipped to the box and counted
-  (``bound_clips``), never silently;
+* the applied first move is clipped into the hard increment and input bounds (what remains
+  after verification is round-off) and any clip is counted (``bound_clips``), never silent;
+* timing: ``t_solve_us`` is measured around the solver call from outside; a step longer than
+  the cycle budget (``budget_ms``, default 48 ms) is counted as an ``overrun``. Solvers that can
+  be told to stop at a time limit get it from their session factory
+  (``Backend.session_factory(budget_s=...)``);
 * warm starts: after an applied primary solution, the next primary solve starts from it
   (shifted); after a soft fallback the soft problem's next solve starts from the soft
   solution and the primary starts cold; after a hold both start cold;
@@ -33,12 +41,20 @@ import numpy as np
 from .exceptions import InputRangeError, ShapeError
 from .mpc_config import MPCConfig
 from .qp import INACCURATE, MAX_ITER, QP, SOLVED, Solution, SolverSession, WarmStart
+from .signals import CYCLE_BUDGET_MS
 
 #: Statuses whose solution is applied.
 ACCEPTED = (SOLVED, MAX_ITER, INACCURATE)
 #: Statuses applied although the solver did not reach its tolerance (counted as inexact).
 INEXACT = (MAX_ITER, INACCURATE)
-COUNTERS = ("cycles", "fallback_soft", "fallback_hold", "bound_clips", "inexact")
+COUNTERS = ("cycles", "fallback_soft", "fallback_hold", "bound_clips", "inexact", "rejected", "overruns")
+ROUND_OFF = 1e-9  # relative slack of the verification beyond the solver's stated tolerance
+SOLVE_SHARE = 0.45  # of the cycle budget, for each of the (at most two) solves of a cycle
+
+
+def solve_budget_s(budget_ms: float = CYCLE_BUDGET_MS) -> float:
+    """The time limit [s] of one solve, so that a solve and its soft re-solve fit in the cycle budget."""
+    return SOLVE_SHARE * budget_ms / 1e3
 
 SessionFactory = Callable[[], SolverSession]
 
@@ -49,11 +65,14 @@ class Attempt:
 
     solution: Solution
     qp: QP | None = None  # the QP solved (linear controllers); None for an NLP
-    timings_us: dict[str, float] = field(default_factory=dict)  # t_linearize_us, t_build_us
+    timings_us: dict[str, float] = field(default_factory=dict)  # t_linearize_us, t_build_us, t_solve_us
+    violation: float = float("nan")  # largest violation of the problem's rows and the hard bounds
+    verified: bool = False  # a candidate status and its violation within tolerance
 
     @property
-    def accepted(self) -> bool:
-        return self.solution.status in ACCEPTED and self.solution.x is not None
+    def candidate(self) -> bool:
+        x = self.solution.x
+        return self.solution.status in ACCEPTED and x is not None and bool(np.all(np.isfinite(x)))
 
 
 class InputCheck:
@@ -116,10 +135,16 @@ class Controller:
     """Base of every controller: the shared policy around a problem-specific ``_solve``."""
 
     def __init__(self, config: MPCConfig, n_states: int, *, warm_start: bool = True, keep_qp: bool = False,
-                 report_active: bool = False) -> None:
+                 report_active: bool = False, budget_ms: float = CYCLE_BUDGET_MS) -> None:
         self.config = config
         self.check = InputCheck(config, n_states)
         self.u_min, self.u_max = self.check.u_min, self.check.u_max
+        self.budget_us = 1e3 * budget_ms
+        nu, m = config.n_u, len(config.u_min)
+        self.n_du = nu * m
+        self._du_min, self._du_max = np.asarray(config.du_min, float), np.asarray(config.du_max, float)
+        self._slack = ROUND_OFF * max(1.0, float(np.max(np.abs(np.concatenate([self.u_min, self.u_max])))))
+        self._cumsum = np.kron(np.tril(np.ones((nu, nu))), np.eye(m))  # input trajectory from the moves
         self.use_warm_start = warm_start
         self.keep_qp = keep_qp
         self.report_active = report_active
@@ -134,6 +159,10 @@ class Controller:
 
     def _next_warm(self, attempt: Attempt) -> WarmStart:
         """Next cycle's warm start from an applied solution (shifted one stage)."""
+        raise NotImplementedError
+
+    def _problem_violation(self, attempt: Attempt, z: np.ndarray, u_prev: np.ndarray, r: np.ndarray) -> float:
+        """Largest violation of the attempt's own problem (QP rows, or NLP constraints) at its x."""
         raise NotImplementedError
 
     def _reset_sessions(self) -> None:
@@ -154,35 +183,53 @@ class Controller:
         """One cycle: the input to apply u(k) and an info dict (status, fallback, timings [us], ...)."""
         t0 = time.perf_counter_ns()
         z, u_prev, r = self.check(z, u_prev, reference)
-        primary = self._solve(z, u_prev, r, False, self.warm_start(False))
+        primary = self._verified(self._solve(z, u_prev, r, False, self.warm_start(False)), z, u_prev, r)
         used, fallback = self._apply_policy(primary, z, u_prev, r)
         m = len(u_prev)
         x = None if used is None else used.solution.x
         du = np.zeros(m) if x is None else x[:m]
         u_raw = u_prev + du
-        u = np.clip(u_raw, self.u_min, self.u_max)
+        u = np.clip(u_prev + np.clip(du, self._du_min, self._du_max), self.u_min, self.u_max)
         clip = float(np.max(np.abs(u - u_raw)))
-        self._count(used, fallback, clip)
-        t1 = time.perf_counter_ns()
-        info = self._info(primary, used, fallback, du, u_raw, clip, (t1 - t0) / 1e3)
+        t_step_us = (time.perf_counter_ns() - t0) / 1e3
+        self._count(primary, used, fallback, clip, t_step_us)
+        info = self._info(primary, used, fallback, u - u_prev, u_raw, clip, t_step_us)
         return u, info
+
+    def _verified(self, attempt: Attempt, z: np.ndarray, u_prev: np.ndarray, r: np.ndarray) -> Attempt:
+        """Check a candidate against its problem and the hard bounds; sets ``violation`` and ``verified``."""
+        if not attempt.candidate:
+            return attempt
+        x = attempt.solution.x
+        assert x is not None
+        dU = x[: self.n_du]
+        u_traj = np.tile(u_prev, self.config.n_u) + self._cumsum @ dU
+        m = len(u_prev)
+        hard = max(0.0, float(np.max(dU - np.tile(self._du_max, self.config.n_u))),
+                   float(np.max(np.tile(self._du_min, self.config.n_u) - dU)),
+                   float(np.max(u_traj - np.tile(self.u_max, len(dU) // m))),
+                   float(np.max(np.tile(self.u_min, len(dU) // m) - u_traj)))
+        attempt.violation = max(hard, self._problem_violation(attempt, z, u_prev, r))
+        attempt.verified = bool(attempt.violation <= attempt.solution.primal_tol + self._slack)
+        return attempt
 
     def _apply_policy(self, primary: Attempt, z: np.ndarray, u_prev: np.ndarray,
                       r: np.ndarray) -> tuple[Attempt | None, str | None]:
         """(the attempt applied or None for a hold, fallback name); updates the warm starts."""
-        if primary.accepted:
+        if primary.verified:
             self._warm[False] = self._next_warm(primary)
             return primary, None
         self._warm[False] = None
         if self.config.mode == "hard":
-            soft = self._solve(z, u_prev, r, True, self.warm_start(True))
-            if soft.accepted:
+            soft = self._verified(self._solve(z, u_prev, r, True, self.warm_start(True)), z, u_prev, r)
+            if soft.verified:
                 self._warm[True] = self._next_warm(soft)
                 return soft, "soft"
         self._warm[True] = None
         return None, "hold"
 
-    def _count(self, used: Attempt | None, fallback: str | None, clip: float) -> None:
+    def _count(self, primary: Attempt, used: Attempt | None, fallback: str | None, clip: float,
+               t_step_us: float) -> None:
         c = self.counters
         c["cycles"] += 1
         if clip > 0:
@@ -191,6 +238,10 @@ class Controller:
             c[f"fallback_{fallback}"] += 1
         if used is not None and used.solution.status in INEXACT:
             c["inexact"] += 1
+        if primary.candidate and not primary.verified:
+            c["rejected"] += 1
+        if t_step_us > self.budget_us:
+            c["overruns"] += 1
 
     def _info(self, primary: Attempt, used: Attempt | None, fallback: str | None, du: np.ndarray,
               u_raw: np.ndarray, clip: float, t_step_us: float) -> dict[str, Any]:
@@ -201,9 +252,11 @@ class Controller:
             "status": sol.status, "message": sol.message, "fallback": fallback, "iterations": sol.iterations,
             "primal_residual": sol.primal_residual, "duality_gap": sol.duality_gap, "objective": sol.objective,
             "du": du, "du_full": None if x is None else x[:n_du], "u_raw": u_raw, "bound_clip": clip,
+            "verified": primary.verified, "violation": primary.violation, "primal_tol": sol.primal_tol,
             "t_linearize_us": primary.timings_us.get("t_linearize_us", 0.0),
             "t_build_us": primary.timings_us.get("t_build_us", 0.0),
-            "t_solve_us": sol.solve_time * 1e6, "t_step_us": t_step_us,
+            "t_solve_us": primary.timings_us.get("t_solve_us", sol.solve_time * 1e6), "t_step_us": t_step_us,
+            "overrun": t_step_us > self.budget_us,
         }
         if self.report_active:  # outside the timed region
             info["active"] = used.qp.active(x) if used is not None and used.qp is not None and x is not None else {}

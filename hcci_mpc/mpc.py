@@ -10,6 +10,8 @@ clipping, counters and the info dict are the shared contract of
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 
 from .condense import LinearizedQP
@@ -17,6 +19,7 @@ from .controller import Attempt, Controller, SessionFactory
 from .elm import ELM
 from .mpc_config import MPCConfig
 from .qp import WarmStart
+from .signals import CYCLE_BUDGET_MS
 
 
 class LinearMPC(Controller):
@@ -28,9 +31,9 @@ class LinearMPC(Controller):
     """
 
     def __init__(self, model: ELM, config: MPCConfig, solver: SessionFactory, *, keep_qp: bool = False,
-                 warm_start: bool = True, report_active: bool = False) -> None:
+                 warm_start: bool = True, report_active: bool = False, budget_ms: float = CYCLE_BUDGET_MS) -> None:
         super().__init__(config, model.n_outputs_, warm_start=warm_start, keep_qp=keep_qp,
-                         report_active=report_active)
+                         report_active=report_active, budget_ms=budget_ms)
         self.model = model
         self.session_factory = solver
         self.qp_at = LinearizedQP(model, config)
@@ -44,8 +47,14 @@ class LinearMPC(Controller):
     def _solve(self, z: np.ndarray, u_prev: np.ndarray, r: np.ndarray, soft: bool,
                warm: WarmStart | None) -> Attempt:
         qp, timings = (self.soft_qp_at if soft else self.qp_at).build_timed(z, u_prev, r)
+        t0 = time.perf_counter_ns()
         sol = (self.soft_session if soft else self.session).solve(qp, warm)
+        timings["t_solve_us"] = (time.perf_counter_ns() - t0) / 1e3  # from outside the backend
         return Attempt(sol, qp, timings)
+
+    def _problem_violation(self, attempt: Attempt, z: np.ndarray, u_prev: np.ndarray, r: np.ndarray) -> float:
+        assert attempt.qp is not None and attempt.solution.x is not None
+        return attempt.qp.primal_residual(attempt.solution.x)
 
     def _next_warm(self, attempt: Attempt) -> WarmStart:
         qp, sol = attempt.qp, attempt.solution

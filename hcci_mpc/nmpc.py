@@ -123,8 +123,12 @@ class NMPCProblem:
         """Largest nonlinear constraint violation of ``du`` (hard rows; slacks at zero)."""
         x = np.zeros(self.n_du + self.n_slack)
         x[: len(du)] = du
+        return self.violation_x(x, z, u_prev, R)
+
+    def violation_x(self, x: np.ndarray, z, u_prev, R) -> float:
+        """Largest violation of the NLP's rows and variable bounds at the full variable vector ``x``."""
         gv = np.array(self.constraints(x, self.params(z, u_prev, R))).ravel()
-        return float(max(0.0, np.max(self.lbg - gv), np.max(gv - self.ubg)))
+        return float(max(0.0, np.max(self.lbg - gv), np.max(gv - self.ubg), np.max(self.lbx - x), np.max(x - self.ubx)))
 
     def solve(self, z, u_prev, R, warm_start: WarmStart | None = None, x0: np.ndarray | None = None) -> Solution:
         """One IPOPT solve; ``x0`` overrides the starting point (multistart)."""
@@ -150,6 +154,7 @@ class NMPCProblem:
         return Solution(
             x if np.all(np.isfinite(x)) else None,
             status,
+            primal_tol=max(1e-8, 10.0 * self.tol),
             iterations=int(st.get("iter_count", 0)),
             solve_time=dt,
             y=np.array(out["lam_g"]).ravel(),
@@ -215,7 +220,15 @@ class NonlinearMPC(Controller):
 
     def _solve(self, z: np.ndarray, u_prev: np.ndarray, r: np.ndarray, soft: bool,
                warm: WarmStart | None) -> Attempt:
-        return Attempt((self.soft_problem if soft else self.problem).solve(z, u_prev, r, warm))
+        t0 = time.perf_counter_ns()
+        sol = (self.soft_problem if soft else self.problem).solve(z, u_prev, r, warm)
+        return Attempt(sol, None, {"t_solve_us": (time.perf_counter_ns() - t0) / 1e3})
+
+    def _problem_violation(self, attempt: Attempt, z: np.ndarray, u_prev: np.ndarray, r: np.ndarray) -> float:
+        x = attempt.solution.x
+        assert x is not None
+        problem = self.soft_problem if x.shape[0] == self.soft_problem.n_du + self.soft_problem.n_slack else self.problem
+        return problem.violation_x(x, z, u_prev, r)
 
     def _next_warm(self, attempt: Attempt) -> WarmStart:
         sol = attempt.solution

@@ -79,6 +79,10 @@ class QP:
             raise InputRangeError("QP data too large: its sum overflows")
         if np.abs(self.P - self.P.T).max() > 1e-9 * max(1.0, np.abs(self.P).max()):
             raise InputRangeError("QP.P must be symmetric")
+        try:  # strictly convex: P positive definite (a Cholesky factorization exists)
+            np.linalg.cholesky(self.P)
+        except np.linalg.LinAlgError:
+            raise InputRangeError("QP.P must be positive definite (the QP must be strictly convex)") from None
         if self.blocks:
             _check_blocks(self.blocks, m)
         if self.n_du == -1:
@@ -151,6 +155,7 @@ class Solution:
     primal_residual: float = float("nan")  # max(0, max(Gx - h))
     duality_gap: float = float("nan")  # |x'Px + q'x + h'y| (qpsolvers' definition)
     objective: float = float("nan")  # 1/2 x'Px + q'x + const
+    primal_tol: float = 1e-6  # the solver's stated feasibility tolerance for this QP [constraint units]
     message: str = ""
     solver: str = ""
     extras: dict[str, Any] = field(default_factory=dict)

@@ -28,6 +28,9 @@ U_NOMINAL = np.array([22.0, -110.0, 320.0])
 #: CA50 [deg^2]. They are the *total* cycle-to-cycle variability at the nominal point.
 PAPER_NOISE_VAR = {"IMEP": 0.0012, "CA50": 1.76}
 
+#: One engine cycle at 2500 rpm [ms]: the controller's whole budget per cycle.
+CYCLE_BUDGET_MS = 48.0
+
 #: Ringing limit of the paper's case 2: Rmax <= 3.5 bar/deg.
 RMAX_LIMIT = 3.5
 #: The same noise as standard deviations [bar], [deg].

@@ -105,6 +105,7 @@ class Backend:
     description: str = ""
     ladder: Ladder = EXACT
     distributions: tuple[str, ...] = ()
+    time_limit: Callable[[float], dict[str, Any]] | None = None  # settings that stop a solve after t seconds
 
     def solve(self, qp: QP, *, warm_start: WarmStart | None = None, **settings: Any) -> Solution:
         """One solve; settings pass through unchanged to the solver."""
@@ -116,8 +117,14 @@ class Backend:
             return FunctionSession(self, settings)
         return _GuardedSession(self.name, self.session_cls(**settings))
 
-    def session_factory(self, **settings: Any) -> Callable[[], SolverSession]:
-        """A zero-argument factory of sessions with these settings (what a controller receives)."""
+    def session_factory(self, *, budget_s: float | None = None, **settings: Any) -> Callable[[], SolverSession]:
+        """A zero-argument factory of sessions with these settings (what a controller receives).
+
+        ``budget_s``: stop each solve after this wall time [s] where the solver can be told to (its
+        ``time_limit``); other solvers run to their own end and the controller reports the overrun.
+        """
+        if budget_s is not None and self.time_limit is not None:
+            settings = {**self.time_limit(budget_s), **settings}
         return functools.partial(self.session, **settings)
 
     def __repr__(self) -> str:

@@ -124,8 +124,9 @@ class ConicSession:
         x = np.array(out["x"]).ravel()
         y = np.maximum(np.array(out["lam_a"]).ravel(), 0.0)
         it = stats.get("iter_count", stats.get("n_iter", 0))
+        tol = 1e-6 if self.plugin == "daqp" else 1e-9 * max(1.0, float(np.max(np.abs(qp.h))))  # active-set: exact
         return Solution(x if status == SOLVED else None, status, iterations=max(int(it or 0), 0), solve_time=dt, y=y,
-                        message="" if status == SOLVED else text, extras={"status_text": text})
+                        primal_tol=tol, message="" if status == SOLVED else text, extras={"status_text": text})
 
 
 def make_solve(plugin: str) -> Callable[..., Solution]:

@@ -46,10 +46,12 @@ def solve(qp: QP, *, warm_start: WarmStart | None = None, **settings: Any) -> So
         iterations=int(info.get("iterations", 0)),
         solve_time=dt,
         y=np.maximum(np.array(info["lam"], dtype=float), 0.0) if status == SOLVED else None,
+        primal_tol=float(kw.get("primal_tol", 1e-6)),
         message="" if status == SOLVED else f"DAQP exitflag {int(flag)}",
         extras={"exitflag": int(flag), "daqp_solve_time": info.get("solve_time")},
     )
 
 
 def register(reg: Registry[Backend]) -> None:
-    reg.register(NAME, Backend(NAME, solve, distributions=("daqp",), description="DAQP's own API"))
+    reg.register(NAME, Backend(NAME, solve, distributions=("daqp",), time_limit=lambda t: {"time_limit": t},
+                               description="DAQP's own API"))

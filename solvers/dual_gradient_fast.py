@@ -129,8 +129,9 @@ class _ScaledDual:
 
 
 def _iterate(sd: _ScaledDual, x: np.ndarray, y: np.ndarray, g: np.ndarray, n_iter: int, check: bool,
-             accelerate: bool, restart: bool, polish: bool, check_every: int) -> tuple[Iterate, str, int, int]:
-    """Iterate: GPAD with adaptive restart, periodic polishing and the infeasibility test."""
+             accelerate: bool, restart: bool, polish: bool, check_every: int,
+             deadline: float | None = None) -> tuple[Iterate, str, int, int]:
+    """Iterate: GPAD with adaptive restart, periodic polishing and the infeasibility test; stop at ``deadline``."""
     inv_L = 1.0 / sd.L
     y_prev, g_prev, y_check = y, g, y
     theta = theta_prev = 1.0
@@ -147,6 +148,8 @@ def _iterate(sd: _ScaledDual, x: np.ndarray, y: np.ndarray, g: np.ndarray, n_ite
         else:
             theta_prev, theta = theta, 0.5 * (np.sqrt(theta**4 + 4.0 * theta**2) - theta**2)
         y_prev, g_prev, y, g, x = y, g, y_new, g_new, x_new
+        if deadline is not None and it % check_every == 0 and time.perf_counter() > deadline:
+            break
         if not check:
             continue
         if sd.converged(x, y, g):
@@ -182,8 +185,9 @@ def solve(
     precondition: bool = True,
     check_every: int = 5,
     polish: bool = True,
+    time_limit: float | None = None,
 ) -> Solution:
-    """GPAD + restart + Jacobi; returns ``infeasible`` on a Farkas certificate."""
+    """GPAD + restart + Jacobi; returns ``infeasible`` on a Farkas certificate; ``time_limit`` [s] stops it early."""
     t0 = time.perf_counter()
     sd = _ScaledDual(qp, precondition, eps_primal, eps_gap, eps_inf)
     y = sd.initial_y(warm_start)
@@ -194,11 +198,13 @@ def solve(
     if start is not None:
         (x, y, g), status, it, restarts = start, SOLVED, 0, 0
     else:
-        (x, y, g), status, it, restarts = _iterate(sd, x, y, g, n_iter, check, accelerate, restart, polish, check_every)
-    return Solution(x, status, iterations=it, solve_time=time.perf_counter() - t0, y=y * sd.D,
+        deadline = None if time_limit is None else t0 + time_limit
+        (x, y, g), status, it, restarts = _iterate(sd, x, y, g, n_iter, check, accelerate, restart, polish, check_every,
+                                                   deadline)
+    return Solution(x, status, iterations=it, solve_time=time.perf_counter() - t0, y=y * sd.D, primal_tol=eps_primal,
                     extras={"L": sd.L, "restarts": restarts})
 
 
 def register(reg: Registry[Backend]) -> None:
-    reg.register(NAME, Backend(NAME, solve, ladder=iteration_ladder(),
+    reg.register(NAME, Backend(NAME, solve, ladder=iteration_ladder(), time_limit=lambda t: {"time_limit": t},
                                description="GPAD + restart + Jacobi + warm start + infeasibility detection"))

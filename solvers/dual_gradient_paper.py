@@ -25,6 +25,7 @@ from .base import Backend
 from .ladders import iteration_ladder
 
 NAME = "dual-gradient-paper"
+CLOCK_EVERY = 10  # iterations between two looks at the clock (time limit)
 
 
 def solve(
@@ -35,8 +36,9 @@ def solve(
     max_iter: int = 20000,
     eps_primal: float = 1e-6,
     eps_gap: float = 1e-6,
+    time_limit: float | None = None,
 ) -> Solution:
-    """Projected dual gradient ascent in the paper's (Lambda1, Lambda2) form."""
+    """Projected dual gradient ascent in the paper's (Lambda1, Lambda2) form; ``time_limit`` [s] stops it early."""
     t0 = time.perf_counter()
     W1, W2, E, F = qp.P, qp.q, qp.G, qp.h
     sol_rhs = np.linalg.solve(W1, np.column_stack([E.T, W2]))
@@ -54,12 +56,13 @@ def solve(
         if np.max(g) <= eps_primal and abs(lam @ g) <= eps_gap * max(1.0, abs(J)):
             status = SOLVED
             break
-        if it == max_iter:
+        if it == max_iter or (time_limit is not None and it % CLOCK_EVERY == 0 and time.perf_counter() - t0 > time_limit):
             break
         lam = np.maximum(lam + s * g, 0.0)
-    return Solution(x, status, iterations=it, solve_time=time.perf_counter() - t0, y=lam, extras={"L": L, "step": s})
+    return Solution(x, status, iterations=it, solve_time=time.perf_counter() - t0, y=lam, primal_tol=eps_primal,
+                    extras={"L": L, "step": s})
 
 
 def register(reg: Registry[Backend]) -> None:
-    reg.register(NAME, Backend(NAME, solve, ladder=iteration_ladder(),
+    reg.register(NAME, Backend(NAME, solve, ladder=iteration_ladder(), time_limit=lambda t: {"time_limit": t},
                                description="the paper's projected dual gradient, as published"))

@@ -78,7 +78,8 @@ class OSQPSession:
         status = status_of(text)
         x = None if res.x is None or res.x[0] is None else np.array(res.x, dtype=float)
         y = None if res.y is None else np.maximum(np.array(res.y, dtype=float), 0.0)
-        return Solution(x, status, iterations=int(res.info.iter), solve_time=dt, y=y,
+        tol = self.settings.get("eps_abs", 1e-3) + self.settings.get("eps_rel", 1e-3) * max(1.0, float(np.max(np.abs(qp.h))))
+        return Solution(x, status, iterations=int(res.info.iter), solve_time=dt, y=y, primal_tol=tol,
                         message="" if status == SOLVED else text, extras={"status_text": text})
 
 
@@ -89,4 +90,5 @@ def solve(qp: QP, *, warm_start: WarmStart | None = None, **settings) -> Solutio
 
 def register(reg: Registry[Backend]) -> None:
     reg.register(NAME, Backend(NAME, solve, OSQPSession, ladder=LADDER, distributions=("osqp",),
+                               time_limit=lambda t: {"time_limit": t},
                                description="OSQP setup once, update + warm start per cycle"))

@@ -34,6 +34,19 @@ TOLERANCE_SETTINGS: dict[str, Callable[[float], Settings]] = {
 }
 
 
+#: Each backend's stated feasibility tolerance [constraint units] from its settings (library defaults).
+PRIMAL_TOL: dict[str, Callable[[Settings, float], float]] = {
+    "osqp": lambda s, hn: s.get("eps_abs", 1e-3) + s.get("eps_rel", 1e-3) * hn,
+    "clarabel": lambda s, hn: s.get("tol_feas", 1e-8) * hn,
+    "proxqp": lambda s, hn: s.get("eps_abs", 1e-5) + s.get("eps_rel", 0.0) * hn,
+    "piqp": lambda s, hn: s.get("eps_abs", 1e-8) + s.get("eps_rel", 1e-9) * hn,
+    "daqp": lambda s, hn: s.get("primal_tol", 1e-6),
+    "quadprog": lambda s, hn: 1e-9 * hn,
+}
+#: Backends that can be told to stop after t seconds, and the setting that does it.
+TIME_LIMIT = {"osqp": "time_limit", "clarabel": "time_limit"}
+
+
 def ladder(solver: str) -> Ladder:
     """The tolerance ladder of an iterative backend; active-set backends are exact."""
     fn = TOLERANCE_SETTINGS.get(solver)
@@ -101,8 +114,9 @@ def make_solve(solver: str) -> Callable[..., Solution]:
         status = _map_status(bool(res.found), text)
         x = res.x if status in (SOLVED, MAX_ITER, INACCURATE) else None  # no x from a failed solve
         msg = "" if status == SOLVED else (text or "qpsolvers reported found=False without a reason")
+        tol = PRIMAL_TOL[solver](settings, max(1.0, float(np.max(np.abs(qp.h)))))
         return Solution(x, status, iterations=_iterations(extras), solve_time=dt, y=res.z, message=msg,
-                        extras={"status_text": text})
+                        primal_tol=tol, extras={"status_text": text})
 
     solve.__name__ = f"solve_{solver}"
     return solve
@@ -113,4 +127,10 @@ def register(reg: Registry[Backend]) -> None:
     for s in available():
         reg.register(f"qpsolvers-{s}", Backend(f"qpsolvers-{s}", make_solve(s), ladder=ladder(s),
                                                distributions=("qpsolvers", DISTRIBUTIONS[s]),
+                                               time_limit=_time_limit(s),
                                                description=f"{s} through qpsolvers"))
+
+
+def _time_limit(solver: str) -> Callable[[float], Settings] | None:
+    name = TIME_LIMIT.get(solver)
+    return None if name is None else (lambda t: {name: t})

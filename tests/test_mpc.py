@@ -5,6 +5,7 @@ import pytest
 
 from hcci_mpc import solvers
 from hcci_mpc.cases import get_case
+from hcci_mpc.condense import LinearizedQP
 from hcci_mpc.exceptions import InputRangeError, ShapeError
 from hcci_mpc.mpc import LinearMPC
 from hcci_mpc.nmpc import NonlinearMPC
@@ -68,15 +69,32 @@ def test_solver_error_is_a_status_and_holds_the_input(model):
     assert ctrl.counters["fallback_hold"] == 1
 
 
-def test_inexact_solution_outside_the_box_is_clipped_and_counted(model):
+def test_a_false_solved_claim_is_rejected_and_never_applied(model):
+    """A solver that says solved with dFM = +100 mg (far outside the increment bound) is not trusted."""
     def overshoot(qp, **kw):
         x = np.zeros(qp.n)
-        x[0] = 100.0  # FM + 100 mg: far outside the box
+        x[0] = 100.0
         return Solution(x, SOLVED)
 
     ctrl = LinearMPC(model, get_case(1).config(), Backend("overshoot", overshoot).session_factory())
     u, info = ctrl.step(Z, U, R)
-    assert u[0] == ctrl.u_max[0] and info["bound_clip"] == pytest.approx(U[0] + 100 - ctrl.u_max[0])
+    assert info["status"] == SOLVED and not info["verified"] and info["violation"] >= 94.0
+    assert info["fallback"] == "hold" and np.array_equal(u, U)  # the soft re-solve lies too: hold
+    assert ctrl.counters["rejected"] == 1 and ctrl.counters["fallback_hold"] == 1
+
+
+def test_round_off_outside_the_box_is_clipped_and_counted(model):
+    """A verified move a hair outside the input box (within the stated tolerance) is clipped, and counted."""
+    qp = LinearizedQP(model, get_case(1).config()).build(Z, np.array([25.0, -110.0, 320.0]), np.tile(R, (3, 1)))
+    def edge(qp, **kw):
+        x = np.zeros(qp.n)
+        x[0] = 1e-7  # FM 25 + 1e-7 mg: over u_max by less than the 1e-6 tolerance
+        return Solution(x, SOLVED)
+
+    ctrl = LinearMPC(model, get_case(1).config(), Backend("edge", edge).session_factory())
+    u, info = ctrl.step(Z, [25.0, -110.0, 320.0], R)
+    assert qp.primal_residual(np.eye(qp.n)[0] * 1e-7) > 0 and info["verified"] and info["fallback"] is None
+    assert u[0] == ctrl.u_max[0] and info["bound_clip"] == pytest.approx(1e-7)
     assert ctrl.counters["bound_clips"] == 1
 
 
