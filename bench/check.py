@@ -15,13 +15,13 @@ from __future__ import annotations
 
 import json
 import math
-import sys
 import tempfile
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from hcci_mpc.exceptions import DataFileError
 from hcci_mpc.identify import load_default_model
 from hcci_mpc.io import atomic_write_text
 
@@ -104,19 +104,35 @@ def print_table(moved: list[dict]) -> None:
         print(f"{m['what'][:58]:58s} {m['kind']:18s} {fmt(m['baseline'])} {fmt(m['now'])} {ch}  {'FAIL' if m['fail'] else 'ok'}")
 
 
+def load_baseline(path: Path) -> dict[str, Any]:
+    """A baseline written by ``--update-baseline``; anything else is a clear error (before any run)."""
+    try:
+        doc = json.loads(Path(path).read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise DataFileError(f"cannot read baseline {path}: {exc}") from None
+    if not (isinstance(doc, dict) and doc.get("format") == "hcci-mpc/bench-baseline"
+            and isinstance(doc.get("timing_ratio"), dict) and isinstance(doc.get("counters"), dict)):
+        raise DataFileError(f"{path} is not an hcci-mpc bench baseline (write one with --update-baseline)")
+    return doc
+
+
 def _quick_run(st: BenchSettings, out: Path | None, quiet: bool) -> dict[str, Any]:
-
-    folder = Path(out) if out is not None else Path(tempfile.mkdtemp(prefix="hcci_mpc_check_"))
-    if out is not None and (folder / "summary.json").exists():
-        import shutil
-
-        shutil.rmtree(folder)  # a check always measures afresh
-    return run_bench(load_default_model(), folder, st, quiet=quiet)
+    """A fresh measurement: into ``out`` if given (it must be new or empty: a check measures afresh and
+    never deletes anything), else into a temporary folder of its own that it removes afterwards."""
+    if out is not None:
+        if Path(out).is_dir() and any(Path(out).iterdir()):
+            raise DataFileError(f"--out {out} is not empty; a check measures afresh into a new or empty folder")
+        return run_bench(load_default_model(), Path(out), st, quiet=quiet)
+    with tempfile.TemporaryDirectory(prefix="hcci_mpc_check_") as tmp:
+        return run_bench(load_default_model(), Path(tmp), st, quiet=quiet)
 
 
 def run_check(st: BenchSettings, baseline: Path | None, update: Path | None, out: Path | None = None,
               quiet: bool = False, retries: int = 1) -> int:
     """Update or check a baseline; returns the process exit code."""
+    base = load_baseline(baseline) if update is None and baseline is not None else None
+    if update is None and base is None:
+        raise DataFileError("--check needs a baseline file")
     cur = extract(_quick_run(st, out, quiet))
     if update is not None:
         doc = {
@@ -130,14 +146,7 @@ def run_check(st: BenchSettings, baseline: Path | None, update: Path | None, out
         atomic_write_text(update, json.dumps(doc, indent=1))
         print(f"baseline written: {update} ({len(cur['timing_ratio'])} timing ratios, {len(cur['counters'])} counter sets)")
         return 0
-    if baseline is None:
-        print("hcci-mpc bench --check: no baseline file given", file=sys.stderr)
-        return 2
-    try:
-        base = json.loads(Path(baseline).read_text())
-    except (OSError, json.JSONDecodeError) as exc:
-        print(f"hcci-mpc bench --check: cannot read baseline {baseline}: {exc}", file=sys.stderr)
-        return 2
+    assert base is not None
     attempt = 0
     while True:
         moved, t_fail, c_fail = compare(base, cur)

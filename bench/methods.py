@@ -139,7 +139,7 @@ def get_method(name: str) -> Method:
 def parse_methods(text: str | None) -> list[str]:
     """A comma-separated list of method names; unknown names list the allowed ones."""
     known = all_methods()
-    if not text:
+    if text is None:
         return known
     names = [t.strip() for t in text.split(",") if t.strip()]
     bad = [n for n in names if n not in known]

@@ -1,7 +1,7 @@
 """``hcci-mpc report DIR``: a Markdown report and PNG plots, built from saved results only.
 
-Reads DIR/summary.json, DIR/rows/*.csv (time distributions) and DIR/reference/*.npz with
-DIR/closed_loop/*.csv (closed-loop figures); writes DIR/report.md and DIR/plots/*.png.
+Reads DIR/summary.json and, through each row's ``files``, its per-cycle rows (time distributions),
+its NMPC reference and closed-loop CSVs (closed-loop figures); writes DIR/report.md and DIR/plots/*.png.
 """
 
 from __future__ import annotations
@@ -144,11 +144,19 @@ def _plots_section(out: Path, rows: list[dict[str, Any]], hdr: dict[str, Any], b
     p2 = plot_time_distributions(out, rows, plots / "time_distributions.png", hdr["budget_ms"])
     lines = ["", "## Plots", "", f"![accuracy vs speed]({p1.relative_to(out)})", "",
              f"![time distributions]({p2.relative_to(out)})", ""]
-    for ref in sorted((out / "reference").glob("*.npz")):
-        fig_paths = plot_case(out, ref.stem, [PAPER, best] if best else [PAPER], plots)
-        lines += [f"### {ref.stem}: NMPC, the paper's method and the best QP method", ""]
+    for case, plant in sorted({(r["case"], r["plant"]) for r in rows}):
+        name = f"case{case}-{plant}"
+        shown = [r for r in rows if (r["case"], r["plant"]) == (case, plant) and r["setting"] == "default"
+                 and r["method"] in ([PAPER, best] if best else [PAPER])]
+        fig_paths = plot_case(out, name, _files(rows, case, plant)["reference"], shown, plots)
+        lines += [f"### {name}: NMPC, the paper's method and the best QP method", ""]
         lines += [f"![{p.stem}]({p.relative_to(out)})" for p in fig_paths] + [""]
     return lines
+
+
+def _files(rows: list[dict[str, Any]], case: int, plant: str) -> dict[str, str]:
+    """The files of the first row of a (case, plant): its reference is every row's of that pair."""
+    return next(r["files"] for r in rows if (r["case"], r["plant"]) == (case, plant))
 
 
 def write_report(out: Path | str) -> Path:
@@ -180,6 +188,9 @@ def plot_accuracy_vs_speed(rows, path: Path, budget_ms: float, shift_us: float) 
             pts.append((t, max(abs(e), 1e-16) if np.isfinite(e) else np.nan, setting))
         order = get_method(method).ladder.order() if method in _known() else []
         pts.sort(key=lambda p: order.index(p[2]) if p[2] in order else len(order))  # along the ladder
+        pts = [p for p in pts if np.isfinite(p[1])]  # a method that failed on every cycle has no point
+        if not pts:
+            continue
         lad = [p for p in pts if p[2] != "default"] or pts
         line = ax.plot([p[0] for p in lad], [p[1] for p in lad], marker="o", ms=3, lw=1, label=method)[0]
         for p in pts:
@@ -205,8 +216,8 @@ def plot_time_distributions(out: Path, rows, path: Path, budget_ms: float) -> Pa
     data, labels = [], []
     for method in sorted({r["method"] for r in rows}):
         t = []
-        for f in sorted((out / "rows").glob(f"case*-{method}-default.csv")):
-            with open(f) as fh:
+        for row in (r for r in rows if r["method"] == method and r["setting"] == "default"):
+            with open(out / row["files"]["rows"]) as fh:
                 t += [float(r["step_us"]) for r in csv.DictReader(fh)]
         if t:
             data.append(t)
@@ -234,14 +245,14 @@ def _read_cl(path: Path) -> tuple[np.ndarray, np.ndarray]:
     return z, u
 
 
-def plot_case(out: Path, name: str, methods: list[str], plots: Path) -> list[Path]:
+def plot_case(out: Path, name: str, reference_file: str, rows: list[dict[str, Any]], plots: Path) -> list[Path]:
     """The paper's closed-loop figures for one case: NMPC (reference loop) and the given methods overlaid."""
-    with np.load(out / "reference" / f"{name}.npz", allow_pickle=False) as f:
+    with np.load(out / reference_file, allow_pickle=False) as f:
         series: Series = {"NMPC (IPOPT)": (f["z_cl"], f["u_cl"])}
         ref = f["ref"]
-    for m in methods:
-        p = out / "closed_loop" / f"{name}-{m}.csv"
-        if p.exists():
-            series[m] = _read_cl(p)
+    for r in rows:
+        p = out / r["files"].get("closed_loop", "")
+        if p.is_file():
+            series[r["method"]] = _read_cl(p)
     paths = plot_closed_loop(series, ref, plots / f"{name}_states.png", plots / f"{name}_inputs.png", name)
     return list(paths)

@@ -112,19 +112,40 @@ def summarize(rows: list[dict], budget_ms: float) -> dict:
     }
 
 
+SUMMARY_ROW_KEYS = ("case", "plant", "method", "setting", "subopt_qp", "step_us", "files")
+
+
 def load_summary(out: Path) -> dict:
-    """DIR/summary.json as written by the runner (header and rows)."""
+    """DIR/summary.json as written by the runner (header and rows); anything else is a clear error."""
     p = Path(out) / "summary.json"
     try:
-        return json.loads(p.read_text())
+        doc = json.loads(p.read_text())
     except FileNotFoundError as exc:
         raise DataFileError(f"no bench results in {out}: {p} is missing (run 'hcci-mpc bench --out {out}' first)") from exc
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise DataFileError(f"{p} is not a bench summary (not valid JSON: {exc})") from None
+    rows = doc.get("rows") if isinstance(doc, dict) else None
+    if not (isinstance(doc, dict) and isinstance(doc.get("header"), dict) and isinstance(rows, list) and rows
+            and all(isinstance(r, dict) and all(k in r for k in SUMMARY_ROW_KEYS) for r in rows)):
+        raise DataFileError(f"{p} is not an hcci-mpc bench summary with rows (need 'header' and 'rows' with "
+                            f"{', '.join(SUMMARY_ROW_KEYS)}); rerun 'hcci-mpc bench --out {out}'")
+    return doc
 
 
-def assemble(out: Path, header: dict) -> dict:
-    """Collect every group JSON into DIR/summary.json and DIR/summary.csv."""
-    rows = [json.loads(p.read_text()) for p in sorted((Path(out) / "groups").glob("*.json"))]
+def assemble(out: Path, header: dict, groups: list[Path]) -> dict:
+    """DIR/summary.json and DIR/summary.csv from the given group files (this run's settings only).
+
+    What describes the rows (cases, plants, methods, cycles, seed, budget) is taken from the rows' own
+    keys, never from the request, so a summary cannot claim settings its rows were not made with.
+    """
+    rows = [json.loads(p.read_text()) for p in groups]
     rows.sort(key=lambda r: (r["case"], r["plant"], r["method"], r["setting"] != "default", r["setting"]))
+    keys = [r["key"] for r in rows]
+    for name in ("cycles", "seed", "budget_ms"):
+        values = sorted({k[name] for k in keys})
+        header[name] = values[0] if len(values) == 1 else values
+    header.update({"cases": sorted({k["case"] for k in keys}), "plants": sorted({k["plant"] for k in keys}),
+                   "methods": sorted({k["method"] for k in keys}), "model_sha256": sorted({k["model_sha256"] for k in keys})})
     summary = {"header": header, "rows": rows}
     write_json(Path(out) / "summary.json", summary)
     flat = [_flatten(r) for r in rows]

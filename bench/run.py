@@ -51,6 +51,7 @@ from hcci_mpc.solvers import exact_solve
 from . import methods as M
 from .closed_loop_run import write_run
 from .results import CYCLE_BUDGET_MS, assemble, group_name, summarize, write_rows
+from .store import array_digest, digest, locked
 
 TRUTH_VIOLATION = 1e-5
 TRUTH_SUBOPT = 1e-4
@@ -188,9 +189,34 @@ def _exact_optima(model: ELM, case: int, prob: NMPCProblem, states: dict[str, np
             "exact_status": np.array(status)}
 
 
-def reference(model: ELM, case: int, plant: str, st: BenchSettings, out: Path) -> dict[str, np.ndarray]:
-    """The NMPC reference closed loop, its states and optima (cached in DIR/reference for resume)."""
-    path = out / "reference" / f"case{case}-{plant}.npz"
+@dataclass(frozen=True)
+class RunContext:
+    """What every key of one run shares: the model's hash and the package versions."""
+
+    model_sha256: str
+    versions: dict[str, str]
+
+
+def reference_key(ctx: RunContext, case: int, plant: str, st: BenchSettings) -> dict[str, Any]:
+    """Every setting the NMPC reference of a (case, plant) depends on."""
+    c = get_case(case)
+    return {"case": case, "plant": plant, "cycles": st.cycles, "seed": st.seed,
+            "reference_sha256": array_digest(c.reference(st.cycles, st.seed)), "config": c.config().to_dict(),
+            "model_sha256": ctx.model_sha256, "versions": ctx.versions}
+
+
+def group_key(ctx: RunContext, key: GroupKey, settings: dict[str, Any], st: BenchSettings) -> dict[str, Any]:
+    """Every setting a group's rows and summary depend on (the reference's key included)."""
+    return {**reference_key(ctx, key.case, key.plant, st), "method": key.method, "setting": key.setting,
+            "settings": settings, "budget_ms": st.budget_ms, "closed_loop": st.closed_loop}
+
+
+def reference_path(out: Path, ctx: RunContext, case: int, plant: str, st: BenchSettings) -> Path:
+    return out / "reference" / f"case{case}-{plant}-{digest(reference_key(ctx, case, plant, st))}.npz"
+
+
+def reference(model: ELM, case: int, plant: str, st: BenchSettings, path: Path) -> dict[str, np.ndarray]:
+    """The NMPC reference closed loop, its states and optima (cached at ``path``, keyed, for resume)."""
     if path.exists():
         with np.load(path, allow_pickle=False) as f:
             return {k: f[k] for k in f.files}
@@ -216,9 +242,8 @@ def reference(model: ELM, case: int, plant: str, st: BenchSettings, out: Path) -
 
 
 def multistart_sample(model: ELM, case: int, plant: str, ref: dict[str, np.ndarray], st: BenchSettings,
-                      out: Path) -> dict[str, Any]:
+                      path: Path) -> dict[str, Any]:
     """On a sample of the reference states, multistart IPOPT: did any start beat the reference optimum?"""
-    path = out / "reference" / f"case{case}-{plant}-multistart.json"
     if path.exists():
         doc: dict[str, Any] = json.loads(path.read_text())
         return doc
@@ -304,7 +329,7 @@ def cycle_row(key: GroupKey, k: int, ref: dict[str, np.ndarray], qp: QP, sol: So
 
 
 def own_closed_loop(model: ELM, key: GroupKey, ref: dict[str, np.ndarray], st: BenchSettings,
-                    out: Path) -> dict[str, Any]:
+                    out: Path, name: str) -> dict[str, Any]:
     """The method's own closed loop (default setting) on the same noise sequence, scored against NMPC's."""
     case = get_case(key.case)
     cfg = case.config()
@@ -316,8 +341,7 @@ def own_closed_loop(model: ELM, key: GroupKey, ref: dict[str, np.ndarray], st: B
         res = run_closed_loop(make_plant(key.plant, model, cfg, st.seed), ctrl, ref["ref"])
         z, u, r = res.z, res.u, res.reference
         fallbacks = res.counters["fallback_soft"] + res.counters["fallback_hold"]
-        write_run(out / "closed_loop", f"case{key.case}-{key.plant}-{key.method}", res,
-                  {"case": key.case, "plant": key.plant, "method": key.method})
+        write_run(out / "closed_loop", name, res, {"case": key.case, "plant": key.plant, "method": key.method})
     m = closed_loop_metrics(z, u, r, cfg, stepwise=case.stepwise)
     J, J_ref = m["closed_loop_cost"], float(ref["cl_cost"])
     keep = ("rmse_imep", "rmse_ca50", "closed_loop_cost", "steps", "steps_settled", "rmax_excursions")
@@ -335,37 +359,53 @@ def plan(st: BenchSettings) -> list[tuple[GroupKey, dict[str, Any]]]:
     return out
 
 
+def _run_group_files(model: ELM, ctx: RunContext, key: GroupKey, settings: dict[str, Any], st: BenchSettings,
+                     out: Path, refs: dict[Path, dict[str, np.ndarray]], bar: Progress) -> Path:
+    """The group's summary file, computed unless a file of the same key exists (resume)."""
+    gkey = group_key(ctx, key, settings, st)
+    name = f"{group_name(key.case, key.plant, key.method, key.setting)}-{digest(gkey)}"
+    gpath = out / "groups" / f"{name}.json"
+    if gpath.exists():  # finished in an earlier run with exactly these settings
+        return gpath
+    rpath = reference_path(out, ctx, key.case, key.plant, st)
+    if rpath not in refs:
+        bar.show(f"case{key.case}-{key.plant} NMPC reference closed loop")
+        refs[rpath] = reference(model, key.case, key.plant, st, rpath)
+        bar.show(f"case{key.case}-{key.plant} NMPC multistart check")
+        multistart_sample(model, key.case, key.plant, refs[rpath], st, rpath.with_suffix(".multistart.json"))
+    rows = run_group(model, key, settings, refs[rpath])
+    write_rows(out / "rows" / f"{name}.csv", rows)
+    summary = summarize(rows, st.budget_ms)
+    summary["settings"] = settings
+    files = {"rows": f"rows/{name}.csv", "reference": str(rpath.relative_to(out))}
+    if key.setting == "default" and st.closed_loop:
+        summary.update(own_closed_loop(model, key, refs[rpath], st, out, name))
+        if key.method != M.NMPC:
+            files["closed_loop"] = f"closed_loop/{name}.csv"
+    summary.update({"key": gkey, "key_hash": digest(gkey), "files": files})
+    write_json(gpath, summary)
+    return gpath
+
+
 def run_bench(model: ELM, out: Path, st: BenchSettings, quiet: bool = False) -> dict[str, Any]:
-    """Run (or resume) the bench into ``out``; returns the assembled summary."""
+    """Run (or resume) the bench into ``out``; returns the assembled summary of exactly these settings."""
     out = Path(out)
-    (out / "rows").mkdir(parents=True, exist_ok=True)
-    (out / "groups").mkdir(parents=True, exist_ok=True)
-    hdr = header(st)
-    todo = plan(st)
-    bar = Progress(len(todo), quiet)
-    refs: dict[tuple[int, str], dict[str, np.ndarray]] = {}
-    for key, settings in todo:
-        name = group_name(key.case, key.plant, key.method, key.setting)
-        gpath = out / "groups" / f"{name}.json"
-        bar.show(f"case{key.case}-{key.plant} {key.method} {key.setting}")
-        if gpath.exists():  # finished in an earlier (interrupted) run
+    with locked(out):
+        (out / "rows").mkdir(parents=True, exist_ok=True)
+        (out / "groups").mkdir(parents=True, exist_ok=True)
+        hdr = header(st)
+        ctx = RunContext(digest(model.to_dict()), hdr["versions"])
+        todo = plan(st)
+        bar = Progress(len(todo), quiet)
+        refs: dict[Path, dict[str, np.ndarray]] = {}
+        groups = []
+        for key, settings in todo:
+            bar.show(f"case{key.case}-{key.plant} {key.method} {key.setting}")
+            groups.append(_run_group_files(model, ctx, key, settings, st, out, refs, bar))
             bar.tick()
-            continue
-        if (key.case, key.plant) not in refs:
-            bar.show(f"case{key.case}-{key.plant} NMPC reference closed loop")
-            refs[(key.case, key.plant)] = reference(model, key.case, key.plant, st, out)
-            bar.show(f"case{key.case}-{key.plant} NMPC multistart check")
-            multistart_sample(model, key.case, key.plant, refs[(key.case, key.plant)], st, out)
-        ref = refs[(key.case, key.plant)]
-        rows = run_group(model, key, settings, ref)
-        write_rows(out / "rows" / f"{name}.csv", rows)
-        summary = summarize(rows, st.budget_ms)
-        summary["settings"] = settings
-        if key.setting == "default" and st.closed_loop:
-            summary.update(own_closed_loop(model, key, ref, st, out))
-        write_json(gpath, summary)
-        bar.tick()
-    bar.show("done")
-    bar.close()
-    hdr["multistart"] = [json.loads(p.read_text()) for p in sorted((out / "reference").glob("*-multistart.json"))]
-    return assemble(out, hdr)
+        bar.show("done")
+        bar.close()
+        multistarts = sorted({reference_path(out, ctx, k.case, k.plant, st).with_suffix(".multistart.json")
+                              for k, _ in todo})
+        hdr["multistart"] = [json.loads(p.read_text()) for p in multistarts if p.exists()]
+        return assemble(out, hdr, groups)

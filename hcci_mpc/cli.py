@@ -24,6 +24,7 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
 
 import numpy as np  # noqa: E402
 
+from . import cli_args as A  # noqa: E402
 from .cases import case_numbers, get_case  # noqa: E402
 from .controller import solve_budget_s  # noqa: E402
 from .exceptions import DataFileError, HcciMpcError, InputRangeError  # noqa: E402
@@ -32,47 +33,17 @@ from .plants import plant_names  # noqa: E402
 from .signals import CA50, EVC, FM, IMEP, INPUT_NAMES, OUTPUT_NAMES, RMAX, RMAX_LIMIT, SOI, U_MAX, U_MIN  # noqa: E402
 
 
-def _on_off(value: str) -> bool:
-    v = value.lower()
-    if v in ("on", "true", "1", "yes"):
-        return True
-    if v in ("off", "false", "0", "no"):
-        return False
-    raise argparse.ArgumentTypeError(f"expected on or off, got {value!r}")
-
-
-def _positive_int(value: str) -> int:
-    try:
-        n = int(value)
-    except ValueError as exc:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {value!r}") from exc
-    if n < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {value!r}")
-    return n
-
-
-def _sizes(value: str) -> dict[str, int]:
-    parts = value.split(",")
-    if len(parts) != 3:
-        raise argparse.ArgumentTypeError(f"expected TRAIN,TEST,MSAP cycle counts, got {value!r}")
-    try:
-        n = [int(p) for p in parts]
-    except ValueError as exc:
-        raise argparse.ArgumentTypeError(f"expected three integers TRAIN,TEST,MSAP, got {value!r}") from exc
-    return dict(zip(("train", "test", "msap"), n))
-
-
 def _add_identify(sub: Any) -> None:
     from .experiments import DEFAULT_PROTOCOL, PAPER_SIZES, PROTOCOLS
 
     q = sub.add_parser("identify", help="identify the ELM engine model from A-PRBS experiments")
-    q.add_argument("--out", type=Path, default=Path("identification"), help="output folder (default: ./identification)")
+    q.add_argument("--out", type=A.out_dir, default=Path("identification"), help="output folder (default: ./identification)")
     q.add_argument("--protocol", choices=PROTOCOLS, default=DEFAULT_PROTOCOL)
-    q.add_argument("--seed", type=int, default=0, help="data-set seed (default 0)")
-    q.add_argument("--elm-seed", type=int, default=0, help="ELM random_state (default 0)")
-    q.add_argument("--sizes", type=_sizes, default=dict(PAPER_SIZES),
+    q.add_argument("--seed", type=A.seed, default=0, help="data-set seed (default 0)")
+    q.add_argument("--elm-seed", type=A.seed, default=0, help="ELM random_state (default 0)")
+    q.add_argument("--sizes", type=A.sizes, default=dict(PAPER_SIZES),
                    help="TRAIN,TEST,MSAP cycles (default: the paper's 16000,7000,2400)")
-    q.add_argument("--horizon", type=_positive_int, default=600, help="multi-step prediction horizon (default 600)")
+    q.add_argument("--horizon", type=A.positive_int, default=600, help="multi-step prediction horizon (default 600)")
     q.add_argument("--select", choices=("paper", "cv"), default="paper", help="fit the paper's (20, 1e-3, 1) or the CV winner")
     q.add_argument("--no-data", action="store_true", help="do not write the data sets")
     q.add_argument("--no-plots", action="store_true", help="do not draw the figures")
@@ -82,56 +53,57 @@ def _add_identify(sub: Any) -> None:
 
 def _add_engine(sub: Any) -> None:
     e = sub.add_parser("engine", help="run the virtual engine on an input sequence")
-    e.add_argument("--input", type=Path, help="CSV with columns FM, EVC, SOI (default: a built-in A-PRBS)")
-    e.add_argument("--out", type=Path, required=True, help="output CSV")
-    e.add_argument("--seed", type=int, default=0)
-    e.add_argument("--cycles", type=_positive_int, default=2000, help="length of the built-in A-PRBS (default 2000)")
-    e.add_argument("--process-noise", type=_on_off, default=True, metavar="on|off")
-    e.add_argument("--measurement-noise", type=_on_off, default=True, metavar="on|off")
+    e.add_argument("--input", type=A.in_file, help="CSV with columns FM, EVC, SOI (default: a built-in A-PRBS)")
+    e.add_argument("--out", type=A.out_file, required=True, help="output CSV")
+    e.add_argument("--seed", type=A.seed, default=0, help="noise seed (default 0)")
+    e.add_argument("--cycles", type=A.positive_int, default=None, help="length of the built-in A-PRBS (default 2000; not with --input)")
+    e.add_argument("--process-noise", type=A.on_off, default=True, metavar="on|off", help="default on")
+    e.add_argument("--measurement-noise", type=A.on_off, default=True, metavar="on|off", help="default on")
 
 
 def _add_closed_loop(sub: Any) -> None:
     cases, plants = [str(c) for c in case_numbers()], plant_names()
     c = sub.add_parser("closed-loop", help="run the paper's closed-loop cases and draw the paper's figures")
-    c.add_argument("--case", choices=cases + ["all"], default="all")
-    c.add_argument("--plant", choices=plants + ["all"], default="all")
-    c.add_argument("--solver", default="daqp-direct", help="solver name (see 'hcci-mpc solvers')")
-    c.add_argument("--cycles", type=_positive_int, default=1200)
-    c.add_argument("--seed", type=int, default=0)
-    c.add_argument("--out", type=Path, default=Path("closed_loop"))
-    c.add_argument("--model", type=Path, default=None, help="model folder (default: the shipped model)")
+    c.add_argument("--case", choices=cases + ["all"], default="all", help="default all")
+    c.add_argument("--plant", choices=plants + ["all"], default="all", help="default all")
+    c.add_argument("--solver", default="daqp-direct", help="solver name (see 'hcci-mpc solvers'; default daqp-direct)")
+    c.add_argument("--cycles", type=A.int_at_least(2), default=1200, help="default 1200")
+    c.add_argument("--seed", type=A.seed, default=0, help="default 0")
+    c.add_argument("--out", type=A.out_dir, default=Path("closed_loop"), help="default ./closed_loop")
+    c.add_argument("--model", type=A.in_dir, default=None, help="model folder (default: the shipped model)")
 
 
 def _add_qp_export(sub: Any) -> None:
     x = sub.add_parser("qp-export", help="write the QPs met along a closed-loop run (NPZ test set)")
     x.add_argument("--case", choices=[str(c) for c in case_numbers()], required=True)
-    x.add_argument("--cycles", type=_positive_int, required=True)
-    x.add_argument("--out", type=Path, required=True)
-    x.add_argument("--mode", choices=CONSTRAINT_MODES, default="hard")
-    x.add_argument("--plant", choices=plant_names(), default="elm")
-    x.add_argument("--seed", type=int, default=0)
-    x.add_argument("--model", type=Path, default=None)
+    x.add_argument("--cycles", type=A.int_at_least(2), required=True)
+    x.add_argument("--out", type=A.out_file, required=True, help="the NPZ file to write")
+    x.add_argument("--mode", choices=CONSTRAINT_MODES, default="hard", help="default hard")
+    x.add_argument("--plant", choices=plant_names(), default="elm", help="default elm")
+    x.add_argument("--seed", type=A.seed, default=0, help="default 0")
+    x.add_argument("--model", type=A.in_dir, default=None, help="model folder (default: the shipped model)")
 
 
 def _add_bench(sub: Any) -> None:
     b = sub.add_parser("bench", help="compare every method on the paper's cases: accuracy and timing")
     b.add_argument("--quick", action="store_true", help="short scenarios and a subset of the ladder (< 60 s)")
     b.add_argument("--solvers", default=None, help="comma-separated methods (default: all available)")
-    b.add_argument("--cases", default=",".join(str(c) for c in case_numbers()), help="comma-separated case numbers")
+    b.add_argument("--cases", default=",".join(str(c) for c in case_numbers()), help="comma-separated case numbers (default all)")
     b.add_argument("--plant", choices=plant_names() + ["all"], default=None,
                    help="plant (default: elm with --quick, all otherwise)")
-    b.add_argument("--seed", type=int, default=0)
-    b.add_argument("--out", type=Path, default=None, help="results folder (default: bench_results or bench_quick)")
-    b.add_argument("--budget-ms", type=float, default=1.0, help="embedded deadline [ms] (default 1)")
-    b.add_argument("--cycles", type=_positive_int, default=None, help="cycles per case (default 180 quick, 600 full)")
+    b.add_argument("--seed", type=A.seed, default=0, help="reference and noise seed (default 0)")
+    b.add_argument("--out", type=A.out_dir, default=None, help="results folder (default: bench_results or bench_quick)")
+    b.add_argument("--budget-ms", type=A.budget_ms, default=1.0, help="embedded deadline [ms], besides the 48 ms cycle (default 1)")
+    b.add_argument("--cycles", type=A.int_at_least(10), default=None, help="cycles per case (default 180 quick, 600 full)")
     b.add_argument("--no-ladder", action="store_true", help="default settings only")
-    b.add_argument("--check", type=Path, default=None, metavar="BASELINE", help="rerun the quick bench and compare")
-    b.add_argument("--update-baseline", type=Path, default=None, metavar="BASELINE", help="write a new baseline")
+    b.add_argument("--check", type=A.in_file, default=None, metavar="BASELINE", help="rerun the quick bench and compare")
+    b.add_argument("--update-baseline", type=A.out_file, default=None, metavar="BASELINE", help="write a new baseline")
     b.add_argument("--quiet", action="store_true")
 
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="hcci-mpc", description="MPC bench for a gasoline HCCI engine")
+    p.add_argument("--debug", action="store_true", help="show the Python traceback of an error")
     sub = p.add_subparsers(dest="command", required=True)
     _add_identify(sub)
     _add_engine(sub)
@@ -140,14 +112,16 @@ def build_parser() -> argparse.ArgumentParser:
     sub.add_parser("solvers", help="list the QP solvers available here")
     _add_bench(sub)
     r = sub.add_parser("report", help="build the Markdown report and plots from saved bench results")
-    r.add_argument("dir", type=Path)
+    r.add_argument("dir", type=A.in_dir, help="a bench results folder")
     return p
 
 
 def read_input_csv(path: Path) -> np.ndarray:
     """Read FM, EVC, SOI columns; errors name the line and column."""
     try:
-        text = path.read_text()
+        text = path.read_text(encoding="utf-8-sig")  # a byte-order mark (spreadsheet export) is fine
+    except UnicodeDecodeError:
+        raise DataFileError(f"{path}: not a text CSV file (it does not decode as UTF-8)") from None
     except OSError as exc:
         raise DataFileError(f"cannot read {path}: {exc.strerror}") from exc
     reader = csv.reader(io.StringIO(text))
@@ -155,6 +129,9 @@ def read_input_csv(path: Path) -> np.ndarray:
         header = [h.strip() for h in next(reader)]
     except StopIteration:
         raise DataFileError(f"{path}: the file is empty; expected a header with {', '.join(INPUT_NAMES)}") from None
+    twice = sorted({h for h in header if header.count(h) > 1})
+    if twice:
+        raise DataFileError(f"{path} line 1: column(s) {', '.join(twice)} appear more than once; header is {header}")
     missing = [n for n in INPUT_NAMES if n not in header]
     if missing:
         raise DataFileError(f"{path} line 1: missing column(s) {', '.join(missing)}; header is {header}")
@@ -188,11 +165,15 @@ def cmd_engine(args: argparse.Namespace) -> int:
     from .experiments import aprbs
     from .io import atomic_write_text
 
+    if args.input is not None and args.cycles is not None:
+        raise A.UsageError("--cycles sets the length of the built-in A-PRBS; with --input the file sets it")
+    if args.input is not None and args.input.resolve() == args.out.resolve():
+        raise A.UsageError(f"--out {args.out} is the --input file; choose another output file")
     if args.input is not None:
         U = read_input_csv(args.input)
     else:
         rng = np.random.default_rng(np.random.SeedSequence(args.seed).spawn(2)[1])
-        U = aprbs(args.cycles, U_MIN, U_MAX, 5, 25, rng)
+        U = aprbs(args.cycles or 2000, U_MIN, U_MAX, 5, 25, rng)
     eng = VirtualEngine(
         process_noise=args.process_noise, measurement_noise=args.measurement_noise, seed=args.seed
     )
@@ -310,6 +291,10 @@ def _bench_settings(args: argparse.Namespace) -> Any:
     from .bench.methods import parse_methods
     from .bench.run import BenchSettings
 
+    if args.check is not None and args.update_baseline is not None:
+        raise A.UsageError("--check and --update-baseline exclude each other: check against a baseline, or write one")
+    if args.solvers is not None and not [t for t in args.solvers.split(",") if t.strip()]:
+        raise A.UsageError("--solvers must name at least one method (omit it for all)")
     known = case_numbers()
     try:
         cases = tuple(int(c) for c in args.cases.split(","))
@@ -365,10 +350,21 @@ COMMANDS = {
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``hcci-mpc`` console script."""
-    args = build_parser().parse_args(argv)
+    try:
+        args = build_parser().parse_args(argv)
+    except SystemExit as exc:  # argparse has printed the usage line and the error naming the flag
+        return int(exc.code or 0)
     try:
         return COMMANDS[args.command](args)
-    except HcciMpcError as exc:
+    except KeyboardInterrupt:
+        if args.debug:
+            raise
+        resume = "; rerun the same command to resume" if args.command == "bench" else ""
+        print(f"hcci-mpc {args.command}: interrupted; what was finished is saved{resume}", file=sys.stderr)
+        return 130
+    except (HcciMpcError, OSError) as exc:
+        if args.debug:
+            raise
         print(f"hcci-mpc {args.command}: error: {exc}", file=sys.stderr)
         return 2
 

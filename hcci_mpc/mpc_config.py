@@ -83,8 +83,11 @@ class MPCConfig:
                 bad(name, "must be finite")
         for lo_name, hi_name in (("u_min", "u_max"), ("du_min", "du_max"), ("y_min", "y_max"), ("x_min", "x_max")):
             lo, hi = getattr(self, lo_name), getattr(self, hi_name)
-            if any(math.isnan(a) or math.isnan(b) or a > b for a, b in zip(lo, hi)):
-                bad(lo_name, f"must be <= {hi_name} entry by entry and not NaN")
+            for name, values in ((lo_name, lo), (hi_name, hi)):
+                if any(not isinstance(v, (int, float)) or math.isnan(v) for v in values):
+                    bad(name, "must be numbers, not NaN (inf allowed for output and state bounds)")
+            if any(a > b for a, b in zip(lo, hi)):
+                bad(lo_name, f"must be <= {hi_name} entry by entry")
         if not all(a <= 0 <= b for a, b in zip(self.du_min, self.du_max)):
             bad("du_min", "increment bounds must contain 0 (du_min <= 0 <= du_max)")
         if self.mode not in CONSTRAINT_MODES:

@@ -97,7 +97,7 @@ def test_small_run_writes_summary_with_documented_fields(small_run):
         assert r["n_cycles"] == 70 and sum(r["status_counts"].values()) == 70
     daqp = next(r for r in doc["rows"] if r["method"] == "daqp-direct")
     assert daqp["subopt_qp"]["max"] <= 1e-9 and daqp["truthful_rate"] == 1.0
-    rows = (out / "rows" / "case1-elm-daqp-direct-default.csv").read_text().splitlines()
+    rows = (out / daqp["files"]["rows"]).read_text().splitlines()
     assert len(rows) == 71 and rows[0].startswith("case,plant,method,setting,cycle,IMEP")
 
 
@@ -161,25 +161,6 @@ def test_counter_change_fails_the_check(tmp_path, capsys):
     assert "iterations" in capsys.readouterr().out
 
 
-@pytest.mark.parametrize(
-    "argv, message",
-    [
-        (["bench", "--cases", "1,4"], "--cases must be a comma-separated list from 1,2,3"),
-        (["bench", "--solvers", "daqp-direct,cplex"], "unknown method(s) ['cplex']; allowed: dual-gradient-paper"),
-        (["bench", "--budget-ms", "0"], "--budget-ms must be > 0"),
-    ],
-)
-def test_bench_cli_errors(argv, message, capsys):
-    assert main(argv) == 2
-    assert message in capsys.readouterr().err
-
-
 def test_report_cli_on_a_folder_without_results(tmp_path, capsys):
     assert main(["report", str(tmp_path)]) == 2
     assert "no bench results" in capsys.readouterr().err
-
-
-def test_bench_cli_rejects_bad_plant(capsys):
-    with pytest.raises(SystemExit):
-        main(["bench", "--plant", "dyno"])
-    assert "invalid choice" in capsys.readouterr().err

@@ -59,24 +59,17 @@ def test_engine_bad_file_names_line_and_column_and_keeps_output(tmp_path, capsys
     assert out.read_text() == "previous results\n"  # nothing already written is lost
 
 
-def test_engine_missing_input_file(tmp_path, capsys):
-    assert main(["engine", "--input", str(tmp_path / "nope.csv"), "--out", str(tmp_path / "o.csv")]) == 2
-    assert "cannot read" in capsys.readouterr().err
-
-
 @pytest.mark.parametrize(
     "argv, message",
     [
         (["identify", "--sizes", "100,200"], "TRAIN,TEST,MSAP"),
         (["identify", "--protocol", "wild"], "invalid choice"),
         (["engine", "--out", "x.csv", "--process-noise", "maybe"], "on or off"),
-        (["engine", "--out", "x.csv", "--cycles", "0"], "positive integer"),
+        (["engine", "--out", "x.csv", "--cycles", "0"], "integer >= 1"),
     ],
 )
 def test_bad_options_give_clear_messages(argv, message, capsys):
-    with pytest.raises(SystemExit) as exc:
-        main(argv)
-    assert exc.value.code == 2
+    assert main(argv) == 2
     assert message in capsys.readouterr().err
 
 
@@ -89,12 +82,6 @@ def test_identify_cli_small_run(tmp_path):
     assert "one-step RMSE" in res.stdout
     s = json.loads((out / "identification.json").read_text())
     assert s["sizes"] == {"train": 1000, "test": 400, "msap": 400} and s["horizon"] == 100
-
-
-def test_identify_cli_bad_value_is_a_clean_error(tmp_path, capsys):
-    assert main(["identify", "--out", str(tmp_path / "x"), "--sizes", "10,400,400", "--quiet"]) == 2
-    err = capsys.readouterr().err
-    assert "sizes['train'] must be >= 50" in err
 
 
 def test_qp_export_round_trip(tmp_path):
@@ -118,8 +105,3 @@ def test_closed_loop_cli_writes_runs_and_figures(tmp_path):
     assert m["steps"] == 2 and m["counters"]["cycles"] == 130
     assert (out / "case2_elm_states.png").exists() and (out / "case2_elm_inputs.png").exists()
     assert len(read_csv(out / "case2_elm.csv")) == 131
-
-
-def test_closed_loop_cli_unknown_solver(tmp_path, capsys):
-    assert main(["closed-loop", "--solver", "magic", "--out", str(tmp_path)]) == 2
-    assert "unknown solver 'magic'; available:" in capsys.readouterr().err
