@@ -18,7 +18,7 @@ import numpy as np  # noqa: E402
 
 from hcci_mpc.io import atomic_write_text  # noqa: E402
 from hcci_mpc.plots import Series, plot_closed_loop  # noqa: E402
-from hcci_mpc.signals import INPUT_NAMES, OUTPUT_NAMES, RMAX_LIMIT  # noqa: E402
+from hcci_mpc.signals import INPUT_NAMES, OUTPUT_NAMES, RMAX, RMAX_LIMIT  # noqa: E402
 
 from .methods import NMPC, all_methods, get_method  # noqa: E402
 from .results import CYCLE_BUDGET_MS, load_summary, shifted_geomean  # noqa: E402
@@ -72,6 +72,41 @@ def _intro(hdr: dict[str, Any]) -> list[str]:
     ]
 
 
+def _us(t: float) -> str:
+    """A time in plain units: 87 us, 1.4 ms, 175 ms."""
+    return f"{t:.0f} us" if t < 1e3 else (f"{t / 1e3:.1f} ms" if t < 1e4 else f"{t / 1e3:.0f} ms")
+
+
+def _verdict_line(method: str, rs: list[dict[str, Any]], budget_ms: float) -> str:
+    worst = max((_g(r["subopt_qp"], "max", np.nan) for r in rs), default=np.nan)
+    exact = "(the reference)" if method == NMPC else ("yes" if np.isfinite(worst) and worst <= 1e-4 else
+                                                       f"no (max {_fmt(worst, '.1e')})")
+    p99 = max(r["step_us"]["p99"] for r in rs)
+    loss = [r["closed_loop_loss_vs_nmpc"] for r in rs if r.get("closed_loop_loss_vs_nmpc") is not None]
+    failures = sum(n for r in rs for st, n in r["status_counts"].items() if st != "solved")
+    cycles = sum(r["n_cycles"] for r in rs)
+    return (f"| {method} | {exact} | {100 * min(r['truthful_rate'] for r in rs):.1f} % | {_us(p99)} | "
+            f"{'yes' if p99 <= CYCLE_BUDGET_MS * 1e3 else 'no'} | {'yes' if p99 <= budget_ms * 1e3 else 'no'} | "
+            f"{'-' if not loss else f'{100 * float(np.mean(loss)):+.2f} %'} | {failures} of {cycles} | "
+            f"{sum(r.get('fallbacks') or 0 for r in rs)} |")
+
+
+def _verdict(rows: list[dict[str, Any]], hdr: dict[str, Any]) -> list[str]:
+    """One row per method at its default settings, over all cases and plants: the first thing to read."""
+    budget = hdr["budget_ms"]
+    lines = ["## Verdict (each method at its default settings, all cases and plants)", "",
+             f"| method | exact to 1e-4 (QP) | truthful | p99 step | p99 within 48 ms | p99 within {budget:g} ms | "
+             "closed-loop loss vs NMPC | cycles not `solved` | fallbacks |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    by_method: dict[str, list[dict[str, Any]]] = {}
+    for r in (r for r in rows if r["setting"] == "default"):
+        by_method.setdefault(r["method"], []).append(r)
+    lines += [_verdict_line(m, rs, budget) for m, rs in sorted(by_method.items(), key=lambda kv: kv[0] == NMPC)]
+    return lines + ["", "Truthful: the share of `solved` claims backed by the exact QP (violation <= 1e-5, "
+                    "suboptimality <= 1e-4). Loss vs NMPC: the method's own closed-loop cost against NMPC's on "
+                    "the same noise. Fallbacks: soft re-solves and held inputs of the method's own closed loop.", ""]
+
+
 def _misses(r: dict[str, Any], budget_ms: float) -> int:
     return int(r["deadline_misses"].get(f"{budget_ms:g}ms", r["deadline_misses"]["48ms"]))
 
@@ -117,6 +152,13 @@ def _multistart_text(hdr: dict[str, Any]) -> list[str]:
             f"{max(m['max_relative_gain'] for m in ms):.1e}).", ""]
 
 
+def _iterations(r: dict[str, Any]) -> str:
+    it = r["iterations"]
+    if not it.get("max"):  # the solver reports no iteration count (qpsolvers' active-set backends)
+        return "n/a"
+    return f"{it['median']:.0f}/{it['max']:.0f}"
+
+
 def _defaults_table(rows: list[dict[str, Any]]) -> list[str]:
     """Default settings per case and plant, with the closed-loop figures."""
     lines = ["## Default settings per case and plant", "",
@@ -129,7 +171,7 @@ def _defaults_table(rows: list[dict[str, Any]]) -> list[str]:
         lines.append(
             f"| {r['case']} | {r['plant']} | {r['method']} | {_fmt(sq['median'])}/{_fmt(sq['p95'])}/{_fmt(sq['max'])} | "
             f"{_fmt(r['subopt_nl']['median'])} | {_fmt(r['first_move_err']['p95'], '.3g')} | "
-            f"{_fmt(r['iterations']['median'], '.0f')}/{_fmt(r['iterations']['max'], '.0f')} | "
+            f"{_iterations(r)} | "
             f"{r['solve_us']['median']:.1f} | {r['step_us']['p99']:.1f} | {_fmt(r.get('rmse_imep'), '.3f')} | "
             f"{_fmt(r.get('rmse_ca50'), '.2f')} | {r.get('steps_settled', '-')}/{r.get('steps', '-')} | "
             f"{r.get('rmax_excursions', '-')} | {r.get('fallbacks', '-')} | {_fmt(r.get('closed_loop_loss_vs_nmpc'), '+.3f')} |"
@@ -148,15 +190,15 @@ def _plots_section(out: Path, rows: list[dict[str, Any]], hdr: dict[str, Any], b
         name = f"case{case}-{plant}"
         shown = [r for r in rows if (r["case"], r["plant"]) == (case, plant) and r["setting"] == "default"
                  and r["method"] in ([PAPER, best] if best else [PAPER])]
-        fig_paths = plot_case(out, name, _files(rows, case, plant)["reference"], shown, plots)
+        fig_paths = plot_case(out, name, _first(rows, case, plant), shown, plots)
         lines += [f"### {name}: NMPC, the paper's method and the best QP method", ""]
         lines += [f"![{p.stem}]({p.relative_to(out)})" for p in fig_paths] + [""]
     return lines
 
 
-def _files(rows: list[dict[str, Any]], case: int, plant: str) -> dict[str, str]:
-    """The files of the first row of a (case, plant): its reference is every row's of that pair."""
-    return next(r["files"] for r in rows if (r["case"], r["plant"]) == (case, plant))
+def _first(rows: list[dict[str, Any]], case: int, plant: str) -> dict[str, Any]:
+    """The first row of a (case, plant): its reference and configuration are every row's of that pair."""
+    return next(r for r in rows if (r["case"], r["plant"]) == (case, plant))
 
 
 def write_report(out: Path | str) -> Path:
@@ -165,7 +207,7 @@ def write_report(out: Path | str) -> Path:
     s = load_summary(out)
     hdr, rows = s["header"], s["rows"]
     best = best_qp_method(rows)
-    lines = _intro(hdr) + _summary_table(rows, hdr)
+    lines = _intro(hdr) + _verdict(rows, hdr) + _summary_table(rows, hdr)
     lines += ["", f"Best QP method (lowest p99 step time among truthful, exact-to-1e-4 defaults): **{best}**.", ""]
     lines += _multistart_text(hdr) + _defaults_table(rows) + _plots_section(out, rows, hdr, best)
     path = out / "report.md"
@@ -173,38 +215,58 @@ def write_report(out: Path | str) -> Path:
     return path
 
 
+MARKERS = ("o", "s", "^", "v", "D", "P", "X", "<", ">", "h", "*", "p", "d", "8")
+
+
+def method_style(methods: list[str]) -> dict[str, dict[str, Any]]:
+    """A distinct colour and marker per method (tab20 colours, 14 markers), stable for a set of methods."""
+    cmap = plt.get_cmap("tab20")
+    return {m: {"color": cmap(i % 20), "marker": MARKERS[i % len(MARKERS)]} for i, m in enumerate(sorted(methods))}
+
+
+def _ladder_points(method: str, settings: dict[str, list[dict[str, Any]]], key: str,
+                   shift_us: float) -> list[tuple[float, float, str]]:
+    """(p99 step [us], p95 suboptimality, setting) along the method's ladder, finite points only."""
+    pts = []
+    for setting, rs in settings.items():
+        t = shifted_geomean([r["step_us"]["p99"] for r in rs], shift_us)
+        e = max((_g(r[key], "p95", np.nan) for r in rs), default=np.nan)
+        pts.append((t, max(abs(e), 1e-16) if np.isfinite(e) else np.nan, setting))
+    order = get_method(method).ladder.order() if method in _known() else []
+    pts.sort(key=lambda p: order.index(p[2]) if p[2] in order else len(order))  # along the ladder, numerically
+    return [p for p in pts if np.isfinite(p[1])]  # a method that failed on every cycle has no point
+
+
 def plot_accuracy_vs_speed(rows, path: Path, budget_ms: float, shift_us: float) -> Path:
-    """QP suboptimality (max over cases) against p99 step time, one curve per method along its ladder."""
-    fig, ax = plt.subplots(figsize=(8, 5.5))
+    """Suboptimality (QP, and nonlinear) against p99 step time, one curve per method along its ladder."""
+    fig, axes = plt.subplots(1, 2, figsize=(13, 5.5), sharex=True)
     by_method: dict[str, dict] = {}
     for r in rows:
         by_method.setdefault(r["method"], {}).setdefault(r["setting"], []).append(r)
-    for method, settings in by_method.items():
-        pts = []
-        for setting, rs in settings.items():
-            t = shifted_geomean([r["step_us"]["p99"] for r in rs], shift_us)
-            key = "subopt_nl" if method == NMPC else "subopt_qp"
-            e = max((_g(r[key], "p95", np.nan) for r in rs), default=np.nan)
-            pts.append((t, max(abs(e), 1e-16) if np.isfinite(e) else np.nan, setting))
-        order = get_method(method).ladder.order() if method in _known() else []
-        pts.sort(key=lambda p: order.index(p[2]) if p[2] in order else len(order))  # along the ladder
-        pts = [p for p in pts if np.isfinite(p[1])]  # a method that failed on every cycle has no point
-        if not pts:
-            continue
-        lad = [p for p in pts if p[2] != "default"] or pts
-        line = ax.plot([p[0] for p in lad], [p[1] for p in lad], marker="o", ms=3, lw=1, label=method)[0]
-        for p in pts:
-            if p[2] == "default":  # the solver's own defaults: a star on the method's colour
-                ax.plot(p[0], p[1], marker="*", ms=9, color=line.get_color(), ls="none")
-    ax.axvline(CYCLE_BUDGET_MS * 1e3, color="red", ls="--", lw=1, label="48 ms (one cycle, 2500 rpm)")
-    ax.axvline(budget_ms * 1e3, color="orange", ls="--", lw=1, label=f"{budget_ms:g} ms embedded budget")
-    ax.set_xscale("log")
-    ax.set_yscale("log")
-    ax.set_xlabel("p99 whole-step time [us] (shifted geometric mean over cases)")
-    ax.set_ylabel("suboptimality p95 (QP; NMPC: nonlinear), max over cases")
-    ax.set_title("accuracy against speed along each method's ladder (star: default settings)", fontsize=9)
-    ax.legend(fontsize=6, ncol=2)
-    ax.grid(True, which="both", alpha=0.3)
+    style = method_style(list(by_method))
+    panels = (("subopt_qp", "QP suboptimality p95 (against the exact QP optimum), max over cases"),
+              ("subopt_nl", "nonlinear suboptimality p95 (against NMPC), max over cases"))
+    for ax, (key, ylabel) in zip(axes, panels):
+        for method, settings in by_method.items():
+            if key == "subopt_qp" and method == NMPC:
+                continue  # NMPC does not solve the QP
+            pts = _ladder_points(method, settings, key, shift_us)
+            lad = [p for p in pts if p[2] != "default"] or pts
+            if not lad:
+                continue
+            ax.plot([p[0] for p in lad], [p[1] for p in lad], ms=4, lw=1, label=method, **style[method])
+            for p in (p for p in pts if p[2] == "default"):  # the solver's own defaults: a large open marker
+                ax.plot(p[0], p[1], ms=11, ls="none", mfc="none", mec=style[method]["color"], marker=style[method]["marker"])
+        ax.axvline(CYCLE_BUDGET_MS * 1e3, color="red", ls="--", lw=1, label="48 ms (one cycle, 2500 rpm)")
+        ax.axvline(budget_ms * 1e3, color="orange", ls="--", lw=1, label=f"{budget_ms:g} ms embedded budget")
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.set_xlabel("p99 whole-step time [us] (shifted geometric mean over cases)")
+        ax.set_ylabel(ylabel, fontsize=8)
+        ax.grid(True, which="both", alpha=0.3)
+    axes[0].set_title("QP accuracy against speed (large open marker: default settings)", fontsize=9)
+    axes[1].set_title("nonlinear accuracy against speed (NMPC included)", fontsize=9)
+    axes[1].legend(fontsize=6, ncol=2, loc="lower left")
     fig.tight_layout()
     fig.savefig(path, dpi=90, metadata={"Software": None})
     plt.close(fig)
@@ -230,6 +292,7 @@ def plot_time_distributions(out: Path, rows, path: Path, budget_ms: float) -> Pa
     ax.axvline(budget_ms * 1e3, color="orange", ls="--", lw=1, label=f"{budget_ms:g} ms")
     ax.set_xscale("log")
     ax.set_xlabel("whole controller step [us] (whiskers 1-99 %)")
+    ax.set_title("step time per method at its default settings, all cases and plants", fontsize=9)
     ax.legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=90, metadata={"Software": None})
@@ -245,14 +308,16 @@ def _read_cl(path: Path) -> tuple[np.ndarray, np.ndarray]:
     return z, u
 
 
-def plot_case(out: Path, name: str, reference_file: str, rows: list[dict[str, Any]], plots: Path) -> list[Path]:
+def plot_case(out: Path, name: str, first: dict[str, Any], rows: list[dict[str, Any]], plots: Path) -> list[Path]:
     """The paper's closed-loop figures for one case: NMPC (reference loop) and the given methods overlaid."""
-    with np.load(out / reference_file, allow_pickle=False) as f:
+    with np.load(out / first["files"]["reference"], allow_pickle=False) as f:
         series: Series = {"NMPC (IPOPT)": (f["z_cl"], f["u_cl"])}
         ref = f["ref"]
     for r in rows:
         p = out / r["files"].get("closed_loop", "")
         if p.is_file():
             series[r["method"]] = _read_cl(p)
-    paths = plot_closed_loop(series, ref, plots / f"{name}_states.png", plots / f"{name}_inputs.png", name)
+    limit = RMAX_LIMIT if RMAX in first["key"]["config"]["constrained_states"] else None
+    paths = plot_closed_loop(series, ref, plots / f"{name}_states.png", plots / f"{name}_inputs.png", name,
+                             rmax_limit=limit)
     return list(paths)

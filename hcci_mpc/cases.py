@@ -55,7 +55,8 @@ def random_steps(n_cycles: int, rng: np.random.Generator) -> np.ndarray:
     """Steps every STEP_HOLD cycles to uniform levels (the first level is START_LEVEL; no step in the final cycle)."""
     k = np.arange(n_cycles + 1)
     n_steps = n_cycles // STEP_HOLD + 1
-    levels = np.column_stack([rng.uniform(*IMEP_RANGE, n_steps), rng.uniform(*CA50_RANGE, n_steps)])
+    # each step's two levels drawn in turn, so a shorter run's reference is a prefix of a longer one's
+    levels = np.array([[rng.uniform(*IMEP_RANGE), rng.uniform(*CA50_RANGE)] for _ in range(n_steps)])
     levels[0] = START_LEVEL
     last = max(0, (n_cycles - 1) // STEP_HOLD)
     return levels[np.minimum(k // STEP_HOLD, last)]

@@ -40,7 +40,7 @@ import numpy as np
 
 from .exceptions import InputRangeError, ShapeError
 from .mpc_config import MPCConfig
-from .qp import INACCURATE, MAX_ITER, QP, SOLVED, Solution, SolverSession, WarmStart
+from .qp import ERROR, INACCURATE, MAX_ITER, QP, SOLVED, Solution, SolverSession, WarmStart
 from .signals import CYCLE_BUDGET_MS
 
 #: Statuses whose solution is applied.
@@ -49,7 +49,7 @@ ACCEPTED = (SOLVED, MAX_ITER, INACCURATE)
 INEXACT = (MAX_ITER, INACCURATE)
 COUNTERS = ("cycles", "fallback_soft", "fallback_hold", "bound_clips", "inexact", "rejected", "overruns")
 ROUND_OFF = 1e-9  # relative slack of the verification beyond the solver's stated tolerance
-SOLVE_SHARE = 0.45  # of the cycle budget, for each of the (at most two) solves of a cycle
+SOLVE_SHARE = 0.40  # of the cycle budget, for each of the (at most two) solves of a cycle
 
 
 def solve_budget_s(budget_ms: float = CYCLE_BUDGET_MS) -> float:
@@ -183,7 +183,7 @@ class Controller:
         """One cycle: the input to apply u(k) and an info dict (status, fallback, timings [us], ...)."""
         t0 = time.perf_counter_ns()
         z, u_prev, r = self.check(z, u_prev, reference)
-        primary = self._verified(self._solve(z, u_prev, r, False, self.warm_start(False)), z, u_prev, r)
+        primary = self._verified(self._guarded_solve(z, u_prev, r, False), z, u_prev, r)
         used, fallback = self._apply_policy(primary, z, u_prev, r)
         m = len(u_prev)
         x = None if used is None else used.solution.x
@@ -195,6 +195,16 @@ class Controller:
         self._count(primary, used, fallback, clip, t_step_us)
         info = self._info(primary, used, fallback, u - u_prev, u_raw, clip, t_step_us)
         return u, info
+
+    def _guarded_solve(self, z: np.ndarray, u_prev: np.ndarray, r: np.ndarray, soft: bool) -> Attempt:
+        """``_solve``, with any exception of the solver turned into an ``error`` status (never raised)."""
+        t0 = time.perf_counter_ns()
+        try:
+            return self._solve(z, u_prev, r, soft, self.warm_start(soft))
+        except Exception as exc:  # a solver failure is a status, never an exception out of the loop
+            dt = (time.perf_counter_ns() - t0) / 1e9
+            return Attempt(Solution(None, ERROR, solve_time=dt, message=f"{type(exc).__name__}: {exc}"),
+                           timings_us={"t_solve_us": dt * 1e6})
 
     def _verified(self, attempt: Attempt, z: np.ndarray, u_prev: np.ndarray, r: np.ndarray) -> Attempt:
         """Check a candidate against its problem and the hard bounds; sets ``violation`` and ``verified``."""
@@ -221,7 +231,7 @@ class Controller:
             return primary, None
         self._warm[False] = None
         if self.config.mode == "hard":
-            soft = self._verified(self._solve(z, u_prev, r, True, self.warm_start(True)), z, u_prev, r)
+            soft = self._verified(self._guarded_solve(z, u_prev, r, True), z, u_prev, r)
             if soft.verified:
                 self._warm[True] = self._next_warm(soft)
                 return soft, "soft"

@@ -1,0 +1,71 @@
+"""The result store: keyed by settings, never mixed, never lost; one writer; kill at any moment and resume."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from hcci_mpc.bench.run import BenchSettings, run_bench
+from hcci_mpc.bench.store import LOCK_NAME, OutputBusyError, locked
+
+TIMING = {"solve_us", "step_us", "kernel_us", "solve_ratio", "budget_share", "deadline_misses"}
+SMALL = dict(cases=(1,), plants=("elm",), methods=("daqp-direct", "dual-gradient-fast"), quick=True, ladder=False)
+
+
+def non_timing(summary):
+    return [{k: v for k, v in r.items() if k not in TIMING and k != "files"} for r in summary["rows"]]
+
+
+def test_a_rerun_with_other_settings_never_mixes_rows(model, tmp_path):
+    first = run_bench(model, tmp_path, BenchSettings(**SMALL, n_cycles=40, seed=0), quiet=True)
+    second = run_bench(model, tmp_path, BenchSettings(**{**SMALL, "methods": ("daqp-direct",)}, n_cycles=50, seed=3),
+                       quiet=True)
+    assert {r["n_cycles"] for r in first["rows"]} == {40} and {r["n_cycles"] for r in second["rows"]} == {50}
+    assert [r["method"] for r in second["rows"]] == ["daqp-direct"]  # a method not asked for is not in the table
+    assert second["header"]["cycles"] == 50 and second["header"]["seed"] == 3  # the header says what the rows are
+    assert {r["key"]["seed"] for r in second["rows"]} == {3}
+    assert len(list((tmp_path / "groups").glob("*.json"))) == 3  # nothing overwritten or deleted
+    third = run_bench(model, tmp_path, BenchSettings(**SMALL, n_cycles=40, seed=0), quiet=True)  # resumes the first
+    assert non_timing(third) == non_timing(first) and third["rows"][0]["step_us"] == first["rows"][0]["step_us"]
+
+
+def test_a_second_writer_is_refused_and_a_stale_lock_taken_over(tmp_path):
+    holder = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(30)"])
+    try:
+        (tmp_path / LOCK_NAME).write_text(str(holder.pid))
+        with pytest.raises(OutputBusyError, match=f"pid {holder.pid}"):
+            with locked(tmp_path):
+                pass
+    finally:
+        holder.kill()
+        holder.wait()
+    with locked(tmp_path):  # its holder is gone: stale
+        assert (tmp_path / LOCK_NAME).read_text() == str(os.getpid())
+    assert not (tmp_path / LOCK_NAME).exists()
+
+
+def _bench_cmd(out):
+    return [sys.executable, "-m", "hcci_mpc.cli", "bench", "--quick", "--quiet", "--cases", "1", "--cycles", "40",
+            "--solvers", "daqp-direct,dual-gradient-fast,osqp-direct", "--no-ladder", "--out", str(out)]
+
+
+def test_killed_at_random_moments_the_resumed_run_equals_an_uninterrupted_one(model, tmp_path):
+    st = BenchSettings(cases=(1,), plants=("elm",), methods=("daqp-direct", "dual-gradient-fast", "osqp-direct"),
+                       quick=True, ladder=False, n_cycles=40)
+    reference = run_bench(model, tmp_path / "uninterrupted", st, quiet=True)
+    rng = np.random.default_rng(7)
+    for i, delay in enumerate(rng.uniform(1.5, 4.0, size=2)):  # SIGKILL: no handler, no cleanup
+        out = tmp_path / f"killed{i}"
+        proc = subprocess.Popen(_bench_cmd(out), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        time.sleep(delay)
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+        done = subprocess.run(_bench_cmd(out), capture_output=True, text=True)  # resume (the stale lock is taken over)
+        assert done.returncode == 0, done.stderr
+        resumed = json.loads((out / "summary.json").read_text())
+        assert non_timing(resumed) == non_timing(reference), f"kill after {delay:.2f} s"
