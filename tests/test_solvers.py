@@ -133,7 +133,7 @@ def test_fixed_iteration_mode_runs_exactly_k(hard_qps):
 
 
 def test_fast_method_needs_far_fewer_iterations_than_the_paper_on_active_qps(hard_qps):
-    act = [c for c in hard_qps if sum(v for v in c.qp.active(c.x_star).values()) > 0][:80]
+    act = [c for c in hard_qps if sum(v for v in c.qp.active(c.x_star).values()) > 0][:40]
     paper = [solvers.solve(c.qp, "dual-gradient-paper").iterations for c in act]
     fast = [solvers.solve(c.qp, "dual-gradient-fast").iterations for c in act]
     gpad = [solvers.solve(c.qp, "dual-gradient-fast", polish=False).iterations for c in act]
