@@ -32,7 +32,7 @@ def _g(d, k, default=None):
 
 
 def _fmt(x, spec=".2e"):
-    return "-" if x is None else format(x, spec)
+    return "-" if x is None or (isinstance(x, float) and not np.isfinite(x)) else format(x, spec)
 
 
 def best_qp_method(rows: list[dict]) -> str | None:
@@ -79,8 +79,12 @@ def _us(t: float) -> str:
 
 def _verdict_line(method: str, rs: list[dict[str, Any]], budget_ms: float) -> str:
     worst = max((_g(r["subopt_qp"], "max", np.nan) for r in rs), default=np.nan)
-    exact = "(the reference)" if method == NMPC else ("yes" if np.isfinite(worst) and worst <= 1e-4 else
-                                                       f"no (max {_fmt(worst, '.1e')})")
+    if method == NMPC:
+        exact = "(the reference)"
+    elif not np.isfinite(worst):
+        exact = "no (no solution on any cycle)"
+    else:
+        exact = "yes" if worst <= 1e-4 else f"no (max {worst:.1e})"
     p99 = max(r["step_us"]["p99"] for r in rs)
     loss = [r["closed_loop_loss_vs_nmpc"] for r in rs if r.get("closed_loop_loss_vs_nmpc") is not None]
     failures = sum(n for r in rs for st, n in r["status_counts"].items() if st != "solved")

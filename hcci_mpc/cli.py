@@ -38,13 +38,13 @@ def _add_identify(sub: Any) -> None:
 
     q = sub.add_parser("identify", help="identify the ELM engine model from A-PRBS experiments")
     q.add_argument("--out", type=A.out_dir, default=Path("identification"), help="output folder (default: ./identification)")
-    q.add_argument("--protocol", choices=PROTOCOLS, default=DEFAULT_PROTOCOL)
+    q.add_argument("--protocol", choices=PROTOCOLS, default=DEFAULT_PROTOCOL, help=f"default {DEFAULT_PROTOCOL}")
     q.add_argument("--seed", type=A.seed, default=0, help="data-set seed (default 0)")
     q.add_argument("--elm-seed", type=A.seed, default=0, help="ELM random_state (default 0)")
     q.add_argument("--sizes", type=A.sizes, default=dict(PAPER_SIZES),
                    help="TRAIN,TEST,MSAP cycles (default: the paper's 16000,7000,2400)")
     q.add_argument("--horizon", type=A.positive_int, default=600, help="multi-step prediction horizon (default 600)")
-    q.add_argument("--select", choices=("paper", "cv"), default="paper", help="fit the paper's (20, 1e-3, 1) or the CV winner")
+    q.add_argument("--select", choices=("paper", "cv"), default="paper", help="fit the paper's (20, 1e-3, 1) or the CV winner (default paper)")
     q.add_argument("--no-data", action="store_true", help="do not write the data sets")
     q.add_argument("--no-plots", action="store_true", help="do not draw the figures")
     q.add_argument("--install-default", action="store_true", help="also copy the model files into the package as its default model")
@@ -160,6 +160,9 @@ def read_input_csv(path: Path) -> np.ndarray:
     return np.array(rows)
 
 
+LONG_RUN = 50_000  # cycles: an engine run this long (about 13 s and more) reports its progress
+
+
 def cmd_engine(args: argparse.Namespace) -> int:
     from .engine import VirtualEngine
     from .experiments import aprbs
@@ -177,7 +180,12 @@ def cmd_engine(args: argparse.Namespace) -> int:
     eng = VirtualEngine(
         process_noise=args.process_noise, measurement_noise=args.measurement_noise, seed=args.seed
     )
-    Z = np.array([eng.step(u) for u in U])
+    Z = np.empty((len(U), len(OUTPUT_NAMES)))
+    tenth = max(1, len(U) // 10)
+    for k, u in enumerate(U):
+        Z[k] = eng.step(u)
+        if len(U) >= LONG_RUN and (k + 1) % tenth == 0:
+            print(f"engine: {k + 1} of {len(U)} cycles", file=sys.stderr, flush=True)
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
     w.writerow(list(INPUT_NAMES) + list(OUTPUT_NAMES))

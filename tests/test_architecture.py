@@ -106,3 +106,14 @@ def test_a_toy_solver_plant_and_case_run_through_the_quick_bench(model, tmp_path
     assert exact["subopt_qp"]["max"] <= 1e-9 and toy["subopt_qp"]["median"] >= 0
     assert rows[("toy-fixed-dual", "default")]["rmse_imep"] >= 0  # its own closed loop ran on the toy plant
     assert TOY_SOLVER.name not in solvers.available() and 9 not in CASES and TOY_PLANT.name not in PLANTS
+
+
+def test_the_report_renders_when_a_method_fails_on_every_cycle(model, tmp_path):
+    from hcci_mpc.bench.report import write_report
+
+    broken = Backend("always-error", lambda qp, **kw: (_ for _ in ()).throw(RuntimeError("down")))
+    with solvers.registry().temporary(broken.name, broken):
+        run_bench(model, tmp_path, BenchSettings(cases=(1,), plants=("elm",), methods=(broken.name, "daqp-direct"),
+                                                 n_cycles=20, quick=True, ladder=False), quiet=True)
+        text = write_report(tmp_path).read_text()
+    assert "| always-error | no (no solution on any cycle) | 100.0 % |" in text and "| 20 of 20 | 20 |" in text

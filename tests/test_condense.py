@@ -160,3 +160,10 @@ def test_config_from_toml_and_replace(tmp_path):
     with pytest.raises(InputRangeError, match="not valid TOML"):
         MPCConfig.from_toml(p)
     assert get_case(2).config().x_max == (3.5,)
+
+
+def test_qp_refuses_an_indefinite_hessian():
+    from hcci_mpc.qp import QP
+
+    with pytest.raises(InputRangeError, match="positive definite"):
+        QP(np.diag([1.0, -1.0, 1.0]), np.zeros(3), np.eye(3), np.ones(3))
