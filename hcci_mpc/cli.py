@@ -44,7 +44,7 @@ def _add_identify(sub: Any) -> None:
     q.add_argument("--sizes", type=A.sizes, default=dict(PAPER_SIZES),
                    help="TRAIN,TEST,MSAP cycles (default: the paper's 16000,7000,2400)")
     q.add_argument("--horizon", type=A.positive_int, default=600, help="multi-step prediction horizon (default 600)")
-    q.add_argument("--select", choices=("paper", "cv"), default="paper", help="fit the paper's (20, 1e-3, 1) or the CV winner (default paper)")
+    q.add_argument("--select", choices=("paper", "cv"), default="paper", help="the paper's (20, 1e-3, 1) or the CV winner (default paper)")
     q.add_argument("--no-data", action="store_true", help="do not write the data sets")
     q.add_argument("--no-plots", action="store_true", help="do not draw the figures")
     q.add_argument("--install-default", action="store_true", help="also copy the model files into the package as its default model")
