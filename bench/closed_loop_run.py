@@ -19,7 +19,8 @@ from hcci_mpc.mpc import LinearMPC
 from hcci_mpc.plants import make_plant
 from hcci_mpc.signals import INPUT_NAMES, OUTPUT_NAMES
 
-CSV_COLUMNS = ("cycle", *OUTPUT_NAMES, "IMEP_ref", "CA50_ref", *INPUT_NAMES, "status", "fallback", "step_us")
+CSV_COLUMNS = ("cycle", *OUTPUT_NAMES, "IMEP_ref", "CA50_ref", *INPUT_NAMES, "status", "fallback", "verified", "violation",
+               "step_us")
 
 
 def run_case(model: ELM, case: int, plant: str, solver: SessionFactory, n_cycles: int, seed: int) -> ClosedLoopResult:
@@ -39,9 +40,10 @@ def write_run(out: Path, name: str, res: ClosedLoopResult, meta: dict[str, Any])
         if k < res.u.shape[0]:
             i = res.infos[k]
             u = ",".join(f"{v:.6g}" for v in res.u[k])
-            tail = f"{u},{i['status']},{i['fallback'] or ''},{i['t_step_us']:.1f}"
+            tail = (f"{u},{i['status']},{i['fallback'] or ''},{int(i['verified'])},{i['violation']:.3g},"
+                    f"{i['t_step_us']:.1f}")
         else:
-            tail = ",,,,,"
+            tail = ",,,,,,,"
         lines.append(f"{k},{z},{r},{tail}")
     atomic_write_text(out / f"{name}.csv", "\n".join(lines) + "\n")
     atomic_write_text(out / f"{name}.json", json.dumps(meta, indent=1))

@@ -19,7 +19,8 @@ nl_violation_max, truthful_rate, iterations ({median, p95, max}), solve_us and s
 status_counts, kernel_us (median of the calibration kernel timed in the same loop), solve_ratio
 (median solve_us / kernel_us), and for default settings the closed-loop figures rmse_imep,
 rmse_ca50, closed_loop_cost, closed_loop_loss_vs_nmpc, steps_settled, steps, rmax_excursions,
-fallbacks. Suboptimality: (J(dU) - J*) / max(|J*|, 1e-9). Per-cycle rows also carry ``exact_status``:
+fallbacks, rejected (false claims caught by the controller), overruns (steps over 48 ms).
+Suboptimality: (J(dU) - J*) / max(|J*|, 1e-9). Per-cycle rows also carry ``exact_status``:
 the exact reference solver's status at that state (``solved``, ``solved-disputed`` when DAQP and quadprog
 disagree, or ``infeasible`` for a hard QP with no feasible point, where the QP metrics are empty).
 """

@@ -236,6 +236,7 @@ def reference(model: ELM, case: int, plant: str, st: BenchSettings, path: Path) 
         "cl_cost": np.array(closed_loop_cost(res.z, res.u, ref, cfg)),
         "cl_step_us": res.times_us(),
         "cl_fallbacks": np.array(res.counters["fallback_soft"] + res.counters["fallback_hold"]),
+        "cl_rejected": np.array(res.counters["rejected"]), "cl_overruns": np.array(res.counters["overruns"]),
     }
     atomic_write_npz(path, data)
     return data
@@ -336,16 +337,19 @@ def own_closed_loop(model: ELM, key: GroupKey, ref: dict[str, np.ndarray], st: B
     if key.method == M.NMPC:  # NMPC's own loop is the reference loop
         z, u, r = ref["z_cl"], ref["u_cl"], ref["ref"]
         fallbacks = int(ref["cl_fallbacks"]) if "cl_fallbacks" in ref else 0
+        counters = {k: int(ref[f"cl_{k}"]) for k in ("rejected", "overruns") if f"cl_{k}" in ref}
     else:
         ctrl = M.get_method(key.method).controller(model, cfg)
         res = run_closed_loop(make_plant(key.plant, model, cfg, st.seed), ctrl, ref["ref"])
         z, u, r = res.z, res.u, res.reference
         fallbacks = res.counters["fallback_soft"] + res.counters["fallback_hold"]
+        counters = {k: res.counters[k] for k in ("rejected", "overruns")}
         write_run(out / "closed_loop", name, res, {"case": key.case, "plant": key.plant, "method": key.method})
     m = closed_loop_metrics(z, u, r, cfg, stepwise=case.stepwise)
     J, J_ref = m["closed_loop_cost"], float(ref["cl_cost"])
     keep = ("rmse_imep", "rmse_ca50", "closed_loop_cost", "steps", "steps_settled", "rmax_excursions")
-    return {**{k: m[k] for k in keep}, "closed_loop_loss_vs_nmpc": (J - J_ref) / J_ref, "fallbacks": int(fallbacks)}
+    return {**{k: m[k] for k in keep}, "closed_loop_loss_vs_nmpc": (J - J_ref) / J_ref, "fallbacks": int(fallbacks),
+            **counters}
 
 
 def plan(st: BenchSettings) -> list[tuple[GroupKey, dict[str, Any]]]:

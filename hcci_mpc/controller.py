@@ -144,7 +144,12 @@ class Controller:
         self.n_du = nu * m
         self._du_min, self._du_max = np.asarray(config.du_min, float), np.asarray(config.du_max, float)
         self._slack = ROUND_OFF * max(1.0, float(np.max(np.abs(np.concatenate([self.u_min, self.u_max])))))
-        self._cumsum = np.kron(np.tril(np.ones((nu, nu))), np.eye(m))  # input trajectory from the moves
+        # hard bounds over the horizon, as rows of one check: [dU; u_prev + H dU] within [lo, hi]
+        self._hard_map = np.vstack([np.eye(self.n_du), np.kron(np.tril(np.ones((nu, nu))), np.eye(m))])
+        self._hard_lo = np.concatenate([np.tile(self._du_min, nu), np.tile(self.u_min, nu)])
+        self._hard_hi = np.concatenate([np.tile(self._du_max, nu), np.tile(self.u_max, nu)])
+        self._u_rows = np.concatenate([np.zeros(self.n_du, dtype=int), np.tile(np.arange(m), nu)])
+        self._u_mask = np.concatenate([np.zeros(self.n_du), np.ones(self.n_du)])
         self.use_warm_start = warm_start
         self.keep_qp = keep_qp
         self.report_active = report_active
@@ -212,13 +217,8 @@ class Controller:
             return attempt
         x = attempt.solution.x
         assert x is not None
-        dU = x[: self.n_du]
-        u_traj = np.tile(u_prev, self.config.n_u) + self._cumsum @ dU
-        m = len(u_prev)
-        hard = max(0.0, float(np.max(dU - np.tile(self._du_max, self.config.n_u))),
-                   float(np.max(np.tile(self._du_min, self.config.n_u) - dU)),
-                   float(np.max(u_traj - np.tile(self.u_max, len(dU) // m))),
-                   float(np.max(np.tile(self.u_min, len(dU) // m) - u_traj)))
+        v = self._hard_map @ x[: self.n_du] + self._u_mask * u_prev[self._u_rows]  # [dU; u(k..k+Nu-1)]
+        hard = max(0.0, float(np.max(v - self._hard_hi)), float(np.max(self._hard_lo - v)))
         attempt.violation = max(hard, self._problem_violation(attempt, z, u_prev, r))
         attempt.verified = bool(attempt.violation <= attempt.solution.primal_tol + self._slack)
         return attempt

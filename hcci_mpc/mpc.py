@@ -10,6 +10,7 @@ clipping, counters and the info dict are the shared contract of
 
 from __future__ import annotations
 
+import math
 import time
 
 import numpy as np
@@ -53,8 +54,11 @@ class LinearMPC(Controller):
         return Attempt(sol, qp, timings)
 
     def _problem_violation(self, attempt: Attempt, z: np.ndarray, u_prev: np.ndarray, r: np.ndarray) -> float:
-        assert attempt.qp is not None and attempt.solution.x is not None
-        return attempt.qp.primal_residual(attempt.solution.x)
+        sol = attempt.solution
+        assert attempt.qp is not None and sol.x is not None
+        if math.isfinite(sol.primal_residual):  # computed from x by hcci_mpc.solvers' finalize, not claimed
+            return sol.primal_residual
+        return attempt.qp.primal_residual(sol.x)
 
     def _next_warm(self, attempt: Attempt) -> WarmStart:
         qp, sol = attempt.qp, attempt.solution
