@@ -128,12 +128,18 @@ def _versions(method_names: list[str]) -> dict[str, str]:
     return out
 
 
-def _commit() -> str:
+def _git(*args: str) -> str:
     try:
-        return subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True,
-                              cwd=Path(__file__).resolve().parent, timeout=5).stdout.strip() or "unknown"
+        return subprocess.run(["git", *args], capture_output=True, text=True, cwd=Path(__file__).resolve().parent,
+                              timeout=5).stdout.strip()
     except (OSError, subprocess.SubprocessError):
-        return "unknown"
+        return ""
+
+
+def _commit() -> str:
+    """The code's commit, with ``+dirty`` when tracked files differ from it (so results of edited code never mix)."""
+    commit = _git("rev-parse", "HEAD") or "unknown"
+    return commit + ("+dirty" if _git("status", "--porcelain", "--untracked-files=no") else "")
 
 
 def header(st: BenchSettings) -> dict[str, Any]:
@@ -195,6 +201,7 @@ class RunContext:
 
     model_sha256: str
     versions: dict[str, str]
+    code: str  # the commit (the code is a setting too)
 
 
 def reference_key(ctx: RunContext, case: int, plant: str, st: BenchSettings) -> dict[str, Any]:
@@ -202,7 +209,7 @@ def reference_key(ctx: RunContext, case: int, plant: str, st: BenchSettings) -> 
     c = get_case(case)
     return {"case": case, "plant": plant, "cycles": st.cycles, "seed": st.seed,
             "reference_sha256": array_digest(c.reference(st.cycles, st.seed)), "config": c.config().to_dict(),
-            "model_sha256": ctx.model_sha256, "versions": ctx.versions}
+            "model_sha256": ctx.model_sha256, "versions": ctx.versions, "code": ctx.code}
 
 
 def group_key(ctx: RunContext, key: GroupKey, settings: dict[str, Any], st: BenchSettings) -> dict[str, Any]:
@@ -398,7 +405,7 @@ def run_bench(model: ELM, out: Path, st: BenchSettings, quiet: bool = False) -> 
         (out / "rows").mkdir(parents=True, exist_ok=True)
         (out / "groups").mkdir(parents=True, exist_ok=True)
         hdr = header(st)
-        ctx = RunContext(digest(model.to_dict()), hdr["versions"])
+        ctx = RunContext(digest(model.to_dict()), hdr["versions"], hdr["commit"])
         todo = plan(st)
         bar = Progress(len(todo), quiet)
         refs: dict[Path, dict[str, np.ndarray]] = {}

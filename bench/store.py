@@ -2,7 +2,7 @@
 
 A group (case, plant, method, setting) is keyed by the full settings that produced it: cycles,
 seed, budget, the solver settings, the reference's and the model's SHA-256, the case's MPC
-configuration and the package versions. Its files carry the key's hash in their names, so a rerun
+configuration, the package versions and the code's commit. Its files carry the key's hash in their names, so a rerun
 with other settings writes new files beside the old ones (nothing is deleted or overwritten) and
 resume reuses a file only when its key matches. The NMPC reference of a (case, plant) is keyed the
 same way. One writer at a time: ``DIR/.hcci-mpc.lock`` holds the writer's pid.
