@@ -10,12 +10,13 @@ Run: ``python -m hcci_mpc.bench.reliability [--loops 40] [--cycles 150] [--out r
   ``solved`` claims that were neither verified nor flagged (rejected).
 * Infeasible QPs: case 2 with IMEP >= 3.5 bar and Rmax <= 2 bar/deg (no input satisfies both), every
   solver at its defaults with the per-solve time limit the closed loop uses: every cycle's whole step
-  against the 48 ms budget, and hard-bound violations.
+  against the 48 ms budget (garbage collector off in that loop, as in the bench), and hard-bound violations.
 """
 
 from __future__ import annotations
 
 import argparse
+import gc
 import os
 
 for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):  # before numpy loads
@@ -107,12 +108,16 @@ def infeasible_loop(model: ELM, name: str, cycles: int) -> dict[str, Any]:
     steps: list[float] = []
     statuses: dict[str, int] = {}
     violations = 0
-    for _ in range(cycles):
-        u, info = ctrl.step(z, u_prev, [3.52, -6.5])
-        steps.append(info["t_step_us"])
-        statuses[info["status"]] = statuses.get(info["status"], 0) + 1
-        violations += int(_hard_violation(u, u_prev, cfg))
-        z, u_prev = plant.step(u), u
+    gc.disable()  # as in the bench's timed loops: a collector pause is not the controller's time
+    try:
+        for _ in range(cycles):
+            u, info = ctrl.step(z, u_prev, [3.52, -6.5])
+            steps.append(info["t_step_us"])
+            statuses[info["status"]] = statuses.get(info["status"], 0) + 1
+            violations += int(_hard_violation(u, u_prev, cfg))
+            z, u_prev = plant.step(u), u
+    finally:
+        gc.enable()
     t = np.array(steps)
     return {"solver": name, "cycles": cycles, "step_us_median": float(np.median(t)), "step_us_max": float(t.max()),
             "over_48ms": int(np.sum(t > CYCLE_BUDGET_MS * 1e3)), "hard_violations": violations, "statuses": statuses,

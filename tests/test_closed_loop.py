@@ -89,3 +89,19 @@ def test_noise_in_state_switch_changes_the_plant(model):
     off = run_closed_loop(ELMPlant(model, seed=1), LinearMPC(model, MPCConfig(), DAQP), ref)
     on = run_closed_loop(ELMPlant(model, seed=1, noise_in_state=True), LinearMPC(model, MPCConfig(), DAQP), ref)
     assert not np.allclose(off.z, on.z)
+
+
+def test_the_quick_case_2_has_its_rmax_constraint_active(model):
+    """The quick bench's 180-cycle references (seed 0) drive case 1 over the limit, so case 2 is not case 1."""
+    ref = get_case(1).reference(180, seed=0)
+    free = run_closed_loop(ELMPlant(model, seed=0), LinearMPC(model, get_case(1).config(), DAQP), ref)
+    held = run_closed_loop(ELMPlant(model, seed=0), LinearMPC(model, get_case(2).config(), DAQP, report_active=True), ref)
+    assert free.z[1:, 3].max() > 3.5
+    assert sum(i["active"].get("x_max", 0) > 0 for i in held.infos) >= 10  # cycles with an active Rmax row
+    assert held.z[1:, 3].max() < free.z[1:, 3].max()
+
+
+def test_a_short_reference_is_a_prefix_of_a_long_one():
+    for case in (1, 2, 3):
+        short, long = get_case(case).reference(100, seed=4), get_case(case).reference(600, seed=4)
+        np.testing.assert_array_equal(short[:100], long[:100])
