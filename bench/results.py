@@ -44,6 +44,7 @@ ROW_FIELDS = [
     "dFM", "dEVC", "dSOI", "J_NL", "J_NL_star", "J_QP", "J_QP_star", "subopt_qp", "subopt_nl", "lin_loss",
     "solver_inexactness", "violation", "nl_violation", "first_move_err_FM", "first_move_err_EVC", "first_move_err_SOI",
     "status", "truthful", "iterations", "solve_us", "step_us", "kernel_us", "exact_status",
+    "key_hash",  # the group's settings key (its full text is in the group's summary row, "key")
 ]
 
 

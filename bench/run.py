@@ -384,7 +384,7 @@ def _run_group_files(model: ELM, ctx: RunContext, key: GroupKey, settings: dict[
         refs[rpath] = reference(model, key.case, key.plant, st, rpath)
         bar.show(f"case{key.case}-{key.plant} NMPC multistart check")
         multistart_sample(model, key.case, key.plant, refs[rpath], st, rpath.with_suffix(".multistart.json"))
-    rows = run_group(model, key, settings, refs[rpath])
+    rows = [{**r, "key_hash": digest(gkey)} for r in run_group(model, key, settings, refs[rpath])]
     write_rows(out / "rows" / f"{name}.csv", rows)
     summary = summarize(rows, st.budget_ms)
     summary["settings"] = settings

@@ -30,6 +30,10 @@ def test_a_rerun_with_other_settings_never_mixes_rows(model, tmp_path):
     assert second["header"]["cycles"] == 50 and second["header"]["seed"] == 3  # the header says what the rows are
     assert {r["key"]["seed"] for r in second["rows"]} == {3}
     assert len(list((tmp_path / "groups").glob("*.json"))) == 3  # nothing overwritten or deleted
+    for r in second["rows"]:  # every per-cycle row names the settings key of its group
+        lines = (tmp_path / r["files"]["rows"]).read_text().splitlines()
+        col = lines[0].split(",").index("key_hash")
+        assert {line.split(",")[col] for line in lines[1:]} == {r["key_hash"]}
     third = run_bench(model, tmp_path, BenchSettings(**SMALL, n_cycles=40, seed=0), quiet=True)  # resumes the first
     assert non_timing(third) == non_timing(first) and third["rows"][0]["step_us"] == first["rows"][0]["step_us"]
 
