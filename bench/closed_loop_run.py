@@ -19,8 +19,8 @@ from hcci_mpc.mpc import LinearMPC
 from hcci_mpc.plants import make_plant
 from hcci_mpc.signals import INPUT_NAMES, OUTPUT_NAMES
 
-CSV_COLUMNS = ("cycle", *OUTPUT_NAMES, "IMEP_ref", "CA50_ref", *INPUT_NAMES, "status", "fallback", "verified", "violation",
-               "step_us")
+CSV_COLUMNS = ("cycle", *OUTPUT_NAMES, *(f"{n}_true" for n in OUTPUT_NAMES), "IMEP_ref", "CA50_ref", *INPUT_NAMES,
+               "status", "fallback", "verified", "violation", "step_us")
 
 
 def run_case(model: ELM, case: int, plant: str, solver: SessionFactory, n_cycles: int, seed: int) -> ClosedLoopResult:
@@ -36,6 +36,10 @@ def write_run(out: Path, name: str, res: ClosedLoopResult, meta: dict[str, Any])
     lines = [",".join(CSV_COLUMNS)]
     for k in range(res.z.shape[0]):
         z = ",".join(f"{v:.6g}" for v in res.z[k])
+        if res.z_true is not None:
+            z += "," + ",".join(f"{v:.6g}" for v in res.z_true[k])
+        else:
+            z += "," * len(OUTPUT_NAMES)
         r = ",".join(f"{v:.6g}" for v in res.reference[k])
         if k < res.u.shape[0]:
             i = res.infos[k]

@@ -37,7 +37,7 @@ import numpy as np
 
 from hcci_mpc import __version__
 from hcci_mpc.cases import get_case
-from hcci_mpc.closed_loop import horizon_windows, run_closed_loop
+from hcci_mpc.closed_loop import ClosedLoopResult, horizon_windows, run_closed_loop
 from hcci_mpc.condense import LinearizedQP
 from hcci_mpc.elm import ELM
 from hcci_mpc.io import atomic_write_npz, write_json
@@ -222,6 +222,11 @@ def reference_path(out: Path, ctx: RunContext, case: int, plant: str, st: BenchS
     return out / "reference" / f"case{case}-{plant}-{digest(reference_key(ctx, case, plant, st))}.npz"
 
 
+def _truth(res: ClosedLoopResult) -> np.ndarray:
+    assert res.z_true is not None  # run_closed_loop records the plant's truth
+    return res.z_true
+
+
 def reference(model: ELM, case: int, plant: str, st: BenchSettings, path: Path) -> dict[str, np.ndarray]:
     """The NMPC reference closed loop, its states and optima (cached at ``path``, keyed, for resume)."""
     if path.exists():
@@ -239,7 +244,7 @@ def reference(model: ELM, case: int, plant: str, st: BenchSettings, path: Path) 
     J_nl = np.array([prob.objective(du_nl[k], states["z"][k], states["u_prev"][k], states["R"][k]) for k in range(K)])
     data = {
         **states, "du_nl": du_nl, "J_nl": J_nl, **_exact_optima(model, case, prob, states),
-        "z_cl": res.z, "u_cl": res.u, "ref": ref,
+        "z_cl": res.z, "u_cl": res.u, "ref": ref, "z_true_cl": _truth(res),
         "cl_cost": np.array(closed_loop_cost(res.z, res.u, ref, cfg)),
         "cl_step_us": res.times_us(),
         "cl_fallbacks": np.array(res.counters["fallback_soft"] + res.counters["fallback_hold"]),
@@ -343,18 +348,20 @@ def own_closed_loop(model: ELM, key: GroupKey, ref: dict[str, np.ndarray], st: B
     cfg = case.config()
     if key.method == M.NMPC:  # NMPC's own loop is the reference loop
         z, u, r = ref["z_cl"], ref["u_cl"], ref["ref"]
+        z_true = ref["z_true_cl"] if "z_true_cl" in ref else None
         fallbacks = int(ref["cl_fallbacks"]) if "cl_fallbacks" in ref else 0
         counters = {k: int(ref[f"cl_{k}"]) for k in ("rejected", "overruns") if f"cl_{k}" in ref}
     else:
         ctrl = M.get_method(key.method).controller(model, cfg)
         res = run_closed_loop(make_plant(key.plant, model, cfg, st.seed), ctrl, ref["ref"])
-        z, u, r = res.z, res.u, res.reference
+        z, u, r, z_true = res.z, res.u, res.reference, res.z_true
         fallbacks = res.counters["fallback_soft"] + res.counters["fallback_hold"]
         counters = {k: res.counters[k] for k in ("rejected", "overruns")}
         write_run(out / "closed_loop", name, res, {"case": key.case, "plant": key.plant, "method": key.method})
-    m = closed_loop_metrics(z, u, r, cfg, stepwise=case.stepwise)
+    m = closed_loop_metrics(z, u, r, cfg, stepwise=case.stepwise, z_true=z_true)
     J, J_ref = m["closed_loop_cost"], float(ref["cl_cost"])
-    keep = ("rmse_imep", "rmse_ca50", "closed_loop_cost", "steps", "steps_settled", "rmax_excursions")
+    keep = ("rmse_imep", "rmse_ca50", "closed_loop_cost", "steps", "steps_settled", "rmax_excursions",
+            "rmax_excursions_true", "rmax_window_share", "rmax_window_share_true")
     return {**{k: m[k] for k in keep}, "closed_loop_loss_vs_nmpc": (J - J_ref) / J_ref, "fallbacks": int(fallbacks),
             **counters}
 

@@ -246,14 +246,15 @@ def cmd_closed_loop(args: argparse.Namespace) -> int:
     cases = tuple(case_numbers()) if args.case == "all" else (int(args.case),)
     plants = tuple(plant_names()) if args.plant == "all" else (args.plant,)
     print(f"{'run':16s} {'RMSE IMEP':>9s} {'RMSE CA50':>9s} {'settled':>8s} {'Rmax>' + format(RMAX_LIMIT, 'g'):>8s} "
-          f"{'fallbacks':>9s} {'step p99 us':>11s}")
+          f"{'true':>5s} {'fallbacks':>9s} {'step p99 us':>11s}")
     runs = {}
     for case in cases:
         cfg = get_case(case).config()
         for plant in plants:
             res = run_case(model, case, plant, session, args.cycles, args.seed)
             runs[(case, plant)] = res
-            m = {**closed_loop_metrics(res.z, res.u, res.reference, cfg, get_case(case).stepwise), **solver_metrics(res)}
+            m = {**closed_loop_metrics(res.z, res.u, res.reference, cfg, get_case(case).stepwise, res.z_true),
+                 **solver_metrics(res)}
             name = f"case{case}_{plant}"
             write_run(args.out, name, res, {"case": case, "plant": plant, "solver": args.solver, "seed": args.seed,
                                             "cycles": args.cycles, "metrics": m, "config": cfg.to_dict()})
@@ -261,7 +262,7 @@ def cmd_closed_loop(args: argparse.Namespace) -> int:
                              args.out / f"{name}_inputs.png", f"Case {case}, plant: {plant}, solver: {args.solver}",
                              u_min=cfg.u_min, u_max=cfg.u_max)
             print(f"{name:16s} {m['rmse_imep']:9.3f} {m['rmse_ca50']:9.2f} {m['steps_settled']:>3d}/{m['steps']:<4d} "
-                  f"{m['rmax_excursions']:8d} {m['fallbacks']:9d} {m['step_us_p99']:11.0f}")
+                  f"{m['rmax_excursions']:8d} {m['rmax_excursions_true']:5d} {m['fallbacks']:9d} {m['step_us_p99']:11.0f}")
     _print_case2_moves(runs, plants)
     print(f"trajectories, metrics and figures in {args.out}")
     return 0

@@ -26,6 +26,7 @@ class ClosedLoopResult:
     reference: np.ndarray  # (K+1, p)
     infos: list[dict[str, Any]] = field(default_factory=list)
     counters: dict[str, int] = field(default_factory=dict)
+    z_true: np.ndarray | None = None  # (K+1, 6) the plant's outputs before measurement noise
 
     def statuses(self) -> dict[str, int]:
         out: dict[str, int] = {}
@@ -53,8 +54,10 @@ def run_closed_loop(plant: Plant, controller: Controller, reference: np.ndarray,
     K = reference.shape[0] - 1
     windows = horizon_windows(reference, controller.config.n_y)
     z = np.empty((K + 1, controller.check.z_shape[0]))
+    z_true = np.empty_like(z)
     u = np.empty((K, len(u0)))
     z[0] = plant.reset(u0)
+    z_true[0] = plant.z_true
     u_prev = np.asarray(u0, dtype=float)
     infos = []
     controller.reset()
@@ -62,6 +65,7 @@ def run_closed_loop(plant: Plant, controller: Controller, reference: np.ndarray,
         u_k, info = controller.step(z[k], u_prev, windows[k])
         u[k] = u_k
         z[k + 1] = plant.step(u_k)
+        z_true[k + 1] = plant.z_true
         u_prev = u_k
         infos.append(info)
-    return ClosedLoopResult(z, u, reference, infos, dict(controller.counters))
+    return ClosedLoopResult(z, u, reference, infos, dict(controller.counters), z_true)

@@ -215,6 +215,7 @@ class VirtualEngine:
         self._rng_meas = np.random.default_rng(ss_meas)
         self.state = np.tile(nominal_state(self.params), (self.batch, 1))
         self.last_info: dict = {}
+        self.last_true: np.ndarray = np.full(N_OUTPUTS, np.nan)
 
     # ------------------------------------------------------------------ API
     def reset(self, state: np.ndarray | None = None) -> None:
@@ -244,6 +245,7 @@ class VirtualEngine:
             at_noise = p.sigma_Ta * e[1]
             atau_noise = p.sigma_Atau * e[2]
         z, new_state, info = cycle(self.params, self._geo, u_arr, self.state, fuel_noise, at_noise, atau_noise)
+        self.last_true = z[0] if single else z  # the outputs before measurement noise (process noise included)
         if self.measurement_noise:
             z = z + np.asarray(self.params.sigma_meas) * self._rng_meas.standard_normal(z.shape)
         self.state = new_state

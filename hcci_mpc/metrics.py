@@ -20,6 +20,7 @@ from .signals import CA50, IMEP, RMAX, RMAX_LIMIT, U_NOMINAL
 SETTLE_TOL = (0.05, 1.5)  # bar, deg: 5-cycle moving-average band after a step
 SETTLE_HORIZON = 20  # cycles
 SETTLE_WINDOW = 5  # cycles of the moving average
+RMAX_WINDOW = 20  # cycles of the moving mean of Rmax judged against the limit
 
 
 def settle_cycles(z: np.ndarray, reference: np.ndarray, s: int) -> int | None:
@@ -41,13 +42,28 @@ def closed_loop_cost(z: np.ndarray, u: np.ndarray, reference: np.ndarray, config
     return float(np.sum(e**2 * q1) + np.sum(du**2 * q2))
 
 
+def rmax_figures(z: np.ndarray, suffix: str = "") -> dict[str, Any]:
+    """Cycles above the Rmax limit (count, share, largest excess) and the share of 20-cycle windows whose
+    mean is above it, for the outputs z(1..K) (measured, or the plant's truth with ``suffix='_true'``)."""
+    rmax = z[1:, RMAX]
+    over = rmax[rmax > RMAX_LIMIT] - RMAX_LIMIT
+    w = RMAX_WINDOW
+    means = np.convolve(rmax, np.ones(w) / w, mode="valid") if rmax.size >= w else np.array([])
+    return {
+        f"rmax_excursions{suffix}": int(over.size),
+        f"rmax_share{suffix}": float(over.size / max(1, rmax.size)),
+        f"rmax_excursion_max{suffix}": float(over.max()) if over.size else 0.0,
+        f"rmax_window_share{suffix}": float(np.mean(means > RMAX_LIMIT)) if means.size else 0.0,
+    }
+
+
 def closed_loop_metrics(z: np.ndarray, u: np.ndarray, reference: np.ndarray, config: MPCConfig,
-                        stepwise: bool = True) -> dict[str, Any]:
-    """Tracking, settling (step references only), Rmax excursions and cost of one run."""
+                        stepwise: bool = True, z_true: np.ndarray | None = None) -> dict[str, Any]:
+    """Tracking, settling (step references only), Rmax excursions (measured, and true when the plant's
+    truth ``z_true`` is given) and cost of one run."""
     e = z[1:, list(config.tracked)] - reference[1:]
     starts = step_starts(reference) if stepwise else np.array([], dtype=int)
     settled = [t for t in (settle_cycles(z, reference, int(s)) for s in starts) if t is not None]
-    over = z[1:, RMAX][z[1:, RMAX] > RMAX_LIMIT] - RMAX_LIMIT
     return {
         "rmse_imep": float(np.sqrt(np.mean(e[:, 0] ** 2))),
         "rmse_ca50": float(np.sqrt(np.mean(e[:, 1] ** 2))),
@@ -55,8 +71,8 @@ def closed_loop_metrics(z: np.ndarray, u: np.ndarray, reference: np.ndarray, con
         "steps_settled": len(settled),
         "settle_cycles_median": float(np.median(settled)) if settled else None,
         "settle_cycles_max": int(max(settled)) if settled else None,
-        "rmax_excursions": int(over.size),
-        "rmax_excursion_max": float(over.max()) if over.size else 0.0,
+        **rmax_figures(z),
+        **(rmax_figures(z_true, "_true") if z_true is not None else {}),
         "closed_loop_cost": closed_loop_cost(z, u, reference, config),
     }
 

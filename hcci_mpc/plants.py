@@ -33,7 +33,11 @@ N_SETTLE = 300  # cycles at u0 before a closed loop starts
 
 
 class Plant(Protocol):
-    """What a closed loop needs of a plant."""
+    """What a closed loop needs of a plant; ``z_true`` is the last output before measurement noise (the
+    truth, recorded beside the measurement for the constraint metrics; never given to the controller)."""
+
+    @property
+    def z_true(self) -> np.ndarray: ...
 
     def reset(self, u0: np.ndarray = ..., n_settle: int = ...) -> np.ndarray: ...
 
@@ -79,6 +83,10 @@ class EnginePlant:
 
     def __init__(self, seed: int = 0, engine: VirtualEngine | None = None) -> None:
         self.engine = engine or VirtualEngine(seed=seed)
+
+    @property
+    def z_true(self) -> np.ndarray:
+        return self.engine.last_true
 
     def reset(self, u0: np.ndarray = U_NOMINAL, n_settle: int = N_SETTLE) -> np.ndarray:
         z = self.engine.step(u0)

@@ -105,3 +105,25 @@ def test_a_short_reference_is_a_prefix_of_a_long_one():
     for case in (1, 2, 3):
         short, long = get_case(case).reference(100, seed=4), get_case(case).reference(600, seed=4)
         np.testing.assert_array_equal(short[:100], long[:100])
+
+
+def test_the_plant_reports_its_truth_beside_the_measurement(model):
+    ref = get_case(2).reference(200, seed=1)
+    res = run_closed_loop(EnginePlant(seed=1), LinearMPC(model, get_case(2).config(), DAQP), ref)
+    noise = (res.z - res.z_true)[1:]
+    sigma = np.array(EnginePlant(seed=1).engine.params.sigma_meas)
+    assert np.all(np.abs(noise.std(axis=0) / sigma - 1.0) < 0.3)  # the difference is the measurement noise
+    elm = run_closed_loop(ELMPlant(model, seed=1), LinearMPC(model, get_case(2).config(), DAQP), ref)
+    assert np.all(elm.z[:, 2:] == elm.z_true[:, 2:]) and np.all(elm.z[1:, :2] != elm.z_true[1:, :2])
+
+
+def test_rmax_figures_on_a_known_trajectory():
+    from hcci_mpc.metrics import rmax_figures
+
+    z = np.zeros((41, 6))
+    z[1:, 3] = 3.0
+    z[11:31, 3] = 4.0  # 20 cycles at 4 bar/deg: exactly one 20-cycle window has mean 4 > 3.5, neighbours above too
+    f = rmax_figures(z, "_true")
+    assert f["rmax_excursions_true"] == 20 and f["rmax_share_true"] == 0.5 and f["rmax_excursion_max_true"] == 0.5
+    windows = np.convolve(z[1:, 3], np.ones(20) / 20, mode="valid")
+    assert f["rmax_window_share_true"] == np.mean(windows > 3.5) and 0 < f["rmax_window_share_true"] < 1
