@@ -18,7 +18,7 @@ import numpy as np  # noqa: E402
 
 from hcci_mpc.io import atomic_write_text  # noqa: E402
 from hcci_mpc.plots import Series, plot_closed_loop  # noqa: E402
-from hcci_mpc.signals import INPUT_NAMES, OUTPUT_NAMES, RMAX, RMAX_LIMIT  # noqa: E402
+from hcci_mpc.signals import INPUT_NAMES, OUTPUT_NAMES, OUTPUT_UNITS, RMAX, RMAX_LIMIT  # noqa: E402
 
 from .methods import NMPC, all_methods, get_method  # noqa: E402
 from .results import CYCLE_BUDGET_MS, load_summary, shifted_geomean  # noqa: E402
@@ -144,6 +144,20 @@ def _summary_table(rows: list[dict[str, Any]], hdr: dict[str, Any]) -> list[str]
     return lines + [_summary_line(method, setting, rs, hdr) for (method, setting), rs in groups.items()]
 
 
+def _plants_table(hdr: dict[str, Any]) -> list[str]:
+    """The plants of the run and their noise-free outputs at the nominal input (a variant's mismatch)."""
+    info = hdr.get("plant_info") or {}
+    if not info:
+        return []
+    lines = ["## Plants (noise-free outputs at the nominal input FM 22 mg, EVC -110 deg, SOI 320 deg)", "",
+             "| plant | what | " + " | ".join(f"{n} [{u}]" for n, u in zip(OUTPUT_NAMES, OUTPUT_UNITS)) + " |",
+             "|---|---|" + "---|" * len(OUTPUT_NAMES)]
+    for name, d in info.items():
+        z = d.get("nominal_outputs") or {}
+        lines.append(f"| {name} | {d['description']} | " + " | ".join(_fmt(z.get(n), ".3g") for n in OUTPUT_NAMES) + " |")
+    return lines + [""]
+
+
 def _multistart_text(hdr: dict[str, Any]) -> list[str]:
     ms = hdr.get("multistart", [])
     if not ms:
@@ -167,8 +181,8 @@ def _defaults_table(rows: list[dict[str, Any]]) -> list[str]:
     """Default settings per case and plant, with the closed-loop figures."""
     lines = ["## Default settings per case and plant", "",
              "| case | plant | method | subopt_qp med/p95/max | subopt_nl med | first-move err p95 | iterations med/max | "
-             f"solve med [us] | step p99 [us] | RMSE IMEP | RMSE CA50 | settled | Rmax>{RMAX_LIMIT:g} | fallbacks | "
-             "loss vs NMPC |",
+             f"solve med [us] | step p99 [us] | RMSE IMEP | RMSE CA50 | settled | Rmax>{RMAX_LIMIT:g} measured / true | "
+             "fallbacks | loss vs NMPC |",
              "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in (r for r in rows if r["setting"] == "default"):
         sq = r["subopt_qp"]
@@ -178,7 +192,8 @@ def _defaults_table(rows: list[dict[str, Any]]) -> list[str]:
             f"{_iterations(r)} | "
             f"{r['solve_us']['median']:.1f} | {r['step_us']['p99']:.1f} | {_fmt(r.get('rmse_imep'), '.3f')} | "
             f"{_fmt(r.get('rmse_ca50'), '.2f')} | {r.get('steps_settled', '-')}/{r.get('steps', '-')} | "
-            f"{r.get('rmax_excursions', '-')} | {r.get('fallbacks', '-')} | {_fmt(r.get('closed_loop_loss_vs_nmpc'), '+.3f')} |"
+            f"{r.get('rmax_excursions', '-')} / {r.get('rmax_excursions_true', '-')} | {r.get('fallbacks', '-')} | "
+            f"{_fmt(r.get('closed_loop_loss_vs_nmpc'), '+.3f')} |"
         )
     return lines
 
@@ -213,7 +228,7 @@ def write_report(out: Path | str) -> Path:
     best = best_qp_method(rows)
     lines = _intro(hdr) + _verdict(rows, hdr) + _summary_table(rows, hdr)
     lines += ["", f"Best QP method (lowest p99 step time among truthful, exact-to-1e-4 defaults): **{best}**.", ""]
-    lines += _multistart_text(hdr) + _defaults_table(rows) + _plots_section(out, rows, hdr, best)
+    lines += _multistart_text(hdr) + _plants_table(hdr) + _defaults_table(rows) + _plots_section(out, rows, hdr, best)
     path = out / "report.md"
     atomic_write_text(path, "\n".join(lines) + "\n")
     return path

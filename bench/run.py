@@ -43,7 +43,7 @@ from hcci_mpc.elm import ELM
 from hcci_mpc.io import atomic_write_npz, write_json
 from hcci_mpc.metrics import closed_loop_cost, closed_loop_metrics
 from hcci_mpc.nmpc import NMPCProblem, NonlinearMPC, multistart
-from hcci_mpc.plants import make_plant
+from hcci_mpc.plants import PLANTS, make_plant
 from hcci_mpc.qp import QP, SOLVED, Solution
 from hcci_mpc.signals import INPUT_NAMES, OUTPUT_NAMES, U_NOMINAL
 from hcci_mpc.solvers import exact_solve
@@ -366,6 +366,17 @@ def own_closed_loop(model: ELM, key: GroupKey, ref: dict[str, np.ndarray], st: B
             **counters}
 
 
+def plant_info(model: ELM, names: list[str]) -> dict[str, dict[str, Any]]:
+    """Each plant's description and its noise-free outputs at the nominal input (FM 22, EVC -110, SOI 320)."""
+    out = {}
+    for name in names:
+        spec = PLANTS.get(name)
+        z = spec.nominal(model) if spec.nominal is not None else None
+        out[name] = {"description": spec.description,
+                     "nominal_outputs": None if z is None else dict(zip(OUTPUT_NAMES, map(float, z)))}
+    return out
+
+
 def plan(st: BenchSettings) -> list[tuple[GroupKey, dict[str, Any]]]:
     """Every (group, solver settings) the settings ask for, in run order."""
     out = []
@@ -426,4 +437,5 @@ def run_bench(model: ELM, out: Path, st: BenchSettings, quiet: bool = False) -> 
         multistarts = sorted({reference_path(out, ctx, k.case, k.plant, st).with_suffix(".multistart.json")
                               for k, _ in todo})
         hdr["multistart"] = [json.loads(p.read_text()) for p in multistarts if p.exists()]
+        hdr["plant_info"] = plant_info(model, sorted({k.plant for k, _ in todo}))
         return assemble(out, hdr, groups)

@@ -65,7 +65,7 @@ def _add_closed_loop(sub: Any) -> None:
     cases, plants = [str(c) for c in case_numbers()], plant_names()
     c = sub.add_parser("closed-loop", help="run the paper's closed-loop cases and draw the paper's figures")
     c.add_argument("--case", choices=cases + ["all"], default="all", help="default all")
-    c.add_argument("--plant", choices=plants + ["all"], default="all", help="default all")
+    c.add_argument("--plant", choices=plants + ["all"], default="all", help="default all (= elm and engine)")
     c.add_argument("--solver", default="daqp-direct", help="solver name (see 'hcci-mpc solvers'; default daqp-direct)")
     c.add_argument("--cycles", type=A.int_at_least(2), default=1200, help="default 1200")
     c.add_argument("--seed", type=A.seed, default=0, help="default 0")
@@ -90,7 +90,7 @@ def _add_bench(sub: Any) -> None:
     b.add_argument("--solvers", default=None, help="comma-separated methods (default: all available)")
     b.add_argument("--cases", default=",".join(str(c) for c in case_numbers()), help="comma-separated case numbers (default all)")
     b.add_argument("--plant", choices=plant_names() + ["all"], default=None,
-                   help="plant (default: elm with --quick, all otherwise)")
+                   help="plant (default: elm with --quick, all = elm and engine otherwise)")
     b.add_argument("--seed", type=A.seed, default=0, help="reference and noise seed (default 0)")
     b.add_argument("--out", type=A.out_dir, default=None, help="results folder (default: bench_results or bench_quick)")
     b.add_argument("--budget-ms", type=A.budget_ms, default=1.0, help="embedded deadline [ms], besides the 48 ms cycle (default 1)")
@@ -244,7 +244,7 @@ def cmd_closed_loop(args: argparse.Namespace) -> int:
     session = solvers.get(args.solver).session_factory(budget_s=solve_budget_s())  # unknown names fail first
     model = load_default_model(args.model)
     cases = tuple(case_numbers()) if args.case == "all" else (int(args.case),)
-    plants = tuple(plant_names()) if args.plant == "all" else (args.plant,)
+    plants = tuple(plant_names(all_only=True)) if args.plant == "all" else (args.plant,)
     print(f"{'run':16s} {'RMSE IMEP':>9s} {'RMSE CA50':>9s} {'settled':>8s} {'Rmax>' + format(RMAX_LIMIT, 'g'):>8s} "
           f"{'true':>5s} {'fallbacks':>9s} {'step p99 us':>11s}")
     runs = {}
@@ -315,7 +315,7 @@ def _bench_settings(args: argparse.Namespace) -> Any:
         raise InputRangeError(f"--budget-ms must be > 0, got {args.budget_ms}")
     quick = args.quick or args.check is not None or args.update_baseline is not None
     plant = args.plant or ("elm" if quick else "all")
-    plants = tuple(plant_names()) if plant == "all" else (plant,)
+    plants = tuple(plant_names(all_only=True)) if plant == "all" else (plant,)
     return BenchSettings(cases=cases, plants=plants, methods=tuple(parse_methods(args.solvers)), quick=quick,
                          seed=args.seed, budget_ms=args.budget_ms, n_cycles=args.cycles, ladder=not args.no_ladder)
 

@@ -24,7 +24,7 @@ from typing import Protocol
 import numpy as np
 
 from .elm import ELM
-from .engine import VirtualEngine
+from .engine import VirtualEngine, steady_state
 from .mpc_config import MPCConfig
 from .registry import Registry
 from .signals import U_NOMINAL
@@ -105,16 +105,26 @@ class PlantSpec:
     name: str
     description: str
     make: Callable[[ELM, MPCConfig, int], Plant]
+    in_all: bool = True  # part of "--plant all" (the paper's set-up and the nominal engine); variants are not
+    nominal: Callable[[ELM], np.ndarray] | None = None  # noise-free steady outputs at the nominal input
 
 
 #: Extension modules, each with ``register(registry)``: adding a plant is one file and one line here.
-PLANT_MODULES: tuple[str, ...] = ()
+PLANT_MODULES: tuple[str, ...] = ("hcci_mpc.engine_variants",)
 
 PLANTS: Registry[PlantSpec] = Registry("plant", modules=PLANT_MODULES)
+def _elm_nominal(model: ELM) -> np.ndarray:
+    plant = ELMPlant(model, noise=False)
+    plant.reset(U_NOMINAL)
+    return plant.z_true
+
+
 PLANTS.register("elm", PlantSpec("elm", "the identified ELM with the paper's measurement noise (the paper's set-up)",
-                                 lambda model, cfg, seed: ELMPlant(model, cfg.noise_var, cfg.tracked, seed=seed)))
+                                 lambda model, cfg, seed: ELMPlant(model, cfg.noise_var, cfg.tracked, seed=seed),
+                                 nominal=_elm_nominal))
 PLANTS.register("engine", PlantSpec("engine", "the virtual engine (the controller keeps the ELM: model mismatch)",
-                                    lambda model, cfg, seed: EnginePlant(seed=seed)))
+                                    lambda model, cfg, seed: EnginePlant(seed=seed),
+                                    nominal=lambda model: steady_state(U_NOMINAL)))
 
 
 def make_plant(name: str, model: ELM, config: MPCConfig, seed: int) -> Plant:
@@ -122,5 +132,6 @@ def make_plant(name: str, model: ELM, config: MPCConfig, seed: int) -> Plant:
     return PLANTS.get(name).make(model, config, seed)
 
 
-def plant_names() -> list[str]:
-    return [str(n) for n in PLANTS.names()]
+def plant_names(all_only: bool = False) -> list[str]:
+    """The registered plants (``all_only``: those that ``--plant all`` runs)."""
+    return [str(n) for n, spec in PLANTS.items() if spec.in_all or not all_only]
