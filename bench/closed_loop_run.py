@@ -23,10 +23,11 @@ CSV_COLUMNS = ("cycle", *OUTPUT_NAMES, *(f"{n}_true" for n in OUTPUT_NAMES), "IM
                "status", "fallback", "verified", "violation", "step_us")
 
 
-def run_case(model: ELM, case: int, plant: str, solver: SessionFactory, n_cycles: int, seed: int) -> ClosedLoopResult:
+def run_case(model: ELM, case: int, plant: str, solver: SessionFactory, n_cycles: int, seed: int,
+             **config_changes: Any) -> ClosedLoopResult:
     """One seeded closed loop of a case on a plant with a linear MPC on the given solver sessions."""
     c = get_case(case)
-    cfg = c.config()
+    cfg = c.config(**config_changes)
     return run_closed_loop(make_plant(plant, model, cfg, seed), LinearMPC(model, cfg, solver), c.reference(n_cycles, seed))
 
 

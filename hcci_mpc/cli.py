@@ -28,7 +28,7 @@ from . import cli_args as A  # noqa: E402
 from .cases import case_numbers, get_case  # noqa: E402
 from .controller import solve_budget_s  # noqa: E402
 from .exceptions import DataFileError, HcciMpcError, InputRangeError  # noqa: E402
-from .mpc_config import CONSTRAINT_MODES  # noqa: E402
+from .mpc_config import CONSTRAINT_MODES, DISTURBANCE_MODELS, MPCConfig  # noqa: E402
 from .plants import plant_names  # noqa: E402
 from .signals import CA50, EVC, FM, IMEP, INPUT_NAMES, OUTPUT_NAMES, RMAX, RMAX_LIMIT, SOI, U_MAX, U_MIN  # noqa: E402
 
@@ -71,6 +71,10 @@ def _add_closed_loop(sub: Any) -> None:
     c.add_argument("--seed", type=A.seed, default=0, help="default 0")
     c.add_argument("--out", type=A.out_dir, default=Path("closed_loop"), help="default ./closed_loop")
     c.add_argument("--model", type=A.in_dir, default=None, help="model folder (default: the shipped model)")
+    c.add_argument("--disturbance", choices=DISTURBANCE_MODELS, default="none",
+                   help="none (the paper's, default) or output (offset-free prediction)")
+    c.add_argument("--backoff", type=A.non_negative, default=0.0, metavar="KAPPA",
+                   help="tighten the state bounds by KAPPA innovation spreads (needs --disturbance output; default 0)")
 
 
 def _add_qp_export(sub: Any) -> None:
@@ -242,6 +246,8 @@ def cmd_closed_loop(args: argparse.Namespace) -> int:
     from .plots import plot_closed_loop
 
     session = solvers.get(args.solver).session_factory(budget_s=solve_budget_s())  # unknown names fail first
+    changes = {"disturbance": args.disturbance, "backoff_kappa": args.backoff}
+    MPCConfig(**changes)  # a bad combination fails before anything runs
     model = load_default_model(args.model)
     cases = tuple(case_numbers()) if args.case == "all" else (int(args.case),)
     plants = tuple(plant_names(all_only=True)) if args.plant == "all" else (args.plant,)
@@ -249,9 +255,9 @@ def cmd_closed_loop(args: argparse.Namespace) -> int:
           f"{'true':>5s} {'fallbacks':>9s} {'step p99 us':>11s}")
     runs = {}
     for case in cases:
-        cfg = get_case(case).config()
+        cfg = get_case(case).config(**changes)
         for plant in plants:
-            res = run_case(model, case, plant, session, args.cycles, args.seed)
+            res = run_case(model, case, plant, session, args.cycles, args.seed, **changes)
             runs[(case, plant)] = res
             m = {**closed_loop_metrics(res.z, res.u, res.reference, cfg, get_case(case).stepwise, res.z_true),
                  **solver_metrics(res)}

@@ -64,6 +64,16 @@ def budget_ms(value: str) -> float:
     return b
 
 
+def non_negative(value: str) -> float:
+    try:
+        v = float(value)
+    except ValueError:
+        v = math.nan
+    if not (math.isfinite(v) and v >= 0):
+        raise argparse.ArgumentTypeError(f"expected a finite number >= 0, got {value!r}")
+    return v
+
+
 def on_off(value: str) -> bool:
     v = value.lower()
     if v in ("on", "true", "1", "yes"):

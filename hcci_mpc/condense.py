@@ -158,23 +158,14 @@ class QPBuilder:
             self._P_soft[nd:, nd:] = c.soft_l2 * np.eye(self.n_slack)
             self._q_slack = np.full(self.n_slack, c.soft_l1)
 
-    def build(
-        self,
-        A: np.ndarray,
-        B: np.ndarray,
-        d1: np.ndarray,
-        z: np.ndarray,
-        u_prev: np.ndarray,
-        reference: np.ndarray,
-    ) -> QP:
-        """The QP at this cycle's linearization (reference: (Ny, p) in physical units)."""
+    def _responses(self, A: np.ndarray, B: np.ndarray, d1: np.ndarray, z: np.ndarray,
+                   u_prev: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Free response (dU = 0) and step-response blocks Gamma_j of the signals over the horizon."""
         c = self.config
         Ny, Nu, m = c.n_y, c.n_u, self.m
         sig = self._sig
         ns = len(sig)
-        nd = self.n_du
-        # free response (dU = 0) and step-response blocks Gamma_j, restricted to the signals
-        Su = np.zeros((Ny * ns, nd))
+        Su = np.zeros((Ny * ns, self.n_du))
         free = np.empty(Ny * ns)
         Bu = B @ u_prev + d1
         zj, S_B, AB = z, B, B
@@ -186,6 +177,32 @@ class QPBuilder:
                 Su[(j + i) * ns : (j + i + 1) * ns, i * m : (i + 1) * m] = g
             AB = A @ AB
             S_B = S_B + AB
+        return free, Su
+
+    def build(
+        self,
+        A: np.ndarray,
+        B: np.ndarray,
+        d1: np.ndarray,
+        z: np.ndarray,
+        u_prev: np.ndarray,
+        reference: np.ndarray,
+        d2: np.ndarray | None = None,
+        margin: np.ndarray | None = None,
+    ) -> QP:
+        """The QP at this cycle's linearization (reference: (Ny, p) in physical units).
+
+        ``d2``: an output offset (n,) added to every predicted stage (the paper's D2 d2; an output-disturbance
+        estimate). ``margin``: (n,) tightening of every bound row of that output (constraint back-off).
+        """
+        c = self.config
+        Ny, Nu = c.n_y, c.n_u
+        sig = self._sig
+        ns = len(sig)
+        nd = self.n_du
+        free, Su = self._responses(A, B, d1, z, u_prev)
+        if d2 is not None:
+            free += np.tile(d2[sig], Ny)
         Uc = Su[self._track_rows]
         e = reference.ravel() - free[self._track_rows]
         UQ = Uc.T * self.q1
@@ -201,6 +218,8 @@ class QPBuilder:
         for rows, idx, sign, bound in self._row_plan:
             G[rows, :nd] = Su[idx] if sign > 0 else -Su[idx]
             h[rows] = sign * (bound - free[idx])
+            if margin is not None:
+                h[rows] -= margin[sig[idx % ns]]
         if self.soft:
             h[self.n_rows - self.n_slack :] = 0.0
             P = self._P_soft.copy()
@@ -223,16 +242,18 @@ class LinearizedQP:
         self.model = model
         self.builder = QPBuilder(config, n_states=model.n_outputs_)
 
-    def build(self, z: np.ndarray, u_prev: np.ndarray, reference: np.ndarray) -> QP:
-        """The QP of one cycle (reference: (Ny, p) in physical units)."""
-        return self.build_timed(z, u_prev, reference)[0]
+    def build(self, z: np.ndarray, u_prev: np.ndarray, reference: np.ndarray, d2: np.ndarray | None = None,
+              margin: np.ndarray | None = None) -> QP:
+        """The QP of one cycle (reference: (Ny, p) in physical units; ``d2``, ``margin`` as in QPBuilder)."""
+        return self.build_timed(z, u_prev, reference, d2, margin)[0]
 
-    def build_timed(self, z: np.ndarray, u_prev: np.ndarray, reference: np.ndarray) -> tuple[QP, dict[str, float]]:
+    def build_timed(self, z: np.ndarray, u_prev: np.ndarray, reference: np.ndarray, d2: np.ndarray | None = None,
+                    margin: np.ndarray | None = None) -> tuple[QP, dict[str, float]]:
         """The QP and how long linearizing and building took [us]."""
         t0 = time.perf_counter_ns()
         f0, A, B = self.model.linearize(z, u_prev)
         d1 = f0 - A @ z - B @ u_prev
         t1 = time.perf_counter_ns()
-        qp = self.builder.build(A, B, d1, z, u_prev, reference)
+        qp = self.builder.build(A, B, d1, z, u_prev, reference, d2, margin)
         t2 = time.perf_counter_ns()
         return qp, {"t_linearize_us": (t1 - t0) / 1e3, "t_build_us": (t2 - t1) / 1e3}

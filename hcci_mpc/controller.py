@@ -171,7 +171,11 @@ class Controller:
         raise NotImplementedError
 
     def _reset_sessions(self) -> None:
-        """Start new solver sessions (a new closed loop)."""
+        """Start new solver sessions and estimators (a new closed loop)."""
+
+    def _estimate(self, z: np.ndarray, u_prev: np.ndarray) -> np.ndarray:
+        """The state the problem is built at from the measurement (default: the measurement itself)."""
+        return z
 
     # ------------------------------------------------------------ policy
     def reset(self) -> None:
@@ -188,6 +192,7 @@ class Controller:
         """One cycle: the input to apply u(k) and an info dict (status, fallback, timings [us], ...)."""
         t0 = time.perf_counter_ns()
         z, u_prev, r = self.check(z, u_prev, reference)
+        z = self._estimate(z, u_prev)
         primary = self._verified(self._guarded_solve(z, u_prev, r, False), z, u_prev, r)
         used, fallback = self._apply_policy(primary, z, u_prev, r)
         m = len(u_prev)

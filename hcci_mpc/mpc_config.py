@@ -21,6 +21,7 @@ from .io import read_text
 from .signals import N_INPUTS, N_OUTPUTS, OUTPUT_NAMES, PAPER_NOISE_VAR, U_MAX, U_MIN
 
 CONSTRAINT_MODES = ("hard", "soft")
+DISTURBANCE_MODELS = ("none", "output")
 
 
 @dataclass(frozen=True)
@@ -45,6 +46,10 @@ class MPCConfig:
     soft_l1: float = 1e4  # exact l1 penalty per unit of slack (per bar, deg, bar/deg)
     soft_l2: float = 10.0  # small quadratic slack term (makes the QP strictly convex in the slacks)
     noise_var: tuple[float, ...] = (PAPER_NOISE_VAR["IMEP"], PAPER_NOISE_VAR["CA50"])  # [bar^2, deg^2] on tracked outputs
+    disturbance: str = "none"  # "none" (the paper's: linearize at the measurement) or "output" (offset-free)
+    observer_state_gain: float = 0.5  # share of the innovation taken into the state estimate, (0, 1]
+    observer_disturbance_gain: float = 0.1  # share taken into the output-disturbance estimate, (0, 1]
+    backoff_kappa: float = 0.0  # state bounds tightened by kappa x the innovation's standard deviation
 
     def __post_init__(self) -> None:
         self._validate()
@@ -98,6 +103,15 @@ class MPCConfig:
             bad("soft_l2", "must be finite and > 0")
         if not all(math.isfinite(v) and v >= 0 for v in self.noise_var):
             bad("noise_var", "variances must be finite and >= 0")
+        if self.disturbance not in DISTURBANCE_MODELS:
+            bad("disturbance", f"must be one of {list(DISTURBANCE_MODELS)}")
+        for name in ("observer_state_gain", "observer_disturbance_gain"):
+            if not (isinstance(getattr(self, name), (int, float)) and 0 < getattr(self, name) <= 1):
+                bad(name, "must be a gain in (0, 1]")
+        if not (math.isfinite(self.backoff_kappa) and self.backoff_kappa >= 0):
+            bad("backoff_kappa", "must be finite and >= 0")
+        if self.backoff_kappa > 0 and self.disturbance == "none":
+            bad("backoff_kappa", "needs disturbance='output' (the back-off uses its innovation's spread)")
 
     # ----------------------------------------------------------- constructors
     def replace(self, **changes: Any) -> MPCConfig:

@@ -24,6 +24,7 @@ import numpy as np
 
 from .controller import Attempt, Controller
 from .elm import ELM
+from .exceptions import InputRangeError
 from .mpc_config import MPCConfig
 from .qp import ERROR, INFEASIBLE, MAX_ITER, SOLVED, Solution, WarmStart
 
@@ -212,6 +213,8 @@ class NonlinearMPC(Controller):
     def __init__(self, model: ELM, config: MPCConfig, tol: float = DEFAULT_TOL, warm_start: bool = True,
                  **options: Any) -> None:
         super().__init__(config, model.n_outputs_, warm_start=warm_start)
+        if config.disturbance != "none":
+            raise InputRangeError("MPCConfig.disturbance: NonlinearMPC supports 'none' so far ('output' is LinearMPC's)")
         self.model = model
         self.problem = NMPCProblem(model, config, tol=tol, **options)
         self.soft_problem = self.problem if config.mode == "soft" else NMPCProblem(
