@@ -38,6 +38,8 @@ from typing import Any
 
 import numpy as np
 
+from .elm import ELM
+from .estimation import OutputDisturbanceObserver
 from .exceptions import InputRangeError, ShapeError
 from .mpc_config import MPCConfig
 from .qp import ERROR, INACCURATE, MAX_ITER, QP, SOLVED, Solution, SolverSession, WarmStart
@@ -155,6 +157,15 @@ class Controller:
         self.report_active = report_active
         self.counters: dict[str, int] = {}
         self._warm: dict[bool, WarmStart | None] = {False: None, True: None}  # keyed by "soft"
+        self.observer: OutputDisturbanceObserver | None = None
+        self._d2: np.ndarray | None = None  # this cycle's output-disturbance estimate (offset-free prediction)
+        self._margin: np.ndarray | None = None  # this cycle's back-off of the bounds
+
+    def _setup_observer(self, model: ELM) -> None:
+        """Offset-free prediction when ``config.disturbance == 'output'`` (:mod:`hcci_mpc.estimation`)."""
+        c = self.config
+        if c.disturbance == "output":
+            self.observer = OutputDisturbanceObserver(model, c.observer_state_gain, c.observer_disturbance_gain)
 
     # ------------------------------------------------------------ hooks
     def _solve(self, z: np.ndarray, u_prev: np.ndarray, r: np.ndarray, soft: bool,
@@ -174,13 +185,21 @@ class Controller:
         """Start new solver sessions and estimators (a new closed loop)."""
 
     def _estimate(self, z: np.ndarray, u_prev: np.ndarray) -> np.ndarray:
-        """The state the problem is built at from the measurement (default: the measurement itself)."""
-        return z
+        """The state the problem is built at: the measurement, or with an observer its filtered state x^
+        (the problem then predicts x + d^ and backs its state bounds off by kappa innovation spreads)."""
+        if self.observer is None:
+            return z
+        x, self._d2 = self.observer.update(z, u_prev)
+        kappa = self.config.backoff_kappa
+        self._margin = kappa * self.observer.innovation_std if kappa > 0 else None
+        return x
 
     # ------------------------------------------------------------ policy
     def reset(self) -> None:
         """Forget warm starts and counters, new solver sessions (a new closed loop)."""
         self._reset_sessions()
+        if self.observer is not None:
+            self.observer.reset()
         self._warm = {False: None, True: None}
         self.counters = dict.fromkeys(COUNTERS, 0)
 

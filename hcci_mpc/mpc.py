@@ -18,7 +18,6 @@ import numpy as np
 from .condense import LinearizedQP
 from .controller import Attempt, Controller, SessionFactory
 from .elm import ELM
-from .estimation import OutputDisturbanceObserver
 from .mpc_config import MPCConfig
 from .qp import WarmStart
 from .signals import CYCLE_BUDGET_MS
@@ -38,10 +37,7 @@ class LinearMPC(Controller):
                          report_active=report_active, budget_ms=budget_ms)
         self.model = model
         self.session_factory = solver
-        self.observer = (OutputDisturbanceObserver(model, config.observer_state_gain, config.observer_disturbance_gain)
-                         if config.disturbance == "output" else None)
-        self._d2: np.ndarray | None = None
-        self._margin: np.ndarray | None = None
+        self._setup_observer(model)
         self.qp_at = LinearizedQP(model, config)
         self.soft_qp_at = self.qp_at if config.mode == "soft" else LinearizedQP(model, config.replace(mode="soft"))
         self.reset()
@@ -49,17 +45,6 @@ class LinearMPC(Controller):
     def _reset_sessions(self) -> None:
         self.session = self.session_factory()
         self.soft_session = self.session if self.config.mode == "soft" else self.session_factory()
-        if self.observer is not None:
-            self.observer.reset()
-
-    def _estimate(self, z: np.ndarray, u_prev: np.ndarray) -> np.ndarray:
-        """Offset-free prediction (``disturbance='output'``): build at x^, predict x + d^, back off the state bounds."""
-        if self.observer is None:
-            return z
-        x, self._d2 = self.observer.update(z, u_prev)
-        kappa = self.config.backoff_kappa
-        self._margin = kappa * self.observer.innovation_std if kappa > 0 else None
-        return x
 
     def _solve(self, z: np.ndarray, u_prev: np.ndarray, r: np.ndarray, soft: bool,
                warm: WarmStart | None) -> Attempt:

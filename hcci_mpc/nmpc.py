@@ -24,7 +24,6 @@ import numpy as np
 
 from .controller import Attempt, Controller
 from .elm import ELM
-from .exceptions import InputRangeError
 from .mpc_config import MPCConfig
 from .qp import ERROR, INFEASIBLE, MAX_ITER, SOLVED, Solution, WarmStart
 
@@ -56,9 +55,10 @@ class NMPCProblem:
         self._lo, self._hi = lo, hi
         self._bounded = [i for i, (a, b) in enumerate(zip(lo, hi)) if math.isfinite(a) or math.isfinite(b)]
         self.soft = c.mode == "soft"
+        self.offset = c.disturbance == "output"  # parameters d (output disturbance) and margin (back-off)
         self.n_slack = c.n_y * len(self._bounded) if self.soft else 0
         dU = ca.SX.sym("dU", self.n_du + self.n_slack)
-        par = ca.SX.sym("p", n + m + c.n_y * p)
+        par = ca.SX.sym("p", n + m + c.n_y * p + (2 * n if self.offset else 0))
         J, g, g_lo, g_hi = self._cost_and_constraints(ca, dU, par, n, m, p)
         self.lbg, self.ubg = np.array(g_lo, dtype=float), np.array(g_hi, dtype=float)
         self.lbx = np.concatenate([np.tile(c.du_min, c.n_u), np.zeros(self.n_slack)])
@@ -72,7 +72,9 @@ class NMPCProblem:
         """The paper's cost over the horizon and the rows g(dU) with their bounds (single shooting)."""
         c = self.config
         f, _ = self.model.to_casadi()
-        z, u_prev, R = par[:n], par[n : n + m], ca.reshape(par[n + m :], p, c.n_y).T
+        k = n + m + c.n_y * p
+        z, u_prev, R = par[:n], par[n : n + m], ca.reshape(par[n + m : k], p, c.n_y).T
+        d, margin = (par[k : k + n], par[k + n : k + 2 * n]) if self.offset else (None, None)
         q1, q2 = np.asarray(c.q1, dtype=float), np.asarray(c.q2, dtype=float)
         J: Any = 0
         u = u_prev
@@ -88,20 +90,29 @@ class NMPCProblem:
                 g_lo += list(c.u_min)
                 g_hi += list(c.u_max)
             z = f(z, u)
-            y = ca.vertcat(*[z[i] for i in c.tracked])
+            zd = z if d is None else z + d  # the predicted output: model state plus the disturbance estimate
+            y = ca.vertcat(*[zd[i] for i in c.tracked])
             J += ca.sum1(q1 * (R[j, :].T - y) ** 2)
-            self._signal_rows(ca, dU, z, j, g, g_lo, g_hi)
+            self._signal_rows(ca, dU, zd, j, g, g_lo, g_hi, margin)
         if self.soft:
             eps = dU[self.n_du :]
             J += c.soft_l1 * ca.sum1(eps) + 0.5 * c.soft_l2 * ca.sum1(eps**2)
         return J, g, g_lo, g_hi
 
-    def _signal_rows(self, ca: Any, dU: Any, z: Any, j: int, g: list, g_lo: list, g_hi: list) -> None:
-        """Rows of stage j for the bounded tracked outputs and states (with slacks in soft mode)."""
+    def _signal_rows(self, ca: Any, dU: Any, z: Any, j: int, g: list, g_lo: list, g_hi: list,
+                     margin: Any = None) -> None:
+        """Rows of stage j for the bounded tracked outputs and states (with slacks in soft mode; with a
+        back-off ``margin``, upper and lower bound rows tightened by it)."""
         lo, hi, nb = self._lo, self._hi, len(self._bounded)
         for k, s in enumerate(self._bounded):
             val = z[self._signals[s]]
-            if self.soft:
+            if margin is not None:
+                mg = margin[self._signals[s]]
+                eps = dU[self.n_du + j * nb + k] if self.soft else 0
+                g += [val + mg - eps, val - mg + eps]
+                g_lo += [-ca.inf, lo[s] if math.isfinite(lo[s]) else -ca.inf]
+                g_hi += [hi[s] if math.isfinite(hi[s]) else ca.inf, ca.inf]
+            elif self.soft:
                 eps = dU[self.n_du + j * nb + k]
                 g += [val - eps, val + eps]
                 g_lo += [-ca.inf, lo[s] if math.isfinite(lo[s]) else -ca.inf]
@@ -111,29 +122,35 @@ class NMPCProblem:
                 g_lo.append(lo[s])
                 g_hi.append(hi[s])
 
-    def params(self, z, u_prev, R) -> np.ndarray:
-        return np.concatenate([z, u_prev, np.asarray(R, dtype=float).ravel()])
+    def params(self, z, u_prev, R, d=None, margin=None) -> np.ndarray:
+        """The NLP's parameters; ``d`` and ``margin`` (n,) exist with offset-free prediction only (zeros if None)."""
+        base = [z, u_prev, np.asarray(R, dtype=float).ravel()]
+        if self.offset:
+            n = self.model.n_outputs_
+            base += [np.zeros(n) if d is None else d, np.zeros(n) if margin is None else margin]
+        return np.concatenate(base)
 
-    def objective(self, du: np.ndarray, z, u_prev, R) -> float:
+    def objective(self, du: np.ndarray, z, u_prev, R, d=None, margin=None) -> float:
         """J_NL: the paper's cost of the moves ``du`` on the nonlinear ELM prediction."""
         x = np.zeros(self.n_du + self.n_slack)
         x[: len(du)] = du
-        return float(self.cost(x, self.params(z, u_prev, R)))
+        return float(self.cost(x, self.params(z, u_prev, R, d, margin)))
 
-    def violation(self, du: np.ndarray, z, u_prev, R) -> float:
+    def violation(self, du: np.ndarray, z, u_prev, R, d=None, margin=None) -> float:
         """Largest nonlinear constraint violation of ``du`` (hard rows; slacks at zero)."""
         x = np.zeros(self.n_du + self.n_slack)
         x[: len(du)] = du
-        return self.violation_x(x, z, u_prev, R)
+        return self.violation_x(x, z, u_prev, R, d, margin)
 
-    def violation_x(self, x: np.ndarray, z, u_prev, R) -> float:
+    def violation_x(self, x: np.ndarray, z, u_prev, R, d=None, margin=None) -> float:
         """Largest violation of the NLP's rows and variable bounds at the full variable vector ``x``."""
-        gv = np.array(self.constraints(x, self.params(z, u_prev, R))).ravel()
+        gv = np.array(self.constraints(x, self.params(z, u_prev, R, d, margin))).ravel()
         return float(max(0.0, np.max(self.lbg - gv), np.max(gv - self.ubg), np.max(self.lbx - x), np.max(x - self.ubx)))
 
-    def solve(self, z, u_prev, R, warm_start: WarmStart | None = None, x0: np.ndarray | None = None) -> Solution:
+    def solve(self, z, u_prev, R, warm_start: WarmStart | None = None, x0: np.ndarray | None = None,
+              d: np.ndarray | None = None, margin: np.ndarray | None = None) -> Solution:
         """One IPOPT solve; ``x0`` overrides the starting point (multistart)."""
-        args = {"p": self.params(z, u_prev, R), "lbx": self.lbx, "ubx": self.ubx, "lbg": self.lbg, "ubg": self.ubg}
+        args = {"p": self.params(z, u_prev, R, d, margin), "lbx": self.lbx, "ubx": self.ubx, "lbg": self.lbg, "ubg": self.ubg}
         if x0 is not None:
             args["x0"] = x0
         elif warm_start is not None and warm_start.x is not None:
@@ -213,9 +230,8 @@ class NonlinearMPC(Controller):
     def __init__(self, model: ELM, config: MPCConfig, tol: float = DEFAULT_TOL, warm_start: bool = True,
                  **options: Any) -> None:
         super().__init__(config, model.n_outputs_, warm_start=warm_start)
-        if config.disturbance != "none":
-            raise InputRangeError("MPCConfig.disturbance: NonlinearMPC supports 'none' so far ('output' is LinearMPC's)")
         self.model = model
+        self._setup_observer(model)
         self.problem = NMPCProblem(model, config, tol=tol, **options)
         self.soft_problem = self.problem if config.mode == "soft" else NMPCProblem(
             model, config.replace(mode="soft"), tol=tol, **options)
@@ -224,14 +240,14 @@ class NonlinearMPC(Controller):
     def _solve(self, z: np.ndarray, u_prev: np.ndarray, r: np.ndarray, soft: bool,
                warm: WarmStart | None) -> Attempt:
         t0 = time.perf_counter_ns()
-        sol = (self.soft_problem if soft else self.problem).solve(z, u_prev, r, warm)
+        sol = (self.soft_problem if soft else self.problem).solve(z, u_prev, r, warm, d=self._d2, margin=self._margin)
         return Attempt(sol, None, {"t_solve_us": (time.perf_counter_ns() - t0) / 1e3})
 
     def _problem_violation(self, attempt: Attempt, z: np.ndarray, u_prev: np.ndarray, r: np.ndarray) -> float:
         x = attempt.solution.x
         assert x is not None
         problem = self.soft_problem if x.shape[0] == self.soft_problem.n_du + self.soft_problem.n_slack else self.problem
-        return problem.violation_x(x, z, u_prev, r)
+        return problem.violation_x(x, z, u_prev, r, self._d2, self._margin)
 
     def _next_warm(self, attempt: Attempt) -> WarmStart:
         sol = attempt.solution

@@ -74,21 +74,25 @@ def _tail_error(res):
     return np.mean([abs(res.z[b - 30 : b, IMEP].mean() - res.reference[b - 1, IMEP]) for b in starts])
 
 
-def test_offset_free_tracking_under_mismatch(model):
-    ref = get_case(1).reference(360, seed=2)
+@pytest.mark.parametrize("controller", ["linear", "nonlinear"])
+def test_offset_free_tracking_under_mismatch(model, controller):
+    ref = get_case(1).reference(360 if controller == "linear" else 150, seed=2)
     results = {}
     for mode in ("none", "output"):
         cfg = get_case(1).config(disturbance=mode)
-        results[mode] = _tail_error(run_closed_loop(BiasedELMPlant(model), LinearMPC(model, cfg, DAQP), ref))
+        ctrl = LinearMPC(model, cfg, DAQP) if controller == "linear" else NonlinearMPC(model, cfg)
+        results[mode] = _tail_error(run_closed_loop(BiasedELMPlant(model), ctrl, ref))
     assert results["output"] <= 0.005 < results["none"]
 
 
-def test_backoff_holds_the_rmax_limit_on_the_biased_plant(model):
-    ref = get_case(2).reference(360, seed=0)
+@pytest.mark.parametrize("controller", ["linear", "nonlinear"])
+def test_backoff_holds_the_rmax_limit_on_the_biased_plant(model, controller):
+    ref = get_case(2).reference(360 if controller == "linear" else 150, seed=0)
     over = {}
     for name, changes in (("none", {}), ("output+backoff", {"disturbance": "output", "backoff_kappa": 1.0})):
         cfg = get_case(2).config(**changes)
-        res = run_closed_loop(BiasedELMPlant(model), LinearMPC(model, cfg, DAQP), ref)
+        ctrl = LinearMPC(model, cfg, DAQP) if controller == "linear" else NonlinearMPC(model, cfg)
+        res = run_closed_loop(BiasedELMPlant(model), ctrl, ref)
         over[name] = float(np.mean(res.z_true[1:, RMAX] > 3.5 + 1e-6))
     assert over["output+backoff"] <= 0.02 and over["output+backoff"] < over["none"]
 
@@ -100,5 +104,3 @@ def test_the_options_are_validated(model):
         MPCConfig(backoff_kappa=1.0)
     with pytest.raises(InputRangeError, match="MPCConfig.observer_state_gain: must be a gain in"):
         MPCConfig(disturbance="output", observer_state_gain=1.5)
-    with pytest.raises(InputRangeError, match="NonlinearMPC supports 'none' so far"):
-        NonlinearMPC(model, MPCConfig(disturbance="output"))
