@@ -47,6 +47,19 @@ def best_qp_method(rows: list[dict]) -> str | None:
     return min(agg, key=lambda m: np.mean(agg[m]))
 
 
+def _sweep_summary(out: Path) -> dict[str, Any] | None:
+    """The folder's summary if it is a sweep's (``hcci-mpc sweep``), else None."""
+    import json
+
+    try:
+        doc = json.loads((out / "summary.json").read_text())
+    except (OSError, ValueError):
+        return None
+    if isinstance(doc, dict) and isinstance(doc.get("header"), dict) and doc["header"].get("kind") == "sweep":
+        return doc
+    return None
+
+
 def _known() -> set[str]:
     return set(all_methods())
 
@@ -223,6 +236,11 @@ def _first(rows: list[dict[str, Any]], case: int, plant: str) -> dict[str, Any]:
 def write_report(out: Path | str) -> Path:
     """Build DIR/report.md and DIR/plots from the saved results of a bench run."""
     out = Path(out)
+    sweep = _sweep_summary(out)
+    if sweep is not None:
+        from .sweep_report import write_sweep_report
+
+        return write_sweep_report(out, sweep)
     s = load_summary(out)
     hdr, rows = s["header"], s["rows"]
     best = best_qp_method(rows)

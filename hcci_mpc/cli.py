@@ -105,6 +105,21 @@ def _add_bench(sub: Any) -> None:
     b.add_argument("--quiet", action="store_true")
 
 
+def _add_sweep(sub: Any) -> None:
+    w = sub.add_parser("sweep", help="Monte Carlo closed loops over seeds x cases x plants x methods, on Dask")
+    w.add_argument("--seeds", type=A.positive_int, default=8, help="noise seeds 0..N-1 (default 8)")
+    w.add_argument("--cases", default=",".join(str(c) for c in case_numbers()), help="comma-separated (default all)")
+    w.add_argument("--plants", default="elm,engine", help="comma-separated registered plants (default elm,engine)")
+    w.add_argument("--solvers", default="daqp-direct", help="comma-separated methods (default daqp-direct; NMPC always)")
+    w.add_argument("--disturbance", default="none", help="comma-separated from none,output (default none)")
+    w.add_argument("--cycles", type=A.int_at_least(10), default=600, help="cycles per loop (default 600)")
+    w.add_argument("--out", type=A.out_dir, default=Path("sweep_results"), help="default ./sweep_results")
+    g = w.add_mutually_exclusive_group()
+    g.add_argument("--workers", type=A.int_at_least(0), default=2, help="LocalCluster processes, 0: serial (default 2)")
+    g.add_argument("--scheduler", default=None, metavar="ADDRESS", help="an existing Dask scheduler, e.g. tcp://host:8786")
+    w.add_argument("--quiet", action="store_true")
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="hcci-mpc", description="MPC bench for a gasoline HCCI engine")
     p.add_argument("--debug", action="store_true", help="show the Python traceback of an error")
@@ -115,6 +130,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_qp_export(sub)
     sub.add_parser("solvers", help="list the QP solvers available here")
     _add_bench(sub)
+    _add_sweep(sub)
     r = sub.add_parser("report", help="build the Markdown report and plots from saved bench results")
     r.add_argument("dir", type=A.in_dir, help="a bench results folder")
     return p
@@ -345,6 +361,41 @@ def cmd_bench(args: argparse.Namespace) -> int:
     return 0
 
 
+def _names(text: str, known: list[str], flag: str) -> tuple[str, ...]:
+    names = tuple(t.strip() for t in text.split(",") if t.strip())
+    bad = [n for n in names if n not in known]
+    if not names or bad:
+        raise A.UsageError(f"{flag} must be a comma-separated list from {', '.join(known)}; got {text!r}")
+    return names
+
+
+def cmd_sweep(args: argparse.Namespace) -> int:
+    from .bench.methods import all_methods
+    from .bench.report import write_report
+    from .bench.sweep import plan, run_sweep
+
+    cases = tuple(int(c) for c in _names(args.cases, [str(c) for c in case_numbers()], "--cases"))
+    plants = _names(args.plants, plant_names(), "--plants")
+    methods = _names(args.solvers, all_methods(), "--solvers")
+    disturbances = _names(args.disturbance, list(DISTURBANCE_MODELS), "--disturbance")
+    if args.scheduler is None:
+        try:
+            import distributed  # noqa: F401
+        except ImportError:
+            if args.workers:
+                raise A.UsageError("--workers needs Dask: pip install -e '.[sweep]' (or --workers 0)") from None
+    tasks = plan(args.seeds, cases, plants, methods, disturbances, args.cycles)
+    t0 = time.perf_counter()
+    show = None if args.quiet else (lambda i, n: print(f"\rsweep: {i}/{n} closed loops", end="", file=sys.stderr))
+    summary = run_sweep(args.out, tasks, workers=args.workers, scheduler=args.scheduler, progress=show)
+    if not args.quiet:
+        print(file=sys.stderr)
+    report = write_report(args.out)
+    print(f"{len(summary['rows'])} closed loops in {args.out / 'summary.json'}; report {report}; "
+          f"wall time {time.perf_counter() - t0:.1f} s")
+    return 0
+
+
 def cmd_report(args: argparse.Namespace) -> int:
     from hcci_mpc.bench.report import write_report
 
@@ -355,6 +406,7 @@ def cmd_report(args: argparse.Namespace) -> int:
 COMMANDS = {
     "bench": cmd_bench,
     "report": cmd_report,
+    "sweep": cmd_sweep,
     "identify": cmd_identify,
     "engine": cmd_engine,
     "closed-loop": cmd_closed_loop,

@@ -1,0 +1,157 @@
+"""``hcci-mpc sweep``: Monte Carlo closed loops over noise seeds, on Dask, with confidence intervals.
+
+Each task is one closed loop: (seed, case, plant, method, disturbance). Its row holds the closed-loop
+metrics (tracking RMSE, cost, Rmax on the measured and the true outputs, fallbacks, rejected claims),
+computed in the worker, and the full key of the settings that produced it; the NMPC loop of the same
+(seed, case, plant) is a task too, and the loss against it is computed when the rows are aggregated.
+No timing comes from the workers (they share the machine); the bench measures time.
+
+Rows are written one file per task (``DIR/sweep/<key hash>.json``, atomically), so a rerun resumes and
+a rerun with other settings computes new rows beside the old ones. ``DIR/summary.json`` aggregates the
+rows of the run asked for: per (case, plant, method, disturbance) and metric, the mean, the standard
+deviation and a 95 % t-interval across seeds. Runs on a ``distributed.LocalCluster`` of ``workers``
+processes, on an existing scheduler, or serially (``workers=0``; the same rows, bit for bit).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Callable, Iterator
+from dataclasses import asdict, dataclass
+from functools import lru_cache
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from hcci_mpc.cases import get_case
+from hcci_mpc.closed_loop import run_closed_loop
+from hcci_mpc.identify import load_default_model
+from hcci_mpc.io import write_json
+from hcci_mpc.metrics import closed_loop_metrics
+from hcci_mpc.plants import make_plant
+
+from . import methods as M
+from .store import digest, locked
+
+METRICS = ("rmse_imep", "rmse_ca50", "closed_loop_cost", "rmax_share", "rmax_share_true", "rmax_window_share_true",
+           "fallbacks", "rejected")
+SUMMARY_METRICS = METRICS + ("closed_loop_loss_vs_nmpc",)
+
+
+@dataclass(frozen=True)
+class Task:
+    """One closed loop of the sweep."""
+
+    seed: int
+    case: int
+    plant: str
+    method: str
+    disturbance: str
+    cycles: int
+
+    def key(self, code: str, model_sha256: str) -> dict[str, Any]:
+        return {**asdict(self), "code": code, "model_sha256": model_sha256,
+                "config": get_case(self.case).config(disturbance=self.disturbance).to_dict()}
+
+
+@lru_cache(maxsize=1)
+def _model() -> Any:
+    return load_default_model()
+
+
+def run_task(task: Task) -> dict[str, Any]:
+    """The closed-loop metrics of one task (runs in a worker; everything it needs comes from ``task``)."""
+    model = _model()
+    case = get_case(task.case)
+    cfg = case.config(disturbance=task.disturbance)
+    controller = M.get_method(task.method).controller(model, cfg)
+    res = run_closed_loop(make_plant(task.plant, model, cfg, task.seed), controller, case.reference(task.cycles, task.seed))
+    m = closed_loop_metrics(res.z, res.u, res.reference, cfg, case.stepwise, res.z_true)
+    m["fallbacks"] = res.counters["fallback_soft"] + res.counters["fallback_hold"]
+    m["rejected"] = res.counters["rejected"]
+    return {**asdict(task), **{k: m[k] for k in METRICS}}
+
+
+def plan(seeds: int, cases: tuple[int, ...], plants: tuple[str, ...], methods: tuple[str, ...],
+         disturbances: tuple[str, ...], cycles: int) -> list[Task]:
+    """Every task, NMPC's reference loops included (once per seed, case, plant and disturbance)."""
+    names = list(dict.fromkeys([*methods, M.NMPC]))
+    return [Task(s, c, p, m, d, cycles) for s in range(seeds) for c in cases for p in plants for m in names
+            for d in disturbances]
+
+
+def _execute(todo: list[Task], workers: int, scheduler: str | None) -> Iterator[tuple[Task, dict[str, Any]]]:
+    """Run tasks serially, on a LocalCluster of ``workers`` processes, or on the scheduler at an address."""
+    if not todo:
+        return
+    if workers == 0 and scheduler is None:
+        for t in todo:
+            yield t, run_task(t)
+        return
+    from distributed import Client, LocalCluster, as_completed
+
+    cluster = None if scheduler else LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
+                                                 dashboard_address=None)
+    with Client(scheduler or cluster) as client:
+        futures = {client.submit(run_task, t, pure=False): t for t in todo}
+        for fut in as_completed(futures):
+            yield futures[fut], fut.result()
+    if cluster is not None:
+        cluster.close()
+
+
+def run_sweep(out: Path, tasks: list[Task], workers: int = 2, scheduler: str | None = None,
+              progress: Callable[[int, int], None] | None = None) -> dict[str, Any]:
+    """Run (or resume) the tasks into ``out``; returns the summary of exactly these tasks."""
+    from .run import _commit
+
+    out = Path(out)
+    with locked(out):
+        code, model_sha = _commit(), digest(_model().to_dict())
+        path = {t: out / "sweep" / f"{digest(t.key(code, model_sha))}.json" for t in tasks}
+        todo = [t for t in tasks if not path[t].exists()]
+        for i, (t, row) in enumerate(_execute(todo, workers, scheduler), start=1):
+            write_json(path[t], {**row, "key": t.key(code, model_sha)})
+            if progress:
+                progress(i, len(todo))
+        rows = [json.loads(path[t].read_text()) for t in tasks]
+        summary = {"header": {"kind": "sweep", "code": code, "model_sha256": model_sha, "tasks": len(tasks),
+                              "workers": workers, "scheduler": scheduler,
+                              "timing": "not measured: the workers share the machine (the bench measures time)"},
+                   "rows": rows, "aggregate": aggregate(rows)}
+        write_json(out / "summary.json", summary)
+        return summary
+
+
+def _loss_vs_nmpc(rows: list[dict[str, Any]]) -> None:
+    nmpc = {(r["seed"], r["case"], r["plant"], r["disturbance"]): r["closed_loop_cost"] for r in rows if r["method"] == M.NMPC}
+    for r in rows:
+        ref = nmpc.get((r["seed"], r["case"], r["plant"], r["disturbance"]))
+        r["closed_loop_loss_vs_nmpc"] = None if not ref else (r["closed_loop_cost"] - ref) / ref
+
+
+def ci95(values: list[Any]) -> dict[str, float | int | None]:
+    """Mean, standard deviation and the 95 % t-interval of the mean across seeds."""
+    from scipy.stats import t as student
+
+    v = np.asarray([x for x in values if x is not None and math.isfinite(x)], dtype=float)
+    if v.size == 0:
+        return {"n": 0, "mean": None, "std": None, "ci95_low": None, "ci95_high": None}
+    mean = float(v.mean())
+    std = float(v.std(ddof=1)) if v.size > 1 else 0.0
+    half = float(student.ppf(0.975, v.size - 1) * std / math.sqrt(v.size)) if v.size > 1 else math.inf
+    return {"n": int(v.size), "mean": mean, "std": std, "ci95_low": mean - half, "ci95_high": mean + half}
+
+
+def aggregate(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Per (case, plant, method, disturbance) and metric: n, mean, std and the 95 % interval across seeds."""
+    rows = [dict(r) for r in rows]
+    _loss_vs_nmpc(rows)
+    groups: dict[tuple[Any, ...], list[dict[str, Any]]] = {}
+    for r in rows:
+        groups.setdefault((r["case"], r["plant"], r["method"], r["disturbance"]), []).append(r)
+    return [{"case": c, "plant": p, "method": m, "disturbance": d,
+             **{k: ci95([r.get(k) for r in rs]) for k in SUMMARY_METRICS}}
+            for (c, p, m, d), rs in sorted(groups.items())]

@@ -1,0 +1,81 @@
+"""The report of a sweep (``hcci-mpc report DIR`` on a sweep folder): intervals per method, distribution plots."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+
+from hcci_mpc.io import atomic_write_text  # noqa: E402
+
+from .report import method_style  # noqa: E402
+
+SHOWN = (("closed_loop_loss_vs_nmpc", "closed-loop loss vs NMPC", 100.0, "%"),
+         ("rmse_imep", "RMSE IMEP", 1.0, "bar"), ("rmse_ca50", "RMSE CA50", 1.0, "deg"),
+         ("rmax_share_true", "true Rmax above the limit", 100.0, "% of cycles"),
+         ("rmax_window_share_true", "20-cycle windows above the limit", 100.0, "%"),
+         ("fallbacks", "fallbacks", 1.0, "cycles"))
+
+
+def _cell(stats: dict[str, Any], scale: float) -> str:
+    if not stats or stats.get("mean") is None:
+        return "-"
+    m, lo, hi = (scale * stats[k] for k in ("mean", "ci95_low", "ci95_high"))
+    return f"{m:.3g} [{lo:.3g}, {hi:.3g}]"
+
+
+def _table(agg: list[dict[str, Any]]) -> list[str]:
+    head = " | ".join(f"{label} [{unit}]" for _, label, _, unit in SHOWN)
+    lines = [f"| case | plant | method | disturbance | n | {head} |", "|---|---|---|---|---|" + "---|" * len(SHOWN)]
+    for a in agg:
+        cells = " | ".join(_cell(a[k], scale) for k, _, scale, _ in SHOWN)
+        lines.append(f"| {a['case']} | {a['plant']} | {a['method']} | {a['disturbance']} | "
+                     f"{a['rmse_imep']['n']} | {cells} |")
+    return lines
+
+
+def _box(rows: list[dict[str, Any]], metric: str, label: str, scale: float, path: Path) -> Path:
+    """One box per (method, disturbance), one panel per plant, the metric's spread across seeds and cases."""
+    plants = sorted({r["plant"] for r in rows})
+    keys = sorted({(r["method"], r["disturbance"]) for r in rows})
+    style = method_style(sorted({k[0] for k in keys}))
+    fig, axes = plt.subplots(1, len(plants), figsize=(5 * len(plants), 0.4 * len(keys) + 2), squeeze=False)
+    for ax, plant in zip(axes[0], plants):
+        data = [[scale * r[metric] for r in rows if (r["method"], r["disturbance"]) == k and r["plant"] == plant
+                 and r.get(metric) is not None] for k in keys]
+        parts = ax.boxplot([d or [float("nan")] for d in data], orientation="horizontal", patch_artist=True)
+        for patch, k in zip(parts["boxes"], keys):
+            patch.set_facecolor(style[k[0]]["color"])
+        ax.set_yticks(range(1, len(keys) + 1), [f"{m} ({d})" for m, d in keys], fontsize=7)
+        ax.set_xlabel(label, fontsize=8)
+        ax.set_title(f"plant {plant}", fontsize=9)
+    fig.suptitle(f"{label}: spread across seeds and cases", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=90, metadata={"Software": None})
+    plt.close(fig)
+    return path
+
+
+def write_sweep_report(out: Path, summary: dict[str, Any]) -> Path:
+    """DIR/report.md and DIR/plots from a sweep's summary (rows with their loss vs NMPC)."""
+    from .sweep import _loss_vs_nmpc, aggregate
+
+    rows = [dict(r) for r in summary["rows"]]
+    _loss_vs_nmpc(rows)
+    hdr = summary["header"]
+    plots = out / "plots"
+    plots.mkdir(parents=True, exist_ok=True)
+    lines = ["# hcci-mpc sweep report", "",
+             f"Code `{hdr['code']}`; {hdr['tasks']} closed loops; {hdr['timing']}.", "",
+             "Each cell: mean [95 % t-interval of the mean] across seeds.", "", *_table(aggregate(rows)), "", "## Plots", ""]
+    for metric, label, scale, unit in SHOWN[:1] + SHOWN[3:4]:
+        p = _box([r for r in rows if r.get(metric) is not None], metric, f"{label} [{unit}]", scale,
+                 plots / f"sweep_{metric}.png")
+        lines += [f"![{label}]({p.relative_to(out)})", ""]
+    path = out / "report.md"
+    atomic_write_text(path, "\n".join(lines) + "\n")
+    return path
