@@ -42,6 +42,7 @@ from hcci_mpc.condense import LinearizedQP
 from hcci_mpc.elm import ELM
 from hcci_mpc.io import atomic_write_npz, write_json
 from hcci_mpc.metrics import closed_loop_cost, closed_loop_metrics
+from hcci_mpc.mpc_config import MPCConfig
 from hcci_mpc.nmpc import NMPCProblem, NonlinearMPC, multistart
 from hcci_mpc.plants import PLANTS, make_plant
 from hcci_mpc.qp import QP, SOLVED, Solution
@@ -58,6 +59,12 @@ TRUTH_SUBOPT = 1e-4
 SHIFT_US = 0.01 * CYCLE_BUDGET_MS * 1e3  # shifted geometric mean: s = 1 % of the 48 ms budget
 CORE_DISTRIBUTIONS = ("numpy", "scipy", "casadi")
 MULTISTART_STARTS = 8
+
+
+def bench_config(case: int) -> MPCConfig:
+    """The MPC problem the bench compares methods on: the paper's (linearized at the measurement, no
+    disturbance estimate), so that every method and NMPC solve the same problem at the same states."""
+    return get_case(case).config(disturbance="none", backoff_kappa=0.0)
 
 
 @dataclass
@@ -177,7 +184,7 @@ class Progress:
 
 def _exact_optima(model: ELM, case: int, prob: NMPCProblem, states: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
     """The linear MPC's QP at each state: its exact optimum, J_QP* and the J_NL of that optimum."""
-    qp_at = LinearizedQP(model, get_case(case).config())
+    qp_at = LinearizedQP(model, bench_config(case))
     du_qp, J_qp, J_nl_qp, status = [], [], [], []
     for z, u_prev, R in zip(states["z"], states["u_prev"], states["R"]):
         qp = qp_at.build(z, u_prev, R)
@@ -208,7 +215,7 @@ def reference_key(ctx: RunContext, case: int, plant: str, st: BenchSettings) -> 
     """Every setting the NMPC reference of a (case, plant) depends on."""
     c = get_case(case)
     return {"case": case, "plant": plant, "cycles": st.cycles, "seed": st.seed,
-            "reference_sha256": array_digest(c.reference(st.cycles, st.seed)), "config": c.config().to_dict(),
+            "reference_sha256": array_digest(c.reference(st.cycles, st.seed)), "config": bench_config(case).to_dict(),
             "model_sha256": ctx.model_sha256, "versions": ctx.versions, "code": ctx.code}
 
 
@@ -232,7 +239,7 @@ def reference(model: ELM, case: int, plant: str, st: BenchSettings, path: Path) 
     if path.exists():
         with np.load(path, allow_pickle=False) as f:
             return {k: f[k] for k in f.files}
-    cfg = get_case(case).config()
+    cfg = bench_config(case)
     ref = get_case(case).reference(st.cycles, st.seed)
     ctrl = NonlinearMPC(model, cfg)
     res = run_closed_loop(make_plant(plant, model, cfg, st.seed), ctrl, ref)
@@ -260,7 +267,7 @@ def multistart_sample(model: ELM, case: int, plant: str, ref: dict[str, np.ndarr
     if path.exists():
         doc: dict[str, Any] = json.loads(path.read_text())
         return doc
-    prob = NMPCProblem(model, get_case(case).config())
+    prob = NMPCProblem(model, bench_config(case))
     K = ref["z"].shape[0]
     idx = np.unique(np.linspace(0, K - 1, 4 if st.quick else 12).astype(int))
     n_better, gains = 0, []
@@ -278,7 +285,7 @@ def multistart_sample(model: ELM, case: int, plant: str, ref: dict[str, np.ndarr
 
 def run_group(model: ELM, key: GroupKey, settings: dict[str, Any], ref: dict[str, np.ndarray]) -> list[dict[str, Any]]:
     """Per-cycle rows of one method x setting on the reference states (a warm-up pass, then the timed pass)."""
-    cfg = get_case(key.case).config()
+    cfg = bench_config(key.case)
     method = M.get_method(key.method)
     nl = NMPCProblem(model, cfg)
     solver = method.state_solver(model, cfg, settings)
@@ -345,7 +352,7 @@ def own_closed_loop(model: ELM, key: GroupKey, ref: dict[str, np.ndarray], st: B
                     out: Path, name: str) -> dict[str, Any]:
     """The method's own closed loop (default setting) on the same noise sequence, scored against NMPC's."""
     case = get_case(key.case)
-    cfg = case.config()
+    cfg = bench_config(key.case)
     if key.method == M.NMPC:  # NMPC's own loop is the reference loop
         z, u, r = ref["z_cl"], ref["u_cl"], ref["ref"]
         z_true = ref["z_true_cl"] if "z_true_cl" in ref else None

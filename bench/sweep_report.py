@@ -28,13 +28,25 @@ def _cell(stats: dict[str, Any], scale: float) -> str:
     return f"{m:.3g} [{lo:.3g}, {hi:.3g}]"
 
 
+HOLDS = (0.05, 0.02)  # a method holds the Rmax limit: true Rmax above it on <= 5 % of cycles, <= 2 % of windows
+
+
+def _holds(a: dict[str, Any]) -> str:
+    """Whether a constrained case held its Rmax limit (mean over seeds), said plainly either way."""
+    share, windows = a["rmax_share_true"].get("mean"), a["rmax_window_share_true"].get("mean")
+    if a["case"] != 2 or share is None or windows is None:
+        return "-"
+    return "yes" if share <= HOLDS[0] and windows <= HOLDS[1] else "**no: loses the constraint**"
+
+
 def _table(agg: list[dict[str, Any]]) -> list[str]:
     head = " | ".join(f"{label} [{unit}]" for _, label, _, unit in SHOWN)
-    lines = [f"| case | plant | method | disturbance | n | {head} |", "|---|---|---|---|---|" + "---|" * len(SHOWN)]
+    lines = [f"| case | plant | method | disturbance | n | holds Rmax | {head} |",
+             "|---|---|---|---|---|---|" + "---|" * len(SHOWN)]
     for a in agg:
         cells = " | ".join(_cell(a[k], scale) for k, _, scale, _ in SHOWN)
         lines.append(f"| {a['case']} | {a['plant']} | {a['method']} | {a['disturbance']} | "
-                     f"{a['rmse_imep']['n']} | {cells} |")
+                     f"{a['rmse_imep']['n']} | {_holds(a)} | {cells} |")
     return lines
 
 
@@ -71,7 +83,8 @@ def write_sweep_report(out: Path, summary: dict[str, Any]) -> Path:
     plots.mkdir(parents=True, exist_ok=True)
     lines = ["# hcci-mpc sweep report", "",
              f"Code `{hdr['code']}`; {hdr['tasks']} closed loops; {hdr['timing']}.", "",
-             "Each cell: mean [95 % t-interval of the mean] across seeds.", "", *_table(aggregate(rows)), "", "## Plots", ""]
+             "Each cell: mean [95 % t-interval of the mean] across seeds. Holds Rmax (case 2): the true Rmax above "
+             f"the limit on at most {100 * HOLDS[0]:g} % of cycles and {100 * HOLDS[1]:g} % of 20-cycle windows.", "", *_table(aggregate(rows)), "", "## Plots", ""]
     for metric, label, scale, unit in SHOWN[:1] + SHOWN[3:4]:
         p = _box([r for r in rows if r.get(metric) is not None], metric, f"{label} [{unit}]", scale,
                  plots / f"sweep_{metric}.png")

@@ -71,10 +71,11 @@ def _add_closed_loop(sub: Any) -> None:
     c.add_argument("--seed", type=A.seed, default=0, help="default 0")
     c.add_argument("--out", type=A.out_dir, default=Path("closed_loop"), help="default ./closed_loop")
     c.add_argument("--model", type=A.in_dir, default=None, help="model folder (default: the shipped model)")
-    c.add_argument("--disturbance", choices=DISTURBANCE_MODELS, default="none",
-                   help="none (the paper's, default) or output (offset-free prediction)")
-    c.add_argument("--backoff", type=A.non_negative, default=0.0, metavar="KAPPA",
-                   help="tighten the state bounds by KAPPA innovation spreads (needs --disturbance output; default 0)")
+    c.add_argument("--disturbance", choices=DISTURBANCE_MODELS, default=MPCConfig().disturbance,
+                   help=f"output (offset-free prediction) or none (the paper's); default {MPCConfig().disturbance}")
+    c.add_argument("--backoff", type=A.non_negative, default=MPCConfig().backoff_kappa, metavar="KAPPA",
+                   help=f"with --disturbance output: tighten the state bounds by KAPPA innovation spreads "
+                        f"(default {MPCConfig().backoff_kappa:g})")
 
 
 def _add_qp_export(sub: Any) -> None:

@@ -46,10 +46,11 @@ class MPCConfig:
     soft_l1: float = 1e4  # exact l1 penalty per unit of slack (per bar, deg, bar/deg)
     soft_l2: float = 10.0  # small quadratic slack term (makes the QP strictly convex in the slacks)
     noise_var: tuple[float, ...] = (PAPER_NOISE_VAR["IMEP"], PAPER_NOISE_VAR["CA50"])  # [bar^2, deg^2] on tracked outputs
-    disturbance: str = "none"  # "none" (the paper's: linearize at the measurement) or "output" (offset-free)
+    # offset-free prediction (hcci_mpc.estimation); the default chosen by measurement (README, "The MPC"):
+    disturbance: str = "output"  # "output" (observer, offset-free) or "none" (the paper's: linearize at z(k))
     observer_state_gain: float = 0.5  # share of the innovation taken into the state estimate, (0, 1]
     observer_disturbance_gain: float = 0.1  # share taken into the output-disturbance estimate, (0, 1]
-    backoff_kappa: float = 0.0  # state bounds tightened by kappa x the innovation's standard deviation
+    backoff_kappa: float = 1.0  # with "output": state bounds tightened by kappa innovation spreads
 
     def __post_init__(self) -> None:
         self._validate()
@@ -110,8 +111,6 @@ class MPCConfig:
                 bad(name, "must be a gain in (0, 1]")
         if not (math.isfinite(self.backoff_kappa) and self.backoff_kappa >= 0):
             bad("backoff_kappa", "must be finite and >= 0")
-        if self.backoff_kappa > 0 and self.disturbance == "none":
-            bad("backoff_kappa", "needs disturbance='output' (the back-off uses its innovation's spread)")
 
     # ----------------------------------------------------------- constructors
     def replace(self, **changes: Any) -> MPCConfig:

@@ -74,7 +74,6 @@ CASES = [
     (["closed-loop", "--cycles", "1", "--out", "{d}/c"], "--cycles: expected an integer >= 2"),
     (["identify", "--out", "{d}/i", "--sizes", "10,400,400"], "sizes['train'] must be >= 50"),
     (["identify", "--out", "{d}/i", "--sizes", "1,2"], "--sizes: expected three integers"),
-    (["closed-loop", "--backoff", "1", "--out", "{d}/c"], "backoff_kappa: needs disturbance='output'"),
     (["closed-loop", "--backoff", "-1", "--out", "{d}/c"], "--backoff: expected a finite number >= 0"),
 ]
 

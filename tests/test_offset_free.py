@@ -89,7 +89,7 @@ def test_offset_free_tracking_under_mismatch(model, controller):
 def test_backoff_holds_the_rmax_limit_on_the_biased_plant(model, controller):
     ref = get_case(2).reference(360 if controller == "linear" else 150, seed=0)
     over = {}
-    for name, changes in (("none", {}), ("output+backoff", {"disturbance": "output", "backoff_kappa": 1.0})):
+    for name, changes in (("none", {"disturbance": "none"}), ("output+backoff", {"disturbance": "output", "backoff_kappa": 1.0})):
         cfg = get_case(2).config(**changes)
         ctrl = LinearMPC(model, cfg, DAQP) if controller == "linear" else NonlinearMPC(model, cfg)
         res = run_closed_loop(BiasedELMPlant(model), ctrl, ref)
@@ -100,7 +100,7 @@ def test_backoff_holds_the_rmax_limit_on_the_biased_plant(model, controller):
 def test_the_options_are_validated(model):
     with pytest.raises(InputRangeError, match="MPCConfig.disturbance: must be one of"):
         MPCConfig(disturbance="kalman")
-    with pytest.raises(InputRangeError, match="MPCConfig.backoff_kappa: needs disturbance='output'"):
-        MPCConfig(backoff_kappa=1.0)
+    with pytest.raises(InputRangeError, match="MPCConfig.backoff_kappa: must be finite and >= 0"):
+        MPCConfig(backoff_kappa=-1.0)
     with pytest.raises(InputRangeError, match="MPCConfig.observer_state_gain: must be a gain in"):
         MPCConfig(disturbance="output", observer_state_gain=1.5)

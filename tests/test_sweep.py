@@ -41,7 +41,7 @@ def test_the_sweep_command_writes_a_report(tmp_path, capsys):
     assert main(["sweep", "--seeds", "2", "--cases", "1", "--plants", "elm", "--cycles", "20", "--workers", "0",
                  "--out", str(out), "--quiet"]) == 0
     text = (out / "report.md").read_text()
-    assert "| 1 | elm | daqp-direct | none | 2 |" in text and (out / "plots" / "sweep_rmax_share_true.png").exists()
+    assert "| 1 | elm | daqp-direct | none | 2 | - |" in text and (out / "plots" / "sweep_rmax_share_true.png").exists()
     assert main(["report", str(out)]) == 0  # report renders a sweep too
     assert main(["sweep", "--plants", "dyno", "--out", str(tmp_path / "x")]) == 2
     assert "--plants must be a comma-separated list from elm" in capsys.readouterr().err
