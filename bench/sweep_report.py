@@ -84,7 +84,8 @@ def write_sweep_report(out: Path, summary: dict[str, Any]) -> Path:
     lines = ["# hcci-mpc sweep report", "",
              f"Code `{hdr['code']}`; {hdr['tasks']} closed loops; {hdr['timing']}.", "",
              "Each cell: mean [95 % t-interval of the mean] across seeds. Holds Rmax (case 2): the true Rmax above "
-             f"the limit on at most {100 * HOLDS[0]:g} % of cycles and {100 * HOLDS[1]:g} % of 20-cycle windows.", "", *_table(aggregate(rows)), "", "## Plots", ""]
+             f"the limit on at most {100 * HOLDS[0]:g} % of cycles and {100 * HOLDS[1]:g} % of 20-cycle windows.", "",
+             *_table(aggregate(rows)), "", "## Plots", ""]
     for metric, label, scale, unit in SHOWN[:1] + SHOWN[3:4]:
         p = _box([r for r in rows if r.get(metric) is not None], metric, f"{label} [{unit}]", scale,
                  plots / f"sweep_{metric}.png")
