@@ -35,8 +35,8 @@ from hcci_mpc.plants import make_plant
 from . import methods as M
 from .store import digest, locked
 
-METRICS = ("rmse_imep", "rmse_ca50", "closed_loop_cost", "rmax_share", "rmax_share_true", "rmax_window_share_true",
-           "fallbacks", "rejected")
+METRICS = ("rmse_imep", "rmse_ca50", "tail_err_imep", "tail_err_ca50", "closed_loop_cost", "rmax_share",
+           "rmax_share_true", "rmax_window_share_true", "fallbacks", "rejected")
 SUMMARY_METRICS = METRICS + ("closed_loop_loss_vs_nmpc",)
 
 

@@ -16,6 +16,8 @@ from .report import method_style  # noqa: E402
 
 SHOWN = (("closed_loop_loss_vs_nmpc", "closed-loop loss vs NMPC", 100.0, "%"),
          ("rmse_imep", "RMSE IMEP", 1.0, "bar"), ("rmse_ca50", "RMSE CA50", 1.0, "deg"),
+         ("tail_err_imep", "IMEP error, last 30 cycles of each step", 1.0, "bar"),
+         ("tail_err_ca50", "CA50 error, last 30 cycles of each step", 1.0, "deg"),
          ("rmax_share_true", "true Rmax above the limit", 100.0, "% of cycles"),
          ("rmax_window_share_true", "20-cycle windows above the limit", 100.0, "%"),
          ("fallbacks", "fallbacks", 1.0, "cycles"))
@@ -86,7 +88,7 @@ def write_sweep_report(out: Path, summary: dict[str, Any]) -> Path:
              "Each cell: mean [95 % t-interval of the mean] across seeds. Holds Rmax (case 2): the true Rmax above "
              f"the limit on at most {100 * HOLDS[0]:g} % of cycles and {100 * HOLDS[1]:g} % of 20-cycle windows.", "",
              *_table(aggregate(rows)), "", "## Plots", ""]
-    for metric, label, scale, unit in SHOWN[:1] + SHOWN[3:4]:
+    for metric, label, scale, unit in (SHOWN[0], SHOWN[5]):
         p = _box([r for r in rows if r.get(metric) is not None], metric, f"{label} [{unit}]", scale,
                  plots / f"sweep_{metric}.png")
         lines += [f"![{label}]({p.relative_to(out)})", ""]

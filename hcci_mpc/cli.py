@@ -112,7 +112,8 @@ def _add_sweep(sub: Any) -> None:
     w.add_argument("--cases", default=",".join(str(c) for c in case_numbers()), help="comma-separated (default all)")
     w.add_argument("--plants", default="elm,engine", help="comma-separated registered plants (default elm,engine)")
     w.add_argument("--solvers", default="daqp-direct", help="comma-separated methods (default daqp-direct; NMPC always)")
-    w.add_argument("--disturbance", default="none", help="comma-separated from none,output (default none)")
+    w.add_argument("--disturbance", default=MPCConfig().disturbance,
+                   help=f"comma-separated from none,output (default {MPCConfig().disturbance})")
     w.add_argument("--cycles", type=A.int_at_least(10), default=600, help="cycles per loop (default 600)")
     w.add_argument("--out", type=A.out_dir, default=Path("sweep_results"), help="default ./sweep_results")
     g = w.add_mutually_exclusive_group()

@@ -21,6 +21,18 @@ SETTLE_TOL = (0.05, 1.5)  # bar, deg: 5-cycle moving-average band after a step
 SETTLE_HORIZON = 20  # cycles
 SETTLE_WINDOW = 5  # cycles of the moving average
 RMAX_WINDOW = 20  # cycles of the moving mean of Rmax judged against the limit
+TAIL = 30  # cycles at the end of each reference step over which the steady tracking error is taken
+
+
+def tail_errors(z: np.ndarray, reference: np.ndarray, starts: list[int]) -> tuple[float | None, float | None]:
+    """Mean |IMEP error| [bar] and |CA50 error| [deg] over the last TAIL cycles of each step (offset-free?)."""
+    edges = [int(s) for s in starts] + [z.shape[0] - 1]
+    errs = [np.abs(z[max(a + 1, b - TAIL + 1) : b + 1, [IMEP, CA50]].mean(axis=0) - reference[a])
+            for a, b in zip([0] + edges[:-1], edges) if b > a]
+    if not errs:
+        return None, None
+    e = np.mean(errs, axis=0)
+    return float(e[0]), float(e[1])
 
 
 def settle_cycles(z: np.ndarray, reference: np.ndarray, s: int) -> int | None:
@@ -64,6 +76,7 @@ def closed_loop_metrics(z: np.ndarray, u: np.ndarray, reference: np.ndarray, con
     e = z[1:, list(config.tracked)] - reference[1:]
     starts = step_starts(reference) if stepwise else np.array([], dtype=int)
     settled = [t for t in (settle_cycles(z, reference, int(s)) for s in starts) if t is not None]
+    tail_imep, tail_ca50 = tail_errors(z, reference, list(starts)) if stepwise else (None, None)
     return {
         "rmse_imep": float(np.sqrt(np.mean(e[:, 0] ** 2))),
         "rmse_ca50": float(np.sqrt(np.mean(e[:, 1] ** 2))),
@@ -73,6 +86,8 @@ def closed_loop_metrics(z: np.ndarray, u: np.ndarray, reference: np.ndarray, con
         "settle_cycles_max": int(max(settled)) if settled else None,
         **rmax_figures(z),
         **(rmax_figures(z_true, "_true") if z_true is not None else {}),
+        "tail_err_imep": tail_imep,
+        "tail_err_ca50": tail_ca50,
         "closed_loop_cost": closed_loop_cost(z, u, reference, config),
     }
 

@@ -127,3 +127,14 @@ def test_rmax_figures_on_a_known_trajectory():
     assert f["rmax_excursions_true"] == 20 and f["rmax_share_true"] == 0.5 and f["rmax_excursion_max_true"] == 0.5
     windows = np.convolve(z[1:, 3], np.ones(20) / 20, mode="valid")
     assert f["rmax_window_share_true"] == np.mean(windows > 3.5) and 0 < f["rmax_window_share_true"] < 1
+
+
+def test_tail_errors_on_a_known_trajectory():
+    from hcci_mpc.metrics import tail_errors
+
+    z, ref = np.zeros((121, 6)), np.zeros((121, 2))
+    ref[60:] = [1.0, 2.0]
+    z[30:60, 0] = 0.1  # cycles 31-59 of the first step's last 30 (31-60) at 0.1 bar
+    z[90:121, 0], z[90:121, 1] = 0.95, 2.2  # the second step's last 30 cycles 0.05 bar and 0.2 deg off
+    imep, ca50 = tail_errors(z, ref, [60])
+    assert imep == pytest.approx((29 * 0.1 / 30 + 0.05) / 2) and ca50 == pytest.approx(0.1)

@@ -39,7 +39,7 @@ def test_intervals_and_loss_against_nmpc_of_the_same_seed():
 def test_the_sweep_command_writes_a_report(tmp_path, capsys):
     out = tmp_path / "sw"
     assert main(["sweep", "--seeds", "2", "--cases", "1", "--plants", "elm", "--cycles", "20", "--workers", "0",
-                 "--out", str(out), "--quiet"]) == 0
+                 "--disturbance", "none", "--out", str(out), "--quiet"]) == 0
     text = (out / "report.md").read_text()
     assert "| 1 | elm | daqp-direct | none | 2 | - |" in text and (out / "plots" / "sweep_rmax_share_true.png").exists()
     assert main(["report", str(out)]) == 0  # report renders a sweep too
