@@ -144,12 +144,13 @@ class QPBuilder:
         self.G0 = G0
         self.h_static = np.concatenate([self.du_max, -self.du_min])
         # per-cycle plan: (G/h rows, rows of the signal prediction, sign, tiled bounds)
+        self._sig = np.array(self.signals, dtype=int)
+        # per bounded row set: (rows of G/h, rows of the signal prediction, sign, tiled bounds, z index of each row)
         self._row_plan = [
-            (b.rows, idx, sign, np.tile(vals, Ny))
+            (b.rows, idx, sign, np.tile(vals, Ny), self._sig[idx % ns])
             for (name, keep, vals, sign), idx, b in zip(self.row_sets, self.signal_rows, blocks[4:])
             if len(keep)
         ]
-        self._sig = np.array(self.signals, dtype=int)
         p = len(c.tracked)
         self._track_rows = (np.arange(Ny)[:, None] * len(self.signals) + np.arange(p)).ravel()
         self._Q2x2 = 2.0 * np.diag(self.q2)
@@ -198,7 +199,6 @@ class QPBuilder:
         c = self.config
         Ny, Nu = c.n_y, c.n_u
         sig = self._sig
-        ns = len(sig)
         nd = self.n_du
         free, Su = self._responses(A, B, d1, z, u_prev)
         if d2 is not None:
@@ -215,11 +215,11 @@ class QPBuilder:
         h[2 * nd : 3 * nd] = self.u_max - U_prev
         h[3 * nd : 4 * nd] = U_prev - self.u_min
         G = self.G0.copy()
-        for rows, idx, sign, bound in self._row_plan:
+        for rows, idx, sign, bound, z_of_row in self._row_plan:
             G[rows, :nd] = Su[idx] if sign > 0 else -Su[idx]
             h[rows] = sign * (bound - free[idx])
             if margin is not None:
-                h[rows] -= margin[sig[idx % ns]]
+                h[rows] -= margin[z_of_row]
         if self.soft:
             h[self.n_rows - self.n_slack :] = 0.0
             P = self._P_soft.copy()
