@@ -125,11 +125,14 @@ def run_sweep(out: Path, tasks: list[Task], workers: int = 2, scheduler: str | N
         return summary
 
 
-def _loss_vs_nmpc(rows: list[dict[str, Any]]) -> None:
+def with_loss_vs_nmpc(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Copies of the rows with their closed-loop loss against NMPC of the same seed, case, plant, disturbance."""
     nmpc = {(r["seed"], r["case"], r["plant"], r["disturbance"]): r["closed_loop_cost"] for r in rows if r["method"] == M.NMPC}
+    out = []
     for r in rows:
         ref = nmpc.get((r["seed"], r["case"], r["plant"], r["disturbance"]))
-        r["closed_loop_loss_vs_nmpc"] = None if not ref else (r["closed_loop_cost"] - ref) / ref
+        out.append({**r, "closed_loop_loss_vs_nmpc": None if not ref else (r["closed_loop_cost"] - ref) / ref})
+    return out
 
 
 def ci95(values: list[Any]) -> dict[str, float | int | None]:
@@ -147,10 +150,8 @@ def ci95(values: list[Any]) -> dict[str, float | int | None]:
 
 def aggregate(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
     """Per (case, plant, method, disturbance) and metric: n, mean, std and the 95 % interval across seeds."""
-    rows = [dict(r) for r in rows]
-    _loss_vs_nmpc(rows)
     groups: dict[tuple[Any, ...], list[dict[str, Any]]] = {}
-    for r in rows:
+    for r in with_loss_vs_nmpc(rows):
         groups.setdefault((r["case"], r["plant"], r["method"], r["disturbance"]), []).append(r)
     return [{"case": c, "plant": p, "method": m, "disturbance": d,
              **{k: ci95([r.get(k) for r in rs]) for k in SUMMARY_METRICS}}

@@ -75,11 +75,10 @@ def _box(rows: list[dict[str, Any]], metric: str, label: str, scale: float, path
 
 
 def write_sweep_report(out: Path, summary: dict[str, Any]) -> Path:
-    """DIR/report.md and DIR/plots from a sweep's summary (rows with their loss vs NMPC)."""
-    from .sweep import _loss_vs_nmpc, aggregate
+    """DIR/report.md and DIR/plots from a sweep's saved summary: its aggregate, and its rows for the plots."""
+    from .sweep import with_loss_vs_nmpc
 
-    rows = [dict(r) for r in summary["rows"]]
-    _loss_vs_nmpc(rows)
+    rows = with_loss_vs_nmpc(summary["rows"])
     hdr = summary["header"]
     plots = out / "plots"
     plots.mkdir(parents=True, exist_ok=True)
@@ -87,7 +86,7 @@ def write_sweep_report(out: Path, summary: dict[str, Any]) -> Path:
              f"Code `{hdr['code']}`; {hdr['tasks']} closed loops; {hdr['timing']}.", "",
              "Each cell: mean [95 % t-interval of the mean] across seeds. Holds Rmax (case 2): the true Rmax above "
              f"the limit on at most {100 * HOLDS[0]:g} % of cycles and {100 * HOLDS[1]:g} % of 20-cycle windows.", "",
-             *_table(aggregate(rows)), "", "## Plots", ""]
+             *_table(summary["aggregate"]), "", "## Plots", ""]
     for metric, label, scale, unit in (SHOWN[0], SHOWN[5]):
         p = _box([r for r in rows if r.get(metric) is not None], metric, f"{label} [{unit}]", scale,
                  plots / f"sweep_{metric}.png")
