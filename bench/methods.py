@@ -73,8 +73,7 @@ class QPStateSolver:
         qp = self.qp_at.build(z, u_prev, R)
         sol = self.session.solve(qp, self.warm)
         t1 = time.perf_counter_ns()
-        self.warm = (WarmStart(qp.shift_primal(sol.x), None if sol.y is None else qp.shift_duals(sol.y))
-                     if sol.x is not None else None)
+        self.warm = qp.next_warm_start(sol)
         return qp, sol, (t1 - t0) / 1e3
 
 
@@ -94,7 +93,7 @@ class NMPCStateSolver:
         t0 = time.perf_counter_ns()
         sol = self.problem.solve(z, u_prev, R, self.warm)
         t1 = time.perf_counter_ns()
-        self.warm = WarmStart(self.problem.shift(sol.x), sol.y) if sol.x is not None else None
+        self.warm = self.problem.next_warm_start(sol)
         return qp, sol, (t1 - t0) / 1e3
 
 

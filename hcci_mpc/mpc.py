@@ -62,9 +62,10 @@ class LinearMPC(Controller):
         return attempt.qp.primal_residual(sol.x)
 
     def _next_warm(self, attempt: Attempt) -> WarmStart:
-        qp, sol = attempt.qp, attempt.solution
-        assert qp is not None and sol.x is not None
-        return WarmStart(qp.shift_primal(sol.x), None if sol.y is None else qp.shift_duals(sol.y))
+        assert attempt.qp is not None
+        warm = attempt.qp.next_warm_start(attempt.solution)
+        assert warm is not None  # an applied solution has an x
+        return warm
 
 
 __all__ = ["LinearMPC"]

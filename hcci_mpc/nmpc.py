@@ -182,6 +182,10 @@ class NMPCProblem:
             extras={"return_status": text},
         )
 
+    def next_warm_start(self, sol: Solution) -> WarmStart | None:
+        """Next cycle's warm start from a solution: moves shifted one stage, multipliers as they are."""
+        return None if sol.x is None else WarmStart(self.shift(sol.x), sol.y)
+
     def shift(self, x: np.ndarray) -> np.ndarray:
         """Moves shifted one stage (last move zero), slacks kept."""
         m = self.model.n_inputs_
@@ -250,6 +254,6 @@ class NonlinearMPC(Controller):
         return problem.violation_x(x, z, u_prev, r, self._d2, self._margin)
 
     def _next_warm(self, attempt: Attempt) -> WarmStart:
-        sol = attempt.solution
-        assert sol.x is not None
-        return WarmStart(self.problem.shift(sol.x), sol.y)
+        warm = self.problem.next_warm_start(attempt.solution)
+        assert warm is not None  # an applied solution has an x
+        return warm

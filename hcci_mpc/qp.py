@@ -123,6 +123,12 @@ class QP:
         """Multipliers shifted one stage forward (last stage repeated), for next cycle's warm start."""
         return y[_dual_shift_index(self.blocks, self.m)]
 
+    def next_warm_start(self, sol: Solution) -> WarmStart | None:
+        """Next cycle's warm start from a solution of this QP: moves and multipliers shifted one stage."""
+        if sol.x is None:
+            return None
+        return WarmStart(self.shift_primal(sol.x), None if sol.y is None else self.shift_duals(sol.y))
+
     def shift_primal(self, x: np.ndarray) -> np.ndarray:
         """Delta U shifted one stage (last move zero); slacks copied as they are (next cycle's guess)."""
         out = np.zeros_like(x)
