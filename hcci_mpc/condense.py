@@ -196,13 +196,19 @@ class QPBuilder:
         ``d2``: an output offset (n,) added to every predicted stage (the paper's D2 d2; an output-disturbance
         estimate). ``margin``: (n,) tightening of every bound row of that output (constraint back-off).
         """
+        free, Su = self._responses(A, B, d1, z, u_prev)
+        return self.assemble(free, Su, u_prev, reference, d2, margin)
+
+    def assemble(self, free: np.ndarray, Su: np.ndarray, u_prev: np.ndarray, reference: np.ndarray,
+                 d2: np.ndarray | None = None, margin: np.ndarray | None = None) -> QP:
+        """The QP from the predicted signals: ``free`` (Ny ns,) at dU = 0 and their sensitivity ``Su``
+        (Ny ns, Nu m) to dU (rows stage by stage, signals = tracked then constrained states)."""
         c = self.config
         Ny, Nu = c.n_y, c.n_u
         sig = self._sig
         nd = self.n_du
-        free, Su = self._responses(A, B, d1, z, u_prev)
         if d2 is not None:
-            free += np.tile(d2[sig], Ny)
+            free = free + np.tile(d2[sig], Ny)
         Uc = Su[self._track_rows]
         e = reference.ravel() - free[self._track_rows]
         UQ = Uc.T * self.q1

@@ -1,0 +1,232 @@
+"""Real-time iteration (RTI) and SQP controllers on the ELM, behind the shared controller contract.
+
+* :class:`RTIController`: one QP per cycle, linearized along the previous plan shifted by one stage
+  (:mod:`hcci_mpc.ltv`). The **preparation** phase (simulate and linearize along the shifted plan,
+  condense the sensitivities) runs at the end of ``step`` for the next cycle, once u(k) is known and
+  before z(k+1) is measured; the **feedback** phase (embed the measured state, assemble and solve the
+  QP) is what ``step`` does after the measurement. ``info["t_prepare_us"]`` is the preparation the
+  cycle used, ``info["t_step_us"]`` the feedback latency.
+* :class:`SQPController`: the same QP iterated to convergence at one cycle (Gauss-Newton SQP), with
+  an l1 exact-penalty merit function and an Armijo backtracking line search. Stopping rule: the
+  step satisfies ``|p|_inf <= step_tol (1 + |x|_inf)`` (1e-9) with the nonlinear rows satisfied to
+  ``violation_tol``; otherwise ``max_iterations`` after ``max_iter`` QPs. A fixed point of the
+  iteration is a KKT point of the NLP of :mod:`hcci_mpc.nmpc` (the Gauss-Newton QP's gradient is the
+  NLP's), so it is a second, independent nonlinear reference next to IPOPT.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import numpy as np
+
+from .controller import Attempt, Controller, SessionFactory
+from .elm import ELM
+from .ltv import Linearization, TrajectoryQP
+from .mpc_config import MPCConfig
+from .qp import ERROR, MAX_ITER, QP, SOLVED, Solution, WarmStart
+from .signals import CYCLE_BUDGET_MS
+
+ROUND_OFF = 1e-13  # relative size below which a merit decrease is not measurable
+
+
+class NonlinearRows:
+    """The NLP's cost J_NL and bound rows at a variable vector, by simulating the ELM (numpy)."""
+
+    def __init__(self, traj: TrajectoryQP, soft: bool) -> None:
+        self.traj = traj
+        self.builder = traj.soft_builder if soft else traj.builder
+        c = traj.config
+        self.q1, self.q2 = np.tile(np.asarray(c.q1, float), c.n_y), np.tile(np.asarray(c.q2, float), c.n_u)
+        b = self.builder
+        self.plan = [(b.G0[rows, b.n_du:], idx, sign, bound, z_of_row) for rows, idx, sign, bound, z_of_row in b._row_plan]
+
+    def signals(self, x0: np.ndarray, u_prev: np.ndarray, x: np.ndarray) -> np.ndarray:
+        """The predicted signals (Ny ns,) of the moves in ``x``, simulated with the nonlinear model."""
+        U = self.traj.inputs(u_prev, x)
+        sig, z, out = self.traj._sig, x0, []
+        for j in range(U.shape[0]):
+            z = self.traj.model.linearize(z, U[j])[0]
+            out.append(z[sig])
+        return np.concatenate(out)
+
+    def evaluate(self, x0: np.ndarray, u_prev: np.ndarray, R: np.ndarray, x: np.ndarray, d2: np.ndarray | None,
+                 margin: np.ndarray | None) -> tuple[float, np.ndarray]:
+        """(J_NL, the row values g(x) that must be <= 0)."""
+        b = self.builder
+        Y = self.signals(x0, u_prev, x)
+        if d2 is not None:
+            Y = Y + np.tile(d2[b._sig], self.traj.config.n_y)
+        e = R.ravel() - Y[b._track_rows]
+        du, eps = x[: b.n_du], x[b.n_du :]
+        J = float(e @ (self.q1 * e) + du @ (self.q2 * du))
+        if eps.size:
+            c = self.traj.config
+            J += float(c.soft_l1 * eps.sum() + 0.5 * c.soft_l2 * eps @ eps)
+        g = [G_eps @ eps + sign * (Y[idx] - bound) + (0.0 if margin is None else margin[zr])
+             for G_eps, idx, sign, bound, zr in self.plan]
+        return J, (np.concatenate(g) if g else np.zeros(0))
+
+
+class RTIController(Controller):
+    """SQP-RTI: one QP per cycle along the shifted previous plan (preparation after the step)."""
+
+    def __init__(self, model: ELM, config: MPCConfig, solver: SessionFactory, *, keep_qp: bool = False,
+                 warm_start: bool = True, budget_ms: float = CYCLE_BUDGET_MS) -> None:
+        super().__init__(config, model.n_outputs_, warm_start=warm_start, keep_qp=keep_qp, budget_ms=budget_ms)
+        self.model, self.session_factory = model, solver
+        self._setup_observer(model)
+        self.traj = TrajectoryQP(model, config)
+        self.reset()
+
+    def _reset_sessions(self) -> None:
+        self.session = self.session_factory()
+        self.soft_session = self.session if self.config.mode == "soft" else self.session_factory()
+        self._lin: Linearization | None = None  # prepared for the next cycle
+        self._lin_u: np.ndarray | None = None  # the u(k-1) it was prepared for
+        self._t_prepare_us = 0.0
+
+    def _linearization(self, z: np.ndarray, u_prev: np.ndarray) -> Linearization:
+        """The prepared one if it was prepared for this u(k-1); else (first cycle) at the measurement."""
+        if self._lin is not None and self._lin_u is not None and np.array_equal(self._lin_u, u_prev):
+            return self._lin
+        t0 = time.perf_counter_ns()
+        self._lin = self.traj.linearize(z, np.tile(u_prev, (self.config.n_y, 1)), u_prev)
+        self._lin_u = u_prev.copy()
+        self._t_prepare_us = (time.perf_counter_ns() - t0) / 1e3
+        return self._lin
+
+    def _solve(self, z: np.ndarray, u_prev: np.ndarray, r: np.ndarray, soft: bool,
+               warm: WarmStart | None) -> Attempt:
+        self._x0 = z
+        lin = self._linearization(z, u_prev)
+        t0 = time.perf_counter_ns()
+        qp = self.traj.qp(lin, z, u_prev, r, self._d2, self._margin, soft)
+        t1 = time.perf_counter_ns()
+        sol = (self.soft_session if soft else self.session).solve(qp, warm)
+        t2 = time.perf_counter_ns()
+        return Attempt(sol, qp, {"t_linearize_us": 0.0, "t_build_us": (t1 - t0) / 1e3, "t_solve_us": (t2 - t1) / 1e3})
+
+    def _problem_violation(self, attempt: Attempt, z: np.ndarray, u_prev: np.ndarray, r: np.ndarray) -> float:
+        assert attempt.qp is not None and attempt.solution.x is not None
+        return attempt.qp.primal_residual(attempt.solution.x)
+
+    def _next_warm(self, attempt: Attempt) -> WarmStart:
+        assert attempt.qp is not None
+        warm = attempt.qp.next_warm_start(attempt.solution)
+        assert warm is not None
+        return warm
+
+    def step(self, z: Any, u_prev: Any, reference: Any) -> tuple[np.ndarray, dict[str, Any]]:
+        """Feedback for this cycle, then the preparation of the next (timed apart, in the info)."""
+        self._t_prepare_us = 0.0
+        u, info = super().step(z, u_prev, reference)
+        info["t_prepare_us"] = self._t_prepare_us  # the preparation this cycle's feedback used
+        info["t_feedback_us"] = info["t_step_us"]
+        t0 = time.perf_counter_ns()
+        self.prepare(np.asarray(u_prev, dtype=float), u, info["du_full"])
+        self._t_prepare_us = (time.perf_counter_ns() - t0) / 1e3
+        return u, info
+
+    def prepare(self, u_prev: np.ndarray, u: np.ndarray, du_plan: np.ndarray | None) -> None:
+        """Preparation for the next cycle: the plan shifted one stage, simulated and linearized."""
+        plan = self.traj.inputs(u_prev, np.zeros(self.n_du) if du_plan is None else du_plan)
+        plan[0] = u  # what was applied
+        U_bar = self.traj.shifted(plan)
+        x_bar0 = self.model.linearize(self._x0, u)[0]  # the predicted next state
+        self._lin = self.traj.linearize(x_bar0, U_bar, u)
+        self._lin_u = u.copy()
+
+
+class SQPController(Controller):
+    """Gauss-Newton SQP to convergence at every cycle (merit line search; see the module docstring)."""
+
+    def __init__(self, model: ELM, config: MPCConfig, solver: SessionFactory, *, max_iter: int = 30,
+                 step_tol: float = 1e-9, violation_tol: float = 1e-8, warm_start: bool = True,
+                 keep_qp: bool = False, budget_ms: float = CYCLE_BUDGET_MS) -> None:
+        super().__init__(config, model.n_outputs_, warm_start=warm_start, keep_qp=keep_qp, budget_ms=budget_ms)
+        self.model, self.session_factory = model, solver
+        self.max_iter, self.step_tol, self.violation_tol = max_iter, step_tol, violation_tol
+        self._setup_observer(model)
+        self.traj = TrajectoryQP(model, config)
+        self.rows = {False: NonlinearRows(self.traj, config.mode == "soft"), True: NonlinearRows(self.traj, True)}
+        self.reset()
+
+    def _reset_sessions(self) -> None:
+        self.session = self.session_factory()
+        self.soft_session = self.session if self.config.mode == "soft" else self.session_factory()
+
+    def _solve(self, z: np.ndarray, u_prev: np.ndarray, r: np.ndarray, soft: bool,
+               warm: WarmStart | None) -> Attempt:
+        t0 = time.perf_counter_ns()
+        builder = self.traj.soft_builder if soft else self.traj.builder
+        x = np.zeros(builder.n_vars) if warm is None or warm.x is None or warm.x.shape != (builder.n_vars,) else warm.x
+        session = self.soft_session if soft else self.session
+        sol, qp = sqp(self.traj, self.rows[soft], session, z, u_prev, r, x, warm, self._d2, self._margin, soft,
+                      self.max_iter, self.step_tol, self.violation_tol)
+        sol.solve_time = (time.perf_counter_ns() - t0) / 1e9
+        return Attempt(sol, qp, {"t_solve_us": sol.solve_time * 1e6})
+
+    def _problem_violation(self, attempt: Attempt, z: np.ndarray, u_prev: np.ndarray, r: np.ndarray) -> float:
+        x = attempt.solution.x
+        assert x is not None
+        soft = x.shape[0] != self.traj.builder.n_vars
+        g = self.rows[soft].evaluate(z, u_prev, r, x, self._d2, self._margin)[1]
+        return float(max(0.0, g.max())) if g.size else 0.0
+
+    def _next_warm(self, attempt: Attempt) -> WarmStart:
+        assert attempt.qp is not None
+        warm = attempt.qp.next_warm_start(attempt.solution)
+        assert warm is not None
+        return warm
+
+
+def sqp(traj: TrajectoryQP, rows: NonlinearRows, session: Any, x0: np.ndarray, u_prev: np.ndarray, R: np.ndarray,
+        x: np.ndarray, warm: WarmStart | None, d2: np.ndarray | None, margin: np.ndarray | None, soft: bool,
+        max_iter: int, step_tol: float, violation_tol: float) -> tuple[Solution, QP | None]:
+    """Gauss-Newton SQP from ``x``; returns (solution with the NLP's J as objective, the last QP)."""
+    mu, qp, qp_warm, qp_sol = 0.0, None, (None if warm is None else WarmStart(None, warm.y)), None
+    J, g = rows.evaluate(x0, u_prev, R, x, d2, margin)
+    for it in range(1, max_iter + 1):
+        lin = traj.linearize(x0, traj.inputs(u_prev, x), u_prev)
+        qp = traj.qp(lin, x0, u_prev, R, d2, margin, soft)
+        qp_sol = session.solve(qp, qp_warm)
+        if qp_sol.status != SOLVED or qp_sol.x is None:
+            return Solution(None, qp_sol.status if qp_sol.status != SOLVED else ERROR, iterations=it,
+                            message=f"SQP iteration {it}: QP {qp_sol.status} {qp_sol.message}".strip()), qp
+        p = qp_sol.x - x
+        y = qp_sol.y if qp_sol.y is not None else np.zeros(qp.m)
+        mu = max(mu, 1.1 * float(np.max(y, initial=0.0)) + 1e-6)
+        t, J, g, x_new = _line_search(rows, x0, u_prev, R, x, p, J, g, (qp.P @ x + qp.q) @ p, mu, d2, margin)
+        x, qp_warm = x_new, WarmStart(None, qp_sol.y)
+        if np.max(np.abs(p)) <= step_tol * (1.0 + np.max(np.abs(x))) and g.max(initial=0.0) <= violation_tol:
+            return _sqp_solution(x, SOLVED, it, J, qp_sol, violation_tol), qp
+    assert qp_sol is not None
+    return _sqp_solution(x, MAX_ITER, max_iter, J, qp_sol, violation_tol, "SQP iteration limit"), qp
+
+
+def _line_search(rows: NonlinearRows, x0: np.ndarray, u_prev: np.ndarray, R: np.ndarray, x: np.ndarray, p: np.ndarray,
+                 J: float, g: np.ndarray, slope_J: float, mu: float, d2: np.ndarray | None,
+                 margin: np.ndarray | None) -> tuple[float, float, np.ndarray, np.ndarray]:
+    """Armijo backtracking on phi = J + mu |g+|_1 along p; returns (t, J, g, x) at the accepted point."""
+    phi = J + mu * float(np.maximum(g, 0.0).sum())
+    slope = slope_J - mu * float(np.maximum(g, 0.0).sum())  # directional derivative of phi (linearized rows hold)
+    t = 1.0
+    while True:
+        x_t = x + t * p
+        J_t, g_t = rows.evaluate(x0, u_prev, R, x_t, d2, margin)
+        phi_t = J_t + mu * float(np.maximum(g_t, 0.0).sum())
+        # accepted on sufficient decrease, or when no decrease is measurable above round-off
+        if phi_t <= phi + 1e-4 * t * min(slope, 0.0) or -slope <= ROUND_OFF * max(1.0, abs(phi)) or t < 1e-6:
+            return t, J_t, g_t, x_t
+        t *= 0.5
+
+
+def _sqp_solution(x: np.ndarray, status: str, it: int, J: float, qp_sol: Solution, violation_tol: float,
+                  message: str = "") -> Solution:
+    return Solution(x, status, iterations=it, y=qp_sol.y, objective=J, primal_tol=max(violation_tol, qp_sol.primal_tol),
+                    message=message, solver="sqp", extras={"qp_iterations": qp_sol.iterations})
+
+
+__all__ = ["NonlinearRows", "RTIController", "SQPController", "sqp"]
