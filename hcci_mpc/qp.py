@@ -16,6 +16,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 from functools import lru_cache
+from collections.abc import Callable
 from typing import Any, Protocol
 
 import numpy as np
@@ -171,6 +172,17 @@ class SolverSession(Protocol):
     """A solver object kept for one closed loop (set up once, updated per cycle)."""
 
     def solve(self, qp: QP, warm_start: WarmStart | None = None) -> Solution: ...
+
+
+class BufferSession(Protocol):
+    """A QP solver bound to preallocated buffers (compiled controllers): ``P`` (n, n), ``G`` (m, n) row-major,
+    ``q`` (n,), ``h`` (m,), refilled in place every cycle. ``solve`` reads them as they are at the call."""
+
+    def solve(self, warm_y: np.ndarray | None = None) -> Solution: ...
+
+
+#: Makes a buffer session: ``factory(P, G, q, h)`` (the buffers are views, never copied).
+BufferSessionFactory = Callable[[np.ndarray, np.ndarray, np.ndarray, np.ndarray], BufferSession]
 
 
 @lru_cache(maxsize=64)

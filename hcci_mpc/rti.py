@@ -17,7 +17,7 @@
 from __future__ import annotations
 
 import time
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -162,9 +162,9 @@ class SQPController(Controller):
         t0 = time.perf_counter_ns()
         builder = self.traj.soft_builder if soft else self.traj.builder
         x = np.zeros(builder.n_vars) if warm is None or warm.x is None or warm.x.shape != (builder.n_vars,) else warm.x
-        session = self.soft_session if soft else self.session
-        sol, qp = sqp(self.traj, self.rows[soft], session, z, u_prev, r, x, warm, self._d2, self._margin, soft,
-                      self.max_iter, self.step_tol, self.violation_tol)
+        ev = NumpySQPEvaluator(self.traj, self.rows[soft], self.soft_session if soft else self.session, z, u_prev, r,
+                               self._d2, self._margin, soft)
+        sol, qp = sqp(ev, x, None if warm is None else warm.y, self.max_iter, self.step_tol, self.violation_tol)
         sol.solve_time = (time.perf_counter_ns() - t0) / 1e9
         return Attempt(sol, qp, {"t_solve_us": sol.solve_time * 1e6})
 
@@ -182,40 +182,65 @@ class SQPController(Controller):
         return warm
 
 
-def sqp(traj: TrajectoryQP, rows: NonlinearRows, session: Any, x0: np.ndarray, u_prev: np.ndarray, R: np.ndarray,
-        x: np.ndarray, warm: WarmStart | None, d2: np.ndarray | None, margin: np.ndarray | None, soft: bool,
-        max_iter: int, step_tol: float, violation_tol: float) -> tuple[Solution, QP | None]:
-    """Gauss-Newton SQP from ``x``; returns (solution with the NLP's J as objective, the last QP)."""
-    mu, qp, qp_warm, qp_sol = 0.0, None, (None if warm is None else WarmStart(None, warm.y)), None
-    J, g = rows.evaluate(x0, u_prev, R, x, d2, margin)
+class SQPEvaluator(Protocol):
+    """What the SQP loop needs at one cycle: the QP along the rollout of ``x`` solved, and J_NL, g at ``x``."""
+
+    def qp_step(self, x: np.ndarray, warm_y: np.ndarray | None) -> tuple[Solution, np.ndarray, QP | None]:
+        """(the QP's solution, the QP's gradient P x + q at x (= J_NL's), the QP if one was built)."""
+        ...
+
+    def evaluate(self, x: np.ndarray) -> tuple[float, np.ndarray]:
+        """(J_NL, the nonlinear rows g(x) <= 0)."""
+        ...
+
+
+class NumpySQPEvaluator:
+    """The SQP's QPs and nonlinear evaluations in numpy, solved by a QP session."""
+
+    def __init__(self, traj: TrajectoryQP, rows: NonlinearRows, session: Any, x0: np.ndarray, u_prev: np.ndarray,
+                 R: np.ndarray, d2: np.ndarray | None, margin: np.ndarray | None, soft: bool) -> None:
+        self.traj, self.rows, self.session, self.soft = traj, rows, session, soft
+        self.x0, self.u_prev, self.R, self.d2, self.margin = x0, u_prev, R, d2, margin
+
+    def qp_step(self, x: np.ndarray, warm_y: np.ndarray | None) -> tuple[Solution, np.ndarray, QP | None]:
+        lin = self.traj.linearize(self.x0, self.traj.inputs(self.u_prev, x), self.u_prev)
+        qp = self.traj.qp(lin, self.x0, self.u_prev, self.R, self.d2, self.margin, self.soft)
+        return self.session.solve(qp, WarmStart(None, warm_y)), qp.P @ x + qp.q, qp
+
+    def evaluate(self, x: np.ndarray) -> tuple[float, np.ndarray]:
+        return self.rows.evaluate(self.x0, self.u_prev, self.R, x, self.d2, self.margin)
+
+
+def sqp(ev: SQPEvaluator, x: np.ndarray, warm_y: np.ndarray | None, max_iter: int, step_tol: float,
+        violation_tol: float) -> tuple[Solution, QP | None]:
+    """Gauss-Newton SQP from ``x``; returns (solution with J_NL as objective, the last QP if built)."""
+    mu, qp, qp_sol = 0.0, None, None
+    J, g = ev.evaluate(x)
     for it in range(1, max_iter + 1):
-        lin = traj.linearize(x0, traj.inputs(u_prev, x), u_prev)
-        qp = traj.qp(lin, x0, u_prev, R, d2, margin, soft)
-        qp_sol = session.solve(qp, qp_warm)
+        qp_sol, grad, qp = ev.qp_step(x, warm_y)
         if qp_sol.status != SOLVED or qp_sol.x is None:
             return Solution(None, qp_sol.status if qp_sol.status != SOLVED else ERROR, iterations=it,
                             message=f"SQP iteration {it}: QP {qp_sol.status} {qp_sol.message}".strip()), qp
         p = qp_sol.x - x
-        y = qp_sol.y if qp_sol.y is not None else np.zeros(qp.m)
-        mu = max(mu, 1.1 * float(np.max(y, initial=0.0)) + 1e-6)
-        t, J, g, x_new = _line_search(rows, x0, u_prev, R, x, p, J, g, (qp.P @ x + qp.q) @ p, mu, d2, margin)
-        x, qp_warm = x_new, WarmStart(None, qp_sol.y)
+        if qp_sol.y is not None:
+            mu = max(mu, 1.1 * float(np.max(qp_sol.y, initial=0.0)) + 1e-6)
+        t, J, g, x = _line_search(ev, x, p, J, g, float(grad @ p), mu)
+        warm_y = qp_sol.y
         if np.max(np.abs(p)) <= step_tol * (1.0 + np.max(np.abs(x))) and g.max(initial=0.0) <= violation_tol:
             return _sqp_solution(x, SOLVED, it, J, qp_sol, violation_tol), qp
     assert qp_sol is not None
     return _sqp_solution(x, MAX_ITER, max_iter, J, qp_sol, violation_tol, "SQP iteration limit"), qp
 
 
-def _line_search(rows: NonlinearRows, x0: np.ndarray, u_prev: np.ndarray, R: np.ndarray, x: np.ndarray, p: np.ndarray,
-                 J: float, g: np.ndarray, slope_J: float, mu: float, d2: np.ndarray | None,
-                 margin: np.ndarray | None) -> tuple[float, float, np.ndarray, np.ndarray]:
+def _line_search(ev: SQPEvaluator, x: np.ndarray, p: np.ndarray, J: float, g: np.ndarray, slope_J: float,
+                 mu: float) -> tuple[float, float, np.ndarray, np.ndarray]:
     """Armijo backtracking on phi = J + mu |g+|_1 along p; returns (t, J, g, x) at the accepted point."""
     phi = J + mu * float(np.maximum(g, 0.0).sum())
     slope = slope_J - mu * float(np.maximum(g, 0.0).sum())  # directional derivative of phi (linearized rows hold)
     t = 1.0
     while True:
         x_t = x + t * p
-        J_t, g_t = rows.evaluate(x0, u_prev, R, x_t, d2, margin)
+        J_t, g_t = ev.evaluate(x_t)
         phi_t = J_t + mu * float(np.maximum(g_t, 0.0).sum())
         # accepted on sufficient decrease, or when no decrease is measurable above round-off
         if phi_t <= phi + 1e-4 * t * min(slope, 0.0) or -slope <= ROUND_OFF * max(1.0, abs(phi)) or t < 1e-6:
@@ -229,4 +254,4 @@ def _sqp_solution(x: np.ndarray, status: str, it: int, J: float, qp_sol: Solutio
                     message=message, solver="sqp", extras={"qp_iterations": qp_sol.iterations})
 
 
-__all__ = ["NonlinearRows", "RTIController", "SQPController", "sqp"]
+__all__ = ["NonlinearRows", "NumpySQPEvaluator", "RTIController", "SQPController", "SQPEvaluator", "sqp"]

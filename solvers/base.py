@@ -18,7 +18,8 @@ from typing import Any
 
 import numpy as np
 
-from hcci_mpc.qp import ERROR, QP, SOLVED, Solution, SolverSession, WarmStart
+from hcci_mpc.qp import ERROR, QP, SOLVED, BufferSession, BufferSessionFactory, Solution, SolverSession, WarmStart
+from hcci_mpc.exceptions import InputRangeError
 
 from .ladders import EXACT, Ladder
 
@@ -106,6 +107,7 @@ class Backend:
     ladder: Ladder = EXACT
     distributions: tuple[str, ...] = ()
     time_limit: Callable[[float], dict[str, Any]] | None = None  # settings that stop a solve after t seconds
+    buffer_session: Callable[..., BufferSession] | None = None  # solve on preallocated buffers (compiled controllers)
 
     def solve(self, qp: QP, *, warm_start: WarmStart | None = None, **settings: Any) -> Solution:
         """One solve; settings pass through unchanged to the solver."""
@@ -127,6 +129,13 @@ class Backend:
             settings = {**self.time_limit(budget_s), **settings}
         return functools.partial(self.session, **settings)
 
+    def buffer_session_factory(self, **settings: Any) -> BufferSessionFactory:
+        """``factory(P, G, q, h)`` of sessions on preallocated buffers; a backend without one cannot."""
+        if self.buffer_session is None:
+            raise InputRangeError(f"solver {self.name!r} cannot solve on preallocated buffers (compiled controllers need one that can)")
+        cls = self.buffer_session
+        return lambda P, G, q, h: _GuardedBufferSession(self.name, cls(P, G, q, h, **settings))
+
     def __repr__(self) -> str:
         return f"Backend({self.name!r})"
 
@@ -137,3 +146,16 @@ class _GuardedSession:
 
     def solve(self, qp: QP, warm_start: WarmStart | None = None) -> Solution:
         return guarded(self.name, self.inner.solve, qp, warm_start=warm_start)
+
+
+class _GuardedBufferSession:
+    """Exceptions of a buffer session become ``status="error"`` (never through the loop)."""
+
+    def __init__(self, name: str, inner: BufferSession) -> None:
+        self.name, self.inner = name, inner
+
+    def solve(self, warm_y: np.ndarray | None = None) -> Solution:
+        try:
+            return self.inner.solve(warm_y)
+        except Exception as exc:  # a solver failure is a status, never an exception out of the loop
+            return Solution(None, ERROR, message=f"{type(exc).__name__}: {exc}", solver=self.name)

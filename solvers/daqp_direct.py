@@ -52,6 +52,40 @@ def solve(qp: QP, *, warm_start: WarmStart | None = None, **settings: Any) -> So
     )
 
 
+class BufferSession:
+    """DAQP through its Python API on the caller's preallocated buffers (no copies on our side; DAQP's
+    wrapper allocates its result arrays and sets its workspace up per call: about 3 us here)."""
+
+    def __init__(self, P: np.ndarray, G: np.ndarray, q: np.ndarray, h: np.ndarray, **settings: Any) -> None:
+        import daqp
+
+        self._solve = daqp.solve
+        self.P, self.G, self.q, self.h = P, G, q, h
+        self.lower = np.full(h.shape[0], -1e30)
+        self.sense = np.zeros(h.shape[0], dtype=np.int32)
+        self.settings = settings
+        self.primal_tol = float(settings.get("primal_tol", 1e-6))
+
+    def solve(self, warm_y: np.ndarray | None = None) -> Solution:
+        """Solve on the buffers; a warm start marks the rows with positive multipliers as the initial active set
+        (DAQP's ``sense`` 1, what its ``dual_start`` does, written in place: 1 us less per call)."""
+        t0 = time.perf_counter()
+        if warm_y is None:
+            self.sense[:] = 0
+        else:
+            self.sense[:] = warm_y > 0.0
+        x, _f, flag, info = self._solve(self.P, self.q, self.G, self.h, self.lower, self.sense, **self.settings)
+        dt = time.perf_counter() - t0
+        status = EXITFLAGS.get(flag, ERROR)
+        if status != SOLVED:
+            return Solution(None, status, solve_time=dt, primal_tol=self.primal_tol, message=f"DAQP exitflag {flag}",
+                            solver=NAME)
+        y = info["lam"]
+        np.maximum(y, 0.0, out=y)
+        return Solution(x, SOLVED, iterations=info["iterations"], solve_time=dt, y=y, primal_tol=self.primal_tol,
+                        solver=NAME)
+
+
 def register(reg: Registry[Backend]) -> None:
-    reg.register(NAME, Backend(NAME, solve, distributions=("daqp",), time_limit=lambda t: {"time_limit": t},
+    reg.register(NAME, Backend(NAME, solve, distributions=("daqp",), buffer_session=BufferSession, time_limit=lambda t: {"time_limit": t},
                                description="DAQP's own API"))

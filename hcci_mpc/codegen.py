@@ -1,0 +1,183 @@
+"""CasADi functions as generated C, compiled at first use, cached, called on preallocated buffers.
+
+* :func:`build_library` writes the C of CasADi functions (``casadi.CodeGenerator``) plus optional
+  hand-written C (a loop driver), compiles it with the machine's C compiler into a shared library
+  and caches it under :func:`cache_dir` by a hash of the generated source, the compiler's version
+  and its flags; a second build of the same source loads the cached library.
+* :class:`CFunction` binds one generated function to numpy buffers allocated once (inputs, outputs
+  and CasADi's integer and real work vectors) so that a call is one ctypes call, nothing allocated.
+* No compiler: :class:`CompilerUnavailable` (a clear message); callers fall back to numpy.
+
+Flags are ``-O3 -fPIC -shared`` (no ``-march=native``: a cached library may be shared between machines
+of one CI pool, and timings stay comparable). ``HCCI_MPC_CC`` or ``CC`` choose the compiler,
+``HCCI_MPC_CACHE`` the cache directory (default: ``$XDG_CACHE_HOME/hcci-mpc`` or ``~/.cache/hcci-mpc``).
+"""
+
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import os
+import shutil
+import subprocess
+import tempfile
+import time
+from dataclasses import dataclass, field
+from functools import lru_cache
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .exceptions import HcciMpcError
+
+FLAGS = ("-O3", "-fPIC", "-shared")
+
+
+class CompilerUnavailable(HcciMpcError):
+    """No working C compiler: the compiled methods are not available (the numpy ones are)."""
+
+
+def cache_dir() -> Path:
+    """Where compiled libraries are kept (created on first use)."""
+    env = os.environ.get("HCCI_MPC_CACHE")
+    if env:
+        return Path(env)
+    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(base) / "hcci-mpc"
+
+
+@lru_cache(maxsize=4)
+def compiler(name: str | None = None) -> tuple[str, str]:
+    """(path of the C compiler, its version line); raises :class:`CompilerUnavailable`."""
+    name = name or os.environ.get("HCCI_MPC_CC") or os.environ.get("CC") or "cc"
+    path = shutil.which(name)
+    if path is None:
+        raise CompilerUnavailable(f"no C compiler {name!r} on PATH (set HCCI_MPC_CC or CC); compiled methods disabled")
+    try:
+        out = subprocess.run([path, "--version"], capture_output=True, text=True, timeout=30, check=True)
+    except (OSError, subprocess.SubprocessError) as exc:
+        raise CompilerUnavailable(f"C compiler {path} does not run: {exc}") from exc
+    return path, (out.stdout.splitlines() or ["unknown"])[0]
+
+
+def compiler_status() -> dict[str, Any]:
+    """For the bench header: the compiler and flags, or why there is none."""
+    try:
+        path, ver = compiler()
+    except CompilerUnavailable as exc:
+        return {"available": False, "reason": str(exc)}
+    return {"available": True, "compiler": path, "version": ver, "flags": " ".join(FLAGS), "cache": str(cache_dir())}
+
+
+@dataclass
+class Library:
+    """A compiled shared library of generated functions, and what building it cost."""
+
+    path: Path
+    functions: dict[str, Any]  # name -> the CasADi Function (work sizes, instruction counts)
+    compile_s: float  # 0 when loaded from the cache
+    cached: bool
+    handle: ctypes.CDLL = field(repr=False)
+
+    def function(self, name: str, inputs: dict[str, np.ndarray] | None = None,
+                 outputs: dict[str, np.ndarray] | None = None) -> CFunction:
+        """``name`` bound to buffers; ``inputs``/``outputs`` by argument name share buffers given by the caller."""
+        return CFunction(self, name, inputs, outputs)
+
+    def footprint(self) -> dict[str, Any]:
+        """Static work memory [bytes] and instruction count of each function, and the library's size."""
+        per = {name: {"work_bytes": 8 * int(f.sz_w()) + 8 * int(f.sz_iw()), "instructions": int(f.n_instructions())}
+               for name, f in self.functions.items()}
+        return {"library_bytes": self.path.stat().st_size, "functions": per}
+
+
+def build_library(name: str, functions: list[Any], extra_c: str = "") -> Library:
+    """Generate, compile (or load from the cache) and open the library of ``functions``."""
+    import casadi as ca
+
+    cc, version = compiler()
+    with tempfile.TemporaryDirectory() as tmp:
+        gen = ca.CodeGenerator(f"{name}.c", {"with_header": False, "casadi_real": "double", "casadi_int": "long long int"})
+        for f in functions:
+            gen.add(f)
+        cwd = os.getcwd()
+        try:
+            os.chdir(tmp)
+            gen.generate()
+        finally:
+            os.chdir(cwd)
+        source = (Path(tmp) / f"{name}.c").read_text() + extra_c
+    digest = hashlib.sha256("\n".join([source, cc, version, *FLAGS]).encode()).hexdigest()[:16]
+    folder = cache_dir()
+    lib_path = folder / f"{name}-{digest}.so"
+    t0, cached = time.perf_counter(), lib_path.exists()
+    if not cached:
+        _compile(cc, source, lib_path)
+    return Library(lib_path, {f.name(): f for f in functions}, 0.0 if cached else time.perf_counter() - t0, cached,
+                   ctypes.CDLL(str(lib_path)))
+
+
+def _compile(cc: str, source: str, lib_path: Path) -> None:
+    """Compile into a temporary file in the cache folder, then rename (atomic: no half-written library)."""
+    lib_path.parent.mkdir(parents=True, exist_ok=True)
+    src = lib_path.with_suffix(".c")
+    src.write_text(source)
+    fd, tmp = tempfile.mkstemp(dir=lib_path.parent, suffix=".so.tmp")
+    os.close(fd)
+    try:
+        out = subprocess.run([cc, *FLAGS, str(src), "-o", tmp, "-lm"], capture_output=True, text=True, timeout=600)
+        if out.returncode != 0:
+            raise CompilerUnavailable(f"compiling {src.name} failed: {out.stderr.strip()[:500]}")
+        os.replace(tmp, lib_path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
+def _buffer(given: np.ndarray | None, size: int, what: str) -> np.ndarray:
+    """A given buffer (checked: float64, contiguous, the right size; shared, not copied) or a new one."""
+    if given is None:
+        return np.zeros(size)
+    if given.dtype != np.float64 or not given.flags.c_contiguous or given.size != size:
+        raise ValueError(f"{what}: buffer must be contiguous float64 of size {size}, got {given.dtype} {given.shape}")
+    return given
+
+
+class CFunction:
+    """One generated function bound to buffers allocated once: ``inputs[i]``, ``outputs[i]`` (numpy,
+    column-major data of each CasADi argument, dense). ``__call__`` runs it on them; returns 0 on success."""
+
+    def __init__(self, lib: Library, name: str, inputs: dict[str, np.ndarray] | None = None,
+                 outputs: dict[str, np.ndarray] | None = None) -> None:
+        f = lib.functions[name]
+        self.name = name
+        given_in, given_out = inputs or {}, outputs or {}
+        self.inputs = [_buffer(given_in.get(f.name_in(i)), f.size1_in(i) * f.size2_in(i), f"{name}.{f.name_in(i)}")
+                       for i in range(f.n_in())]
+        self.outputs = [_buffer(given_out.get(f.name_out(i)), f.size1_out(i) * f.size2_out(i), f"{name}.{f.name_out(i)}")
+                        for i in range(f.n_out())]
+        self.input = {f.name_in(i): b for i, b in enumerate(self.inputs)}
+        self.output = {f.name_out(i): b for i, b in enumerate(self.outputs)}
+        for i in range(f.n_in()):
+            if f.nnz_in(i) != self.inputs[i].size:
+                raise ValueError(f"{name}: input {i} must be dense")
+        for i in range(f.n_out()):
+            if f.nnz_out(i) != self.outputs[i].size:
+                raise ValueError(f"{name}: output {i} must be dense")
+        self._iw = np.zeros(max(1, int(f.sz_iw())), dtype=np.int64)
+        self._w = np.zeros(max(1, int(f.sz_w())))
+        n_arg, n_res = max(int(f.sz_arg()), f.n_in()), max(int(f.sz_res()), f.n_out())
+        self._arg = (ctypes.c_void_p * n_arg)(*[b.ctypes.data for b in self.inputs], *([None] * (n_arg - f.n_in())))
+        self._res = (ctypes.c_void_p * n_res)(*[b.ctypes.data for b in self.outputs], *([None] * (n_res - f.n_out())))
+        fn = getattr(lib.handle, name)
+        fn.restype = ctypes.c_int
+        fn.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_int]
+        self._fn, self._lib = fn, lib  # keep the library open while bound
+        self._args = (ctypes.addressof(self._arg), ctypes.addressof(self._res), self._iw.ctypes.data, self._w.ctypes.data, 0)
+
+    def __call__(self) -> int:
+        return int(self._fn(*self._args))
+
+
+__all__ = ["CFunction", "CompilerUnavailable", "Library", "build_library", "cache_dir", "compiler", "compiler_status"]

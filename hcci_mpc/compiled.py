@@ -1,0 +1,245 @@
+"""Compiled controllers: the whole QP-data step as generated C on preallocated buffers.
+
+* :class:`CompiledLinearMPC`: the paper's formulation (linearize at the state, condense), one C call
+  ``paper_qp_hard(z, u_prev, R, d2, margin)`` that writes P, G, q, h into the QP solver's buffers.
+* :class:`CompiledRTI`: SQP-RTI; preparation ``ltv_lin`` + ``ltv_mat_hard`` (after the step, for the next
+  cycle), feedback ``ltv_vec_hard`` (q, h at the measured state) and the solve.
+* :class:`CompiledSQP`: Gauss-Newton SQP to convergence; per iteration ``sqp_qp_hard`` and the line
+  search's ``nl_eval_hard``.
+
+Each is the numpy controller's twin (:class:`hcci_mpc.mpc.LinearMPC`, :class:`hcci_mpc.rti.RTIController`,
+:class:`hcci_mpc.rti.SQPController`) with the same contract (:class:`hcci_mpc.controller.Controller`):
+verification, fallback to the soft problem (its own generated functions), hold. The QP solver is a
+buffer session (``Backend.buffer_session_factory()``, e.g. DAQP's). Libraries are generated per
+(model, configuration) and compiled at first use (:mod:`hcci_mpc.codegen`); :func:`libraries_built`
+tells how long that took. Without a compiler the constructor raises
+:class:`~hcci_mpc.codegen.CompilerUnavailable`; the caller uses the numpy twin.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import time
+from typing import Any
+
+import numpy as np
+
+from .codegen import CFunction, Library, build_library
+from .condense import QPBuilder
+from .controller import Attempt, Controller
+from .elm import ELM
+from .mpc_config import MPCConfig
+from .qp import QP, SOLVED, BufferSession, BufferSessionFactory, Solution, WarmStart, _dual_shift_index
+from .qp_symbolic import SymbolicQP
+from .rti import NonlinearRows, sqp
+from .signals import CYCLE_BUDGET_MS
+
+COMMON = lambda S: [S.verify(False), S.verify(True)]  # noqa: E731
+KINDS = {
+    "paper": lambda S: [S.paper_qp(False), S.paper_qp(True), *COMMON(S)],
+    "ltv": lambda S: [S.ltv_lin(), S.ltv_mat(False), S.ltv_vec(False), S.ltv_mat(True), S.ltv_vec(True), S.elm_f(),
+                      *COMMON(S)],
+    "sqp": lambda S: [S.sqp_qp(False), S.sqp_qp(True), S.nl_eval(False), S.nl_eval(True), *COMMON(S)],
+}
+_LIBRARIES: dict[str, Library] = {}
+
+
+def library(model: ELM, config: MPCConfig, kind: str) -> Library:
+    """The compiled library of one kind for (model, configuration): built once per process, cached on disk."""
+    key = hashlib.sha256(json.dumps([model.to_dict(), config.to_dict(), kind], sort_keys=True).encode()).hexdigest()[:16]
+    if key not in _LIBRARIES:
+        _LIBRARIES[key] = build_library(f"hcci_{kind}_{key}", KINDS[kind](SymbolicQP(model, config)))
+    return _LIBRARIES[key]
+
+
+def libraries_built() -> list[dict[str, Any]]:
+    """What this process built or loaded: path, compile seconds (0 when cached) and footprint."""
+    return [{"library": lib.path.name, "compile_s": lib.compile_s, "cached": lib.cached, **lib.footprint()}
+            for lib in _LIBRARIES.values()]
+
+
+class _BufferQP:
+    """One QP's buffers (P, G row-major, q, h, const), its solver session and its shift indices."""
+
+    def __init__(self, builder: QPBuilder, solver: BufferSessionFactory) -> None:
+        n, m = builder.n_vars, builder.n_rows
+        self.builder = builder
+        self.P, self.Gt, self.q, self.h, self.const = np.zeros(n * n), np.zeros(n * m), np.zeros(n), np.zeros(m), np.zeros(1)
+        self.G = self.Gt.reshape(m, n)  # G' column-major = G row-major: a view
+        self.P2 = self.P.reshape(n, n)
+        self.session: BufferSession = solver(self.P2, self.G, self.q, self.h)
+        self.dual_shift = _dual_shift_index(builder.blocks, m)
+        nd, mm = builder.n_du, len(builder.config.u_min)
+        self.primal_shift = np.concatenate([np.arange(mm, nd), np.arange(nd - mm, nd), np.arange(nd, n)])
+        self.primal_zero = np.zeros(n, dtype=bool)
+        self.primal_zero[nd - mm : nd] = True
+
+    def outputs(self) -> dict[str, np.ndarray]:
+        return {"P": self.P, "Gt": self.Gt, "q": self.q, "h": self.h, "const": self.const}
+
+    def solve(self, warm: WarmStart | None) -> Solution:
+        sol = self.session.solve(None if warm is None else warm.y)
+        if sol.x is not None:
+            x = sol.x
+            r = self.G @ x - self.h
+            Px = self.P2 @ x
+            sol.primal_residual = max(0.0, float(r.max()))
+            xPx, qx = float(x @ Px), float(self.q @ x)
+            sol.objective = 0.5 * xPx + qx + float(self.const[0])
+            if sol.y is not None:
+                sol.duality_gap = abs(xPx + qx + float(self.h @ sol.y))
+        return sol
+
+    def qp(self) -> QP:
+        """A validated copy of the current data (for ``keep_qp`` and reports; not on the fast path)."""
+        b = self.builder
+        return QP(self.P2.copy(), self.q.copy(), self.G.copy(), self.h.copy(), b.blocks, b.n_du, float(self.const[0]),
+                  b.config.n_u)
+
+    def next_warm(self, sol: Solution) -> WarmStart:
+        assert sol.x is not None
+        x = sol.x[self.primal_shift]
+        x[self.primal_zero] = 0.0
+        return WarmStart(x, None if sol.y is None else sol.y[self.dual_shift])
+
+
+class _Compiled(Controller):
+    """Shared: buffers per problem (hard, soft), verification on the buffers, shifted warm starts."""
+
+    def __init__(self, model: ELM, config: MPCConfig, solver: BufferSessionFactory, keep_qp: bool,
+                 warm_start: bool, budget_ms: float) -> None:
+        super().__init__(config, model.n_outputs_, warm_start=warm_start, keep_qp=keep_qp, budget_ms=budget_ms)
+        self.model, self.buffer_solver = model, solver
+        self._setup_observer(model)
+        hard = QPBuilder(config, n_states=model.n_outputs_)
+        soft = hard if config.mode == "soft" else QPBuilder(config.replace(mode="soft"), n_states=model.n_outputs_)
+        self._builders = {False: hard, True: soft}
+        self._zeros = np.zeros(model.n_outputs_)
+
+    def _reset_sessions(self) -> None:
+        self._buf = {False: _BufferQP(self._builders[False], self.buffer_solver)}
+        self._buf[True] = self._buf[False] if self.config.mode == "soft" else _BufferQP(self._builders[True], self.buffer_solver)
+        self._bind()
+
+    def _bind(self) -> None:
+        """Bind the generated functions to this loop's buffers (subclasses bind their QP functions too)."""
+        lib = self.lib
+        self._verify = {soft: lib.function(f"verify_{'soft' if soft else 'hard'}", inputs={
+            "P": self._buf[soft].P, "Gt": self._buf[soft].Gt, "q": self._buf[soft].q, "h": self._buf[soft].h,
+            "const": self._buf[soft].const}) for soft in (False, True)}
+        c = self.config
+        self._shapes = ((self.model.n_outputs_,), (len(c.u_min),), (c.n_y, len(c.tracked)))
+
+    # ------------------------------------------------------------ fast path
+    def _build_hard(self, z: np.ndarray, u_prev: np.ndarray, r: np.ndarray) -> float:
+        """Write this cycle's hard QP into its buffers; returns the time [us] (the feedback's build)."""
+        raise NotImplementedError
+
+    def step(self, z: Any, u_prev: Any, reference: Any) -> tuple[np.ndarray, dict[str, Any]]:
+        """One cycle. Fast path (arrays of the right shapes, no observer, the hard QP solved and verified): the
+        input check, the QP data and the verification in C; anything else goes the shared way of the base."""
+        t0 = time.perf_counter_ns()
+        zs, us, rs = self._shapes
+        if (self.observer is None and type(z) is np.ndarray and type(u_prev) is np.ndarray
+                and type(reference) is np.ndarray and z.shape == zs and u_prev.shape == us and reference.shape == rs):
+            fast = self._fast_step(z, u_prev, reference, t0)
+            if fast is not None:
+                return fast
+        return self._after_step(*super().step(z, u_prev, reference), np.asarray(u_prev, dtype=float))
+
+    def _fast_step(self, z: np.ndarray, u_prev: np.ndarray, r: np.ndarray, t0: int) -> tuple[np.ndarray, dict[str, Any]] | None:
+        t_build = self._build_hard(z, u_prev, r)
+        if self._ok_flag[0] != 1.0:  # the shared path explains what is wrong with the input
+            return None
+        buf = self._buf[False]
+        warm = self.warm_start(False)
+        t1 = time.perf_counter_ns()
+        sol = buf.session.solve(None if warm is None else warm.y)
+        t2 = time.perf_counter_ns()
+        if sol.x is None or sol.status != SOLVED or sol.y is None:
+            return None
+        vf = self._verify[False]
+        vf.inputs[0][:] = sol.x
+        vf.inputs[1][:] = sol.y
+        vf.inputs[7][:] = u_prev
+        vf()
+        o = vf.outputs
+        violation = max(o[0][0], o[1][0])
+        if not violation <= sol.primal_tol + self._slack:
+            return None  # the shared path re-solves and applies the policy (rejection counted there)
+        sol.primal_residual, sol.objective, sol.duality_gap = float(o[0][0]), float(o[2][0]), float(o[3][0])
+        u, clip = o[4].copy(), float(o[5][0])
+        self._warm[False] = WarmStart(None, sol.y[buf.dual_shift])  # the buffer sessions start from multipliers
+        t_step = (time.perf_counter_ns() - t0) / 1e3
+        c = self.counters
+        c["cycles"] += 1
+        c["bound_clips"] += clip > 0
+        c["overruns"] += t_step > self.budget_us
+        x = sol.x
+        m = u.shape[0]
+        info = {"status": SOLVED, "message": "", "fallback": None, "iterations": sol.iterations,
+                "primal_residual": sol.primal_residual, "duality_gap": sol.duality_gap, "objective": sol.objective,
+                "du": u - u_prev, "du_full": x[: self.n_du], "u_raw": u_prev + x[:m], "bound_clip": clip,
+                "verified": True, "violation": float(violation), "primal_tol": sol.primal_tol,
+                "t_linearize_us": 0.0, "t_build_us": t_build, "t_solve_us": (t2 - t1) / 1e3, "t_step_us": t_step,
+                "overrun": t_step > self.budget_us}
+        if self.keep_qp:
+            info["qp"], info["solution"] = buf.qp(), sol
+        return self._after_step(u, info, u_prev)
+
+    def _after_step(self, u: np.ndarray, info: dict[str, Any], u_prev: np.ndarray) -> tuple[np.ndarray, dict[str, Any]]:
+        """After the step (RTI: the preparation of the next cycle)."""
+        return u, info
+
+    def _attempt(self, soft: bool, warm: WarmStart | None, t_build_us: float) -> Attempt:
+        buf = self._buf[soft]
+        t0 = time.perf_counter_ns()
+        sol = buf.solve(warm)
+        t_solve = (time.perf_counter_ns() - t0) / 1e3
+        return Attempt(sol, buf.qp() if self.keep_qp else None,
+                       {"t_linearize_us": 0.0, "t_build_us": t_build_us, "t_solve_us": t_solve})
+
+    def _problem_violation(self, attempt: Attempt, z: np.ndarray, u_prev: np.ndarray, r: np.ndarray) -> float:
+        return attempt.solution.primal_residual  # computed from x on this cycle's buffers by _BufferQP.solve
+
+    def _next_warm(self, attempt: Attempt) -> WarmStart:
+        soft = attempt.solution.x is not None and attempt.solution.x.shape[0] != self._builders[False].n_vars
+        return self._buf[soft].next_warm(attempt.solution)
+
+    def _params(self, fn: CFunction, z: np.ndarray, u_prev: np.ndarray, r: np.ndarray) -> None:
+        inp = fn.input
+        inp["u_prev"][:] = u_prev
+        inp["R"][:] = r.ravel()
+        inp["d2"][:] = self._zeros if self._d2 is None else self._d2
+        inp["margin"][:] = self._zeros if self._margin is None else self._margin
+
+
+class CompiledLinearMPC(_Compiled):
+    """The paper's linearized MPC with the QP data generated in C (twin of :class:`~hcci_mpc.mpc.LinearMPC`)."""
+
+    def __init__(self, model: ELM, config: MPCConfig, solver: BufferSessionFactory, *, keep_qp: bool = False,
+                 warm_start: bool = True, budget_ms: float = CYCLE_BUDGET_MS) -> None:
+        super().__init__(model, config, solver, keep_qp, warm_start, budget_ms)
+        self.lib = library(model, config, "paper")
+        self.reset()
+
+    def _bind(self) -> None:
+        super()._bind()
+        self._fn = {soft: self.lib.function(f"paper_qp_{'soft' if soft else 'hard'}", outputs=self._buf[soft].outputs())
+                    for soft in (False, True)}
+        self._ok_flag = self._fn[False].output["ok"]
+
+    def _write(self, soft: bool, z: np.ndarray, u_prev: np.ndarray, r: np.ndarray) -> float:
+        t0 = time.perf_counter_ns()
+        fn = self._fn[soft]
+        fn.input["z"][:] = z
+        self._params(fn, z, u_prev, r)
+        fn()
+        return (time.perf_counter_ns() - t0) / 1e3
+
+    def _build_hard(self, z: np.ndarray, u_prev: np.ndarray, r: np.ndarray) -> float:
+        return self._write(False, z, u_prev, r)
+
+    def _solve(self, z: np.ndarray, u_prev: np.ndarray, r: np.ndarray, soft: bool, warm: WarmStart | None) -> Attempt:
+        return self._attempt(soft, warm, self._write(soft, z, u_prev, r))
