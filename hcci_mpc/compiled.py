@@ -32,7 +32,8 @@ from .elm import ELM
 from .mpc_config import MPCConfig
 from .qp import QP, SOLVED, BufferSession, BufferSessionFactory, Solution, WarmStart, _dual_shift_index
 from .qp_symbolic import SymbolicQP
-from .rti import NonlinearRows, sqp
+from .ltv import TrajectoryQP
+from .rti import sqp
 from .signals import CYCLE_BUDGET_MS
 
 COMMON = lambda S: [S.verify(False), S.verify(True)]  # noqa: E731
@@ -40,7 +41,7 @@ KINDS = {
     "paper": lambda S: [S.paper_qp(False), S.paper_qp(True), *COMMON(S)],
     "ltv": lambda S: [S.ltv_lin(), S.ltv_mat(False), S.ltv_vec(False), S.ltv_mat(True), S.ltv_vec(True), S.elm_f(),
                       *COMMON(S)],
-    "sqp": lambda S: [S.sqp_qp(False), S.sqp_qp(True), S.nl_eval(False), S.nl_eval(True), *COMMON(S)],
+    "sqp": lambda S: [S.sqp_qp(False), S.sqp_qp(True), *COMMON(S)],
 }
 _LIBRARIES: dict[str, Library] = {}
 
@@ -243,3 +244,156 @@ class CompiledLinearMPC(_Compiled):
 
     def _solve(self, z: np.ndarray, u_prev: np.ndarray, r: np.ndarray, soft: bool, warm: WarmStart | None) -> Attempt:
         return self._attempt(soft, warm, self._write(soft, z, u_prev, r))
+
+
+class CompiledRTI(_Compiled):
+    """SQP-RTI with preparation and feedback in generated C (twin of :class:`~hcci_mpc.rti.RTIController`)."""
+
+    def __init__(self, model: ELM, config: MPCConfig, solver: BufferSessionFactory, *, keep_qp: bool = False,
+                 warm_start: bool = True, budget_ms: float = CYCLE_BUDGET_MS) -> None:
+        super().__init__(model, config, solver, keep_qp, warm_start, budget_ms)
+        self.lib = library(model, config, "ltv")
+        self._held = np.zeros((config.n_y, len(config.u_min)))
+        self._cum = TrajectoryQP(model, config).cum  # u_j = u(k-1) + cum[j] @ dU
+        self.reset()
+
+    def _bind(self) -> None:
+        super()._bind()
+        lib = self.lib
+        self._lin = lib.function("ltv_lin")
+        shared = {"free0": self._lin.output["free0"], "Phi": self._lin.output["Phi"], "Su": self._lin.output["Su"]}
+        self._mat = {soft: lib.function(f"ltv_mat_{'soft' if soft else 'hard'}", inputs={"Su": shared["Su"]},
+                                        outputs={"P": self._buf[soft].P, "Gt": self._buf[soft].Gt}) for soft in (False, True)}
+        self._vec = {soft: lib.function(f"ltv_vec_{'soft' if soft else 'hard'}",
+                                        inputs={**shared, "x_bar0": self._lin.input["x_bar0"]},
+                                        outputs={"q": self._buf[soft].q, "h": self._buf[soft].h, "const": self._buf[soft].const})
+                     for soft in (False, True)}
+        self._f = lib.function("elm_f")
+        self._ok_flag = self._vec[False].output["ok"]
+        self._lin_u: np.ndarray | None = None  # the u(k-1) the prepared linearization is for
+        self._plan: tuple[np.ndarray, np.ndarray, np.ndarray | None] | None = None  # last step's (x0, u(k-1), moves)
+        self._mat_soft_ready = False
+        self._t_prepare_us = self._prepared_us = 0.0
+
+    def _linearize(self, x_bar0: np.ndarray, U_bar: np.ndarray, u_prev: np.ndarray) -> None:
+        """Preparation: simulate and linearize along (x_bar0, U_bar), then the hard QP's P and G."""
+        inp = self._lin.input
+        inp["x_bar0"][:] = x_bar0
+        inp["U_bar"][:] = U_bar.ravel()
+        inp["u_prev"][:] = u_prev
+        self._lin()
+        self._mat[False]()
+        self._mat_soft_ready = False
+        self._lin_u = u_prev.copy()
+
+    def _ensure_prepared(self, z: np.ndarray, u_prev: np.ndarray) -> None:
+        """As RTIController: prepared for this u(k-1), or the last plan again with it, or (first) at z held."""
+        if self._lin_u is None or not np.array_equal(self._lin_u, u_prev):
+            t0 = time.perf_counter_ns()
+            if self._plan is not None:
+                self._prepare(*self._plan[:2], u_prev, self._plan[2])
+            else:
+                self._held[:] = u_prev
+                self._linearize(z, self._held, u_prev)
+            self._t_prepare_us += (time.perf_counter_ns() - t0) / 1e3
+
+    def _write_vec(self, soft: bool, z: np.ndarray, u_prev: np.ndarray, r: np.ndarray) -> float:
+        t0 = time.perf_counter_ns()
+        self._x0 = z
+        self._ensure_prepared(z, u_prev)
+        if soft and not self._mat_soft_ready:
+            self._mat[True]()
+            self._mat_soft_ready = True
+        fn = self._vec[soft]
+        fn.input["x0"][:] = z
+        self._params(fn, z, u_prev, r)
+        fn()
+        return (time.perf_counter_ns() - t0) / 1e3
+
+    def _build_hard(self, z: np.ndarray, u_prev: np.ndarray, r: np.ndarray) -> float:
+        return self._write_vec(False, z, u_prev, r)
+
+    def _solve(self, z: np.ndarray, u_prev: np.ndarray, r: np.ndarray, soft: bool, warm: WarmStart | None) -> Attempt:
+        return self._attempt(soft, warm, self._write_vec(soft, z, u_prev, r))
+
+    def step(self, z: Any, u_prev: Any, reference: Any) -> tuple[np.ndarray, dict[str, Any]]:
+        self._prepared_us, self._t_prepare_us = self._t_prepare_us, 0.0  # done after the previous step
+        return super().step(z, u_prev, reference)
+
+    def _after_step(self, u: np.ndarray, info: dict[str, Any], u_prev: np.ndarray) -> tuple[np.ndarray, dict[str, Any]]:
+        """Preparation for the next cycle (after the step's own timing): the plan shifted, simulated, linearized."""
+        info["t_prepare_us"] = self._prepared_us + self._t_prepare_us  # the preparation this feedback used
+        info["t_feedback_us"] = info["t_step_us"] - self._t_prepare_us  # without a preparation done inside it
+        t0 = time.perf_counter_ns()
+        self._plan = (self._x0.copy(), u_prev.copy(), info["du_full"])
+        self._prepare(*self._plan[:2], u, info["du_full"])
+        self._t_prepare_us = (time.perf_counter_ns() - t0) / 1e3
+        return u, info
+
+    def _prepare(self, x0: np.ndarray, u_prev: np.ndarray, u: np.ndarray, du: np.ndarray | None) -> None:
+        """The plan of moves ``du`` from u_prev, u applied, shifted one stage; linearized from x_bar0 = f(x0, u)."""
+        plan = u_prev + self._cum @ (np.zeros(self.n_du) if du is None else du)
+        plan[0] = u
+        f = self._f
+        f.inputs[0][:] = x0
+        f.inputs[1][:] = u
+        f()
+        self._linearize(f.outputs[0], np.vstack([plan[1:], plan[-1:]]), u)
+
+
+class _CompiledSQPEvaluator:
+    """The SQP loop in generated C: ``sqp_qp`` builds the QP at a trial point and gives J_NL, g there."""
+
+    def __init__(self, qp_fn: CFunction, buf: _BufferQP) -> None:
+        self.qp_fn, self.buf = qp_fn, buf
+        self._x, self._J, self._g, self._grad = qp_fn.input["x"], qp_fn.output["J"], qp_fn.output["g"], qp_fn.output["grad"]
+
+    def trial(self, x: np.ndarray) -> tuple[float, np.ndarray]:
+        self._x[:] = x
+        self.qp_fn()
+        return float(self._J[0]), self._g.copy()
+
+    def solve(self, warm_y: np.ndarray | None) -> tuple[Solution, np.ndarray, QP | None]:
+        return self.buf.session.solve(warm_y), self._grad.copy(), None
+
+
+class CompiledSQP(_Compiled):
+    """Gauss-Newton SQP with every QP and evaluation in generated C (twin of :class:`~hcci_mpc.rti.SQPController`)."""
+
+    def __init__(self, model: ELM, config: MPCConfig, solver: BufferSessionFactory, *, max_iter: int = 30,
+                 step_tol: float = 1e-9, violation_tol: float = 1e-8, keep_qp: bool = False, warm_start: bool = True,
+                 budget_ms: float = CYCLE_BUDGET_MS) -> None:
+        super().__init__(model, config, solver, keep_qp, warm_start, budget_ms)
+        self.max_iter, self.step_tol, self.violation_tol = max_iter, step_tol, violation_tol
+        self.lib = library(model, config, "sqp")
+        self.reset()
+
+    def _bind(self) -> None:
+        super()._bind()
+        self._qp = {soft: self.lib.function(f"sqp_qp_{'soft' if soft else 'hard'}", outputs=self._buf[soft].outputs())
+                    for soft in (False, True)}
+
+    def step(self, z: Any, u_prev: Any, reference: Any) -> tuple[np.ndarray, dict[str, Any]]:
+        return Controller.step(self, z, u_prev, reference)  # iterations make the shared path's overhead small
+
+    def _solve(self, z: np.ndarray, u_prev: np.ndarray, r: np.ndarray, soft: bool, warm: WarmStart | None) -> Attempt:
+        t0 = time.perf_counter_ns()
+        qp_fn = self._qp[soft]
+        qp_fn.input["z"][:] = z
+        self._params(qp_fn, z, u_prev, r)
+        n = self._builders[soft].n_vars
+        x = np.zeros(n) if warm is None or warm.x is None or warm.x.shape != (n,) else warm.x
+        sol, _ = sqp(_CompiledSQPEvaluator(qp_fn, self._buf[soft]), x, None if warm is None else warm.y,
+                     self.max_iter, self.step_tol, self.violation_tol)
+        sol.solve_time = (time.perf_counter_ns() - t0) / 1e9
+        if sol.x is not None:
+            self._g_last = qp_fn.output["g"].copy()  # the rows at the returned x (its last trial point)
+        return Attempt(sol, self._buf[soft].qp() if self.keep_qp else None, {"t_solve_us": sol.solve_time * 1e6})
+
+    def _problem_violation(self, attempt: Attempt, z: np.ndarray, u_prev: np.ndarray, r: np.ndarray) -> float:
+        g = self._g_last
+        return float(max(0.0, g.max())) if g.size else 0.0
+
+    def _next_warm(self, attempt: Attempt) -> WarmStart:
+        soft = attempt.solution.x is not None and attempt.solution.x.shape[0] != self._builders[False].n_vars
+        return self._buf[soft].next_warm(attempt.solution)

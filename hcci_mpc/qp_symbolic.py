@@ -143,7 +143,7 @@ class SymbolicQP:
 
     def _dense(self, name: str, ins: list[Any], outs: list[Any], in_names: list[str], out_names: list[str]) -> Any:
         ca = _ca()
-        return ca.Function(name, ins, [ca.densify(o) for o in outs], in_names, out_names)
+        return ca.Function(name, ins, [ca.densify(o) for o in outs], in_names, out_names, {"cse": True})
 
     def paper_qp(self, soft: bool) -> Any:
         s, b = self._sym(), self.builder(soft)
@@ -185,22 +185,33 @@ class SymbolicQP:
                            names + ["u_prev", "R", "d2", "margin"], ["q", "h", "const", "ok"])
 
     def sqp_qp(self, soft: bool) -> Any:
+        """The QP along the rollout of the moves ``x``, its gradient P x + q there (= J_NL's) and J_NL, g at ``x``
+        (so a trial point of the line search, once accepted, has its next QP built already)."""
         ca = _ca()
         s, b = self._sym(), self.builder(soft)
         x = ca.SX.sym("x", b.n_vars)
         free, _Phi, Su = self.ltv_responses(s["z"], self.inputs(s["u_prev"], x), s["u_prev"])
         P, G = self.assemble_mat(b, Su)
         q, h, const = self.assemble_vec(b, free, Su, s["u_prev"], s["R"], s["d2"], s["margin"])
+        J, g = self._nl_expr(s, b, x)
         names = ["z", "u_prev", "x", "R", "d2", "margin"]
         ins = [s["z"], s["u_prev"], x, s["R"], s["d2"], s["margin"]]
-        return self._dense(f"sqp_qp_{'soft' if soft else 'hard'}", ins, [P, G.T, q, h, const], names,
-                           ["P", "Gt", "q", "h", "const"])
+        return self._dense(f"sqp_qp_{'soft' if soft else 'hard'}", ins,
+                           [P, G.T, q, h, const, J, g, ca.mtimes(P, x) + q, self._ok(s["z"], s["u_prev"], s["R"])], names,
+                           ["P", "Gt", "q", "h", "const", "J", "g", "grad", "ok"])
 
     def nl_eval(self, soft: bool) -> Any:
         """J_NL and the nonlinear rows g(x) <= 0 (mirrors hcci_mpc.rti.NonlinearRows.evaluate)."""
-        ca, c = _ca(), self.config
+        ca = _ca()
         s, b = self._sym(), self.builder(soft)
         x = ca.SX.sym("x", b.n_vars)
+        J, g = self._nl_expr(s, b, x)
+        names = ["z", "u_prev", "R", "x", "d2", "margin"]
+        return self._dense(f"nl_eval_{'soft' if soft else 'hard'}", [s["z"], s["u_prev"], s["R"], x, s["d2"], s["margin"]],
+                           [J, g], names, ["J", "g"])
+
+    def _nl_expr(self, s: dict[str, Any], b: QPBuilder, x: Any) -> tuple[Any, Any]:
+        ca, c = _ca(), self.config
         U, sig, zj, Y = self.inputs(s["u_prev"], x), b._sig.tolist(), s["z"], []
         for j in range(c.n_y):
             zj = self.f(zj, U[j * self.m : (j + 1) * self.m])
@@ -221,10 +232,7 @@ class SymbolicQP:
             if self.offset:
                 gr = gr + s["margin"][zr.tolist()]
             g.append(gr)
-        g_all = ca.vertcat(*g) if g else ca.SX.zeros(0)
-        names = ["z", "u_prev", "R", "x", "d2", "margin"]
-        return self._dense(f"nl_eval_{'soft' if soft else 'hard'}", [s["z"], s["u_prev"], s["R"], x, s["d2"], s["margin"]],
-                           [J, g_all], names, ["J", "g"])
+        return J, (ca.vertcat(*g) if g else ca.SX.zeros(0))
 
     def elm_f(self) -> Any:
         ca = _ca()

@@ -85,16 +85,22 @@ class RTIController(Controller):
         self.soft_session = self.session if self.config.mode == "soft" else self.session_factory()
         self._lin: Linearization | None = None  # prepared for the next cycle
         self._lin_u: np.ndarray | None = None  # the u(k-1) it was prepared for
+        self._plan: tuple[np.ndarray, np.ndarray, np.ndarray | None] | None = None  # last step's (x0, u(k-1), moves)
         self._t_prepare_us = 0.0
 
     def _linearization(self, z: np.ndarray, u_prev: np.ndarray) -> Linearization:
-        """The prepared one if it was prepared for this u(k-1); else (first cycle) at the measurement."""
+        """The prepared one if it was prepared for this u(k-1); if another input was applied, the last plan
+        prepared again with it; on the first cycle, at the measurement with the input held."""
         if self._lin is not None and self._lin_u is not None and np.array_equal(self._lin_u, u_prev):
             return self._lin
         t0 = time.perf_counter_ns()
-        self._lin = self.traj.linearize(z, np.tile(u_prev, (self.config.n_y, 1)), u_prev)
-        self._lin_u = u_prev.copy()
-        self._t_prepare_us = (time.perf_counter_ns() - t0) / 1e3
+        if self._plan is not None:
+            self.prepare(*self._plan[:2], u_prev, self._plan[2])
+        else:
+            self._lin = self.traj.linearize(z, np.tile(u_prev, (self.config.n_y, 1)), u_prev)
+            self._lin_u = u_prev.copy()
+        self._t_prepare_us += (time.perf_counter_ns() - t0) / 1e3
+        assert self._lin is not None
         return self._lin
 
     def _solve(self, z: np.ndarray, u_prev: np.ndarray, r: np.ndarray, soft: bool,
@@ -120,21 +126,23 @@ class RTIController(Controller):
 
     def step(self, z: Any, u_prev: Any, reference: Any) -> tuple[np.ndarray, dict[str, Any]]:
         """Feedback for this cycle, then the preparation of the next (timed apart, in the info)."""
-        self._t_prepare_us = 0.0
+        prepared_us, self._t_prepare_us = self._t_prepare_us, 0.0  # done after the previous step
         u, info = super().step(z, u_prev, reference)
-        info["t_prepare_us"] = self._t_prepare_us  # the preparation this cycle's feedback used
-        info["t_feedback_us"] = info["t_step_us"]
+        info["t_prepare_us"] = prepared_us + self._t_prepare_us  # the preparation this cycle's feedback used
+        info["t_feedback_us"] = info["t_step_us"] - self._t_prepare_us  # without a preparation done inside it
         t0 = time.perf_counter_ns()
-        self.prepare(np.asarray(u_prev, dtype=float), u, info["du_full"])
+        self._plan = (self._x0.copy(), np.asarray(u_prev, dtype=float).copy(), info["du_full"])
+        self.prepare(*self._plan[:2], u, info["du_full"])
         self._t_prepare_us = (time.perf_counter_ns() - t0) / 1e3
         return u, info
 
-    def prepare(self, u_prev: np.ndarray, u: np.ndarray, du_plan: np.ndarray | None) -> None:
-        """Preparation for the next cycle: the plan shifted one stage, simulated and linearized."""
+    def prepare(self, x0: np.ndarray, u_prev: np.ndarray, u: np.ndarray, du_plan: np.ndarray | None) -> None:
+        """Preparation for the next cycle: the plan of moves ``du_plan`` made at ``x0`` from u_prev, with u
+        applied, shifted one stage, simulated from the predicted next state and linearized."""
         plan = self.traj.inputs(u_prev, np.zeros(self.n_du) if du_plan is None else du_plan)
         plan[0] = u  # what was applied
         U_bar = self.traj.shifted(plan)
-        x_bar0 = self.model.linearize(self._x0, u)[0]  # the predicted next state
+        x_bar0 = self.model.linearize(x0, u)[0]  # the predicted next state
         self._lin = self.traj.linearize(x_bar0, U_bar, u)
         self._lin_u = u.copy()
 
@@ -183,15 +191,13 @@ class SQPController(Controller):
 
 
 class SQPEvaluator(Protocol):
-    """What the SQP loop needs at one cycle: the QP along the rollout of ``x`` solved, and J_NL, g at ``x``."""
+    """What the SQP loop needs at one cycle: ``trial(x)`` builds the QP along the rollout of ``x`` and returns
+    (J_NL, the nonlinear rows g(x) <= 0) there; ``solve(warm_y)`` solves the QP of the last trial point and
+    returns (its solution, its gradient P x + q at that point, which is J_NL's, the QP if one was built)."""
 
-    def qp_step(self, x: np.ndarray, warm_y: np.ndarray | None) -> tuple[Solution, np.ndarray, QP | None]:
-        """(the QP's solution, the QP's gradient P x + q at x (= J_NL's), the QP if one was built)."""
-        ...
+    def trial(self, x: np.ndarray) -> tuple[float, np.ndarray]: ...
 
-    def evaluate(self, x: np.ndarray) -> tuple[float, np.ndarray]:
-        """(J_NL, the nonlinear rows g(x) <= 0)."""
-        ...
+    def solve(self, warm_y: np.ndarray | None) -> tuple[Solution, np.ndarray, QP | None]: ...
 
 
 class NumpySQPEvaluator:
@@ -202,31 +208,32 @@ class NumpySQPEvaluator:
         self.traj, self.rows, self.session, self.soft = traj, rows, session, soft
         self.x0, self.u_prev, self.R, self.d2, self.margin = x0, u_prev, R, d2, margin
 
-    def qp_step(self, x: np.ndarray, warm_y: np.ndarray | None) -> tuple[Solution, np.ndarray, QP | None]:
-        lin = self.traj.linearize(self.x0, self.traj.inputs(self.u_prev, x), self.u_prev)
-        qp = self.traj.qp(lin, self.x0, self.u_prev, self.R, self.d2, self.margin, self.soft)
-        return self.session.solve(qp, WarmStart(None, warm_y)), qp.P @ x + qp.q, qp
-
-    def evaluate(self, x: np.ndarray) -> tuple[float, np.ndarray]:
+    def trial(self, x: np.ndarray) -> tuple[float, np.ndarray]:
+        self.x = x
         return self.rows.evaluate(self.x0, self.u_prev, self.R, x, self.d2, self.margin)
+
+    def solve(self, warm_y: np.ndarray | None) -> tuple[Solution, np.ndarray, QP | None]:
+        lin = self.traj.linearize(self.x0, self.traj.inputs(self.u_prev, self.x), self.u_prev)
+        qp = self.traj.qp(lin, self.x0, self.u_prev, self.R, self.d2, self.margin, self.soft)
+        return self.session.solve(qp, WarmStart(None, warm_y)), qp.P @ self.x + qp.q, qp
 
 
 def sqp(ev: SQPEvaluator, x: np.ndarray, warm_y: np.ndarray | None, max_iter: int, step_tol: float,
         violation_tol: float) -> tuple[Solution, QP | None]:
     """Gauss-Newton SQP from ``x``; returns (solution with J_NL as objective, the last QP if built)."""
     mu, qp, qp_sol = 0.0, None, None
-    J, g = ev.evaluate(x)
+    J, g = ev.trial(x)
     for it in range(1, max_iter + 1):
-        qp_sol, grad, qp = ev.qp_step(x, warm_y)
+        qp_sol, grad, qp = ev.solve(warm_y)
         if qp_sol.status != SOLVED or qp_sol.x is None:
             return Solution(None, qp_sol.status if qp_sol.status != SOLVED else ERROR, iterations=it,
                             message=f"SQP iteration {it}: QP {qp_sol.status} {qp_sol.message}".strip()), qp
         p = qp_sol.x - x
         if qp_sol.y is not None:
-            mu = max(mu, 1.1 * float(np.max(qp_sol.y, initial=0.0)) + 1e-6)
+            mu = max(mu, 1.1 * float(qp_sol.y.max(initial=0.0)) + 1e-6)
         t, J, g, x = _line_search(ev, x, p, J, g, float(grad @ p), mu)
         warm_y = qp_sol.y
-        if np.max(np.abs(p)) <= step_tol * (1.0 + np.max(np.abs(x))) and g.max(initial=0.0) <= violation_tol:
+        if np.abs(p).max() <= step_tol * (1.0 + np.abs(x).max()) and g.max(initial=0.0) <= violation_tol:
             return _sqp_solution(x, SOLVED, it, J, qp_sol, violation_tol), qp
     assert qp_sol is not None
     return _sqp_solution(x, MAX_ITER, max_iter, J, qp_sol, violation_tol, "SQP iteration limit"), qp
@@ -235,13 +242,13 @@ def sqp(ev: SQPEvaluator, x: np.ndarray, warm_y: np.ndarray | None, max_iter: in
 def _line_search(ev: SQPEvaluator, x: np.ndarray, p: np.ndarray, J: float, g: np.ndarray, slope_J: float,
                  mu: float) -> tuple[float, float, np.ndarray, np.ndarray]:
     """Armijo backtracking on phi = J + mu |g+|_1 along p; returns (t, J, g, x) at the accepted point."""
-    phi = J + mu * float(np.maximum(g, 0.0).sum())
-    slope = slope_J - mu * float(np.maximum(g, 0.0).sum())  # directional derivative of phi (linearized rows hold)
+    viol = float(np.maximum(g, 0.0).sum()) if g.size else 0.0
+    phi, slope = J + mu * viol, slope_J - mu * viol  # directional derivative of phi (the linearized rows hold)
     t = 1.0
     while True:
         x_t = x + t * p
-        J_t, g_t = ev.evaluate(x_t)
-        phi_t = J_t + mu * float(np.maximum(g_t, 0.0).sum())
+        J_t, g_t = ev.trial(x_t)
+        phi_t = J_t + mu * float(np.maximum(g_t, 0.0).sum()) if g_t.size else J_t
         # accepted on sufficient decrease, or when no decrease is measurable above round-off
         if phi_t <= phi + 1e-4 * t * min(slope, 0.0) or -slope <= ROUND_OFF * max(1.0, abs(phi)) or t < 1e-6:
             return t, J_t, g_t, x_t
