@@ -116,7 +116,7 @@ NMPC_METHOD = Method(
 
 
 #: Methods that are not QP solvers (every registered QP solver is a method by itself).
-OTHER_MODULES: tuple[str, ...] = ()  # extension modules with register(registry), e.g. RTI controllers
+OTHER_MODULES: tuple[str, ...] = ("hcci_mpc.bench.realtime_methods",)  # modules with register(registry)
 OTHER_METHODS: Registry[Method] = Registry("method", modules=OTHER_MODULES)
 OTHER_METHODS.register(NMPC, NMPC_METHOD)
 

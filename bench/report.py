@@ -171,6 +171,37 @@ def _plants_table(hdr: dict[str, Any]) -> list[str]:
     return lines + [""]
 
 
+REALTIME_PREFIXES = ("rti-", "sqp-", "compiled-")
+
+
+def _realtime_section(rows: list[dict[str, Any]], hdr: dict[str, Any]) -> list[str]:
+    """The real-time controllers (step = feedback phase, preparation apart) and the compiled code's footprint."""
+    rt = [r for r in rows if r["setting"] == "default" and r["method"].startswith(REALTIME_PREFIXES)]
+    comp = hdr.get("compiled") or {}
+    if not rt and not comp.get("libraries"):
+        return []
+    lines = ["## Real-time controllers", "",
+             "Step = `controller.step` (for RTI its feedback phase; the preparation for the next cycle is timed apart).", "",
+             "| method | case | plant | step median [us] | step p99 [us] | preparation median [us] | J_NL subopt median | p95 | max |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for r in rt:
+        sn = r["subopt_nl"]
+        lines.append(f"| {r['method']} | {r['case']} | {r['plant']} | {r['step_us']['median']:.1f} | {r['step_us']['p99']:.1f} | "
+                     f"{_g(r.get('prepare_us') or {}, 'median', 0.0):.1f} | {_fmt(_g(sn, 'median'))} | {_fmt(_g(sn, 'p95'))} | "
+                     f"{_fmt(_g(sn, 'max'))} |")
+    if comp:
+        lines += ["", "Compiled code: " + (f"{comp.get('version', '')} ({comp.get('compiler', '')}), flags `{comp.get('flags', '')}`"
+                                           if comp.get("available") else str(comp.get("note") or comp.get("reason"))), ""]
+    libs = comp.get("libraries") or []
+    if libs:
+        lines += ["| library | compile [s] | cached | size [bytes] | function: work memory [bytes] / instructions |",
+                  "|---|---|---|---|---|"]
+        for lib in libs:
+            per = ", ".join(f"{n}: {f['work_bytes']} / {f['instructions']}" for n, f in lib["functions"].items())
+            lines.append(f"| {lib['library']} | {lib['compile_s']:.2f} | {lib['cached']} | {lib['library_bytes']} | {per} |")
+    return lines + [""]
+
+
 def _multistart_text(hdr: dict[str, Any]) -> list[str]:
     ms = hdr.get("multistart", [])
     if not ms:
@@ -246,7 +277,8 @@ def write_report(out: Path | str) -> Path:
     best = best_qp_method(rows)
     lines = _intro(hdr) + _verdict(rows, hdr) + _summary_table(rows, hdr)
     lines += ["", f"Best QP method (lowest p99 step time among truthful, exact-to-1e-4 defaults): **{best}**.", ""]
-    lines += _multistart_text(hdr) + _plants_table(hdr) + _defaults_table(rows) + _plots_section(out, rows, hdr, best)
+    lines += _realtime_section(rows, hdr) + _multistart_text(hdr) + _plants_table(hdr) + _defaults_table(rows)
+    lines += _plots_section(out, rows, hdr, best)
     path = out / "report.md"
     atomic_write_text(path, "\n".join(lines) + "\n")
     return path

@@ -43,7 +43,7 @@ ROW_FIELDS = [
     "IMEP", "CA50", "Pmax", "Rmax", "torque", "lambda", "FM_prev", "EVC_prev", "SOI_prev", "IMEP_ref", "CA50_ref",
     "dFM", "dEVC", "dSOI", "J_NL", "J_NL_star", "J_QP", "J_QP_star", "subopt_qp", "subopt_nl", "lin_loss",
     "solver_inexactness", "violation", "nl_violation", "first_move_err_FM", "first_move_err_EVC", "first_move_err_SOI",
-    "status", "truthful", "iterations", "solve_us", "step_us", "kernel_us", "exact_status",
+    "status", "truthful", "iterations", "solve_us", "step_us", "prepare_us", "kernel_us", "exact_status",
     "key_hash",  # the group's settings key (its full text is in the group's summary row, "key")
 ]
 
@@ -105,6 +105,7 @@ def summarize(rows: list[dict], budget_ms: float) -> dict:
         "truthful_rate": float(np.mean(col("truthful"))),
         "iterations": stats(col("iterations")),
         "solve_us": time_stats(solve), "step_us": ts,
+        "prepare_us": time_stats(np.array([r.get("prepare_us", 0.0) for r in rows], dtype=float)),
         "budget_share": ts["p99"] / (CYCLE_BUDGET_MS * 1e3),
         "deadline_misses": {"48ms": int(np.sum(step > CYCLE_BUDGET_MS * 1e3)),
                             f"{budget_ms:g}ms": int(np.sum(step > budget_ms * 1e3))},

@@ -38,6 +38,8 @@ import numpy as np
 from hcci_mpc import __version__
 from hcci_mpc.cases import get_case
 from hcci_mpc.closed_loop import ClosedLoopResult, horizon_windows, run_closed_loop
+from hcci_mpc.codegen import compiler_status
+from hcci_mpc.compiled import libraries_built
 from hcci_mpc.condense import LinearizedQP
 from hcci_mpc.elm import ELM
 from hcci_mpc.io import atomic_write_npz, write_json
@@ -329,6 +331,8 @@ def cycle_row(key: GroupKey, k: int, ref: dict[str, np.ndarray], qp: QP, sol: So
     accurate = np.isfinite(sub_qp) and viol <= TRUTH_VIOLATION and sub_qp <= TRUTH_SUBOPT
     if judged_on_nlp:
         accurate = np.isfinite(sub_nl) and nl_viol <= TRUTH_VIOLATION and sub_nl <= TRUTH_SUBOPT
+    elif "verified" in sol.extras:  # a controller (RTI) solves its own QP: its claim is judged by its own check
+        accurate = bool(sol.extras["verified"])
     fm = np.abs(du[:3] - ref["du_nl"][k][:3]) if sol.x is not None else np.full(3, np.nan)
     exact = ref["exact_status"][k] if "exact_status" in ref else SOLVED
     return {
@@ -343,7 +347,8 @@ def cycle_row(key: GroupKey, k: int, ref: dict[str, np.ndarray], qp: QP, sol: So
         "violation": viol, "nl_violation": nl_viol,
         **{f"first_move_err_{n}": float(e) for n, e in zip(INPUT_NAMES, fm)},
         "status": sol.status, "truthful": int(not (sol.status == SOLVED and not accurate)),
-        "iterations": int(sol.iterations), "solve_us": sol.solve_time * 1e6, "step_us": step_us, "kernel_us": kernel_us,
+        "iterations": int(sol.iterations), "solve_us": sol.solve_time * 1e6, "step_us": step_us,
+        "prepare_us": float(sol.extras.get("t_prepare_us", 0.0)), "kernel_us": kernel_us,
         "exact_status": str(exact),
     }
 
@@ -445,4 +450,14 @@ def run_bench(model: ELM, out: Path, st: BenchSettings, quiet: bool = False) -> 
                               for k, _ in todo})
         hdr["multistart"] = [json.loads(p.read_text()) for p in multistarts if p.exists()]
         hdr["plant_info"] = plant_info(model, sorted({k.plant for k, _ in todo}))
+        hdr["compiled"] = compiled_info()
         return assemble(out, hdr, groups)
+
+
+def compiled_info() -> dict[str, Any]:
+    """The compiler (or why the compiled methods ran their numpy twins) and the libraries this run built or
+    loaded: compile time [s] (0 when cached), static work memory [bytes], instruction counts, library size."""
+    status = compiler_status()
+    if not status["available"]:
+        status["note"] = "no C compiler: the compiled-* methods ran their numpy twins"
+    return {**status, "libraries": libraries_built()}

@@ -29,11 +29,11 @@ from .codegen import CFunction, Library, build_library
 from .condense import QPBuilder
 from .controller import Attempt, Controller
 from .elm import ELM
+from .ltv import TrajectoryQP
 from .mpc_config import MPCConfig
 from .qp import QP, SOLVED, BufferSession, BufferSessionFactory, Solution, WarmStart, _dual_shift_index
 from .qp_symbolic import SymbolicQP
-from .ltv import TrajectoryQP
-from .rti import sqp
+from .rti import check_embedding, sqp
 from .signals import CYCLE_BUDGET_MS
 
 COMMON = lambda S: [S.verify(False), S.verify(True)]  # noqa: E731
@@ -107,6 +107,9 @@ class _BufferQP:
 
 class _Compiled(Controller):
     """Shared: buffers per problem (hard, soft), verification on the buffers, shifted warm starts."""
+
+    lib: Library  # the generated functions (set by the subclass before reset)
+    _ok_flag: np.ndarray  # 1.0 when this cycle's inputs passed the check computed in C
 
     def __init__(self, model: ELM, config: MPCConfig, solver: BufferSessionFactory, keep_qp: bool,
                  warm_start: bool, budget_ms: float) -> None:
@@ -249,9 +252,10 @@ class CompiledLinearMPC(_Compiled):
 class CompiledRTI(_Compiled):
     """SQP-RTI with preparation and feedback in generated C (twin of :class:`~hcci_mpc.rti.RTIController`)."""
 
-    def __init__(self, model: ELM, config: MPCConfig, solver: BufferSessionFactory, *, keep_qp: bool = False,
-                 warm_start: bool = True, budget_ms: float = CYCLE_BUDGET_MS) -> None:
+    def __init__(self, model: ELM, config: MPCConfig, solver: BufferSessionFactory, *, embedding: str = "measurement",
+                 keep_qp: bool = False, warm_start: bool = True, budget_ms: float = CYCLE_BUDGET_MS) -> None:
         super().__init__(model, config, solver, keep_qp, warm_start, budget_ms)
+        self.embedding = check_embedding(embedding)
         self.lib = library(model, config, "ltv")
         self._held = np.zeros((config.n_y, len(config.u_min)))
         self._cum = TrajectoryQP(model, config).cum  # u_j = u(k-1) + cum[j] @ dU
@@ -288,6 +292,10 @@ class CompiledRTI(_Compiled):
 
     def _ensure_prepared(self, z: np.ndarray, u_prev: np.ndarray) -> None:
         """As RTIController: prepared for this u(k-1), or the last plan again with it, or (first) at z held."""
+        if self.embedding == "measurement" and self._plan is not None:  # along the shifted plan, from z (feedback)
+            U_bar = self._plan_inputs(self._plan[1], u_prev, self._plan[2])
+            self._linearize(z, np.vstack([U_bar[1:], U_bar[-1:]]), u_prev)
+            return
         if self._lin_u is None or not np.array_equal(self._lin_u, u_prev):
             t0 = time.perf_counter_ns()
             if self._plan is not None:
@@ -326,14 +334,19 @@ class CompiledRTI(_Compiled):
         info["t_feedback_us"] = info["t_step_us"] - self._t_prepare_us  # without a preparation done inside it
         t0 = time.perf_counter_ns()
         self._plan = (self._x0.copy(), u_prev.copy(), info["du_full"])
-        self._prepare(*self._plan[:2], u, info["du_full"])
+        if self.embedding == "prediction":
+            self._prepare(*self._plan[:2], u, info["du_full"])
         self._t_prepare_us = (time.perf_counter_ns() - t0) / 1e3
         return u, info
 
-    def _prepare(self, x0: np.ndarray, u_prev: np.ndarray, u: np.ndarray, du: np.ndarray | None) -> None:
-        """The plan of moves ``du`` from u_prev, u applied, shifted one stage; linearized from x_bar0 = f(x0, u)."""
+    def _plan_inputs(self, u_prev: np.ndarray, u: np.ndarray, du: np.ndarray | None) -> np.ndarray:
         plan = u_prev + self._cum @ (np.zeros(self.n_du) if du is None else du)
         plan[0] = u
+        return plan
+
+    def _prepare(self, x0: np.ndarray, u_prev: np.ndarray, u: np.ndarray, du: np.ndarray | None) -> None:
+        """The plan of moves ``du`` from u_prev, u applied, shifted one stage; linearized from x_bar0 = f(x0, u)."""
+        plan = self._plan_inputs(u_prev, u, du)
         f = self._f
         f.inputs[0][:] = x0
         f.inputs[1][:] = u

@@ -14,9 +14,9 @@ one stage for a warm start.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from functools import lru_cache
-from collections.abc import Callable
 from typing import Any, Protocol
 
 import numpy as np

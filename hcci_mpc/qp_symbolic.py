@@ -70,7 +70,7 @@ class SymbolicQP:
     def assemble_vec(self, b: QPBuilder, free: Any, Su: Any, u_prev: Any, R: Any, d2: Any, margin: Any) -> tuple[Any, Any, Any]:
         """(q, h, const) from the free response (mirrors QPBuilder.assemble)."""
         ca = _ca()
-        c, nd, sig = self.config, b.n_du, b._sig
+        c, sig = self.config, b._sig
         if self.offset:
             free = free + ca.repmat(d2[sig.tolist()], c.n_y, 1)
         Uc = Su[b._track_rows.tolist(), :]

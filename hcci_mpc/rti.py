@@ -23,6 +23,7 @@ import numpy as np
 
 from .controller import Attempt, Controller, SessionFactory
 from .elm import ELM
+from .exceptions import InputRangeError
 from .ltv import Linearization, TrajectoryQP
 from .mpc_config import MPCConfig
 from .qp import ERROR, MAX_ITER, QP, SOLVED, Solution, WarmStart
@@ -69,12 +70,29 @@ class NonlinearRows:
         return J, (np.concatenate(g) if g else np.zeros(0))
 
 
-class RTIController(Controller):
-    """SQP-RTI: one QP per cycle along the shifted previous plan (preparation after the step)."""
+EMBEDDINGS = ("measurement", "prediction")
 
-    def __init__(self, model: ELM, config: MPCConfig, solver: SessionFactory, *, keep_qp: bool = False,
-                 warm_start: bool = True, budget_ms: float = CYCLE_BUDGET_MS) -> None:
+
+def check_embedding(embedding: str) -> str:
+    if embedding not in EMBEDDINGS:
+        raise InputRangeError(f"RTI embedding must be one of {list(EMBEDDINGS)}, got {embedding!r}")
+    return embedding
+
+
+class RTIController(Controller):
+    """SQP-RTI: one QP per cycle along the shifted previous plan.
+
+    ``embedding="measurement"`` (default): the shifted plan is simulated and linearized from the measured
+    state in the feedback phase (one QP per cycle at the measurement; the preparation is only the shift).
+    ``"prediction"``: the classic split, linearized from the predicted state x_bar0 = f(x(k-1), u(k-1))
+    after the step, the feedback embedding z(k) - x_bar0 linearly. Measured on the bench's case-2 states
+    with the paper's noise: measurement 2.3e-6 median J_NL suboptimality, prediction 4.6e-4 (the noise
+    makes z(k) - x_bar0 large enough for the linear embedding to cost accuracy)."""
+
+    def __init__(self, model: ELM, config: MPCConfig, solver: SessionFactory, *, embedding: str = "measurement",
+                 keep_qp: bool = False, warm_start: bool = True, budget_ms: float = CYCLE_BUDGET_MS) -> None:
         super().__init__(config, model.n_outputs_, warm_start=warm_start, keep_qp=keep_qp, budget_ms=budget_ms)
+        self.embedding = check_embedding(embedding)
         self.model, self.session_factory = model, solver
         self._setup_observer(model)
         self.traj = TrajectoryQP(model, config)
@@ -91,6 +109,10 @@ class RTIController(Controller):
     def _linearization(self, z: np.ndarray, u_prev: np.ndarray) -> Linearization:
         """The prepared one if it was prepared for this u(k-1); if another input was applied, the last plan
         prepared again with it; on the first cycle, at the measurement with the input held."""
+        if self.embedding == "measurement" and self._plan is not None:  # along the shifted plan, from z
+            self._lin = self.traj.linearize(z, self.traj.shifted(self._plan_inputs(self._plan[1], u_prev, self._plan[2])),
+                                            u_prev)
+            return self._lin
         if self._lin is not None and self._lin_u is not None and np.array_equal(self._lin_u, u_prev):
             return self._lin
         t0 = time.perf_counter_ns()
@@ -132,16 +154,21 @@ class RTIController(Controller):
         info["t_feedback_us"] = info["t_step_us"] - self._t_prepare_us  # without a preparation done inside it
         t0 = time.perf_counter_ns()
         self._plan = (self._x0.copy(), np.asarray(u_prev, dtype=float).copy(), info["du_full"])
-        self.prepare(*self._plan[:2], u, info["du_full"])
+        if self.embedding == "prediction":
+            self.prepare(*self._plan[:2], u, info["du_full"])
         self._t_prepare_us = (time.perf_counter_ns() - t0) / 1e3
         return u, info
+
+    def _plan_inputs(self, u_prev: np.ndarray, u: np.ndarray, du_plan: np.ndarray | None) -> np.ndarray:
+        """The inputs of the last plan (moves ``du_plan`` from u_prev) with the input u actually applied first."""
+        plan = self.traj.inputs(u_prev, np.zeros(self.n_du) if du_plan is None else du_plan)
+        plan[0] = u
+        return plan
 
     def prepare(self, x0: np.ndarray, u_prev: np.ndarray, u: np.ndarray, du_plan: np.ndarray | None) -> None:
         """Preparation for the next cycle: the plan of moves ``du_plan`` made at ``x0`` from u_prev, with u
         applied, shifted one stage, simulated from the predicted next state and linearized."""
-        plan = self.traj.inputs(u_prev, np.zeros(self.n_du) if du_plan is None else du_plan)
-        plan[0] = u  # what was applied
-        U_bar = self.traj.shifted(plan)
+        U_bar = self.traj.shifted(self._plan_inputs(u_prev, u, du_plan))
         x_bar0 = self.model.linearize(x0, u)[0]  # the predicted next state
         self._lin = self.traj.linearize(x_bar0, U_bar, u)
         self._lin_u = u.copy()

@@ -18,8 +18,8 @@ from typing import Any
 
 import numpy as np
 
-from hcci_mpc.qp import ERROR, QP, SOLVED, BufferSession, BufferSessionFactory, Solution, SolverSession, WarmStart
 from hcci_mpc.exceptions import InputRangeError
+from hcci_mpc.qp import ERROR, QP, SOLVED, BufferSession, BufferSessionFactory, Solution, SolverSession, WarmStart
 
 from .ladders import EXACT, Ladder
 

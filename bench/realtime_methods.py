@@ -1,0 +1,113 @@
+"""Real-time controllers as bench methods: RTI and SQP (numpy), and the compiled (generated C) controllers.
+
+Their state solver is the controller itself, stepped through ``controller.step`` on the common states
+in order (as in its loop: its plan, warm starts and preparation carry over), so the timing is what a
+control engineer would measure: the step (for RTI the feedback phase; its preparation in
+``prepare_us``). The QP metrics use the paper's QP at the same state (built outside the timed step).
+
+The compiled methods need a C compiler; without one they run their numpy twin and the bench header
+says so (``compiled.available``), never a crash.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+from hcci_mpc import solvers
+from hcci_mpc.codegen import CompilerUnavailable, compiler_status
+from hcci_mpc.compiled import CompiledLinearMPC, CompiledRTI, CompiledSQP
+from hcci_mpc.condense import LinearizedQP
+from hcci_mpc.controller import Controller, solve_budget_s
+from hcci_mpc.elm import ELM
+from hcci_mpc.mpc import LinearMPC
+from hcci_mpc.mpc_config import MPCConfig
+from hcci_mpc.qp import QP, Solution
+from hcci_mpc.registry import Registry
+from hcci_mpc.rti import RTIController, SQPController
+from hcci_mpc.solvers.ladders import EXACT, Ladder
+
+from .methods import Method
+
+ControllerMaker = Callable[[ELM, MPCConfig, dict[str, Any]], Controller]
+SQP_LADDER = Ladder(tuple((f"iter{k}", {"max_iter": k}) for k in (1, 2, 3, 5)), ("iter1", "iter3"))
+
+
+class ControllerStateSolver:
+    """A controller stepped on the bench's states; its info becomes the row's solution and timings."""
+
+    def __init__(self, model: ELM, config: MPCConfig, make: Callable[[], Controller]) -> None:
+        self.qp_at = LinearizedQP(model, config)
+        self.make = make
+        self.reset()
+
+    def reset(self) -> None:
+        self.controller = self.make()
+
+    def solve_at(self, z: np.ndarray, u_prev: np.ndarray, R: np.ndarray) -> tuple[QP, Solution, float]:
+        _, info = self.controller.step(z, u_prev, R)
+        qp = self.qp_at.build(z, u_prev, R)  # for the QP metrics, outside the timed step
+        x = None if info["du_full"] is None else np.concatenate([info["du_full"], np.zeros(qp.n - len(info["du_full"]))])
+        sol = Solution(x, info["status"], iterations=int(info["iterations"]), solve_time=info["t_solve_us"] / 1e6,
+                       primal_tol=info["primal_tol"],
+                       extras={"t_prepare_us": info.get("t_prepare_us", 0.0), "verified": bool(info["verified"])})
+        return qp, sol, float(info.get("t_feedback_us", info["t_step_us"]))
+
+
+def _daqp_sessions() -> Any:
+    return solvers.get("daqp-direct").session_factory(budget_s=solve_budget_s())
+
+
+def _daqp_buffers() -> Any:
+    return solvers.get("daqp-direct").buffer_session_factory()
+
+
+def _compiled_or_twin(compiled: ControllerMaker, twin: ControllerMaker) -> ControllerMaker:
+    """The compiled controller; its numpy twin where no C compiler works (the header says so)."""
+    def make(model: ELM, cfg: MPCConfig, settings: dict[str, Any]) -> Controller:
+        try:
+            return compiled(model, cfg, settings)
+        except CompilerUnavailable:
+            return twin(model, cfg, settings)
+    return make
+
+
+MAKERS: dict[str, tuple[ControllerMaker, Ladder, str]] = {
+    "rti-daqp": (lambda mo, c, s: RTIController(mo, c, _daqp_sessions(), **s), EXACT,
+                 "SQP-RTI along the shifted plan, one DAQP QP per cycle (numpy)"),
+    "rti-split-daqp": (lambda mo, c, s: RTIController(mo, c, _daqp_sessions(), embedding="prediction", **s), EXACT,
+                       "SQP-RTI, classic split: prepared at the predicted state, z embedded linearly (numpy)"),
+    "sqp-daqp": (lambda mo, c, s: SQPController(mo, c, _daqp_sessions(), **s), SQP_LADDER,
+                 "Gauss-Newton SQP to convergence, merit line search, DAQP (numpy)"),
+    "compiled-daqp": (_compiled_or_twin(lambda mo, c, s: CompiledLinearMPC(mo, c, _daqp_buffers(), **s),
+                                        lambda mo, c, s: LinearMPC(mo, c, _daqp_sessions(), **s)), EXACT,
+                      "the paper's QP data in generated C, DAQP on preallocated buffers"),
+    "compiled-rti-daqp": (_compiled_or_twin(lambda mo, c, s: CompiledRTI(mo, c, _daqp_buffers(), **s),
+                                            lambda mo, c, s: RTIController(mo, c, _daqp_sessions(), **s)), EXACT,
+                          "SQP-RTI, preparation and feedback in generated C, DAQP on buffers"),
+    "compiled-rti-split-daqp": (_compiled_or_twin(
+        lambda mo, c, s: CompiledRTI(mo, c, _daqp_buffers(), embedding="prediction", **s),
+        lambda mo, c, s: RTIController(mo, c, _daqp_sessions(), embedding="prediction", **s)), EXACT,
+        "SQP-RTI, classic split in generated C: preparation after the step, feedback = q, h and the solve"),
+    "compiled-sqp-daqp": (_compiled_or_twin(lambda mo, c, s: CompiledSQP(mo, c, _daqp_buffers(), **s),
+                                            lambda mo, c, s: SQPController(mo, c, _daqp_sessions(), **s)), SQP_LADDER,
+                          "Gauss-Newton SQP, every QP and evaluation in generated C, DAQP on buffers"),
+}
+
+
+def _method(name: str, make: ControllerMaker, ladder: Ladder) -> Method:
+    return Method(name, ladder, lambda model, cfg, settings: ControllerStateSolver(model, cfg, lambda: make(model, cfg, settings)),
+                  lambda model, cfg: make(model, cfg, {}), judged_on_nlp=name.startswith(("sqp", "compiled-sqp")),
+                  distributions=("casadi", "daqp"))
+
+
+def compiled_header() -> dict[str, Any]:
+    """For the bench header: the compiler (or why there is none)."""
+    return compiler_status()
+
+
+def register(reg: Registry[Method]) -> None:
+    for name, (make, ladder, _description) in MAKERS.items():
+        reg.register(name, _method(name, make, ladder))
