@@ -161,8 +161,8 @@ class _Compiled(Controller):
         t1 = time.perf_counter_ns()
         sol = buf.session.solve(None if warm is None else warm.y)
         t2 = time.perf_counter_ns()
-        if sol.x is None or sol.status != SOLVED or sol.y is None:
-            return None
+        if sol.x is None or sol.status != SOLVED or sol.y is None or sol.x.shape != buf.q.shape or sol.y.shape != buf.h.shape:
+            return None  # the shared path handles it (and a misshaped answer becomes an error status there)
         vf = self._verify[False]
         vf.inputs[0][:] = sol.x
         vf.inputs[1][:] = sol.y

@@ -248,7 +248,8 @@ class SymbolicQP:
         n, m_rows, nd, mm = b.n_vars, b.n_rows, b.n_du, self.m
         x, y, P, Gt = ca.SX.sym("x", n), ca.SX.sym("y", m_rows), ca.SX.sym("P", n, n), ca.SX.sym("Gt", n, m_rows)
         q, h, const, u_prev = ca.SX.sym("q", n), ca.SX.sym("h", m_rows), ca.SX.sym("const"), ca.SX.sym("u_prev", mm)
-        res = ca.fmax(0, ca.mmax(ca.mtimes(Gt.T, x) - h))
+        finite = ca.fabs(ca.sum1(x)) < 1e300  # NaN or inf anywhere in x makes the residual inf (fmax drops NaN)
+        res = ca.if_else(finite, ca.fmax(0, ca.mmax(ca.mtimes(Gt.T, x) - h)), ca.inf)
         Px = ca.mtimes(P, x)
         xPx, qx = ca.dot(x, Px), ca.dot(q, x)
         du = x[:nd]
