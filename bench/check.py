@@ -1,7 +1,8 @@
 """CI timing-regression check: ``hcci-mpc bench --check BASELINE`` / ``--update-baseline BASELINE``.
 
 The baseline stores, per (method, setting), the **timing ratio** median(solve_us) /
-median(kernel_us), where the calibration kernel (a fixed small solve of the QP's size) is timed
+median(kernel_us) (for the real-time controllers, ``rti-*``, ``sqp-*``, ``compiled-*``, median(step_us) /
+median(kernel_us): their cost is the generated code around the solve), where the calibration kernel (a fixed small solve of the QP's size) is timed
 in the same loop, cycle by cycle, interleaved with the solver; the ratio is the geometric mean
 over the quick bench's cases. It also stores the deterministic counters per (case, plant,
 method, setting): median iterations, status counts and the median QP suboptimality.
@@ -35,6 +36,8 @@ ITER_TOL_REL, ITER_TOL_ABS = 0.2, 2  # median iterations
 STATUS_TOL = 0.02  # share of cycles whose status may change
 SUBOPT_TOL_ABS, SUBOPT_TOL_REL = 1e-6, 0.5  # median QP suboptimality
 TIMING_FAIL, COUNTER_FAIL = 3, 4
+#: Controllers timed as a whole step (their cost is the generated C around the solve, not the solve alone).
+STEP_TIMED = ("rti-", "sqp-", "compiled-")
 
 
 def extract(summary: dict) -> dict:
@@ -43,8 +46,9 @@ def extract(summary: dict) -> dict:
     counters = {}
     for r in summary["rows"]:
         key = f"{r['method']}|{r['setting']}"
-        if r.get("solve_ratio"):
-            ratios.setdefault(key, []).append(r["solve_ratio"])
+        ratio = r.get("step_ratio") if r["method"].startswith(STEP_TIMED) else r.get("solve_ratio")
+        if ratio:
+            ratios.setdefault(key, []).append(ratio)
         counters[f"case{r['case']}|{r['plant']}|{key}"] = {
             "iterations_median": r["iterations"]["median"],
             "status_counts": r["status_counts"],

@@ -112,6 +112,7 @@ def summarize(rows: list[dict], budget_ms: float) -> dict:
         "status_counts": status_counts,
         "kernel_us": kernel,
         "solve_ratio": float(np.median(solve)) / kernel if kernel > 0 else None,
+        "step_ratio": float(np.median(step)) / kernel if kernel > 0 else None,
     }
 
 
