@@ -64,6 +64,33 @@ def _daqp_buffers() -> Any:
     return solvers.get("daqp-direct").buffer_session_factory()
 
 
+SOLVER_SETTINGS = ("fixed_iterations", "max_iter")
+DUAL_LADDER = Ladder(tuple((f"K{k}", {"fixed_iterations": k}) for k in (5, 10, 20, 50, 100, 200)), ("K10", "K50"))
+
+
+def _ctrl(settings: dict[str, Any]) -> dict[str, Any]:
+    """The controller's own settings (the rest go to its solver)."""
+    return {k: v for k, v in settings.items() if k not in SOLVER_SETTINGS}
+
+
+def _solver_settings(name: str, settings: dict[str, Any]) -> dict[str, Any]:
+    out = {k: v for k, v in settings.items() if k in SOLVER_SETTINGS}
+    backend = solvers.get(name)
+    if "fixed_iterations" not in out and backend.time_limit is not None:
+        out.update(backend.time_limit(solve_budget_s()))
+    return out
+
+
+def _buffers(name: str, settings: dict[str, Any]) -> Any:
+    return solvers.get(name).buffer_session_factory(**_solver_settings(name, settings))
+
+
+def _sessions(name: str, settings: dict[str, Any]) -> Any:
+    """The numpy twin's sessions: the same settings, the C's step bound and no polishing (what the C runs)."""
+    twin = {"lipschitz": "trace16", **({"polish": False, "detect_infeasible": False} if name == "dual-gradient-fast" else {})}
+    return solvers.get(name).session_factory(**twin, **_solver_settings(name, settings))
+
+
 def _compiled_or_twin(compiled: ControllerMaker, twin: ControllerMaker) -> ControllerMaker:
     """The compiled controller; its numpy twin where no C compiler works (the header says so)."""
     def make(model: ELM, cfg: MPCConfig, settings: dict[str, Any]) -> Controller:
@@ -84,6 +111,14 @@ MAKERS: dict[str, tuple[ControllerMaker, Ladder, str]] = {
     "compiled-daqp": (_compiled_or_twin(lambda mo, c, s: CompiledLinearMPC(mo, c, _daqp_buffers(), **s),
                                         lambda mo, c, s: LinearMPC(mo, c, _daqp_sessions(), **s)), EXACT,
                       "the paper's QP data in generated C, DAQP on preallocated buffers"),
+    "compiled-dual-fast": (_compiled_or_twin(
+        lambda mo, c, s: CompiledLinearMPC(mo, c, _buffers("compiled-dual-gradient-fast", s), **_ctrl(s)),
+        lambda mo, c, s: LinearMPC(mo, c, _sessions("dual-gradient-fast", s), **_ctrl(s))), DUAL_LADDER,
+        "the paper's QP data and the improved dual gradient method, both generated C, on buffers"),
+    "compiled-dual-paper": (_compiled_or_twin(
+        lambda mo, c, s: CompiledLinearMPC(mo, c, _buffers("compiled-dual-gradient-paper", s), **_ctrl(s)),
+        lambda mo, c, s: LinearMPC(mo, c, _sessions("dual-gradient-paper", s), **_ctrl(s))), EXACT,
+        "the paper's QP data and the paper's dual gradient method, both generated C, on buffers"),
     "compiled-rti-daqp": (_compiled_or_twin(lambda mo, c, s: CompiledRTI(mo, c, _daqp_buffers(), **s),
                                             lambda mo, c, s: RTIController(mo, c, _daqp_sessions(), **s)), EXACT,
                           "SQP-RTI, preparation and feedback in generated C, DAQP on buffers"),

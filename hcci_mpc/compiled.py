@@ -69,7 +69,7 @@ class _BufferQP:
         self.P, self.Gt, self.q, self.h, self.const = np.zeros(n * n), np.zeros(n * m), np.zeros(n), np.zeros(m), np.zeros(1)
         self.G = self.Gt.reshape(m, n)  # G' column-major = G row-major: a view
         self.P2 = self.P.reshape(n, n)
-        self.session: BufferSession = solver(self.P2, self.G, self.q, self.h)
+        self.session: BufferSession = solver(self.P2, self.G, self.q, self.h, blocks=builder.blocks, n_du=builder.n_du)
         self.dual_shift = _dual_shift_index(builder.blocks, m)
         nd, mm = builder.n_du, len(builder.config.u_min)
         self.primal_shift = np.concatenate([np.arange(mm, nd), np.arange(nd - mm, nd), np.arange(nd, n)])

@@ -181,8 +181,9 @@ class BufferSession(Protocol):
     def solve(self, warm_y: np.ndarray | None = None) -> Solution: ...
 
 
-#: Makes a buffer session: ``factory(P, G, q, h)`` (the buffers are views, never copied).
-BufferSessionFactory = Callable[[np.ndarray, np.ndarray, np.ndarray, np.ndarray], BufferSession]
+#: Makes a buffer session: ``factory(P, G, q, h, blocks=..., n_du=...)`` (the buffers are views, never
+#: copied; ``blocks`` and ``n_du`` describe the QP's rows and variables as in :class:`QP`).
+BufferSessionFactory = Callable[..., BufferSession]
 
 
 @lru_cache(maxsize=64)

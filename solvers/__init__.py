@@ -30,6 +30,7 @@ MODULES = (
     "dual_gradient_paper",
     "dual_gradient_fast",
     "daqp_direct",
+    "compiled_dual",
     "osqp_direct",
     "qpsolvers_backend",
     "casadi_conic",

@@ -134,7 +134,7 @@ class Backend:
         if self.buffer_session is None:
             raise InputRangeError(f"solver {self.name!r} cannot solve on preallocated buffers (compiled controllers need one that can)")
         cls = self.buffer_session
-        return lambda P, G, q, h: _GuardedBufferSession(self.name, cls(P, G, q, h, **settings))
+        return lambda P, G, q, h, **layout: _GuardedBufferSession(self.name, cls(P, G, q, h, **layout, **settings))
 
     def __repr__(self) -> str:
         return f"Backend({self.name!r})"

@@ -56,7 +56,8 @@ class BufferSession:
     """DAQP through its Python API on the caller's preallocated buffers (no copies on our side; DAQP's
     wrapper allocates its result arrays and sets its workspace up per call: about 3 us here)."""
 
-    def __init__(self, P: np.ndarray, G: np.ndarray, q: np.ndarray, h: np.ndarray, **settings: Any) -> None:
+    def __init__(self, P: np.ndarray, G: np.ndarray, q: np.ndarray, h: np.ndarray, *, blocks: Any = (),
+                 n_du: int | None = None, **settings: Any) -> None:
         import daqp
 
         self._solve = daqp.solve

@@ -34,6 +34,7 @@ from hcci_mpc.registry import Registry
 
 from .base import Backend
 from .ladders import iteration_ladder
+from .lipschitz import trace_power_bound
 
 NAME = "dual-gradient-fast"
 Iterate = tuple[np.ndarray, np.ndarray, np.ndarray]  # (x, scaled multipliers y, scaled residual g = Gs x - hs)
@@ -42,7 +43,8 @@ Iterate = tuple[np.ndarray, np.ndarray, np.ndarray]  # (x, scaled multipliers y,
 class _ScaledDual:
     """Setup: the Jacobi-scaled dual of one QP, and the tests every phase uses."""
 
-    def __init__(self, qp: QP, precondition: bool, eps_primal: float, eps_gap: float, eps_inf: float) -> None:
+    def __init__(self, qp: QP, precondition: bool, eps_primal: float, eps_gap: float, eps_inf: float,
+                 lipschitz: str = "eig") -> None:
         self.qp = qp
         P, q, G, h = qp.P, qp.q, qp.G, qp.h
         Lc = np.linalg.cholesky(P)
@@ -55,8 +57,11 @@ class _ScaledDual:
             self.D = np.ones(qp.m)
         self.Gs, self.hs = G * self.D[:, None], h * self.D
         self.Bs = PinvGt * self.D  # P^-1 Gs'
-        K = np.linalg.solve(Lc, self.Gs.T)  # L^-1 Gs', so Gs P^-1 Gs' = K'K
-        self.L = float(np.linalg.eigvalsh(K @ K.T)[-1])
+        if lipschitz == "trace16":  # the certified bound the generated C uses (solvers/lipschitz.py)
+            self.L = trace_power_bound(self.Bs @ self.Gs)
+        else:
+            K = np.linalg.solve(Lc, self.Gs.T)  # L^-1 Gs', so Gs P^-1 Gs' = K'K
+            self.L = float(np.linalg.eigvalsh(K @ K.T)[-1])
         self.G_norm, self.h_norm = float(np.max(np.abs(G))), float(np.max(np.abs(h))) + 1.0
         self.eps_primal, self.eps_gap, self.eps_inf = eps_primal, eps_gap, eps_inf
 
@@ -130,7 +135,7 @@ class _ScaledDual:
 
 def _iterate(sd: _ScaledDual, x: np.ndarray, y: np.ndarray, g: np.ndarray, n_iter: int, check: bool,
              accelerate: bool, restart: bool, polish: bool, check_every: int,
-             deadline: float | None = None) -> tuple[Iterate, str, int, int]:
+             deadline: float | None = None, detect_infeasible: bool = True) -> tuple[Iterate, str, int, int]:
     """Iterate: GPAD with adaptive restart, periodic polishing and the infeasibility test; stop at ``deadline``."""
     inv_L = 1.0 / sd.L
     y_prev, g_prev, y_check = y, g, y
@@ -161,7 +166,7 @@ def _iterate(sd: _ScaledDual, x: np.ndarray, y: np.ndarray, g: np.ndarray, n_ite
                 if p is not None:
                     return p, SOLVED, it, restarts
             last_active = active
-        if it % (2 * check_every) == 0:
+        if detect_infeasible and it % (2 * check_every) == 0:
             dl = (y - y_check) * sd.D
             y_check = y
             if sd.infeasible(dl, it, check_every):
@@ -186,10 +191,15 @@ def solve(
     check_every: int = 5,
     polish: bool = True,
     time_limit: float | None = None,
+    lipschitz: str = "eig",
+    detect_infeasible: bool = True,
 ) -> Solution:
-    """GPAD + restart + Jacobi; returns ``infeasible`` on a Farkas certificate; ``time_limit`` [s] stops it early."""
+    """GPAD + restart + Jacobi; returns ``infeasible`` on a Farkas certificate; ``time_limit`` [s] stops it early.
+
+    ``lipschitz="trace16"``: the step from the certified trace bound of ``solvers/lipschitz.py`` (what the
+    generated C uses) instead of the exact eigenvalue; ``detect_infeasible=False`` skips the Farkas test."""
     t0 = time.perf_counter()
-    sd = _ScaledDual(qp, precondition, eps_primal, eps_gap, eps_inf)
+    sd = _ScaledDual(qp, precondition, eps_primal, eps_gap, eps_inf, lipschitz)
     y = sd.initial_y(warm_start)
     x, g = sd.primal(y)
     check = fixed_iterations is None
@@ -200,7 +210,7 @@ def solve(
     else:
         deadline = None if time_limit is None else t0 + time_limit
         (x, y, g), status, it, restarts = _iterate(sd, x, y, g, n_iter, check, accelerate, restart, polish, check_every,
-                                                   deadline)
+                                                   deadline, detect_infeasible)
     return Solution(x, status, iterations=it, solve_time=time.perf_counter() - t0, y=y * sd.D, primal_tol=eps_primal,
                     extras={"L": sd.L, "restarts": restarts})
 

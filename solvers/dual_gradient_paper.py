@@ -23,6 +23,7 @@ from hcci_mpc.registry import Registry
 
 from .base import Backend
 from .ladders import iteration_ladder
+from .lipschitz import trace_power_bound
 
 NAME = "dual-gradient-paper"
 CLOCK_EVERY = 10  # iterations between two looks at the clock (time limit)
@@ -37,6 +38,7 @@ def solve(
     eps_primal: float = 1e-6,
     eps_gap: float = 1e-6,
     time_limit: float | None = None,
+    lipschitz: str = "eig",
 ) -> Solution:
     """Projected dual gradient ascent in the paper's (Lambda1, Lambda2) form; ``time_limit`` [s] stops it early."""
     t0 = time.perf_counter()
@@ -45,7 +47,8 @@ def solve(
     W1inv_Et, W1inv_W2 = sol_rhs[:, :-1], sol_rhs[:, -1]
     Lam1 = -E @ W1inv_Et
     Lam2 = -F - E @ W1inv_W2
-    L = float(np.linalg.eigvalsh(-Lam1)[-1])
+    # the exact eigenvalue, or the certified trace bound on W1^-1 E'E (the generated C's; solvers/lipschitz.py)
+    L = trace_power_bound(W1inv_Et @ E) if lipschitz == "trace16" else float(np.linalg.eigvalsh(-Lam1)[-1])
     s = 1.0 / L if step is None else float(step)
     lam = np.zeros(qp.m) if warm_start is None or warm_start.y is None else np.maximum(warm_start.y, 0.0)
     status, it = MAX_ITER, 0

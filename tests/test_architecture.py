@@ -54,7 +54,7 @@ def test_imports_point_one_way():
 
 
 def test_solvers_import_nothing_but_the_core_types():
-    allowed = ("hcci_mpc.qp", "hcci_mpc.exceptions", "hcci_mpc.registry", "hcci_mpc.solvers")
+    allowed = ("hcci_mpc.qp", "hcci_mpc.exceptions", "hcci_mpc.registry", "hcci_mpc.codegen", "hcci_mpc.solvers")
     for path in _sources(LAYERS["solvers"]):
         for name in _imports(path, "hcci_mpc.solvers"):
             if name.startswith("hcci_mpc") and name != "hcci_mpc":

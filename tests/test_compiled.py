@@ -148,7 +148,7 @@ def test_compiled_step_checks_its_inputs_and_survives_a_failing_solver(model):
         def solve(self, warm_y=None):
             raise RuntimeError("solver crashed")
 
-    bad = CompiledLinearMPC(model, cfg, lambda P, G, q, h: solvers.base._GuardedBufferSession("broken", Broken()))
+    bad = CompiledLinearMPC(model, cfg, lambda P, G, q, h, **layout: solvers.base._GuardedBufferSession("broken", Broken()))
     u, info = bad.step(z, U_NOMINAL, R)
     assert info["fallback"] == "hold" and np.array_equal(u, U_NOMINAL) and info["status"] == ERROR
 
@@ -157,7 +157,7 @@ def test_compiled_step_checks_its_inputs_and_survives_a_failing_solver(model):
             return Solution(np.full(9, 50.0), "solved", y=np.zeros(m_rows))
 
     m_rows = ctrl._buf[False].h.size
-    liar = CompiledLinearMPC(model, cfg, lambda P, G, q, h: Liar())
+    liar = CompiledLinearMPC(model, cfg, lambda P, G, q, h, **layout: Liar())
     u, info = liar.step(z, U_NOMINAL, R)
     assert not info["verified"] and liar.counters["rejected"] == 1 and np.all(np.abs(u - U_NOMINAL) <= 6.0 + 1e-9)
 
@@ -191,3 +191,32 @@ def test_libraries_are_cached_by_source_and_reloaded(model, tmp_path, monkeypatc
     fn.input["x"][:] = [1.0, 2.0]
     assert fn() == 0 and fn.output["y"].tolist() == [3.0, 5.0]
     assert again.footprint()["functions"]["twice_plus"]["instructions"] > 0
+
+
+@pytest.mark.parametrize("name, twin, settings", [
+    ("compiled-dual-gradient-fast", "dual-gradient-fast", {"max_iter": 2000}),
+    ("compiled-dual-gradient-fast", "dual-gradient-fast", {"fixed_iterations": 40}),
+    ("compiled-dual-gradient-paper", "dual-gradient-paper", {"max_iter": 1500}),
+], ids=["fast-stopping-test", "fast-fixed-K", "paper"])
+def test_compiled_dual_methods_match_their_numpy_twins_on_the_qp_sets(hard_qps, soft_qps, name, twin, settings):
+    extra = {"polish": False, "detect_infeasible": False} if twin == "dual-gradient-fast" else {}
+    worst, warm = 0.0, None
+    for c in hard_qps[::3] + soft_qps[::2]:
+        a = solvers.solve(c.qp, name, warm_start=warm, **settings)
+        b = solvers.solve(c.qp, twin, warm_start=warm, lipschitz="trace16", **extra, **settings)
+        assert (a.status, a.iterations) == (b.status, b.iterations)
+        if a.x is None or b.x is None:  # a diverging iterate (an infeasible hard QP): both report an error
+            assert a.x is None and b.x is None
+            continue
+        worst = max(worst, _rel(a.x, b.x), _rel(a.y, b.y))
+        warm = None if c.qp.n != hard_qps[0].qp.n else c.qp.next_warm_start(a)
+    assert worst <= TWIN
+
+
+def test_the_certified_step_bound_is_an_upper_bound(hard_qps):
+    from hcci_mpc.solvers.lipschitz import trace_power_bound
+
+    for c in hard_qps[::10]:
+        X = np.linalg.solve(c.qp.P, c.qp.G.T)
+        L = np.linalg.eigvalsh(c.qp.G @ X)[-1]
+        assert L <= trace_power_bound(X @ c.qp.G) * (1 + 1e-12) <= L * 9 ** (1 / 16) * (1 + 1e-9)
