@@ -69,6 +69,7 @@ def _all_pass(cases: list[QPCase], K: int, warm: bool) -> bool:
     w = None
     for c in cases:
         sol = solvers.solve(c.qp, FAST, warm_start=w, fixed_iterations=K)
+        assert c.x_star is not None  # the sets keep QPs with an exact optimum only
         if not _passes(c.qp, c.x_star, sol.x):
             return False
         if warm:

@@ -2,7 +2,8 @@
 
 The baseline stores, per (method, setting), the **timing ratio** median(solve_us) /
 median(kernel_us) (for the real-time controllers, ``rti-*``, ``sqp-*``, ``compiled-*``, median(step_us) /
-median(kernel_us): their cost is the generated code around the solve), where the calibration kernel (a fixed small solve of the QP's size) is timed
+median(kernel_us): their cost is the generated code around the solve), where the calibration kernel
+(a fixed small solve of the QP's size) is timed
 in the same loop, cycle by cycle, interleaved with the solver; the ratio is the geometric mean
 over the quick bench's cases. It also stores the deterministic counters per (case, plant,
 method, setting): median iterations, status counts and the median QP suboptimality.

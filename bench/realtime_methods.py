@@ -87,7 +87,9 @@ def _buffers(name: str, settings: dict[str, Any]) -> Any:
 
 def _sessions(name: str, settings: dict[str, Any]) -> Any:
     """The numpy twin's sessions: the same settings, the C's step bound and no polishing (what the C runs)."""
-    twin = {"lipschitz": "trace16", **({"polish": False, "detect_infeasible": False} if name == "dual-gradient-fast" else {})}
+    twin: dict[str, Any] = {"lipschitz": "trace16"}
+    if name == "dual-gradient-fast":
+        twin.update(polish=False, detect_infeasible=False)
     return solvers.get(name).session_factory(**twin, **_solver_settings(name, settings))
 
 

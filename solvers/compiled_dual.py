@@ -202,7 +202,8 @@ class FastSession(_Session):
         o = self.setup.output
         self.y0, self.y, self.x, self.D = self.setup.input["y0"], o["y"], o["x"], o["D"]
         check = fixed_iterations is None
-        self.par = np.array([0.0, max_iter if check else int(fixed_iterations), float(check), eps_primal, eps_gap,
+        K = max_iter if fixed_iterations is None else int(fixed_iterations)
+        self.par = np.array([0.0, K, float(check), eps_primal, eps_gap,
                              self.time_limit])
         self.invL = o["invL"]
         self.blocks, self.n_du = blocks, n_du
@@ -261,7 +262,7 @@ class PaperSession(_Session):
                         extras={"step": float(self.step[0])})
 
 
-def _on_copies(cls: type[_Session]) -> Any:
+def _on_copies(cls: type[FastSession] | type[PaperSession]) -> Any:
     """A cold ``solve(qp, warm_start=None, **settings)`` that copies the QP into fresh buffers."""
     def solve(qp: QP, *, warm_start: WarmStart | None = None, **settings: Any) -> Solution:
         P, G, q, h = (np.ascontiguousarray(a, dtype=float).copy() for a in (qp.P, qp.G, qp.q, qp.h))
