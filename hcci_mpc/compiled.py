@@ -33,7 +33,7 @@ from .ltv import TrajectoryQP
 from .mpc_config import MPCConfig
 from .qp import QP, SOLVED, BufferSession, BufferSessionFactory, Solution, WarmStart, _dual_shift_index
 from .qp_symbolic import SymbolicQP
-from .rti import check_embedding, sqp
+from .rti import check_embedding, sqp, sqp_options
 from .signals import CYCLE_BUDGET_MS
 
 COMMON = lambda S: [S.verify(False), S.verify(True)]  # noqa: E731
@@ -152,15 +152,27 @@ class _Compiled(Controller):
                 return fast
         return self._after_step(*super().step(z, u_prev, reference), np.asarray(u_prev, dtype=float))
 
-    def _fast_step(self, z: np.ndarray, u_prev: np.ndarray, r: np.ndarray, t0: int) -> tuple[np.ndarray, dict[str, Any]] | None:
+    def _fast_solve(self, z: np.ndarray, u_prev: np.ndarray, r: np.ndarray) -> tuple[Solution, float, float] | None:
+        """The hard problem built and solved on the buffers: (solution, build [us], solve [us]); None: bad input."""
         t_build = self._build_hard(z, u_prev, r)
         if self._ok_flag[0] != 1.0:  # the shared path explains what is wrong with the input
             return None
-        buf = self._buf[False]
         warm = self.warm_start(False)
         t1 = time.perf_counter_ns()
-        sol = buf.session.solve(None if warm is None else warm.y)
-        t2 = time.perf_counter_ns()
+        sol = self._buf[False].session.solve(None if warm is None else warm.y)
+        return sol, t_build, (time.perf_counter_ns() - t1) / 1e3
+
+    def _fast_warm(self, sol: Solution) -> WarmStart:
+        """Next cycle's warm start from the fast path's solution (the buffer sessions start from multipliers)."""
+        assert sol.y is not None
+        return WarmStart(None, sol.y[self._buf[False].dual_shift])
+
+    def _fast_step(self, z: np.ndarray, u_prev: np.ndarray, r: np.ndarray, t0: int) -> tuple[np.ndarray, dict[str, Any]] | None:
+        solved = self._fast_solve(z, u_prev, r)
+        if solved is None:
+            return None
+        sol, t_build, t_solve = solved
+        buf = self._buf[False]
         if sol.x is None or sol.status != SOLVED or sol.y is None or sol.x.shape != buf.q.shape or sol.y.shape != buf.h.shape:
             return None  # the shared path handles it (and a misshaped answer becomes an error status there)
         vf = self._verify[False]
@@ -174,7 +186,7 @@ class _Compiled(Controller):
             return None  # the shared path re-solves and applies the policy (rejection counted there)
         sol.primal_residual, sol.objective, sol.duality_gap = float(o[0][0]), float(o[2][0]), float(o[3][0])
         u, clip = o[4].copy(), float(o[5][0])
-        self._warm[False] = WarmStart(None, sol.y[buf.dual_shift])  # the buffer sessions start from multipliers
+        self._warm[False] = self._fast_warm(sol)
         t_step = (time.perf_counter_ns() - t0) / 1e3
         c = self.counters
         c["cycles"] += 1
@@ -186,7 +198,7 @@ class _Compiled(Controller):
                 "primal_residual": sol.primal_residual, "duality_gap": sol.duality_gap, "objective": sol.objective,
                 "du": u - u_prev, "du_full": x[: self.n_du], "u_raw": u_prev + x[:m], "bound_clip": clip,
                 "verified": True, "violation": float(violation), "primal_tol": sol.primal_tol,
-                "t_linearize_us": 0.0, "t_build_us": t_build, "t_solve_us": (t2 - t1) / 1e3, "t_step_us": t_step,
+                "t_linearize_us": 0.0, "t_build_us": t_build, "t_solve_us": t_solve, "t_step_us": t_step,
                 "overrun": t_step > self.budget_us}
         if self.keep_qp:
             info["qp"], info["solution"] = buf.qp(), sol
@@ -359,12 +371,13 @@ class _CompiledSQPEvaluator:
 
     def __init__(self, qp_fn: CFunction, buf: _BufferQP) -> None:
         self.qp_fn, self.buf = qp_fn, buf
-        self._x, self._J, self._g, self._grad = qp_fn.input["x"], qp_fn.output["J"], qp_fn.output["g"], qp_fn.output["grad"]
+        self._x, self._J, self._grad = qp_fn.input["x"], qp_fn.output["J"], qp_fn.output["grad"]
+        self._viol, self._g_max = qp_fn.output["viol"], qp_fn.output["g_max"]
 
-    def trial(self, x: np.ndarray) -> tuple[float, np.ndarray]:
+    def trial(self, x: np.ndarray) -> tuple[float, float, float]:
         self._x[:] = x
         self.qp_fn()
-        return float(self._J[0]), self._g.copy()
+        return float(self._J[0]), float(self._viol[0]), float(self._g_max[0])
 
     def solve(self, warm_y: np.ndarray | None) -> tuple[Solution, np.ndarray, QP | None]:
         return self.buf.session.solve(warm_y), self._grad.copy(), None
@@ -373,11 +386,11 @@ class _CompiledSQPEvaluator:
 class CompiledSQP(_Compiled):
     """Gauss-Newton SQP with every QP and evaluation in generated C (twin of :class:`~hcci_mpc.rti.SQPController`)."""
 
-    def __init__(self, model: ELM, config: MPCConfig, solver: BufferSessionFactory, *, max_iter: int = 30,
-                 step_tol: float = 1e-9, violation_tol: float = 1e-8, keep_qp: bool = False, warm_start: bool = True,
-                 budget_ms: float = CYCLE_BUDGET_MS) -> None:
+    def __init__(self, model: ELM, config: MPCConfig, solver: BufferSessionFactory, *, keep_qp: bool = False,
+                 warm_start: bool = True, budget_ms: float = CYCLE_BUDGET_MS, **options: Any) -> None:
         super().__init__(model, config, solver, keep_qp, warm_start, budget_ms)
-        self.max_iter, self.step_tol, self.violation_tol = max_iter, step_tol, violation_tol
+        self.options = sqp_options(**options)
+        self._zero_x = np.zeros(self._builders[False].n_vars)
         self.lib = library(model, config, "sqp")
         self.reset()
 
@@ -386,8 +399,25 @@ class CompiledSQP(_Compiled):
         self._qp = {soft: self.lib.function(f"sqp_qp_{'soft' if soft else 'hard'}", outputs=self._buf[soft].outputs())
                     for soft in (False, True)}
 
-    def step(self, z: Any, u_prev: Any, reference: Any) -> tuple[np.ndarray, dict[str, Any]]:
-        return Controller.step(self, z, u_prev, reference)  # iterations make the shared path's overhead small
+    def _fast_solve(self, z: np.ndarray, u_prev: np.ndarray, r: np.ndarray) -> tuple[Solution, float, float] | None:
+        """The SQP on the hard problem; the buffers then hold the QP at its last point, whose residual is the
+        nonlinear rows' violation there (the linearization is exact at its point), checked by ``verify``."""
+        fn = self._qp[False]
+        fn.input["z"][:] = z
+        self._params(fn, z, u_prev, r)
+        warm = self.warm_start(False)
+        n = self._builders[False].n_vars
+        x = self._zero_x if warm is None or warm.x is None or warm.x.shape != (n,) else warm.x
+        fn.input["x"][:] = x
+        fn()
+        if fn.output["ok"][0] != 1.0:
+            return None
+        t1 = time.perf_counter_ns()
+        sol, _ = sqp(_CompiledSQPEvaluator(fn, self._buf[False]), x, None if warm is None else warm.y, self.options)
+        return sol, 0.0, (time.perf_counter_ns() - t1) / 1e3
+
+    def _fast_warm(self, sol: Solution) -> WarmStart:
+        return self._buf[False].next_warm(sol)
 
     def _solve(self, z: np.ndarray, u_prev: np.ndarray, r: np.ndarray, soft: bool, warm: WarmStart | None) -> Attempt:
         t0 = time.perf_counter_ns()
@@ -396,8 +426,7 @@ class CompiledSQP(_Compiled):
         self._params(qp_fn, z, u_prev, r)
         n = self._builders[soft].n_vars
         x = np.zeros(n) if warm is None or warm.x is None or warm.x.shape != (n,) else warm.x
-        sol, _ = sqp(_CompiledSQPEvaluator(qp_fn, self._buf[soft]), x, None if warm is None else warm.y,
-                     self.max_iter, self.step_tol, self.violation_tol)
+        sol, _ = sqp(_CompiledSQPEvaluator(qp_fn, self._buf[soft]), x, None if warm is None else warm.y, self.options)
         sol.solve_time = (time.perf_counter_ns() - t0) / 1e9
         if sol.x is not None:
             self._g_last = qp_fn.output["g"].copy()  # the rows at the returned x (its last trial point)

@@ -196,9 +196,12 @@ class SymbolicQP:
         J, g = self._nl_expr(s, b, x)
         names = ["z", "u_prev", "x", "R", "d2", "margin"]
         ins = [s["z"], s["u_prev"], x, s["R"], s["d2"], s["margin"]]
+        viol = ca.sum1(ca.fmax(g, 0)) if g.numel() else ca.SX(0)
+        g_max = ca.fmax(0, ca.mmax(g)) if g.numel() else ca.SX(0)
         return self._dense(f"sqp_qp_{'soft' if soft else 'hard'}", ins,
-                           [P, G.T, q, h, const, J, g, ca.mtimes(P, x) + q, self._ok(s["z"], s["u_prev"], s["R"])], names,
-                           ["P", "Gt", "q", "h", "const", "J", "g", "grad", "ok"])
+                           [P, G.T, q, h, const, J, g, ca.mtimes(P, x) + q, viol, g_max,
+                            self._ok(s["z"], s["u_prev"], s["R"])], names,
+                           ["P", "Gt", "q", "h", "const", "J", "g", "grad", "viol", "g_max", "ok"])
 
     def nl_eval(self, soft: bool) -> Any:
         """J_NL and the nonlinear rows g(x) <= 0 (mirrors hcci_mpc.rti.NonlinearRows.evaluate)."""

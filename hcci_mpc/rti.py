@@ -8,8 +8,9 @@
   cycle used, ``info["t_step_us"]`` the feedback latency.
 * :class:`SQPController`: the same QP iterated to convergence at one cycle (Gauss-Newton SQP), with
   an l1 exact-penalty merit function and an Armijo backtracking line search. Stopping rule: the
-  step satisfies ``|p|_inf <= step_tol (1 + |x|_inf)`` (1e-9) with the nonlinear rows satisfied to
-  ``violation_tol``; otherwise ``max_iterations`` after ``max_iter`` QPs. A fixed point of the
+  step is below 1e-9 (relative) or, after a full step, J_NL's predicted change along it is below 1e-10
+  of J_NL, with the nonlinear rows satisfied to 1e-8 (:class:`SQPOptions`); otherwise ``max_iterations``
+  after ``max_iter`` QPs. A fixed point of the
   iteration is a KKT point of the NLP of :mod:`hcci_mpc.nmpc` (the Gauss-Newton QP's gradient is the
   NLP's), so it is a second, independent nonlinear reference next to IPOPT.
 """
@@ -17,6 +18,7 @@
 from __future__ import annotations
 
 import time
+from dataclasses import dataclass
 from typing import Any, Protocol
 
 import numpy as np
@@ -177,12 +179,11 @@ class RTIController(Controller):
 class SQPController(Controller):
     """Gauss-Newton SQP to convergence at every cycle (merit line search; see the module docstring)."""
 
-    def __init__(self, model: ELM, config: MPCConfig, solver: SessionFactory, *, max_iter: int = 30,
-                 step_tol: float = 1e-9, violation_tol: float = 1e-8, warm_start: bool = True,
-                 keep_qp: bool = False, budget_ms: float = CYCLE_BUDGET_MS) -> None:
+    def __init__(self, model: ELM, config: MPCConfig, solver: SessionFactory, *, warm_start: bool = True,
+                 keep_qp: bool = False, budget_ms: float = CYCLE_BUDGET_MS, **options: Any) -> None:
         super().__init__(config, model.n_outputs_, warm_start=warm_start, keep_qp=keep_qp, budget_ms=budget_ms)
         self.model, self.session_factory = model, solver
-        self.max_iter, self.step_tol, self.violation_tol = max_iter, step_tol, violation_tol
+        self.options = sqp_options(**options)
         self._setup_observer(model)
         self.traj = TrajectoryQP(model, config)
         self.rows = {False: NonlinearRows(self.traj, config.mode == "soft"), True: NonlinearRows(self.traj, True)}
@@ -199,7 +200,7 @@ class SQPController(Controller):
         x = np.zeros(builder.n_vars) if warm is None or warm.x is None or warm.x.shape != (builder.n_vars,) else warm.x
         ev = NumpySQPEvaluator(self.traj, self.rows[soft], self.soft_session if soft else self.session, z, u_prev, r,
                                self._d2, self._margin, soft)
-        sol, qp = sqp(ev, x, None if warm is None else warm.y, self.max_iter, self.step_tol, self.violation_tol)
+        sol, qp = sqp(ev, x, None if warm is None else warm.y, self.options)
         sol.solve_time = (time.perf_counter_ns() - t0) / 1e9
         return Attempt(sol, qp, {"t_solve_us": sol.solve_time * 1e6})
 
@@ -219,10 +220,10 @@ class SQPController(Controller):
 
 class SQPEvaluator(Protocol):
     """What the SQP loop needs at one cycle: ``trial(x)`` builds the QP along the rollout of ``x`` and returns
-    (J_NL, the nonlinear rows g(x) <= 0) there; ``solve(warm_y)`` solves the QP of the last trial point and
+    (J_NL, sum of the violations max(g, 0), max(g)) of the nonlinear rows g(x) <= 0 there; ``solve(warm_y)`` solves the QP of the last trial point and
     returns (its solution, its gradient P x + q at that point, which is J_NL's, the QP if one was built)."""
 
-    def trial(self, x: np.ndarray) -> tuple[float, np.ndarray]: ...
+    def trial(self, x: np.ndarray) -> tuple[float, float, float]: ...
 
     def solve(self, warm_y: np.ndarray | None) -> tuple[Solution, np.ndarray, QP | None]: ...
 
@@ -235,9 +236,10 @@ class NumpySQPEvaluator:
         self.traj, self.rows, self.session, self.soft = traj, rows, session, soft
         self.x0, self.u_prev, self.R, self.d2, self.margin = x0, u_prev, R, d2, margin
 
-    def trial(self, x: np.ndarray) -> tuple[float, np.ndarray]:
+    def trial(self, x: np.ndarray) -> tuple[float, float, float]:
         self.x = x
-        return self.rows.evaluate(self.x0, self.u_prev, self.R, x, self.d2, self.margin)
+        J, g = self.rows.evaluate(self.x0, self.u_prev, self.R, x, self.d2, self.margin)
+        return J, float(np.maximum(g, 0.0).sum()), float(g.max(initial=0.0))
 
     def solve(self, warm_y: np.ndarray | None) -> tuple[Solution, np.ndarray, QP | None]:
         lin = self.traj.linearize(self.x0, self.traj.inputs(self.u_prev, self.x), self.u_prev)
@@ -245,11 +247,30 @@ class NumpySQPEvaluator:
         return self.session.solve(qp, WarmStart(None, warm_y)), qp.P @ self.x + qp.q, qp
 
 
-def sqp(ev: SQPEvaluator, x: np.ndarray, warm_y: np.ndarray | None, max_iter: int, step_tol: float,
-        violation_tol: float) -> tuple[Solution, QP | None]:
+@dataclass(frozen=True)
+class SQPOptions:
+    """Stopping rule of the SQP: after a full step, converged when the step is small (``step_tol``, relative to
+    |x|) or the predicted change of J_NL along it is (``decrease_tol``, relative to J), with the nonlinear rows
+    met to ``violation_tol``; at most ``max_iter`` QPs."""
+
+    max_iter: int = 30
+    step_tol: float = 1e-9
+    decrease_tol: float = 1e-10
+    violation_tol: float = 1e-8
+
+    def converged(self, p: np.ndarray, x: np.ndarray, t: float, slope: float, J: float, g_max: float) -> bool:
+        if g_max > self.violation_tol:
+            return False
+        if t == 1.0 and abs(slope) <= self.decrease_tol * max(abs(J), 1e-12):
+            return True
+        return bool(np.abs(p).max() <= self.step_tol * (1.0 + np.abs(x).max()))
+
+
+def sqp(ev: SQPEvaluator, x: np.ndarray, warm_y: np.ndarray | None, opt: SQPOptions) -> tuple[Solution, QP | None]:
     """Gauss-Newton SQP from ``x``; returns (solution with J_NL as objective, the last QP if built)."""
     mu, qp, qp_sol = 0.0, None, None
-    J, g = ev.trial(x)
+    max_iter, violation_tol = opt.max_iter, opt.violation_tol
+    J, viol, g_max = ev.trial(x)
     for it in range(1, max_iter + 1):
         qp_sol, grad, qp = ev.solve(warm_y)
         if qp_sol.status != SOLVED or qp_sol.x is None:
@@ -258,27 +279,41 @@ def sqp(ev: SQPEvaluator, x: np.ndarray, warm_y: np.ndarray | None, max_iter: in
         p = qp_sol.x - x
         if qp_sol.y is not None:
             mu = max(mu, 1.1 * float(qp_sol.y.max(initial=0.0)) + 1e-6)
-        t, J, g, x = _line_search(ev, x, p, J, g, float(grad @ p), mu)
+        slope = float(grad @ p)
+        t, J, viol, g_max, x = _line_search(ev, x, p, J, viol, slope, mu)
         warm_y = qp_sol.y
-        if np.abs(p).max() <= step_tol * (1.0 + np.abs(x).max()) and g.max(initial=0.0) <= violation_tol:
+        if opt.converged(p, x, t, slope, J, g_max):
             return _sqp_solution(x, SOLVED, it, J, qp_sol, violation_tol), qp
     assert qp_sol is not None
     return _sqp_solution(x, MAX_ITER, max_iter, J, qp_sol, violation_tol, "SQP iteration limit"), qp
 
 
-def _line_search(ev: SQPEvaluator, x: np.ndarray, p: np.ndarray, J: float, g: np.ndarray, slope_J: float,
-                 mu: float) -> tuple[float, float, np.ndarray, np.ndarray]:
-    """Armijo backtracking on phi = J + mu |g+|_1 along p; returns (t, J, g, x) at the accepted point."""
-    viol = float(np.maximum(g, 0.0).sum()) if g.size else 0.0
+def sqp_options(**options: Any) -> SQPOptions:
+    """SQPOptions from keyword arguments; unknown names or values out of range are a clear error."""
+    try:
+        opt = SQPOptions(**options)
+    except TypeError as exc:
+        raise InputRangeError(f"unknown SQP option in {sorted(options)}; known: max_iter, step_tol, decrease_tol, "
+                              "violation_tol") from exc
+    if not (isinstance(opt.max_iter, int) and opt.max_iter >= 1):
+        raise InputRangeError(f"SQP max_iter must be an integer >= 1, got {opt.max_iter!r}")
+    for name in ("step_tol", "decrease_tol", "violation_tol"):
+        if not getattr(opt, name) > 0:
+            raise InputRangeError(f"SQP {name} must be > 0, got {getattr(opt, name)!r}")
+    return opt
+
+
+def _line_search(ev: SQPEvaluator, x: np.ndarray, p: np.ndarray, J: float, viol: float, slope_J: float,
+                 mu: float) -> tuple[float, float, float, float, np.ndarray]:
+    """Armijo backtracking on phi = J + mu |g+|_1 along p; returns (t, J, viol, max g, x) at the accepted point."""
     phi, slope = J + mu * viol, slope_J - mu * viol  # directional derivative of phi (the linearized rows hold)
     t = 1.0
     while True:
         x_t = x + t * p
-        J_t, g_t = ev.trial(x_t)
-        phi_t = J_t + mu * float(np.maximum(g_t, 0.0).sum()) if g_t.size else J_t
+        J_t, viol_t, g_max = ev.trial(x_t)
         # accepted on sufficient decrease, or when no decrease is measurable above round-off
-        if phi_t <= phi + 1e-4 * t * min(slope, 0.0) or -slope <= ROUND_OFF * max(1.0, abs(phi)) or t < 1e-6:
-            return t, J_t, g_t, x_t
+        if J_t + mu * viol_t <= phi + 1e-4 * t * min(slope, 0.0) or -slope <= ROUND_OFF * max(1.0, abs(phi)) or t < 1e-6:
+            return t, J_t, viol_t, g_max, x_t
         t *= 0.5
 
 
