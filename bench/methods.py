@@ -121,9 +121,15 @@ OTHER_METHODS: Registry[Method] = Registry("method", modules=OTHER_MODULES)
 OTHER_METHODS.register(NMPC, NMPC_METHOD)
 
 
-def all_methods() -> list[str]:
-    """Every method that can run here: the QP solvers, then the others (NMPC)."""
-    return solvers.available() + [str(n) for n in OTHER_METHODS.names()]
+#: Not in the quick bench by default (the full bench and ``--solvers`` run them): the numpy twins of the compiled
+#: controllers and the paper's method generated to C (each costs seconds per case and adds nothing to a quick look).
+FULL_ONLY = ("rti-daqp", "rti-split-daqp", "sqp-daqp", "compiled-dual-paper", "compiled-dual-gradient-paper")
+
+
+def all_methods(quick: bool = False) -> list[str]:
+    """Every method that can run here: the QP solvers, then the others (NMPC); ``quick``: without FULL_ONLY."""
+    names = solvers.available() + [str(n) for n in OTHER_METHODS.names()]
+    return [n for n in names if not (quick and n in FULL_ONLY)]
 
 
 def get_method(name: str) -> Method:

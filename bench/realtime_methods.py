@@ -16,10 +16,10 @@ from typing import Any
 
 import numpy as np
 
-from hcci_mpc import solvers
-from hcci_mpc.codegen import CompilerUnavailable, compiler_status
-from hcci_mpc.compiled import CompiledLinearMPC, CompiledRTI, CompiledSQP
-from hcci_mpc.condense import LinearizedQP
+from hcci_mpc import codegen, solvers
+from hcci_mpc.codegen import CompilerUnavailable
+from hcci_mpc.compiled import CompiledLinearMPC, CompiledRTI, CompiledSQP, libraries_built, library_spec
+from hcci_mpc.condense import LinearizedQP, QPBuilder
 from hcci_mpc.controller import Controller, solve_budget_s
 from hcci_mpc.elm import ELM
 from hcci_mpc.mpc import LinearMPC
@@ -27,12 +27,14 @@ from hcci_mpc.mpc_config import MPCConfig
 from hcci_mpc.qp import QP, Solution
 from hcci_mpc.registry import Registry
 from hcci_mpc.rti import RTIController, SQPController
+from hcci_mpc.solvers import compiled_dual
 from hcci_mpc.solvers.ladders import EXACT, Ladder
 
 from .methods import Method
 
 ControllerMaker = Callable[[ELM, MPCConfig, dict[str, Any]], Controller]
-SQP_LADDER = Ladder(tuple((f"iter{k}", {"max_iter": k}) for k in (1, 2, 3, 5)), ("iter1", "iter3"))
+Spec = tuple[str, list[Any], str]  # a library to generate: (name, CasADi functions, extra C)
+SQP_LADDER = Ladder(tuple((f"iter{k}", {"max_iter": k}) for k in (1, 2, 3, 5)), ("iter1",))
 
 
 class ControllerStateSolver:
@@ -65,7 +67,7 @@ def _daqp_buffers() -> Any:
 
 
 SOLVER_SETTINGS = ("fixed_iterations", "max_iter")
-DUAL_LADDER = Ladder(tuple((f"K{k}", {"fixed_iterations": k}) for k in (5, 10, 20, 50, 100, 200)), ("K10", "K50"))
+DUAL_LADDER = Ladder(tuple((f"K{k}", {"fixed_iterations": k}) for k in (10, 20, 50, 100, 200, 500, 1000)), ("K100",))
 
 
 def _ctrl(settings: dict[str, Any]) -> dict[str, Any]:
@@ -140,9 +142,44 @@ def _method(name: str, make: ControllerMaker, ladder: Ladder) -> Method:
                   distributions=("casadi", "daqp"))
 
 
-def compiled_header() -> dict[str, Any]:
-    """For the bench header: the compiler (or why there is none)."""
-    return compiler_status()
+def _dual_specs(cfg: MPCConfig) -> list[Spec]:
+    """The dual-gradient libraries for the sizes of this configuration's hard and soft QPs."""
+    sizes = {(b.n_vars, b.n_rows) for b in (QPBuilder(cfg), QPBuilder(cfg.replace(mode="soft")))}
+    return [compiled_dual.library_spec(n, m) for n, m in sorted(sizes)]
+
+
+#: What each compiled method needs generated, per (model, configuration): compiled ahead of the timed runs.
+PREBUILD: dict[str, Callable[[ELM, MPCConfig], list[Spec]]] = {
+    "compiled-daqp": lambda mo, c: [library_spec(mo, c, "paper")],
+    "compiled-rti-daqp": lambda mo, c: [library_spec(mo, c, "ltv")],
+    "compiled-rti-split-daqp": lambda mo, c: [library_spec(mo, c, "ltv")],
+    "compiled-sqp-daqp": lambda mo, c: [library_spec(mo, c, "sqp")],
+    "compiled-dual-fast": lambda mo, c: [library_spec(mo, c, "paper"), *_dual_specs(c)],
+    "compiled-dual-paper": lambda mo, c: [library_spec(mo, c, "paper"), *_dual_specs(c)],
+    "compiled-dual-gradient-fast": lambda mo, c: _dual_specs(c),
+    "compiled-dual-gradient-paper": lambda mo, c: _dual_specs(c),
+}
+
+
+def compile_ahead(model: ELM, wanted: list[tuple[str, MPCConfig]]) -> dict[str, Any] | None:
+    """Compile every library the wanted (method, configuration) pairs need, in parallel, before any timing."""
+    specs: dict[str, Spec] = {}
+    for method, cfg in wanted:
+        for spec in PREBUILD.get(method, lambda mo, c: [])(model, cfg):
+            specs.setdefault(spec[0], spec)
+    if not specs:
+        return None
+    try:
+        return codegen.compile_ahead(list(specs.values()))
+    except CompilerUnavailable as exc:
+        return {"error": str(exc)}
+
+
+def built_libraries() -> list[dict[str, Any]]:
+    """Every generated library this process loaded (controllers' and dual methods')."""
+    duals = [{"library": lib.path.name, "compile_s": lib.compile_s, "cached": lib.cached, **lib.footprint()}
+             for lib in compiled_dual._LIBS.values()]
+    return libraries_built() + duals
 
 
 def register(reg: Registry[Method]) -> None:

@@ -39,7 +39,6 @@ from hcci_mpc import __version__
 from hcci_mpc.cases import get_case
 from hcci_mpc.closed_loop import ClosedLoopResult, horizon_windows, run_closed_loop
 from hcci_mpc.codegen import compiler_status
-from hcci_mpc.compiled import libraries_built
 from hcci_mpc.condense import LinearizedQP
 from hcci_mpc.elm import ELM
 from hcci_mpc.io import atomic_write_npz, write_json
@@ -394,7 +393,7 @@ def plan(st: BenchSettings) -> list[tuple[GroupKey, dict[str, Any]]]:
     out = []
     for case in st.cases:
         for plant in st.plants:
-            for name in list(st.methods) or M.all_methods():
+            for name in list(st.methods) or M.all_methods(quick=st.quick):
                 lad = M.get_method(name).ladder.settings(st.quick) if st.ladder else {"default": {}}
                 out += [(GroupKey(case, plant, name, setting), settings) for setting, settings in lad.items()]
     return out
@@ -438,6 +437,8 @@ def run_bench(model: ELM, out: Path, st: BenchSettings, quiet: bool = False) -> 
         ctx = RunContext(digest(model.to_dict()), hdr["versions"], hdr["commit"])
         todo = plan(st)
         bar = Progress(len(todo), quiet)
+        bar.show("generating and compiling C (in parallel, before any timing)")
+        ahead = compile_ahead(model, sorted({(k.method, k.case) for k, _ in todo}))
         refs: dict[Path, dict[str, np.ndarray]] = {}
         groups = []
         for key, settings in todo:
@@ -450,14 +451,23 @@ def run_bench(model: ELM, out: Path, st: BenchSettings, quiet: bool = False) -> 
                               for k, _ in todo})
         hdr["multistart"] = [json.loads(p.read_text()) for p in multistarts if p.exists()]
         hdr["plant_info"] = plant_info(model, sorted({k.plant for k, _ in todo}))
-        hdr["compiled"] = compiled_info()
+        hdr["compiled"] = compiled_info(ahead)
         return assemble(out, hdr, groups)
 
 
-def compiled_info() -> dict[str, Any]:
-    """The compiler (or why the compiled methods ran their numpy twins) and the libraries this run built or
-    loaded: compile time [s] (0 when cached), static work memory [bytes], instruction counts, library size."""
+def compile_ahead(model: ELM, method_cases: list[tuple[str, int]]) -> dict[str, Any] | None:
+    from .realtime_methods import compile_ahead as ahead
+
+    return ahead(model, [(m, bench_config(c)) for m, c in method_cases])
+
+
+def compiled_info(ahead: dict[str, Any] | None) -> dict[str, Any]:
+    """The compiler (or why the compiled methods ran their numpy twins), the compile-ahead step (libraries
+    compiled in parallel before the timed runs, wall time [s]) and the libraries this run loaded: static work
+    memory [bytes], instruction counts, library size."""
     status = compiler_status()
     if not status["available"]:
         status["note"] = "no C compiler: the compiled-* methods ran their numpy twins"
-    return {**status, "libraries": libraries_built()}
+    from .realtime_methods import built_libraries
+
+    return {**status, "compile_ahead": ahead, "libraries": built_libraries()}

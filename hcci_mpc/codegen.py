@@ -22,6 +22,7 @@ import shutil
 import subprocess
 import tempfile
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from functools import lru_cache
 from pathlib import Path
@@ -92,8 +93,8 @@ class Library:
         return {"library_bytes": self.path.stat().st_size, "functions": per}
 
 
-def build_library(name: str, functions: list[Any], extra_c: str = "") -> Library:
-    """Generate, compile (or load from the cache) and open the library of ``functions``."""
+def generate(name: str, functions: list[Any], extra_c: str = "") -> tuple[str, Path]:
+    """(the C source of ``functions`` plus ``extra_c``, the cached library's path for it on this compiler)."""
     import casadi as ca
 
     cc, version = compiler()
@@ -101,21 +102,35 @@ def build_library(name: str, functions: list[Any], extra_c: str = "") -> Library
         gen = ca.CodeGenerator(f"{name}.c", {"with_header": False, "casadi_real": "double", "casadi_int": "long long int"})
         for f in functions:
             gen.add(f)
-        cwd = os.getcwd()
-        try:
-            os.chdir(tmp)
-            gen.generate()
-        finally:
-            os.chdir(cwd)
+        gen.generate(tmp + os.sep)
         source = (Path(tmp) / f"{name}.c").read_text() + extra_c
     digest = hashlib.sha256("\n".join([source, cc, version, *FLAGS]).encode()).hexdigest()[:16]
-    folder = cache_dir()
-    lib_path = folder / f"{name}-{digest}.so"
+    return source, cache_dir() / f"{name}-{digest}.so"
+
+
+def build_library(name: str, functions: list[Any], extra_c: str = "") -> Library:
+    """Generate, compile (or load from the cache) and open the library of ``functions``."""
+    source, lib_path = generate(name, functions, extra_c)
     t0, cached = time.perf_counter(), lib_path.exists()
     if not cached:
-        _compile(cc, source, lib_path)
+        _compile(compiler()[0], source, lib_path)
     return Library(lib_path, {f.name(): f for f in functions}, 0.0 if cached else time.perf_counter() - t0, cached,
                    ctypes.CDLL(str(lib_path)))
+
+
+def compile_ahead(specs: list[tuple[str, list[Any], str]], jobs: int | None = None) -> dict[str, Any]:
+    """Compile the libraries of ``specs`` (name, functions, extra C) that are not cached yet, ``jobs`` at a time
+    (default: one per core), so that the first use only loads them. Returns what it did and the wall time [s]."""
+    cc = compiler()[0]
+    todo: dict[Path, str] = {}
+    for name, functions, extra_c in specs:
+        source, path = generate(name, functions, extra_c)
+        if not path.exists():
+            todo[path] = source
+    t0 = time.perf_counter()
+    with ThreadPoolExecutor(max_workers=jobs or os.cpu_count() or 1) as pool:  # the compilers run as processes
+        list(pool.map(lambda item: _compile(cc, item[1], item[0]), todo.items()))
+    return {"libraries": len(specs), "compiled": len(todo), "wall_s": time.perf_counter() - t0}
 
 
 def _compile(cc: str, source: str, lib_path: Path) -> None:
@@ -180,4 +195,5 @@ class CFunction:
         return int(self._fn(*self._args))
 
 
-__all__ = ["CFunction", "CompilerUnavailable", "Library", "build_library", "cache_dir", "compiler", "compiler_status"]
+__all__ = ["CFunction", "CompilerUnavailable", "Library", "build_library", "cache_dir", "compile_ahead", "compiler",
+           "compiler_status", "generate"]

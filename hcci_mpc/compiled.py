@@ -46,11 +46,20 @@ KINDS = {
 _LIBRARIES: dict[str, Library] = {}
 
 
+def _key(model: ELM, config: MPCConfig, kind: str) -> str:
+    return hashlib.sha256(json.dumps([model.to_dict(), config.to_dict(), kind], sort_keys=True).encode()).hexdigest()[:16]
+
+
+def library_spec(model: ELM, config: MPCConfig, kind: str) -> tuple[str, list[Any], str]:
+    """(name, functions, extra C) of one kind's library, for :func:`hcci_mpc.codegen.compile_ahead`."""
+    return f"hcci_{kind}_{_key(model, config, kind)}", KINDS[kind](SymbolicQP(model, config)), ""
+
+
 def library(model: ELM, config: MPCConfig, kind: str) -> Library:
     """The compiled library of one kind for (model, configuration): built once per process, cached on disk."""
-    key = hashlib.sha256(json.dumps([model.to_dict(), config.to_dict(), kind], sort_keys=True).encode()).hexdigest()[:16]
+    key = _key(model, config, kind)
     if key not in _LIBRARIES:
-        _LIBRARIES[key] = build_library(f"hcci_{kind}_{key}", KINDS[kind](SymbolicQP(model, config)))
+        _LIBRARIES[key] = build_library(*library_spec(model, config, kind))
     return _LIBRARIES[key]
 
 

@@ -220,7 +220,8 @@ class SQPController(Controller):
 
 class SQPEvaluator(Protocol):
     """What the SQP loop needs at one cycle: ``trial(x)`` builds the QP along the rollout of ``x`` and returns
-    (J_NL, sum of the violations max(g, 0), max(g)) of the nonlinear rows g(x) <= 0 there; ``solve(warm_y)`` solves the QP of the last trial point and
+    (J_NL, sum of the violations max(g, 0), max(g)) of the nonlinear rows g(x) <= 0 there; ``solve(warm_y)``
+    solves the QP of the last trial point and
     returns (its solution, its gradient P x + q at that point, which is J_NL's, the QP if one was built)."""
 
     def trial(self, x: np.ndarray) -> tuple[float, float, float]: ...

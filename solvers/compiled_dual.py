@@ -156,16 +156,20 @@ def _paper_functions(ca: Any, n: int, m: int, prefix: str, P: Any, Gt: Any, q: A
 _LIBS: dict[tuple[int, int], Library] = {}
 
 
+def library_spec(n: int, m: int) -> tuple[str, list[Any], str]:
+    """(name, functions, extra C: the loop driver) of the library for QPs of n variables and m rows."""
+    prefix = f"dg{n}x{m}"
+    funcs = _symbolic(n, m, prefix)
+    sizes = {f"SZW_{k}": int(f.sz_w()) for k, f in (("IT", funcs[1]), ("CV", funcs[2]), ("P", funcs[4]))}
+    sizes |= {f"SZIW_{k}": int(f.sz_iw()) for k, f in (("IT", funcs[1]), ("CV", funcs[2]), ("P", funcs[4]))}
+    defs = "".join(f"#define {k} {v}\n" for k, v in {**sizes, "M": m, "N": n, "CLOCK_EVERY": CLOCK_EVERY}.items())
+    return f"hcci_dual_{prefix}", funcs, "\n" + defs + _DRIVER.replace("PREFIX", prefix)
+
+
 def library(n: int, m: int) -> Library:
     """The generated library for QPs of n variables and m rows (built once per process, cached on disk)."""
     if (n, m) not in _LIBS:
-        prefix = f"dg{n}x{m}"
-        funcs = _symbolic(n, m, prefix)
-        sizes = {f"SZW_{k}": int(f.sz_w()) for k, f in (("IT", funcs[1]), ("CV", funcs[2]), ("P", funcs[4]))}
-        sizes |= {f"SZIW_{k}": int(f.sz_iw()) for k, f in (("IT", funcs[1]), ("CV", funcs[2]), ("P", funcs[4]))}
-        driver = _DRIVER.replace("PREFIX", prefix)
-        defs = "".join(f"#define {k} {v}\n" for k, v in {**sizes, "M": m, "N": n, "CLOCK_EVERY": CLOCK_EVERY}.items())
-        _LIBS[(n, m)] = build_library(f"hcci_dual_{prefix}", funcs, extra_c="\n" + defs + driver)
+        _LIBS[(n, m)] = build_library(*library_spec(n, m))
     return _LIBS[(n, m)]
 
 
