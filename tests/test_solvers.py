@@ -23,6 +23,7 @@ DEFAULT_TOL_X = 1e-4  # interior-point and first-order methods at the settings a
 CAN_CERTIFY_INFEASIBILITY = {"dual-gradient-fast", "daqp-direct", "osqp-direct", "qpsolvers-osqp", "qpsolvers-clarabel",
                              "qpsolvers-proxqp", "qpsolvers-piqp", "casadi-qpoases", "casadi-daqp"}
 ALL = solvers.available()
+PAPER_METHODS = ("dual-gradient-paper", "compiled-dual-gradient-paper")  # slow by design: judged on truthfulness
 
 
 def rel_err(x, x_star):
@@ -36,7 +37,7 @@ def test_qp_sets_have_active_constraints_and_exact_solutions(hard_qps, soft_qps)
     assert n_rmax >= 50  # the Rmax rows of case 2 are active in many of them
 
 
-@pytest.mark.parametrize("name", [s for s in ALL if s != "dual-gradient-paper"])
+@pytest.mark.parametrize("name", [s for s in ALL if s not in PAPER_METHODS])
 def test_solver_agrees_with_exact_on_hard_closed_loop_qps(name, hard_qps):
     sess = solvers.get(name).session(**ACCURATE.get(name, {}))
     tol = TOL_X.get(name, DEFAULT_TOL_X)
@@ -52,10 +53,11 @@ def test_solver_agrees_with_exact_on_hard_closed_loop_qps(name, hard_qps):
     assert worst <= tol, (name, worst)
 
 
-def test_paper_method_is_truthful_on_hard_closed_loop_qps(hard_qps):
+@pytest.mark.parametrize("name", PAPER_METHODS)
+def test_paper_method_is_truthful_on_hard_closed_loop_qps(hard_qps, name):
     """The baseline is slow (sublinear); where it says solved it must be right, else say max_iterations."""
     for c in hard_qps[::6]:
-        sol = solvers.solve(c.qp, "dual-gradient-paper", eps_primal=1e-7, eps_gap=1e-7, max_iter=20000)
+        sol = solvers.solve(c.qp, name, eps_primal=1e-7, eps_gap=1e-7, max_iter=20000)
         assert sol.status in (SOLVED, MAX_ITER)
         if sol.status == SOLVED:
             assert sol.primal_residual <= 1e-7 and rel_err(sol.x, c.x_star) <= 1e-3
@@ -65,7 +67,7 @@ def test_paper_method_is_truthful_on_hard_closed_loop_qps(hard_qps):
             assert sol.status == SOLVED
 
 
-@pytest.mark.parametrize("name", [s for s in ALL if s != "dual-gradient-paper"])
+@pytest.mark.parametrize("name", [s for s in ALL if s not in PAPER_METHODS])
 def test_solver_agrees_with_exact_on_soft_qps(name, soft_qps):
     sess = solvers.get(name).session(**ACCURATE.get(name, {}))
     tol = TOL_X.get(name, DEFAULT_TOL_X)
