@@ -36,7 +36,7 @@ from .qp_symbolic import SymbolicQP
 from .rti import check_embedding, sqp, sqp_options
 from .signals import CYCLE_BUDGET_MS
 
-COMMON = lambda S: [S.verify(False), S.verify(True)]  # noqa: E731
+COMMON = lambda S: [S.verify(False), S.verify(True), *([S.observer()] if S.offset else [])]  # noqa: E731
 KINDS = {
     "paper": lambda S: [S.paper_qp(False), S.paper_qp(True), *COMMON(S)],
     "ltv": lambda S: [S.ltv_lin(), S.ltv_mat(False), S.ltv_vec(False), S.ltv_mat(True), S.ltv_vec(True), S.elm_f(),
@@ -143,6 +143,7 @@ class _Compiled(Controller):
             "const": self._buf[soft].const}) for soft in (False, True)}
         c = self.config
         self._shapes = ((self.model.n_outputs_,), (len(c.u_min),), (c.n_y, len(c.tracked)))
+        self._obs = lib.function("observer") if self.observer is not None else None
 
     # ------------------------------------------------------------ fast path
     def _build_hard(self, z: np.ndarray, u_prev: np.ndarray, r: np.ndarray) -> float:
@@ -154,12 +155,32 @@ class _Compiled(Controller):
         input check, the QP data and the verification in C; anything else goes the shared way of the base."""
         t0 = time.perf_counter_ns()
         zs, us, rs = self._shapes
-        if (self.observer is None and type(z) is np.ndarray and type(u_prev) is np.ndarray
+        if ((self.observer is None or self.observer.x is not None) and type(z) is np.ndarray and type(u_prev) is np.ndarray
                 and type(reference) is np.ndarray and z.shape == zs and u_prev.shape == us and reference.shape == rs):
-            fast = self._fast_step(z, u_prev, reference, t0)
+            fast = self._fast_step(self._fast_estimate(z, u_prev), u_prev, reference, t0)
             if fast is not None:
+                self._commit_estimate()
                 return fast
+        self._d2 = self._margin = None  # the shared path estimates again from the committed observer state
         return self._after_step(*super().step(z, u_prev, reference), np.asarray(u_prev, dtype=float))
+
+    def _fast_estimate(self, z: np.ndarray, u_prev: np.ndarray) -> np.ndarray:
+        """The state the fast path builds at: z, or the observer's update in C (committed only on success)."""
+        obs = self._obs
+        if obs is None:
+            return z
+        o, inp = self.observer, obs.inputs
+        assert o is not None and o.x is not None
+        inp[0][:], inp[1][:], inp[2][:], inp[3][:], inp[4][:] = z, u_prev, o.x, o.d, o.var
+        obs()
+        self._d2 = obs.outputs[1]
+        self._margin = obs.outputs[3] if self.config.backoff_kappa > 0 else None
+        return obs.outputs[0]
+
+    def _commit_estimate(self) -> None:
+        if self._obs is not None and self.observer is not None:
+            out = self._obs.outputs
+            self.observer.x, self.observer.d, self.observer.var = out[0].copy(), out[1].copy(), out[2].copy()
 
     def _fast_solve(self, z: np.ndarray, u_prev: np.ndarray, r: np.ndarray) -> tuple[Solution, float, float] | None:
         """The hard problem built and solved on the buffers: (solution, build [us], solve [us]); None: bad input."""

@@ -1,0 +1,101 @@
+"""The real-time controllers in their own closed loops (a benchmark, not a unit test).
+
+Run: ``python -m hcci_mpc.bench.realtime_perf [--cycles 600] [--out results/realtime_perf.json]``.
+
+Case 2, the paper's problem (``bench_config``), the ELM plant with the paper's noise and without it, seed 0,
+single-threaded BLAS, garbage collector off, after a 100-cycle warm-up loop of the same controller: per
+controller the step (for RTI the feedback) median / p99, the preparation, the generated code's build and the
+solve, the Python around them (step - build - solve, medians of the differences), and the closed-loop cost
+against NMPC's on the same noise. All controllers of one run are measured back to back: compare them as
+ratios.
+"""
+
+from __future__ import annotations
+
+import argparse
+import gc
+import json
+import os
+from collections.abc import Callable
+from typing import Any
+
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):  # before numpy loads
+    os.environ.setdefault(_var, "1")
+
+import numpy as np  # noqa: E402
+
+from hcci_mpc.cases import get_case  # noqa: E402
+from hcci_mpc.closed_loop import run_closed_loop  # noqa: E402
+from hcci_mpc.controller import Controller  # noqa: E402
+from hcci_mpc.identify import load_default_model  # noqa: E402
+from hcci_mpc.io import atomic_write_text  # noqa: E402
+from hcci_mpc.metrics import closed_loop_cost  # noqa: E402
+from hcci_mpc.mpc_config import MPCConfig  # noqa: E402
+from hcci_mpc.nmpc import NonlinearMPC  # noqa: E402
+from hcci_mpc.plants import make_plant  # noqa: E402
+
+from .methods import get_method  # noqa: E402
+from .realtime_methods import MAKERS  # noqa: E402
+from .run import bench_config  # noqa: E402
+
+CONTROLLERS = ("daqp-direct", "compiled-daqp", "compiled-dual-fast", "rti-daqp", "compiled-rti-daqp",
+               "compiled-rti-split-daqp", "sqp-daqp", "compiled-sqp-daqp")
+
+
+def _make(name: str) -> Callable[[Any, MPCConfig], Controller]:
+    if name in MAKERS:
+        return lambda model, cfg: MAKERS[name][0](model, cfg, {})
+    return get_method(name).controller
+
+
+def _stats(a: np.ndarray) -> dict[str, float]:
+    return {"median": float(np.median(a)), "p99": float(np.percentile(a, 99))}
+
+
+def measure(model: Any, cfg: MPCConfig, name: str, ref: np.ndarray, seed: int) -> tuple[dict[str, Any], float]:
+    """One controller's timed closed loop: its timing figures and its closed-loop cost."""
+    make = _make(name)
+    run_closed_loop(make_plant("elm", model, cfg, seed), make(model, cfg), ref[:100])  # warm-up (and first compile)
+    gc.disable()
+    try:
+        res = run_closed_loop(make_plant("elm", model, cfg, seed), make(model, cfg), ref)
+    finally:
+        gc.enable()
+    step = np.array([i.get("t_feedback_us", i["t_step_us"]) for i in res.infos])
+    build = res.times_us("t_linearize_us") + res.times_us("t_build_us")
+    solve = res.times_us("t_solve_us")
+    prep = np.array([i.get("t_prepare_us", 0.0) for i in res.infos])
+    its = [i["iterations"] for i in res.infos]
+    row = {"step_us": _stats(step), "prepare_us": _stats(prep), "build_us": _stats(build), "solve_us": _stats(solve),
+           "python_around_us": float(np.median(step - build - solve)), "iterations_median": float(np.median(its)),
+           "counters": res.counters}
+    return row, float(closed_loop_cost(res.z, res.u, ref, cfg))
+
+
+def main(argv: list[str] | None = None) -> dict[str, Any]:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--cycles", type=int, default=600)
+    ap.add_argument("--out", default=None)
+    args = ap.parse_args(argv)
+    model = load_default_model()
+    ref = get_case(2).reference(args.cycles, seed=0)
+    doc: dict[str, Any] = {"case": 2, "cycles": args.cycles, "seed": 0}
+    for label, cfg in (("noise", bench_config(2)), ("no_noise", bench_config(2).replace(noise_var=(0.0, 0.0)))):
+        nm = run_closed_loop(make_plant("elm", model, cfg, 0), NonlinearMPC(model, cfg), ref)
+        J_ref = float(closed_loop_cost(nm.z, nm.u, ref, cfg))
+        rows = {}
+        for name in CONTROLLERS:
+            row, J = measure(model, cfg, name, ref, 0)
+            row["closed_loop_loss_vs_nmpc"] = (J - J_ref) / J_ref
+            rows[name] = row
+            print(f"{label:9s} {name:26s} step {row['step_us']['median']:8.1f} us (p99 {row['step_us']['p99']:8.1f}), "
+                  f"prepare {row['prepare_us']['median']:6.1f}, python {row['python_around_us']:6.1f}, "
+                  f"loss vs NMPC {100 * row['closed_loop_loss_vs_nmpc']:+.3f} %")
+        doc[label] = rows
+    if args.out:
+        atomic_write_text(args.out, json.dumps(doc, indent=1) + "\n")
+    return doc
+
+
+if __name__ == "__main__":
+    main()
