@@ -202,6 +202,30 @@ def _realtime_section(rows: list[dict[str, Any]], hdr: dict[str, Any]) -> list[s
     return lines + [""]
 
 
+SQP_CROSS_CHECK = 1e-8  # relative J_NL disagreement between the SQP and IPOPT that the report names
+
+
+def _sqp_cross_check(out: Path, rows: list[dict[str, Any]]) -> list[str]:
+    """The SQP as a second nonlinear reference: the cycles where its J_NL and IPOPT's differ by more than 1e-8."""
+    lines = []
+    for r in rows:
+        if r["setting"] != "default" or not r["method"].startswith(("sqp-", "compiled-sqp-")):
+            continue
+        path = out / r["files"]["rows"]
+        if not path.exists():
+            continue
+        with open(path) as fh:
+            cyc = list(csv.DictReader(fh))
+        bad = [(int(c["cycle"]), float(c["subopt_nl"]), c["status"]) for c in cyc
+               if not abs(float(c["subopt_nl"])) <= SQP_CROSS_CHECK]
+        named = ", ".join(f"cycle {k} ({v:+.1e}, {st})" for k, v, st in bad[:5]) + (" ..." if len(bad) > 5 else "")
+        lines.append(f"- {r['method']}, case {r['case']}, {r['plant']}: {len(cyc) - len(bad)} of {len(cyc)} cycles agree with "
+                     f"IPOPT to {SQP_CROSS_CHECK:g} in J_NL" + (f"; disagree: {named}" if bad else ""))
+    if not lines:
+        return []
+    return ["SQP against IPOPT, cycle by cycle (positive: the SQP's J_NL is higher, negative: IPOPT's is):", "", *lines, ""]
+
+
 def _multistart_text(hdr: dict[str, Any]) -> list[str]:
     ms = hdr.get("multistart", [])
     if not ms:
@@ -277,7 +301,8 @@ def write_report(out: Path | str) -> Path:
     best = best_qp_method(rows)
     lines = _intro(hdr) + _verdict(rows, hdr) + _summary_table(rows, hdr)
     lines += ["", f"Best QP method (lowest p99 step time among truthful, exact-to-1e-4 defaults): **{best}**.", ""]
-    lines += _realtime_section(rows, hdr) + _multistart_text(hdr) + _plants_table(hdr) + _defaults_table(rows)
+    lines += _realtime_section(rows, hdr) + _sqp_cross_check(out, rows) + _multistart_text(hdr) + _plants_table(hdr)
+    lines += _defaults_table(rows)
     lines += _plots_section(out, rows, hdr, best)
     path = out / "report.md"
     atomic_write_text(path, "\n".join(lines) + "\n")

@@ -220,3 +220,14 @@ def test_the_certified_step_bound_is_an_upper_bound(hard_qps):
         X = np.linalg.solve(c.qp.P, c.qp.G.T)
         L = np.linalg.eigvalsh(c.qp.G @ X)[-1]
         assert L <= trace_power_bound(X @ c.qp.G) * (1 + 1e-12) <= L * 9 ** (1 / 16) * (1 + 1e-9)
+
+
+def test_the_report_names_the_cycles_where_sqp_and_ipopt_disagree(tmp_path):
+    from hcci_mpc.bench.report import _sqp_cross_check
+
+    (tmp_path / "rows").mkdir()
+    (tmp_path / "rows" / "a.csv").write_text("cycle,subopt_nl,status\n0,1e-12,solved\n1,3e-6,solved\n2,nan,error\n")
+    row = {"setting": "default", "method": "compiled-sqp-daqp", "case": 2, "plant": "elm", "files": {"rows": "rows/a.csv"}}
+    text = "\n".join(_sqp_cross_check(tmp_path, [row, {**row, "method": "compiled-daqp"}]))
+    assert "1 of 3 cycles agree" in text and "cycle 1 (+3.0e-06, solved)" in text and "cycle 2" in text
+    assert "compiled-daqp" not in text
