@@ -410,7 +410,7 @@ class _CompiledSQPEvaluator:
         return float(self._J[0]), float(self._viol[0]), float(self._g_max[0])
 
     def solve(self, warm_y: np.ndarray | None) -> tuple[Solution, np.ndarray, QP | None]:
-        return self.buf.session.solve(warm_y), self._grad.copy(), None
+        return self.buf.session.solve(warm_y), self._grad, None  # read before the next trial overwrites it
 
 
 class CompiledSQP(_Compiled):

@@ -8,7 +8,7 @@
   cycle used, ``info["t_step_us"]`` the feedback latency.
 * :class:`SQPController`: the same QP iterated to convergence at one cycle (Gauss-Newton SQP), with
   an l1 exact-penalty merit function and an Armijo backtracking line search. Stopping rule: the
-  step is below 1e-9 (relative) or, after a full step, J_NL's predicted change along it is below 1e-10
+  step is below 1e-9 (relative, 2-norm) or, after a full step, J_NL's predicted change along it is below 1e-10
   of J_NL, with the nonlinear rows satisfied to 1e-8 (:class:`SQPOptions`); otherwise ``max_iterations``
   after ``max_iter`` QPs. A fixed point of the
   iteration is a KKT point of the NLP of :mod:`hcci_mpc.nmpc` (the Gauss-Newton QP's gradient is the
@@ -250,9 +250,9 @@ class NumpySQPEvaluator:
 
 @dataclass(frozen=True)
 class SQPOptions:
-    """Stopping rule of the SQP: after a full step, converged when the step is small (``step_tol``, relative to
-    |x|) or the predicted change of J_NL along it is (``decrease_tol``, relative to J), with the nonlinear rows
-    met to ``violation_tol``; at most ``max_iter`` QPs."""
+    """Stopping rule of the SQP: converged when the step is small (|p|_2^2 <= step_tol^2 (1 + |x|_2^2)) or, after
+    a full step, the predicted change of J_NL along it is (``decrease_tol``, relative to J), with the nonlinear
+    rows met to ``violation_tol``; at most ``max_iter`` QPs."""
 
     max_iter: int = 30
     step_tol: float = 1e-9
@@ -264,7 +264,7 @@ class SQPOptions:
             return False
         if t == 1.0 and abs(slope) <= self.decrease_tol * max(abs(J), 1e-12):
             return True
-        return bool(np.abs(p).max() <= self.step_tol * (1.0 + np.abs(x).max()))
+        return bool(p @ p <= self.step_tol**2 * (1.0 + float(x @ x)))  # |p|_2 <= step_tol (1 + |x|_2), about
 
 
 def sqp(ev: SQPEvaluator, x: np.ndarray, warm_y: np.ndarray | None, opt: SQPOptions) -> tuple[Solution, QP | None]:
@@ -310,7 +310,7 @@ def _line_search(ev: SQPEvaluator, x: np.ndarray, p: np.ndarray, J: float, viol:
     phi, slope = J + mu * viol, slope_J - mu * viol  # directional derivative of phi (the linearized rows hold)
     t = 1.0
     while True:
-        x_t = x + t * p
+        x_t = x + p if t == 1.0 else x + t * p
         J_t, viol_t, g_max = ev.trial(x_t)
         # accepted on sufficient decrease, or when no decrease is measurable above round-off
         if J_t + mu * viol_t <= phi + 1e-4 * t * min(slope, 0.0) or -slope <= ROUND_OFF * max(1.0, abs(phi)) or t < 1e-6:

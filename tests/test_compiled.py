@@ -231,3 +231,16 @@ def test_the_report_names_the_cycles_where_sqp_and_ipopt_disagree(tmp_path):
     text = "\n".join(_sqp_cross_check(tmp_path, [row, {**row, "method": "compiled-daqp"}]))
     assert "1 of 3 cycles agree" in text and "cycle 1 (+3.0e-06, solved)" in text and "cycle 2" in text
     assert "compiled-daqp" not in text
+
+
+def test_compile_ahead_builds_in_parallel_once(tmp_path, monkeypatch):
+    import casadi as ca
+
+    monkeypatch.setenv("HCCI_MPC_CACHE", str(tmp_path))
+    x = ca.SX.sym("x", 3)
+    specs = [(f"ahead{k}", [ca.Function(f"f{k}", [x], [x * k], ["x"], ["y"])], "") for k in (1, 2, 3)]
+    first = codegen.compile_ahead(specs, jobs=2)
+    again = codegen.compile_ahead(specs, jobs=2)
+    assert (first["compiled"], again["compiled"]) == (3, 0) and len(list(tmp_path.glob("ahead*.so"))) == 3
+    lib = codegen.build_library(*specs[2])
+    assert lib.cached
