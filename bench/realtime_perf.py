@@ -6,8 +6,9 @@ Case 2, the paper's problem (``bench_config``), the ELM plant with the paper's n
 single-threaded BLAS, garbage collector off, after a 100-cycle warm-up loop of the same controller: per
 controller the step (for RTI the feedback) median / p99, the preparation, the generated code's build and the
 solve, the Python around them (step - build - solve, medians of the differences), and the closed-loop cost
-against NMPC's on the same noise. All controllers of one run are measured back to back: compare them as
-ratios.
+against NMPC's on the same noise. ``--repeats`` (3) loops per controller, interleaved across controllers;
+the figures are those of the repeat with the lowest median step (the least disturbed on a shared machine),
+the medians and p99s of all repeats beside them. Compare controllers as ratios within one run.
 """
 
 from __future__ import annotations
@@ -52,10 +53,11 @@ def _stats(a: np.ndarray) -> dict[str, float]:
     return {"median": float(np.median(a)), "p99": float(np.percentile(a, 99))}
 
 
-def measure(model: Any, cfg: MPCConfig, name: str, ref: np.ndarray, seed: int) -> tuple[dict[str, Any], float]:
+def measure(model: Any, cfg: MPCConfig, name: str, ref: np.ndarray, seed: int, warm_up: bool = True) -> tuple[dict[str, Any], float]:
     """One controller's timed closed loop: its timing figures and its closed-loop cost."""
     make = _make(name)
-    run_closed_loop(make_plant("elm", model, cfg, seed), make(model, cfg), ref[:100])  # warm-up (and first compile)
+    if warm_up:
+        run_closed_loop(make_plant("elm", model, cfg, seed), make(model, cfg), ref[:100])  # (and first compile)
     gc.disable()
     try:
         res = run_closed_loop(make_plant("elm", model, cfg, seed), make(model, cfg), ref)
@@ -72,21 +74,36 @@ def measure(model: Any, cfg: MPCConfig, name: str, ref: np.ndarray, seed: int) -
     return row, float(closed_loop_cost(res.z, res.u, ref, cfg))
 
 
+def _least_disturbed(runs: list[dict[str, Any]]) -> dict[str, Any]:
+    """The repeat with the lowest median step (the least disturbed by other load); the spread over repeats beside it."""
+    best = dict(min(runs, key=lambda r: r["step_us"]["median"]))
+    best["step_median_over_repeats_us"] = [r["step_us"]["median"] for r in runs]
+    best["step_p99_over_repeats_us"] = [r["step_us"]["p99"] for r in runs]
+    return best
+
+
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--cycles", type=int, default=600)
+    ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
     model = load_default_model()
     ref = get_case(2).reference(args.cycles, seed=0)
-    doc: dict[str, Any] = {"case": 2, "cycles": args.cycles, "seed": 0}
+    doc: dict[str, Any] = {"case": 2, "cycles": args.cycles, "seed": 0, "repeats": args.repeats}
     for label, cfg in (("noise", bench_config(2)), ("no_noise", bench_config(2).replace(noise_var=(0.0, 0.0)))):
         nm = run_closed_loop(make_plant("elm", model, cfg, 0), NonlinearMPC(model, cfg), ref)
         J_ref = float(closed_loop_cost(nm.z, nm.u, ref, cfg))
+        runs: dict[str, list[dict[str, Any]]] = {name: [] for name in CONTROLLERS}
+        costs: dict[str, float] = {}
+        for r in range(args.repeats):  # interleaved: a noisy neighbour hits one repeat, not one controller
+            for name in CONTROLLERS:
+                row, costs[name] = measure(model, cfg, name, ref, 0, warm_up=r == 0)
+                runs[name].append(row)
         rows = {}
         for name in CONTROLLERS:
-            row, J = measure(model, cfg, name, ref, 0)
-            row["closed_loop_loss_vs_nmpc"] = (J - J_ref) / J_ref
+            row = _least_disturbed(runs[name])
+            row["closed_loop_loss_vs_nmpc"] = (costs[name] - J_ref) / J_ref
             rows[name] = row
             print(f"{label:9s} {name:26s} step {row['step_us']['median']:8.1f} us (p99 {row['step_us']['p99']:8.1f}), "
                   f"prepare {row['prepare_us']['median']:6.1f}, python {row['python_around_us']:6.1f}, "
