@@ -67,6 +67,7 @@ def _daqp_buffers() -> Any:
 
 
 SOLVER_SETTINGS = ("fixed_iterations", "max_iter")
+ADAPTIVE = {"max_iter": 1, "change_max_iter": 3}  # measured: +0.63 % closed-loop loss vs NMPC (case 2, no noise)
 DUAL_LADDER = Ladder(tuple((f"K{k}", {"fixed_iterations": k}) for k in (10, 20, 50, 100, 200, 500, 1000)), ("K100",))
 
 
@@ -115,6 +116,10 @@ MAKERS: dict[str, tuple[ControllerMaker, Ladder, str]] = {
     "compiled-daqp": (_compiled_or_twin(lambda mo, c, s: CompiledLinearMPC(mo, c, _daqp_buffers(), **s),
                                         lambda mo, c, s: LinearMPC(mo, c, _daqp_sessions(), **s)), EXACT,
                       "the paper's QP data in generated C, DAQP on preallocated buffers"),
+    "compiled-sqp-adaptive-daqp": (_compiled_or_twin(
+        lambda mo, c, s: CompiledSQP(mo, c, _daqp_buffers(), **{**ADAPTIVE, **s}),
+        lambda mo, c, s: SQPController(mo, c, _daqp_sessions(), **{**ADAPTIVE, **s})), EXACT,
+        "SQP in generated C, one QP per cycle (RTI-like), up to 3 when the reference window changes"),
     "compiled-dual-fast": (_compiled_or_twin(
         lambda mo, c, s: CompiledLinearMPC(mo, c, _buffers("compiled-dual-gradient-fast", s), **_ctrl(s)),
         lambda mo, c, s: LinearMPC(mo, c, _sessions("dual-gradient-fast", s), **_ctrl(s))), DUAL_LADDER,
@@ -154,6 +159,7 @@ PREBUILD: dict[str, Callable[[ELM, MPCConfig], list[Spec]]] = {
     "compiled-rti-daqp": lambda mo, c: [library_spec(mo, c, "ltv")],
     "compiled-rti-split-daqp": lambda mo, c: [library_spec(mo, c, "ltv")],
     "compiled-sqp-daqp": lambda mo, c: [library_spec(mo, c, "sqp")],
+    "compiled-sqp-adaptive-daqp": lambda mo, c: [library_spec(mo, c, "sqp")],
     "compiled-dual-fast": lambda mo, c: [library_spec(mo, c, "paper"), *_dual_specs(c)],
     "compiled-dual-paper": lambda mo, c: [library_spec(mo, c, "paper"), *_dual_specs(c)],
     "compiled-dual-gradient-fast": lambda mo, c: _dual_specs(c),

@@ -40,7 +40,7 @@ from .realtime_methods import MAKERS  # noqa: E402
 from .run import bench_config  # noqa: E402
 
 CONTROLLERS = ("daqp-direct", "compiled-daqp", "compiled-dual-fast", "rti-daqp", "compiled-rti-daqp",
-               "compiled-rti-split-daqp", "sqp-daqp", "compiled-sqp-daqp")
+               "compiled-rti-split-daqp", "sqp-daqp", "compiled-sqp-daqp", "compiled-sqp-adaptive-daqp")
 
 
 def _make(name: str) -> Callable[[Any, MPCConfig], Controller]:

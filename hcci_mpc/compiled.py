@@ -27,13 +27,13 @@ import numpy as np
 
 from .codegen import CFunction, Library, build_library
 from .condense import QPBuilder
-from .controller import Attempt, Controller
+from .controller import ACCEPTED, INEXACT, Attempt, Controller
 from .elm import ELM
 from .ltv import TrajectoryQP
 from .mpc_config import MPCConfig
-from .qp import QP, SOLVED, BufferSession, BufferSessionFactory, Solution, WarmStart, _dual_shift_index
+from .qp import QP, BufferSession, BufferSessionFactory, Solution, WarmStart, _dual_shift_index
 from .qp_symbolic import SymbolicQP
-from .rti import check_embedding, sqp, sqp_options
+from .rti import ReferenceWatch, check_embedding, sqp, sqp_options
 from .signals import CYCLE_BUDGET_MS
 
 COMMON = lambda S: [S.verify(False), S.verify(True), *([S.observer()] if S.offset else [])]  # noqa: E731
@@ -203,7 +203,7 @@ class _Compiled(Controller):
             return None
         sol, t_build, t_solve = solved
         buf = self._buf[False]
-        if sol.x is None or sol.status != SOLVED or sol.y is None or sol.x.shape != buf.q.shape or sol.y.shape != buf.h.shape:
+        if sol.x is None or sol.status not in ACCEPTED or sol.y is None or sol.x.shape != buf.q.shape or sol.y.shape != buf.h.shape:
             return None  # the shared path handles it (and a misshaped answer becomes an error status there)
         vf = self._verify[False]
         vf.inputs[0][:] = sol.x
@@ -220,11 +220,12 @@ class _Compiled(Controller):
         t_step = (time.perf_counter_ns() - t0) / 1e3
         c = self.counters
         c["cycles"] += 1
+        c["inexact"] += sol.status in INEXACT  # a verified iterate of a real-time budget (max_iterations)
         c["bound_clips"] += clip > 0
         c["overruns"] += t_step > self.budget_us
         x = sol.x
         m = u.shape[0]
-        info = {"status": SOLVED, "message": "", "fallback": None, "iterations": sol.iterations,
+        info = {"status": sol.status, "message": sol.message, "fallback": None, "iterations": sol.iterations,
                 "primal_residual": sol.primal_residual, "duality_gap": sol.duality_gap, "objective": sol.objective,
                 "du": u - u_prev, "du_full": x[: self.n_du], "u_raw": u_prev + x[:m], "bound_clip": clip,
                 "verified": True, "violation": float(violation), "primal_tol": sol.primal_tol,
@@ -420,6 +421,8 @@ class CompiledSQP(_Compiled):
                  warm_start: bool = True, budget_ms: float = CYCLE_BUDGET_MS, **options: Any) -> None:
         super().__init__(model, config, solver, keep_qp, warm_start, budget_ms)
         self.options = sqp_options(**options)
+        self.watch = ReferenceWatch(self.options)
+        self._cycle_options = self.options
         self._zero_x = np.zeros(self._builders[False].n_vars)
         self.lib = library(model, config, "sqp")
         self.reset()
@@ -443,11 +446,19 @@ class CompiledSQP(_Compiled):
         if fn.output["ok"][0] != 1.0:
             return None
         t1 = time.perf_counter_ns()
-        sol, _ = sqp(_CompiledSQPEvaluator(fn, self._buf[False]), x, None if warm is None else warm.y, self.options)
+        sol, _ = sqp(_CompiledSQPEvaluator(fn, self._buf[False]), x, None if warm is None else warm.y, self._cycle_options)
         return sol, 0.0, (time.perf_counter_ns() - t1) / 1e3
 
     def _fast_warm(self, sol: Solution) -> WarmStart:
         return self._buf[False].next_warm(sol)
+
+    def step(self, z: Any, u_prev: Any, reference: Any) -> tuple[np.ndarray, dict[str, Any]]:
+        self._cycle_options = self.watch.for_cycle(reference)
+        return super().step(z, u_prev, reference)
+
+    def reset(self) -> None:
+        super().reset()
+        self.watch.reset()
 
     def _solve(self, z: np.ndarray, u_prev: np.ndarray, r: np.ndarray, soft: bool, warm: WarmStart | None) -> Attempt:
         t0 = time.perf_counter_ns()
@@ -456,7 +467,7 @@ class CompiledSQP(_Compiled):
         self._params(qp_fn, z, u_prev, r)
         n = self._builders[soft].n_vars
         x = np.zeros(n) if warm is None or warm.x is None or warm.x.shape != (n,) else warm.x
-        sol, _ = sqp(_CompiledSQPEvaluator(qp_fn, self._buf[soft]), x, None if warm is None else warm.y, self.options)
+        sol, _ = sqp(_CompiledSQPEvaluator(qp_fn, self._buf[soft]), x, None if warm is None else warm.y, self._cycle_options)
         sol.solve_time = (time.perf_counter_ns() - t0) / 1e9
         if sol.x is not None:
             self._g_last = qp_fn.output["g"].copy()  # the rows at the returned x (its last trial point)

@@ -18,7 +18,7 @@
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any, Protocol
 
 import numpy as np
@@ -184,6 +184,7 @@ class SQPController(Controller):
         super().__init__(config, model.n_outputs_, warm_start=warm_start, keep_qp=keep_qp, budget_ms=budget_ms)
         self.model, self.session_factory = model, solver
         self.options = sqp_options(**options)
+        self.watch = ReferenceWatch(self.options)
         self._setup_observer(model)
         self.traj = TrajectoryQP(model, config)
         self.rows = {False: NonlinearRows(self.traj, config.mode == "soft"), True: NonlinearRows(self.traj, True)}
@@ -192,6 +193,12 @@ class SQPController(Controller):
     def _reset_sessions(self) -> None:
         self.session = self.session_factory()
         self.soft_session = self.session if self.config.mode == "soft" else self.session_factory()
+        self.watch.reset()
+        self._cycle_options = self.options
+
+    def step(self, z: Any, u_prev: Any, reference: Any) -> tuple[np.ndarray, dict[str, Any]]:
+        self._cycle_options = self.watch.for_cycle(reference)
+        return super().step(z, u_prev, reference)
 
     def _solve(self, z: np.ndarray, u_prev: np.ndarray, r: np.ndarray, soft: bool,
                warm: WarmStart | None) -> Attempt:
@@ -200,7 +207,7 @@ class SQPController(Controller):
         x = np.zeros(builder.n_vars) if warm is None or warm.x is None or warm.x.shape != (builder.n_vars,) else warm.x
         ev = NumpySQPEvaluator(self.traj, self.rows[soft], self.soft_session if soft else self.session, z, u_prev, r,
                                self._d2, self._margin, soft)
-        sol, qp = sqp(ev, x, None if warm is None else warm.y, self.options)
+        sol, qp = sqp(ev, x, None if warm is None else warm.y, self._cycle_options)
         sol.solve_time = (time.perf_counter_ns() - t0) / 1e9
         return Attempt(sol, qp, {"t_solve_us": sol.solve_time * 1e6})
 
@@ -258,6 +265,7 @@ class SQPOptions:
     step_tol: float = 1e-9
     decrease_tol: float = 1e-10
     violation_tol: float = 1e-8
+    change_max_iter: int | None = None  # QPs allowed when the reference window changed (None: max_iter always)
 
     def converged(self, p: np.ndarray, x: np.ndarray, t: float, slope: float, J: float, g_max: float) -> bool:
         if g_max > self.violation_tol:
@@ -289,15 +297,36 @@ def sqp(ev: SQPEvaluator, x: np.ndarray, warm_y: np.ndarray | None, opt: SQPOpti
     return _sqp_solution(x, MAX_ITER, max_iter, J, qp_sol, violation_tol, "SQP iteration limit"), qp
 
 
+class ReferenceWatch:
+    """The SQPOptions of each cycle: ``change_max_iter`` QPs on a cycle whose reference window differs from the
+    previous cycle's, else ``max_iter`` (with max_iter = 1: one QP per cycle, as RTI, and more on a new setpoint)."""
+
+    def __init__(self, opt: SQPOptions) -> None:
+        self.steady = opt
+        self.changed = opt if opt.change_max_iter is None else replace(opt, max_iter=opt.change_max_iter)
+        self.last: np.ndarray | None = None
+
+    def reset(self) -> None:
+        self.last = None
+
+    def for_cycle(self, reference: Any) -> SQPOptions:
+        r = np.asarray(reference, dtype=float)
+        changed = self.last is None or self.last.shape != r.shape or not np.array_equal(self.last, r)
+        self.last = r.copy()
+        return self.changed if changed else self.steady
+
+
 def sqp_options(**options: Any) -> SQPOptions:
     """SQPOptions from keyword arguments; unknown names or values out of range are a clear error."""
     try:
         opt = SQPOptions(**options)
     except TypeError as exc:
         raise InputRangeError(f"unknown SQP option in {sorted(options)}; known: max_iter, step_tol, decrease_tol, "
-                              "violation_tol") from exc
-    if not (isinstance(opt.max_iter, int) and opt.max_iter >= 1):
-        raise InputRangeError(f"SQP max_iter must be an integer >= 1, got {opt.max_iter!r}")
+                              "violation_tol, change_max_iter") from exc
+    for name in ("max_iter", "change_max_iter"):
+        v = getattr(opt, name)
+        if not (v is None and name == "change_max_iter") and not (isinstance(v, int) and v >= 1):
+            raise InputRangeError(f"SQP {name} must be an integer >= 1, got {v!r}")
     for name in ("step_tol", "decrease_tol", "violation_tol"):
         if not getattr(opt, name) > 0:
             raise InputRangeError(f"SQP {name} must be > 0, got {getattr(opt, name)!r}")

@@ -92,7 +92,9 @@ def test_generated_qp_data_match_the_numpy_twins(model, case_states, case, soft)
     (lambda m, c: RTIController(m, c, DAQP.session_factory(), embedding="prediction"),
      lambda m, c: CompiledRTI(m, c, DAQP.buffer_session_factory(), embedding="prediction")),
     (lambda m, c: SQPController(m, c, DAQP.session_factory()), lambda m, c: CompiledSQP(m, c, DAQP.buffer_session_factory())),
-], ids=["paper", "rti", "rti-split", "sqp"])
+    (lambda m, c: SQPController(m, c, DAQP.session_factory(), max_iter=1, change_max_iter=3),
+     lambda m, c: CompiledSQP(m, c, DAQP.buffer_session_factory(), max_iter=1, change_max_iter=3)),
+], ids=["paper", "rti", "rti-split", "sqp", "sqp-adaptive"])
 @pytest.mark.parametrize("disturbance", ["none", "output"])
 def test_compiled_controllers_match_their_numpy_twins_in_closed_loop(model, numpy_twin, compiled, disturbance):
     cfg = get_case(2).config(disturbance=disturbance)
@@ -244,3 +246,20 @@ def test_compile_ahead_builds_in_parallel_once(tmp_path, monkeypatch):
     assert (first["compiled"], again["compiled"]) == (3, 0) and len(list(tmp_path.glob("ahead*.so"))) == 3
     lib = codegen.build_library(*specs[2])
     assert lib.cached
+
+
+def test_sqp_options_are_checked_and_the_adaptive_budget_follows_the_reference(model):
+    with pytest.raises(InputRangeError, match="unknown SQP option"):
+        SQPController(model, _cfg(2), DAQP.session_factory(), max_iters=3)
+    with pytest.raises(InputRangeError, match="change_max_iter must be an integer >= 1"):
+        CompiledSQP(model, _cfg(2), DAQP.buffer_session_factory(), change_max_iter=0)
+    ctrl = CompiledSQP(model, _cfg(2), DAQP.buffer_session_factory(), max_iter=1, change_max_iter=4)
+    z = model.f(model.z_min_ + 0.5 * (model.z_max_ - model.z_min_), U_NOMINAL)
+    R = np.tile([3.0, -6.0], (3, 1))
+    budgets = []
+    for k in range(4):
+        ref = R if k < 3 else R + np.array([0.3, 0.0])  # the setpoint moves at cycle 3
+        _, info = ctrl.step(z, U_NOMINAL, ref)
+        budgets.append(ctrl._cycle_options.max_iter)
+        assert info["iterations"] <= budgets[-1]
+    assert budgets == [4, 1, 1, 4]
