@@ -54,14 +54,17 @@ def solve(
     status, it = MAX_ITER, 0
     for it in range(max_iter + 1):
         g = Lam1 @ lam + Lam2  # = E dU(lambda) - F, the primal residual
-        x = -(W1inv_W2 + W1inv_Et @ lam)
-        J = 0.5 * (W2 @ x) - 0.5 * (lam @ (g + F))  # stationarity holds exactly in a dual method
-        if np.max(g) <= eps_primal and abs(lam @ g) <= eps_gap * max(1.0, abs(J)):
-            status = SOLVED
-            break
+        # the test in the published order; x and J are needed only once the primal test passes (same values)
+        if np.max(g) <= eps_primal:
+            x = -(W1inv_W2 + W1inv_Et @ lam)
+            J = 0.5 * (W2 @ x) - 0.5 * (lam @ (g + F))  # stationarity holds exactly in a dual method
+            if abs(lam @ g) <= eps_gap * max(1.0, abs(J)):
+                status = SOLVED
+                break
         if it == max_iter or (time_limit is not None and it % CLOCK_EVERY == 0 and time.perf_counter() - t0 > time_limit):
             break
         lam = np.maximum(lam + s * g, 0.0)
+    x = -(W1inv_W2 + W1inv_Et @ lam)  # the primal point of the last multipliers
     return Solution(x, status, iterations=it, solve_time=time.perf_counter() - t0, y=lam, primal_tol=eps_primal,
                     extras={"L": L, "step": s})
 
