@@ -315,8 +315,10 @@ def cmd_qp_export(args: argparse.Namespace) -> int:
 def cmd_solvers(args: argparse.Namespace) -> int:
     from . import solvers
 
-    for name, b in solvers.registry().items():
-        print(f"{name!s:22s} {b.description}")
+    items = list(solvers.registry().items())
+    width = max(len(str(name)) for name, _ in items)
+    for name, b in items:
+        print(f"{name!s:{width}s}  {b.description}")
     return 0
 
 
@@ -431,6 +433,10 @@ def main(argv: list[str] | None = None) -> int:
         resume = "; rerun the same command to resume" if args.command == "bench" else ""
         print(f"hcci-mpc {args.command}: interrupted; what was finished is saved{resume}", file=sys.stderr)
         return 130
+    except BrokenPipeError:  # the reader of our output went away (e.g. `| head`): stop quietly, as Unix tools do
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        return 141
     except (HcciMpcError, OSError) as exc:
         if args.debug:
             raise
