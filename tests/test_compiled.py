@@ -263,3 +263,19 @@ def test_sqp_options_are_checked_and_the_adaptive_budget_follows_the_reference(m
         budgets.append(ctrl._cycle_options.max_iter)
         assert info["iterations"] <= budgets[-1]
     assert budgets == [4, 1, 1, 4]
+
+
+@pytest.mark.parametrize("case", [1, 3])
+@pytest.mark.parametrize("soft", [False, True])
+def test_compiled_dual_methods_match_their_twins_in_cases_1_and_3(model, case_states, case, soft):
+    cfg = _cfg(case).replace(mode="soft") if soft else _cfg(case)
+    qp_at, worst = LinearizedQP(model, cfg), 0.0
+    for z, u_prev, R in case_states[case][0][::3]:
+        qp = qp_at.build(z, u_prev, R)
+        for name, twin, kw in (("compiled-dual-gradient-fast", "dual-gradient-fast", {"fixed_iterations": 60}),
+                               ("compiled-dual-gradient-paper", "dual-gradient-paper", {"max_iter": 1000})):
+            extra = {"polish": False, "detect_infeasible": False} if twin == "dual-gradient-fast" else {}
+            a, b = solvers.solve(qp, name, **kw), solvers.solve(qp, twin, lipschitz="trace16", **extra, **kw)
+            assert (a.status, a.iterations) == (b.status, b.iterations)
+            worst = max(worst, _rel(a.x, b.x), _rel(a.y, b.y))
+    assert worst <= TWIN
