@@ -310,6 +310,8 @@ class ReferenceWatch:
         self.last = None
 
     def for_cycle(self, reference: Any) -> SQPOptions:
+        if self.changed is self.steady:  # no reference-aware budget: nothing to watch
+            return self.steady
         r = np.asarray(reference, dtype=float)
         changed = self.last is None or self.last.shape != r.shape or not np.array_equal(self.last, r)
         self.last = r.copy()
