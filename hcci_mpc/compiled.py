@@ -446,7 +446,10 @@ class CompiledSQP(_Compiled):
         if fn.output["ok"][0] != 1.0:
             return None
         t1 = time.perf_counter_ns()
-        sol, _ = sqp(_CompiledSQPEvaluator(fn, self._buf[False]), x, None if warm is None else warm.y, self._cycle_options)
+        out = fn.output
+        start = (float(out["J"][0]), float(out["viol"][0]), float(out["g_max"][0]))  # the trial at x just made
+        sol, _ = sqp(_CompiledSQPEvaluator(fn, self._buf[False]), x, None if warm is None else warm.y, self._cycle_options,
+                     start)
         return sol, 0.0, (time.perf_counter_ns() - t1) / 1e3
 
     def _fast_warm(self, sol: Solution) -> WarmStart:

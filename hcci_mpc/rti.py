@@ -275,11 +275,13 @@ class SQPOptions:
         return bool(p @ p <= self.step_tol**2 * (1.0 + float(x @ x)))  # |p|_2 <= step_tol (1 + |x|_2), about
 
 
-def sqp(ev: SQPEvaluator, x: np.ndarray, warm_y: np.ndarray | None, opt: SQPOptions) -> tuple[Solution, QP | None]:
-    """Gauss-Newton SQP from ``x``; returns (solution with J_NL as objective, the last QP if built)."""
+def sqp(ev: SQPEvaluator, x: np.ndarray, warm_y: np.ndarray | None, opt: SQPOptions,
+        start: tuple[float, float, float] | None = None) -> tuple[Solution, QP | None]:
+    """Gauss-Newton SQP from ``x``; returns (solution with J_NL as objective, the last QP if built). ``start``:
+    ``ev.trial(x)`` if the caller has just made it (its QP is the one the first iteration solves)."""
     mu, qp, qp_sol = 0.0, None, None
     max_iter, violation_tol = opt.max_iter, opt.violation_tol
-    J, viol, g_max = ev.trial(x)
+    J, viol, g_max = ev.trial(x) if start is None else start
     for it in range(1, max_iter + 1):
         qp_sol, grad, qp = ev.solve(warm_y)
         if qp_sol.status != SOLVED or qp_sol.x is None:
