@@ -203,13 +203,14 @@ def _realtime_section(rows: list[dict[str, Any]], hdr: dict[str, Any]) -> list[s
 
 
 SQP_CROSS_CHECK = 1e-8  # relative J_NL disagreement between the SQP and IPOPT that the report names
+CONVERGED_SQP = ("sqp-daqp", "compiled-sqp-daqp")  # SQP to convergence at its default (not the real-time budgets)
 
 
 def _sqp_cross_check(out: Path, rows: list[dict[str, Any]]) -> list[str]:
     """The SQP as a second nonlinear reference: the cycles where its J_NL and IPOPT's differ by more than 1e-8."""
     lines = []
     for r in rows:
-        if r["setting"] != "default" or not r["method"].startswith(("sqp-", "compiled-sqp-")):
+        if r["setting"] != "default" or r["method"] not in CONVERGED_SQP:
             continue
         path = out / r["files"]["rows"]
         if not path.exists():
