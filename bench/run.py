@@ -51,6 +51,7 @@ from hcci_mpc.signals import INPUT_NAMES, OUTPUT_NAMES, U_NOMINAL
 from hcci_mpc.solvers import exact_solve
 
 from . import methods as M
+from . import realtime_methods
 from .closed_loop_run import write_run
 from .results import CYCLE_BUDGET_MS, assemble, group_name, summarize, write_rows
 from .store import array_digest, digest, locked
@@ -456,9 +457,8 @@ def run_bench(model: ELM, out: Path, st: BenchSettings, quiet: bool = False) -> 
 
 
 def compile_ahead(model: ELM, method_cases: list[tuple[str, int]]) -> dict[str, Any] | None:
-    from .realtime_methods import compile_ahead as ahead
-
-    return ahead(model, [(m, bench_config(c)) for m, c in method_cases])
+    """Compile every generated library the planned (method, case) pairs need, in parallel, before any timing."""
+    return realtime_methods.compile_ahead(model, [(m, bench_config(c)) for m, c in method_cases])
 
 
 def compiled_info(ahead: dict[str, Any] | None) -> dict[str, Any]:
@@ -468,6 +468,4 @@ def compiled_info(ahead: dict[str, Any] | None) -> dict[str, Any]:
     status = compiler_status()
     if not status["available"]:
         status["note"] = "no C compiler: the compiled-* methods ran their numpy twins"
-    from .realtime_methods import built_libraries
-
-    return {**status, "compile_ahead": ahead, "libraries": built_libraries()}
+    return {**status, "compile_ahead": ahead, "libraries": realtime_methods.built_libraries()}

@@ -4,8 +4,8 @@
   ``paper_qp_hard(z, u_prev, R, d2, margin)`` that writes P, G, q, h into the QP solver's buffers.
 * :class:`CompiledRTI`: SQP-RTI; preparation ``ltv_lin`` + ``ltv_mat_hard`` (after the step, for the next
   cycle), feedback ``ltv_vec_hard`` (q, h at the measured state) and the solve.
-* :class:`CompiledSQP`: Gauss-Newton SQP to convergence; per iteration ``sqp_qp_hard`` and the line
-  search's ``nl_eval_hard``.
+* :class:`CompiledSQP`: Gauss-Newton SQP to convergence; per iteration and per line-search trial one
+  ``sqp_qp_hard`` (the QP at the trial point, with J_NL and the nonlinear rows there).
 
 Each is the numpy controller's twin (:class:`hcci_mpc.mpc.LinearMPC`, :class:`hcci_mpc.rti.RTIController`,
 :class:`hcci_mpc.rti.SQPController`) with the same contract (:class:`hcci_mpc.controller.Controller`):
@@ -145,10 +145,14 @@ class _Compiled(Controller):
         self._shapes = ((self.model.n_outputs_,), (len(c.u_min),), (c.n_y, len(c.tracked)))
         self._obs = lib.function("observer") if self.observer is not None else None
 
-    # ------------------------------------------------------------ fast path
-    def _build_hard(self, z: np.ndarray, u_prev: np.ndarray, r: np.ndarray) -> float:
-        """Write this cycle's hard QP into its buffers; returns the time [us] (the feedback's build)."""
+    def _write(self, soft: bool, z: np.ndarray, u_prev: np.ndarray, r: np.ndarray) -> float:
+        """Write this cycle's hard or soft QP into its buffers; returns the time [us] (the feedback's build)."""
         raise NotImplementedError
+
+    def _solve(self, z: np.ndarray, u_prev: np.ndarray, r: np.ndarray, soft: bool, warm: WarmStart | None) -> Attempt:
+        return self._attempt(soft, warm, self._write(soft, z, u_prev, r))
+
+    # ------------------------------------------------------------ fast path
 
     def step(self, z: Any, u_prev: Any, reference: Any) -> tuple[np.ndarray, dict[str, Any]]:
         """One cycle. Fast path (arrays of the right shapes, no observer, the hard QP solved and verified): the
@@ -184,7 +188,7 @@ class _Compiled(Controller):
 
     def _fast_solve(self, z: np.ndarray, u_prev: np.ndarray, r: np.ndarray) -> tuple[Solution, float, float] | None:
         """The hard problem built and solved on the buffers: (solution, build [us], solve [us]); None: bad input."""
-        t_build = self._build_hard(z, u_prev, r)
+        t_build = self._write(False, z, u_prev, r)
         if self._ok_flag[0] != 1.0:  # the shared path explains what is wrong with the input
             return None
         warm = self.warm_start(False)
@@ -254,7 +258,7 @@ class _Compiled(Controller):
         soft = attempt.solution.x is not None and attempt.solution.x.shape[0] != self._builders[False].n_vars
         return self._buf[soft].next_warm(attempt.solution)
 
-    def _params(self, fn: CFunction, z: np.ndarray, u_prev: np.ndarray, r: np.ndarray) -> None:
+    def _params(self, fn: CFunction, u_prev: np.ndarray, r: np.ndarray) -> None:
         inp = fn.input
         inp["u_prev"][:] = u_prev
         inp["R"][:] = r.ravel()
@@ -281,15 +285,9 @@ class CompiledLinearMPC(_Compiled):
         t0 = time.perf_counter_ns()
         fn = self._fn[soft]
         fn.input["z"][:] = z
-        self._params(fn, z, u_prev, r)
+        self._params(fn, u_prev, r)
         fn()
         return (time.perf_counter_ns() - t0) / 1e3
-
-    def _build_hard(self, z: np.ndarray, u_prev: np.ndarray, r: np.ndarray) -> float:
-        return self._write(False, z, u_prev, r)
-
-    def _solve(self, z: np.ndarray, u_prev: np.ndarray, r: np.ndarray, soft: bool, warm: WarmStart | None) -> Attempt:
-        return self._attempt(soft, warm, self._write(soft, z, u_prev, r))
 
 
 class CompiledRTI(_Compiled):
@@ -301,7 +299,8 @@ class CompiledRTI(_Compiled):
         self.embedding = check_embedding(embedding)
         self.lib = library(model, config, "ltv")
         self._held = np.zeros((config.n_y, len(config.u_min)))
-        self._cum = TrajectoryQP(model, config).cum  # u_j = u(k-1) + cum[j] @ dU
+        self._traj = TrajectoryQP(model, config)  # the plan's inputs and their shift, as in RTIController
+        self._zero_du = np.zeros(self.n_du)
         self.reset()
 
     def _bind(self) -> None:
@@ -336,8 +335,7 @@ class CompiledRTI(_Compiled):
     def _ensure_prepared(self, z: np.ndarray, u_prev: np.ndarray) -> None:
         """As RTIController: prepared for this u(k-1), or the last plan again with it, or (first) at z held."""
         if self.embedding == "measurement" and self._plan is not None:  # along the shifted plan, from z (feedback)
-            U_bar = self._plan_inputs(self._plan[1], u_prev, self._plan[2])
-            self._linearize(z, np.vstack([U_bar[1:], U_bar[-1:]]), u_prev)
+            self._linearize(z, self._traj.shifted(self._plan_inputs(self._plan[1], u_prev, self._plan[2])), u_prev)
             return
         if self._lin_u is None or not np.array_equal(self._lin_u, u_prev):
             t0 = time.perf_counter_ns()
@@ -348,7 +346,7 @@ class CompiledRTI(_Compiled):
                 self._linearize(z, self._held, u_prev)
             self._t_prepare_us += (time.perf_counter_ns() - t0) / 1e3
 
-    def _write_vec(self, soft: bool, z: np.ndarray, u_prev: np.ndarray, r: np.ndarray) -> float:
+    def _write(self, soft: bool, z: np.ndarray, u_prev: np.ndarray, r: np.ndarray) -> float:
         t0 = time.perf_counter_ns()
         self._x0 = z
         self._ensure_prepared(z, u_prev)
@@ -357,15 +355,9 @@ class CompiledRTI(_Compiled):
             self._mat_soft_ready = True
         fn = self._vec[soft]
         fn.input["x0"][:] = z
-        self._params(fn, z, u_prev, r)
+        self._params(fn, u_prev, r)
         fn()
         return (time.perf_counter_ns() - t0) / 1e3
-
-    def _build_hard(self, z: np.ndarray, u_prev: np.ndarray, r: np.ndarray) -> float:
-        return self._write_vec(False, z, u_prev, r)
-
-    def _solve(self, z: np.ndarray, u_prev: np.ndarray, r: np.ndarray, soft: bool, warm: WarmStart | None) -> Attempt:
-        return self._attempt(soft, warm, self._write_vec(soft, z, u_prev, r))
 
     def step(self, z: Any, u_prev: Any, reference: Any) -> tuple[np.ndarray, dict[str, Any]]:
         self._prepared_us, self._t_prepare_us = self._t_prepare_us, 0.0  # done after the previous step
@@ -383,7 +375,7 @@ class CompiledRTI(_Compiled):
         return u, info
 
     def _plan_inputs(self, u_prev: np.ndarray, u: np.ndarray, du: np.ndarray | None) -> np.ndarray:
-        plan = u_prev + self._cum @ (np.zeros(self.n_du) if du is None else du)
+        plan = self._traj.inputs(u_prev, self._zero_du if du is None else du)
         plan[0] = u
         return plan
 
@@ -394,7 +386,7 @@ class CompiledRTI(_Compiled):
         f.inputs[0][:] = x0
         f.inputs[1][:] = u
         f()
-        self._linearize(f.outputs[0], np.vstack([plan[1:], plan[-1:]]), u)
+        self._linearize(f.outputs[0], self._traj.shifted(plan), u)
 
 
 class _CompiledSQPEvaluator:
@@ -437,7 +429,7 @@ class CompiledSQP(_Compiled):
         nonlinear rows' violation there (the linearization is exact at its point), checked by ``verify``."""
         fn = self._qp[False]
         fn.input["z"][:] = z
-        self._params(fn, z, u_prev, r)
+        self._params(fn, u_prev, r)
         warm = self.warm_start(False)
         n = self._builders[False].n_vars
         x = self._zero_x if warm is None or warm.x is None or warm.x.shape != (n,) else warm.x
@@ -467,7 +459,7 @@ class CompiledSQP(_Compiled):
         t0 = time.perf_counter_ns()
         qp_fn = self._qp[soft]
         qp_fn.input["z"][:] = z
-        self._params(qp_fn, z, u_prev, r)
+        self._params(qp_fn, u_prev, r)
         n = self._builders[soft].n_vars
         x = np.zeros(n) if warm is None or warm.x is None or warm.x.shape != (n,) else warm.x
         sol, _ = sqp(_CompiledSQPEvaluator(qp_fn, self._buf[soft]), x, None if warm is None else warm.y, self._cycle_options)

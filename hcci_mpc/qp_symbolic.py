@@ -7,9 +7,10 @@ Each function mirrors a numpy twin and must match it to round-off (tests/test_co
 * ``ltv_lin(x_bar0, U_bar, u_prev) -> (free0, Phi, Su)``: the preparation of :class:`hcci_mpc.ltv.TrajectoryQP`;
 * ``ltv_mat_{hard,soft}(Su) -> (P, Gt)`` and ``ltv_vec_{hard,soft}(x0, x_bar0, free0, Phi, Su, u_prev, R, d2,
   margin) -> (q, h, const)``: the feedback phase;
-* ``sqp_qp_{hard,soft}(x0, u_prev, x, R, d2, margin) -> (P, Gt, q, h, const)``: the QP along the rollout of
-  the moves ``x`` (one SQP iteration);
-* ``nl_eval_{hard,soft}(x0, u_prev, R, x, d2, margin) -> (J, g)``: J_NL and the nonlinear rows (the line search).
+* ``sqp_qp_{hard,soft}(z, u_prev, x, R, d2, margin) -> (P, Gt, q, h, const, J, g, grad, viol, g_max, ok)``: the
+  QP along the rollout of the moves ``x`` and J_NL and the nonlinear rows there (one SQP trial point;
+  mirrors :class:`hcci_mpc.rti.NonlinearRows`);
+* ``verify_{hard,soft}``, ``observer``, ``elm_f``: the solution check, the observer update, one model step.
 
 ``Gt`` is G transposed (n x m): its column-major data are G's rows, the layout DAQP reads. ``R`` is the
 (Ny, p) reference window stage by stage, ``U_bar`` the (Ny, m) inputs stage by stage. Without an
@@ -203,17 +204,8 @@ class SymbolicQP:
                             self._ok(s["z"], s["u_prev"], s["R"])], names,
                            ["P", "Gt", "q", "h", "const", "J", "g", "grad", "viol", "g_max", "ok"])
 
-    def nl_eval(self, soft: bool) -> Any:
-        """J_NL and the nonlinear rows g(x) <= 0 (mirrors hcci_mpc.rti.NonlinearRows.evaluate)."""
-        ca = _ca()
-        s, b = self._sym(), self.builder(soft)
-        x = ca.SX.sym("x", b.n_vars)
-        J, g = self._nl_expr(s, b, x)
-        names = ["z", "u_prev", "R", "x", "d2", "margin"]
-        return self._dense(f"nl_eval_{'soft' if soft else 'hard'}", [s["z"], s["u_prev"], s["R"], x, s["d2"], s["margin"]],
-                           [J, g], names, ["J", "g"])
-
     def _nl_expr(self, s: dict[str, Any], b: QPBuilder, x: Any) -> tuple[Any, Any]:
+        """J_NL and the nonlinear rows g(x) <= 0 (mirrors hcci_mpc.rti.NonlinearRows.evaluate)."""
         ca, c = _ca(), self.config
         U, sig, zj, Y = self.inputs(s["u_prev"], x), b._sig.tolist(), s["z"], []
         for j in range(c.n_y):
@@ -267,12 +259,6 @@ class SymbolicQP:
         return self._dense(f"verify_{'soft' if soft else 'hard'}", [x, y, P, Gt, q, h, const, u_prev],
                            [res, hard, 0.5 * xPx + qx + const, ca.fabs(xPx + qx + ca.dot(h, y)), u, clip], names,
                            ["residual", "hard", "objective", "gap", "u", "clip"])
-
-    def inputs_ok(self) -> Any:
-        """1 when (z, u_prev, R) pass the controller's input check (finite, box, output bounds), else 0."""
-        s = self._sym()
-        return self._dense("inputs_ok", [s["z"], s["u_prev"], s["R"]], [self._ok(s["z"], s["u_prev"], s["R"])],
-                           ["z", "u_prev", "R"], ["ok"])
 
     def _ok(self, z: Any, u_prev: Any, R: Any) -> Any:
         ca, c = _ca(), self.config

@@ -210,7 +210,6 @@ class FastSession(_Session):
         self.par = np.array([0.0, K, float(check), eps_primal, eps_gap,
                              self.time_limit])
         self.invL = o["invL"]
-        self.blocks, self.n_du = blocks, n_du
         # fixed K: the feasibility the certified K guarantees (bench/certify.py), else the stopping rule's
         self.eps_primal = eps_primal if check else max(eps_primal, CERTIFIED_VIOLATION)
         run = self._runner("fast_run", 11)
