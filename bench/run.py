@@ -247,7 +247,7 @@ def reference(model: ELM, case: int, plant: str, st: BenchSettings, path: Path) 
     res = run_closed_loop(make_plant(plant, model, cfg, st.seed), ctrl, ref)
     K = st.cycles
     states = {"z": res.z[:K], "u_prev": np.vstack([U_NOMINAL, res.u[:-1]]), "R": horizon_windows(ref, cfg.n_y)}
-    prob = ctrl.problem
+    prob = ctrl.problems[False]
     # NMPC's optimal moves (the soft re-solve where the hard NLP failed; zero moves where it held its input)
     du_nl = np.stack([i["du_full"] if i["du_full"] is not None else np.zeros(prob.n_du) for i in res.infos])
     J_nl = np.array([prob.objective(du_nl[k], states["z"][k], states["u_prev"][k], states["R"][k]) for k in range(K)])

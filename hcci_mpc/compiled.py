@@ -27,13 +27,13 @@ import numpy as np
 
 from .codegen import CFunction, Library, build_library
 from .condense import QPBuilder
-from .controller import ACCEPTED, INEXACT, Attempt, Controller
+from .controller import ACCEPTED, Attempt, Controller
 from .elm import ELM
-from .ltv import TrajectoryQP
+from .mpc import LinearMPC
 from .mpc_config import MPCConfig
 from .qp import QP, BufferSession, BufferSessionFactory, Solution, WarmStart, _dual_shift_index
 from .qp_symbolic import SymbolicQP
-from .rti import ReferenceWatch, check_embedding, sqp, sqp_options
+from .rti import RTIController, SQPController, sqp
 from .signals import CYCLE_BUDGET_MS
 
 COMMON = lambda S: [S.verify(False), S.verify(True), *([S.observer()] if S.offset else [])]  # noqa: E731
@@ -114,33 +114,35 @@ class _BufferQP:
         return WarmStart(x, None if sol.y is None else sol.y[self.dual_shift])
 
 
-class _Compiled(Controller):
-    """Shared: buffers per problem (hard, soft), verification on the buffers, shifted warm starts."""
+class OnBuffers(Controller):
+    """What makes a controller compiled (a mixin before the numpy controller it compiles): its sessions are one
+    :class:`_BufferQP` per problem of the pair, its QP data are written by the generated library of ``KIND``,
+    candidates are verified on the buffers, and ``_fast_step`` takes a usual cycle (right shapes, the hard QP
+    solved and verified) through C with the same policy, counters and info as the shared path."""
 
-    lib: Library  # the generated functions (set by the subclass before reset)
+    KIND: str  # the generated library (a key of KINDS)
     _ok_flag: np.ndarray  # 1.0 when this cycle's inputs passed the check computed in C
+    sessions: dict[bool, _BufferQP]
 
-    def __init__(self, model: ELM, config: MPCConfig, solver: BufferSessionFactory, keep_qp: bool,
-                 warm_start: bool, budget_ms: float) -> None:
-        super().__init__(config, model.n_outputs_, warm_start=warm_start, keep_qp=keep_qp, budget_ms=budget_ms)
-        self.model, self.buffer_solver = model, solver
-        self._setup_observer(model)
-        hard = QPBuilder(config, n_states=model.n_outputs_)
-        soft = hard if config.mode == "soft" else QPBuilder(config.replace(mode="soft"), n_states=model.n_outputs_)
-        self._builders = {False: hard, True: soft}
-        self._zeros = np.zeros(model.n_outputs_)
+    def _setup(self) -> None:
+        super()._setup()
+        self.lib = library(self.model, self.config, self.KIND)
+        self._builders = self.pair(lambda cfg: QPBuilder(cfg, n_states=self.model.n_outputs_))
+        self._zeros = np.zeros(self.model.n_outputs_)
 
-    def _reset_sessions(self) -> None:
-        self._buf = {False: _BufferQP(self._builders[False], self.buffer_solver)}
-        self._buf[True] = self._buf[False] if self.config.mode == "soft" else _BufferQP(self._builders[True], self.buffer_solver)
+    def _new_sessions(self) -> dict[bool, _BufferQP]:
+        factory = self.session_factory  # a buffer session factory (``Backend.buffer_session_factory()``)
+        assert factory is not None
+        self.sessions = {False: _BufferQP(self._builders[False], factory)}
+        self.sessions[True] = self.sessions[False] if self.config.mode == "soft" else _BufferQP(self._builders[True], factory)
         self._bind()
+        return self.sessions
 
     def _bind(self) -> None:
         """Bind the generated functions to this loop's buffers (subclasses bind their QP functions too)."""
         lib = self.lib
-        self._verify = {soft: lib.function(f"verify_{'soft' if soft else 'hard'}", inputs={
-            "P": self._buf[soft].P, "Gt": self._buf[soft].Gt, "q": self._buf[soft].q, "h": self._buf[soft].h,
-            "const": self._buf[soft].const}) for soft in (False, True)}
+        self._verify = {soft: lib.function(f"verify_{'soft' if soft else 'hard'}", inputs=self.sessions[soft].outputs())
+                        for soft in (False, True)}
         c = self.config
         self._shapes = ((self.model.n_outputs_,), (len(c.u_min),), (c.n_y, len(c.tracked)))
         self._obs = lib.function("observer") if self.observer is not None else None
@@ -150,23 +152,43 @@ class _Compiled(Controller):
         raise NotImplementedError
 
     def _solve(self, z: np.ndarray, u_prev: np.ndarray, r: np.ndarray, soft: bool, warm: WarmStart | None) -> Attempt:
-        return self._attempt(soft, warm, self._write(soft, z, u_prev, r))
+        t_build_us = self._write(soft, z, u_prev, r)
+        buf = self.sessions[soft]
+        t0 = time.perf_counter_ns()
+        sol = buf.solve(warm)
+        t_solve = (time.perf_counter_ns() - t0) / 1e3
+        return Attempt(sol, buf.qp() if self.keep_qp else None,
+                       {"t_linearize_us": 0.0, "t_build_us": t_build_us, "t_solve_us": t_solve})
+
+    def _problem_violation(self, attempt: Attempt, z: np.ndarray, u_prev: np.ndarray, r: np.ndarray) -> float:
+        return attempt.solution.primal_residual  # computed from x on this cycle's buffers by _BufferQP.solve
+
+    def _next_warm(self, attempt: Attempt) -> WarmStart:
+        return self.sessions[attempt.soft].next_warm(attempt.solution)
+
+    def _params(self, fn: CFunction, u_prev: np.ndarray, r: np.ndarray) -> None:
+        inp = fn.input
+        inp["u_prev"][:] = u_prev
+        inp["R"][:] = r.ravel()
+        inp["d2"][:] = self._zeros if self._d2 is None else self._d2
+        inp["margin"][:] = self._zeros if self._margin is None else self._margin
 
     # ------------------------------------------------------------ fast path
 
-    def step(self, z: Any, u_prev: Any, reference: Any) -> tuple[np.ndarray, dict[str, Any]]:
-        """One cycle. Fast path (arrays of the right shapes, no observer, the hard QP solved and verified): the
-        input check, the QP data and the verification in C; anything else goes the shared way of the base."""
-        t0 = time.perf_counter_ns()
+    def _fast_step(self, z: Any, u_prev: Any, reference: Any, t0: int) -> tuple[np.ndarray, dict[str, Any]] | None:
+        """Arrays of the right shapes (and an observer that has started): the input check, the observer, the QP data
+        and the verification in C. None: the shared path of the base (it estimates again from the committed state)."""
         zs, us, rs = self._shapes
-        if ((self.observer is None or self.observer.x is not None) and type(z) is np.ndarray and type(u_prev) is np.ndarray
-                and type(reference) is np.ndarray and z.shape == zs and u_prev.shape == us and reference.shape == rs):
-            fast = self._fast_step(self._fast_estimate(z, u_prev), u_prev, reference, t0)
-            if fast is not None:
-                self._commit_estimate()
-                return fast
-        self._d2 = self._margin = None  # the shared path estimates again from the committed observer state
-        return self._after_step(*super().step(z, u_prev, reference), np.asarray(u_prev, dtype=float))
+        if not ((self.observer is None or self.observer.x is not None) and type(z) is np.ndarray
+                and type(u_prev) is np.ndarray and type(reference) is np.ndarray and z.shape == zs
+                and u_prev.shape == us and reference.shape == rs):
+            return None
+        out = self._fast_cycle(self._fast_estimate(z, u_prev), u_prev, reference, t0)
+        if out is None:
+            self._d2 = self._margin = None
+            return None
+        self._commit_estimate()
+        return out
 
     def _fast_estimate(self, z: np.ndarray, u_prev: np.ndarray) -> np.ndarray:
         """The state the fast path builds at: z, or the observer's update in C (committed only on success)."""
@@ -193,20 +215,20 @@ class _Compiled(Controller):
             return None
         warm = self.warm_start(False)
         t1 = time.perf_counter_ns()
-        sol = self._buf[False].session.solve(None if warm is None else warm.y)
+        sol = self.sessions[False].session.solve(None if warm is None else warm.y)
         return sol, t_build, (time.perf_counter_ns() - t1) / 1e3
 
     def _fast_warm(self, sol: Solution) -> WarmStart:
         """Next cycle's warm start from the fast path's solution (the buffer sessions start from multipliers)."""
         assert sol.y is not None
-        return WarmStart(None, sol.y[self._buf[False].dual_shift])
+        return WarmStart(None, sol.y[self.sessions[False].dual_shift])
 
-    def _fast_step(self, z: np.ndarray, u_prev: np.ndarray, r: np.ndarray, t0: int) -> tuple[np.ndarray, dict[str, Any]] | None:
+    def _fast_cycle(self, z: np.ndarray, u_prev: np.ndarray, r: np.ndarray, t0: int) -> tuple[np.ndarray, dict[str, Any]] | None:
         solved = self._fast_solve(z, u_prev, r)
         if solved is None:
             return None
         sol, t_build, t_solve = solved
-        buf = self._buf[False]
+        buf = self.sessions[False]
         if sol.x is None or sol.status not in ACCEPTED or sol.y is None or sol.x.shape != buf.q.shape or sol.y.shape != buf.h.shape:
             return None  # the shared path handles it (and a misshaped answer becomes an error status there)
         vf = self._verify[False]
@@ -221,63 +243,19 @@ class _Compiled(Controller):
         sol.primal_residual, sol.objective, sol.duality_gap = float(o[0][0]), float(o[2][0]), float(o[3][0])
         u, clip = o[4].copy(), float(o[5][0])
         self._warm[False] = self._fast_warm(sol)
-        t_step = (time.perf_counter_ns() - t0) / 1e3
-        c = self.counters
-        c["cycles"] += 1
-        c["inexact"] += sol.status in INEXACT  # a verified iterate of a real-time budget (max_iterations)
-        c["bound_clips"] += clip > 0
-        c["overruns"] += t_step > self.budget_us
-        x = sol.x
-        m = u.shape[0]
-        info = {"status": sol.status, "message": sol.message, "fallback": None, "iterations": sol.iterations,
-                "primal_residual": sol.primal_residual, "duality_gap": sol.duality_gap, "objective": sol.objective,
-                "du": u - u_prev, "du_full": x[: self.n_du], "u_raw": u_prev + x[:m], "bound_clip": clip,
-                "verified": True, "violation": float(violation), "primal_tol": sol.primal_tol,
-                "t_linearize_us": 0.0, "t_build_us": t_build, "t_solve_us": t_solve, "t_step_us": t_step,
-                "overrun": t_step > self.budget_us}
-        if self.keep_qp:
-            info["qp"], info["solution"] = buf.qp(), sol
-        return self._after_step(u, info, u_prev)
-
-    def _after_step(self, u: np.ndarray, info: dict[str, Any], u_prev: np.ndarray) -> tuple[np.ndarray, dict[str, Any]]:
-        """After the step (RTI: the preparation of the next cycle)."""
-        return u, info
-
-    def _attempt(self, soft: bool, warm: WarmStart | None, t_build_us: float) -> Attempt:
-        buf = self._buf[soft]
-        t0 = time.perf_counter_ns()
-        sol = buf.solve(warm)
-        t_solve = (time.perf_counter_ns() - t0) / 1e3
-        return Attempt(sol, buf.qp() if self.keep_qp else None,
-                       {"t_linearize_us": 0.0, "t_build_us": t_build_us, "t_solve_us": t_solve})
-
-    def _problem_violation(self, attempt: Attempt, z: np.ndarray, u_prev: np.ndarray, r: np.ndarray) -> float:
-        return attempt.solution.primal_residual  # computed from x on this cycle's buffers by _BufferQP.solve
-
-    def _next_warm(self, attempt: Attempt) -> WarmStart:
-        soft = attempt.solution.x is not None and attempt.solution.x.shape[0] != self._builders[False].n_vars
-        return self._buf[soft].next_warm(attempt.solution)
-
-    def _params(self, fn: CFunction, u_prev: np.ndarray, r: np.ndarray) -> None:
-        inp = fn.input
-        inp["u_prev"][:] = u_prev
-        inp["R"][:] = r.ravel()
-        inp["d2"][:] = self._zeros if self._d2 is None else self._d2
-        inp["margin"][:] = self._zeros if self._margin is None else self._margin
+        primary = Attempt(sol, buf.qp() if self.keep_qp else None,
+                          {"t_linearize_us": 0.0, "t_build_us": t_build, "t_solve_us": t_solve}, float(violation), True)
+        return u, self._finish(primary, primary, None, u - u_prev, u_prev + sol.x[: u.shape[0]], clip, t0)
 
 
-class CompiledLinearMPC(_Compiled):
-    """The paper's linearized MPC with the QP data generated in C (twin of :class:`~hcci_mpc.mpc.LinearMPC`)."""
+class CompiledLinearMPC(OnBuffers, LinearMPC):
+    """The paper's linearized MPC with the QP data generated in C: :class:`~hcci_mpc.mpc.LinearMPC` on buffers."""
 
-    def __init__(self, model: ELM, config: MPCConfig, solver: BufferSessionFactory, *, keep_qp: bool = False,
-                 warm_start: bool = True, budget_ms: float = CYCLE_BUDGET_MS) -> None:
-        super().__init__(model, config, solver, keep_qp, warm_start, budget_ms)
-        self.lib = library(model, config, "paper")
-        self.reset()
+    KIND = "paper"
 
     def _bind(self) -> None:
         super()._bind()
-        self._fn = {soft: self.lib.function(f"paper_qp_{'soft' if soft else 'hard'}", outputs=self._buf[soft].outputs())
+        self._fn = {soft: self.lib.function(f"paper_qp_{'soft' if soft else 'hard'}", outputs=self.sessions[soft].outputs())
                     for soft in (False, True)}
         self._ok_flag = self._fn[False].output["ok"]
 
@@ -290,66 +268,51 @@ class CompiledLinearMPC(_Compiled):
         return (time.perf_counter_ns() - t0) / 1e3
 
 
-class CompiledRTI(_Compiled):
-    """SQP-RTI with preparation and feedback in generated C (twin of :class:`~hcci_mpc.rti.RTIController`)."""
+class CompiledRTI(OnBuffers, RTIController):
+    """SQP-RTI with preparation and feedback in generated C: :class:`~hcci_mpc.rti.RTIController` (the same plan,
+    :class:`~hcci_mpc.rti.RTIPlan`) with its linearization, prediction and QP data on buffers."""
 
-    def __init__(self, model: ELM, config: MPCConfig, solver: BufferSessionFactory, *, embedding: str = "measurement",
-                 keep_qp: bool = False, warm_start: bool = True, budget_ms: float = CYCLE_BUDGET_MS) -> None:
-        super().__init__(model, config, solver, keep_qp, warm_start, budget_ms)
-        self.embedding = check_embedding(embedding)
-        self.lib = library(model, config, "ltv")
-        self._held = np.zeros((config.n_y, len(config.u_min)))
-        self._traj = TrajectoryQP(model, config)  # the plan's inputs and their shift, as in RTIController
-        self._zero_du = np.zeros(self.n_du)
-        self.reset()
+    KIND = "ltv"
 
     def _bind(self) -> None:
         super()._bind()
         lib = self.lib
-        self._lin = lib.function("ltv_lin")
-        shared = {"free0": self._lin.output["free0"], "Phi": self._lin.output["Phi"], "Su": self._lin.output["Su"]}
+        self._lin_fn = lib.function("ltv_lin")
+        out = self._lin_fn.output
+        shared = {"free0": out["free0"], "Phi": out["Phi"], "Su": out["Su"]}
         self._mat = {soft: lib.function(f"ltv_mat_{'soft' if soft else 'hard'}", inputs={"Su": shared["Su"]},
-                                        outputs={"P": self._buf[soft].P, "Gt": self._buf[soft].Gt}) for soft in (False, True)}
+                                        outputs={"P": self.sessions[soft].P, "Gt": self.sessions[soft].Gt})
+                     for soft in (False, True)}
         self._vec = {soft: lib.function(f"ltv_vec_{'soft' if soft else 'hard'}",
-                                        inputs={**shared, "x_bar0": self._lin.input["x_bar0"]},
-                                        outputs={"q": self._buf[soft].q, "h": self._buf[soft].h, "const": self._buf[soft].const})
+                                        inputs={**shared, "x_bar0": self._lin_fn.input["x_bar0"]},
+                                        outputs={"q": self.sessions[soft].q, "h": self.sessions[soft].h,
+                                                 "const": self.sessions[soft].const})
                      for soft in (False, True)}
         self._f = lib.function("elm_f")
         self._ok_flag = self._vec[False].output["ok"]
-        self._lin_u: np.ndarray | None = None  # the u(k-1) the prepared linearization is for
-        self._plan: tuple[np.ndarray, np.ndarray, np.ndarray | None] | None = None  # last step's (x0, u(k-1), moves)
         self._mat_soft_ready = False
-        self._t_prepare_us = self._prepared_us = 0.0
 
     def _linearize(self, x_bar0: np.ndarray, U_bar: np.ndarray, u_prev: np.ndarray) -> None:
-        """Preparation: simulate and linearize along (x_bar0, U_bar), then the hard QP's P and G."""
-        inp = self._lin.input
+        """Simulate and linearize along (x_bar0, U_bar), then the hard QP's P and G (the soft one's when needed)."""
+        inp = self._lin_fn.input
         inp["x_bar0"][:] = x_bar0
         inp["U_bar"][:] = U_bar.ravel()
         inp["u_prev"][:] = u_prev
-        self._lin()
+        self._lin_fn()
         self._mat[False]()
         self._mat_soft_ready = False
-        self._lin_u = u_prev.copy()
 
-    def _ensure_prepared(self, z: np.ndarray, u_prev: np.ndarray) -> None:
-        """As RTIController: prepared for this u(k-1), or the last plan again with it, or (first) at z held."""
-        if self.embedding == "measurement" and self._plan is not None:  # along the shifted plan, from z (feedback)
-            self._linearize(z, self._traj.shifted(self._plan_inputs(self._plan[1], u_prev, self._plan[2])), u_prev)
-            return
-        if self._lin_u is None or not np.array_equal(self._lin_u, u_prev):
-            t0 = time.perf_counter_ns()
-            if self._plan is not None:
-                self._prepare(*self._plan[:2], u_prev, self._plan[2])
-            else:
-                self._held[:] = u_prev
-                self._linearize(z, self._held, u_prev)
-            self._t_prepare_us += (time.perf_counter_ns() - t0) / 1e3
+    def _predict(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        f = self._f
+        f.inputs[0][:] = x
+        f.inputs[1][:] = u
+        f()
+        return f.outputs[0]
 
     def _write(self, soft: bool, z: np.ndarray, u_prev: np.ndarray, r: np.ndarray) -> float:
         t0 = time.perf_counter_ns()
         self._x0 = z
-        self._ensure_prepared(z, u_prev)
+        self.plan.ensure(z, u_prev)
         if soft and not self._mat_soft_ready:
             self._mat[True]()
             self._mat_soft_ready = True
@@ -358,35 +321,6 @@ class CompiledRTI(_Compiled):
         self._params(fn, u_prev, r)
         fn()
         return (time.perf_counter_ns() - t0) / 1e3
-
-    def step(self, z: Any, u_prev: Any, reference: Any) -> tuple[np.ndarray, dict[str, Any]]:
-        self._prepared_us, self._t_prepare_us = self._t_prepare_us, 0.0  # done after the previous step
-        return super().step(z, u_prev, reference)
-
-    def _after_step(self, u: np.ndarray, info: dict[str, Any], u_prev: np.ndarray) -> tuple[np.ndarray, dict[str, Any]]:
-        """Preparation for the next cycle (after the step's own timing): the plan shifted, simulated, linearized."""
-        info["t_prepare_us"] = self._prepared_us + self._t_prepare_us  # the preparation this feedback used
-        info["t_feedback_us"] = info["t_step_us"] - self._t_prepare_us  # without a preparation done inside it
-        t0 = time.perf_counter_ns()
-        self._plan = (self._x0.copy(), u_prev.copy(), info["du_full"])
-        if self.embedding == "prediction":
-            self._prepare(*self._plan[:2], u, info["du_full"])
-        self._t_prepare_us = (time.perf_counter_ns() - t0) / 1e3
-        return u, info
-
-    def _plan_inputs(self, u_prev: np.ndarray, u: np.ndarray, du: np.ndarray | None) -> np.ndarray:
-        plan = self._traj.inputs(u_prev, self._zero_du if du is None else du)
-        plan[0] = u
-        return plan
-
-    def _prepare(self, x0: np.ndarray, u_prev: np.ndarray, u: np.ndarray, du: np.ndarray | None) -> None:
-        """The plan of moves ``du`` from u_prev, u applied, shifted one stage; linearized from x_bar0 = f(x0, u)."""
-        plan = self._plan_inputs(u_prev, u, du)
-        f = self._f
-        f.inputs[0][:] = x0
-        f.inputs[1][:] = u
-        f()
-        self._linearize(f.outputs[0], self._traj.shifted(plan), u)
 
 
 class _CompiledSQPEvaluator:
@@ -405,24 +339,31 @@ class _CompiledSQPEvaluator:
     def solve(self, warm_y: np.ndarray | None) -> tuple[Solution, np.ndarray, QP | None]:
         return self.buf.session.solve(warm_y), self._grad, None  # read before the next trial overwrites it
 
+    def rows_at(self, x: np.ndarray) -> np.ndarray:
+        return self.qp_fn.output["g"]  # the rows at the last trial point, which is the x the SQP returned
 
-class CompiledSQP(_Compiled):
-    """Gauss-Newton SQP with every QP and evaluation in generated C (twin of :class:`~hcci_mpc.rti.SQPController`)."""
 
-    def __init__(self, model: ELM, config: MPCConfig, solver: BufferSessionFactory, *, keep_qp: bool = False,
-                 warm_start: bool = True, budget_ms: float = CYCLE_BUDGET_MS, **options: Any) -> None:
-        super().__init__(model, config, solver, keep_qp, warm_start, budget_ms)
-        self.options = sqp_options(**options)
-        self.watch = ReferenceWatch(self.options)
-        self._cycle_options = self.options
-        self._zero_x = np.zeros(self._builders[False].n_vars)
-        self.lib = library(model, config, "sqp")
-        self.reset()
+class CompiledSQP(OnBuffers, SQPController):
+    """Gauss-Newton SQP with every QP and evaluation in generated C: :class:`~hcci_mpc.rti.SQPController` (the same
+    loop, :func:`~hcci_mpc.rti.sqp`) on an evaluator in C."""
+
+    KIND = "sqp"
+    _solve = SQPController._solve  # the SQP loop, on the evaluator below
+    _problem_violation = SQPController._problem_violation  # the nonlinear rows at the SQP's point
 
     def _bind(self) -> None:
         super()._bind()
-        self._qp = {soft: self.lib.function(f"sqp_qp_{'soft' if soft else 'hard'}", outputs=self._buf[soft].outputs())
+        self._qp = {soft: self.lib.function(f"sqp_qp_{'soft' if soft else 'hard'}", outputs=self.sessions[soft].outputs())
                     for soft in (False, True)}
+
+    def _evaluator(self, soft: bool, z: np.ndarray, u_prev: np.ndarray, r: np.ndarray) -> _CompiledSQPEvaluator:
+        qp_fn = self._qp[soft]
+        qp_fn.input["z"][:] = z
+        self._params(qp_fn, u_prev, r)
+        return _CompiledSQPEvaluator(qp_fn, self.sessions[soft])
+
+    def _kept_qp(self, soft: bool, qp: QP | None) -> QP | None:
+        return self.sessions[soft].qp() if self.keep_qp else None
 
     def _fast_solve(self, z: np.ndarray, u_prev: np.ndarray, r: np.ndarray) -> tuple[Solution, float, float] | None:
         """The SQP on the hard problem; the buffers then hold the QP at its last point, whose residual is the
@@ -431,8 +372,7 @@ class CompiledSQP(_Compiled):
         fn.input["z"][:] = z
         self._params(fn, u_prev, r)
         warm = self.warm_start(False)
-        n = self._builders[False].n_vars
-        x = self._zero_x if warm is None or warm.x is None or warm.x.shape != (n,) else warm.x
+        x = self._start(self._builders[False].n_vars, warm)
         fn.input["x"][:] = x
         fn()
         if fn.output["ok"][0] != 1.0:
@@ -440,38 +380,9 @@ class CompiledSQP(_Compiled):
         t1 = time.perf_counter_ns()
         out = fn.output
         start = (float(out["J"][0]), float(out["viol"][0]), float(out["g_max"][0]))  # the trial at x just made
-        sol, _ = sqp(_CompiledSQPEvaluator(fn, self._buf[False]), x, None if warm is None else warm.y, self._cycle_options,
+        sol, _ = sqp(_CompiledSQPEvaluator(fn, self.sessions[False]), x, None if warm is None else warm.y, self._cycle_options,
                      start)
         return sol, 0.0, (time.perf_counter_ns() - t1) / 1e3
 
     def _fast_warm(self, sol: Solution) -> WarmStart:
-        return self._buf[False].next_warm(sol)
-
-    def step(self, z: Any, u_prev: Any, reference: Any) -> tuple[np.ndarray, dict[str, Any]]:
-        self._cycle_options = self.watch.for_cycle(reference)
-        return super().step(z, u_prev, reference)
-
-    def reset(self) -> None:
-        super().reset()
-        self.watch.reset()
-
-    def _solve(self, z: np.ndarray, u_prev: np.ndarray, r: np.ndarray, soft: bool, warm: WarmStart | None) -> Attempt:
-        t0 = time.perf_counter_ns()
-        qp_fn = self._qp[soft]
-        qp_fn.input["z"][:] = z
-        self._params(qp_fn, u_prev, r)
-        n = self._builders[soft].n_vars
-        x = np.zeros(n) if warm is None or warm.x is None or warm.x.shape != (n,) else warm.x
-        sol, _ = sqp(_CompiledSQPEvaluator(qp_fn, self._buf[soft]), x, None if warm is None else warm.y, self._cycle_options)
-        sol.solve_time = (time.perf_counter_ns() - t0) / 1e9
-        if sol.x is not None:
-            self._g_last = qp_fn.output["g"].copy()  # the rows at the returned x (its last trial point)
-        return Attempt(sol, self._buf[soft].qp() if self.keep_qp else None, {"t_solve_us": sol.solve_time * 1e6})
-
-    def _problem_violation(self, attempt: Attempt, z: np.ndarray, u_prev: np.ndarray, r: np.ndarray) -> float:
-        g = self._g_last
-        return float(max(0.0, g.max())) if g.size else 0.0
-
-    def _next_warm(self, attempt: Attempt) -> WarmStart:
-        soft = attempt.solution.x is not None and attempt.solution.x.shape[0] != self._builders[False].n_vars
-        return self._buf[soft].next_warm(attempt.solution)
+        return self.sessions[False].next_warm(sol)

@@ -34,7 +34,7 @@ import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 
@@ -59,6 +59,7 @@ def solve_budget_s(budget_ms: float = CYCLE_BUDGET_MS) -> float:
     return SOLVE_SHARE * budget_ms / 1e3
 
 SessionFactory = Callable[[], SolverSession]
+T = TypeVar("T")
 
 
 @dataclass
@@ -70,6 +71,7 @@ class Attempt:
     timings_us: dict[str, float] = field(default_factory=dict)  # t_linearize_us, t_build_us, t_solve_us
     violation: float = float("nan")  # largest violation of the problem's rows and the hard bounds
     verified: bool = False  # a candidate status and its violation within tolerance
+    soft: bool = False  # the soft-constrained problem's solution (recorded by the policy, never inferred)
 
     @property
     def candidate(self) -> bool:
@@ -134,12 +136,18 @@ class InputCheck:
 
 
 class Controller:
-    """Base of every controller: the shared policy around a problem-specific ``_solve``."""
+    """Base of every controller: the shared policy around a problem-specific ``_solve``.
 
-    def __init__(self, config: MPCConfig, n_states: int, *, warm_start: bool = True, keep_qp: bool = False,
-                 report_active: bool = False, budget_ms: float = CYCLE_BUDGET_MS) -> None:
-        self.config = config
-        self.check = InputCheck(config, n_states)
+    A subclass sets its own fields, then calls ``super().__init__``, which builds the observer, calls
+    :meth:`_setup` (the subclass builds its (primary, soft) problem pair there, with :meth:`pair`) and
+    :meth:`reset`. ``solver`` is the factory of the sessions :meth:`reset` makes: ``self.sessions[soft]``.
+    """
+
+    def __init__(self, model: ELM, config: MPCConfig, solver: Callable[..., Any] | None = None, *,
+                 warm_start: bool = True, keep_qp: bool = False, report_active: bool = False,
+                 budget_ms: float = CYCLE_BUDGET_MS) -> None:
+        self.model, self.config, self.session_factory = model, config, solver
+        self.check = InputCheck(config, model.n_outputs_)
         self.u_min, self.u_max = self.check.u_min, self.check.u_max
         self.budget_us = 1e3 * budget_ms
         nu, m = config.n_u, len(config.u_min)
@@ -158,31 +166,50 @@ class Controller:
         self.counters: dict[str, int] = {}
         self._warm: dict[bool, WarmStart | None] = {False: None, True: None}  # keyed by "soft"
         self.observer: OutputDisturbanceObserver | None = None
+        if config.disturbance == "output":  # offset-free prediction (hcci_mpc.estimation)
+            self.observer = OutputDisturbanceObserver(model, config.observer_state_gain, config.observer_disturbance_gain)
         self._d2: np.ndarray | None = None  # this cycle's output-disturbance estimate (offset-free prediction)
         self._margin: np.ndarray | None = None  # this cycle's back-off of the bounds
+        self._setup()
+        self.reset()
 
-    def _setup_observer(self, model: ELM) -> None:
-        """Offset-free prediction when ``config.disturbance == 'output'`` (:mod:`hcci_mpc.estimation`)."""
-        c = self.config
-        if c.disturbance == "output":
-            self.observer = OutputDisturbanceObserver(model, c.observer_state_gain, c.observer_disturbance_gain)
+    def pair(self, make: Callable[[MPCConfig], T]) -> dict[bool, T]:
+        """The (primary, soft) pair ``{False: make(config), True: make(soft config)}``; one object in soft mode."""
+        return self.config.pair(make)
 
     # ------------------------------------------------------------ hooks
+    def _setup(self) -> None:
+        """Build what the controller solves (its problem pair); called once by the constructor."""
+
     def _solve(self, z: np.ndarray, u_prev: np.ndarray, r: np.ndarray, soft: bool,
                warm: WarmStart | None) -> Attempt:
         """Solve the primary (``soft=False``) or soft-constrained problem at this state."""
         raise NotImplementedError
 
     def _next_warm(self, attempt: Attempt) -> WarmStart:
-        """Next cycle's warm start from an applied solution (shifted one stage)."""
-        raise NotImplementedError
+        """Next cycle's warm start from an applied solution (shifted one stage): the QP's, by default."""
+        assert attempt.qp is not None
+        warm = attempt.qp.next_warm_start(attempt.solution)
+        assert warm is not None  # an applied solution has an x
+        return warm
 
     def _problem_violation(self, attempt: Attempt, z: np.ndarray, u_prev: np.ndarray, r: np.ndarray) -> float:
-        """Largest violation of the attempt's own problem (QP rows, or NLP constraints) at its x."""
-        raise NotImplementedError
+        """Largest violation of the attempt's own problem (QP rows, or NLP constraints) at its x: the QP's, by default."""
+        assert attempt.qp is not None and attempt.solution.x is not None
+        return attempt.qp.primal_residual(attempt.solution.x)
 
     def _reset_sessions(self) -> None:
         """Start new solver sessions and estimators (a new closed loop)."""
+        self.sessions = self._new_sessions()
+
+    def _new_sessions(self) -> dict[bool, Any]:
+        """One solver session per problem of the pair, from the controller's session factory."""
+        factory = self.session_factory
+        return {} if factory is None else self.pair(lambda cfg: factory())
+
+    def _fast_step(self, z: Any, u_prev: Any, reference: Any, t0: int) -> tuple[np.ndarray, dict[str, Any]] | None:
+        """A controller's own shortcut through a usual cycle, with the same policy and info; None: the shared path."""
+        return None
 
     def _estimate(self, z: np.ndarray, u_prev: np.ndarray) -> np.ndarray:
         """The state the problem is built at: the measurement, or with an observer its filtered state x^
@@ -210,6 +237,9 @@ class Controller:
     def step(self, z: Any, u_prev: Any, reference: Any) -> tuple[np.ndarray, dict[str, Any]]:
         """One cycle: the input to apply u(k) and an info dict (status, fallback, timings [us], ...)."""
         t0 = time.perf_counter_ns()
+        fast = self._fast_step(z, u_prev, reference, t0)
+        if fast is not None:
+            return fast
         z, u_prev, r = self.check(z, u_prev, reference)
         z = self._estimate(z, u_prev)
         primary = self._verified(self._guarded_solve(z, u_prev, r, False), z, u_prev, r)
@@ -220,20 +250,26 @@ class Controller:
         u_raw = u_prev + du
         u = np.clip(u_prev + np.clip(du, self._du_min, self._du_max), self.u_min, self.u_max)
         clip = float(np.max(np.abs(u - u_raw)))
+        return u, self._finish(primary, used, fallback, u - u_prev, u_raw, clip, t0)
+
+    def _finish(self, primary: Attempt, used: Attempt | None, fallback: str | None, du: np.ndarray, u_raw: np.ndarray,
+                clip: float, t0: int) -> dict[str, Any]:
+        """The end of every cycle, whichever path it took: the step time, the counters and the info dict."""
         t_step_us = (time.perf_counter_ns() - t0) / 1e3
         self._count(primary, used, fallback, clip, t_step_us)
-        info = self._info(primary, used, fallback, u - u_prev, u_raw, clip, t_step_us)
-        return u, info
+        return self._info(primary, used, fallback, du, u_raw, clip, t_step_us)
 
     def _guarded_solve(self, z: np.ndarray, u_prev: np.ndarray, r: np.ndarray, soft: bool) -> Attempt:
         """``_solve``, with any exception of the solver turned into an ``error`` status (never raised)."""
         t0 = time.perf_counter_ns()
         try:
-            return self._solve(z, u_prev, r, soft, self.warm_start(soft))
+            attempt = self._solve(z, u_prev, r, soft, self.warm_start(soft))
         except Exception as exc:  # a solver failure is a status, never an exception out of the loop
             dt = (time.perf_counter_ns() - t0) / 1e9
-            return Attempt(Solution(None, ERROR, solve_time=dt, message=f"{type(exc).__name__}: {exc}"),
-                           timings_us={"t_solve_us": dt * 1e6})
+            attempt = Attempt(Solution(None, ERROR, solve_time=dt, message=f"{type(exc).__name__}: {exc}"),
+                              timings_us={"t_solve_us": dt * 1e6})
+        attempt.soft = soft
+        return attempt
 
     def _verified(self, attempt: Attempt, z: np.ndarray, u_prev: np.ndarray, r: np.ndarray) -> Attempt:
         """Check a candidate against its problem and the hard bounds; sets ``violation`` and ``verified``."""

@@ -47,9 +47,8 @@ class TrajectoryQP:
 
     def __init__(self, model: Any, config: MPCConfig) -> None:
         self.model, self.config = model, config
-        self.builder = QPBuilder(config, n_states=model.n_outputs_)
-        self.soft_builder = self.builder if config.mode == "soft" else QPBuilder(config.replace(mode="soft"),
-                                                                                 n_states=model.n_outputs_)
+        self.builders = config.pair(lambda cfg: QPBuilder(cfg, n_states=model.n_outputs_))  # (primary, soft)
+        self.builder = self.builders[False]
         c, m = config, len(config.u_min)
         self.m, self.n_du = m, c.n_u * m
         # cum[j] (m, Nu m): u_j = u(k-1) + cum[j] @ dU (moves after Nu held)
@@ -90,7 +89,7 @@ class TrajectoryQP:
            d2: np.ndarray | None = None, margin: np.ndarray | None = None, soft: bool = False) -> QP:
         """The feedback phase: the QP at the measured (or estimated) state ``x0``."""
         free = lin.free0 + lin.Phi @ (x0 - lin.x_bar0)
-        return (self.soft_builder if soft else self.builder).assemble(free, lin.Su, u_prev, reference, d2, margin)
+        return self.builders[soft].assemble(free, lin.Su, u_prev, reference, d2, margin)
 
 
 __all__ = ["Linearization", "TrajectoryQP"]

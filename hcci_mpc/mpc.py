@@ -33,39 +33,25 @@ class LinearMPC(Controller):
 
     def __init__(self, model: ELM, config: MPCConfig, solver: SessionFactory, *, keep_qp: bool = False,
                  warm_start: bool = True, report_active: bool = False, budget_ms: float = CYCLE_BUDGET_MS) -> None:
-        super().__init__(config, model.n_outputs_, warm_start=warm_start, keep_qp=keep_qp,
-                         report_active=report_active, budget_ms=budget_ms)
-        self.model = model
-        self.session_factory = solver
-        self._setup_observer(model)
-        self.qp_at = LinearizedQP(model, config)
-        self.soft_qp_at = self.qp_at if config.mode == "soft" else LinearizedQP(model, config.replace(mode="soft"))
-        self.reset()
+        super().__init__(model, config, solver, warm_start=warm_start, keep_qp=keep_qp, report_active=report_active,
+                         budget_ms=budget_ms)
 
-    def _reset_sessions(self) -> None:
-        self.session = self.session_factory()
-        self.soft_session = self.session if self.config.mode == "soft" else self.session_factory()
+    def _setup(self) -> None:
+        self.qp_at = self.pair(lambda cfg: LinearizedQP(self.model, cfg))
 
     def _solve(self, z: np.ndarray, u_prev: np.ndarray, r: np.ndarray, soft: bool,
                warm: WarmStart | None) -> Attempt:
-        qp, timings = (self.soft_qp_at if soft else self.qp_at).build_timed(z, u_prev, r, self._d2, self._margin)
+        qp, timings = self.qp_at[soft].build_timed(z, u_prev, r, self._d2, self._margin)
         t0 = time.perf_counter_ns()
-        sol = (self.soft_session if soft else self.session).solve(qp, warm)
+        sol = self.sessions[soft].solve(qp, warm)
         timings["t_solve_us"] = (time.perf_counter_ns() - t0) / 1e3  # from outside the backend
         return Attempt(sol, qp, timings)
 
     def _problem_violation(self, attempt: Attempt, z: np.ndarray, u_prev: np.ndarray, r: np.ndarray) -> float:
         sol = attempt.solution
-        assert attempt.qp is not None and sol.x is not None
         if math.isfinite(sol.primal_residual):  # computed from x by hcci_mpc.solvers' finalize, not claimed
             return sol.primal_residual
-        return attempt.qp.primal_residual(sol.x)
-
-    def _next_warm(self, attempt: Attempt) -> WarmStart:
-        assert attempt.qp is not None
-        warm = attempt.qp.next_warm_start(attempt.solution)
-        assert warm is not None  # an applied solution has an x
-        return warm
+        return super()._problem_violation(attempt, z, u_prev, r)
 
 
 __all__ = ["LinearMPC"]

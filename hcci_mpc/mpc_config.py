@@ -12,13 +12,16 @@ from __future__ import annotations
 
 import math
 import sys
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 from .exceptions import InputRangeError
 from .io import read_text
 from .signals import N_INPUTS, N_OUTPUTS, OUTPUT_NAMES, PAPER_NOISE_VAR, U_MAX, U_MIN
+
+T = TypeVar("T")
 
 CONSTRAINT_MODES = ("hard", "soft")
 DISTURBANCE_MODELS = ("none", "output")
@@ -119,6 +122,12 @@ class MPCConfig:
         if unknown:
             raise InputRangeError(f"unknown MPCConfig field(s): {sorted(unknown)}; known: {[f.name for f in fields(self)]}")
         return replace(self, **{k: _as_field(v) for k, v in changes.items()})
+
+    def pair(self, make: Callable[[MPCConfig], T]) -> dict[bool, T]:
+        """The (primary, soft-constrained) problem pair ``{False: make(self), True: make(soft)}``: the one object
+        twice when this configuration is already soft (what the failure policy re-solves on a failed cycle)."""
+        primary = make(self)
+        return {False: primary, True: primary if self.mode == "soft" else make(self.replace(mode="soft"))}
 
     @classmethod
     def from_toml(cls, path: Path | str, base: MPCConfig | None = None) -> MPCConfig:

@@ -233,27 +233,24 @@ class NonlinearMPC(Controller):
 
     def __init__(self, model: ELM, config: MPCConfig, tol: float = DEFAULT_TOL, warm_start: bool = True,
                  **options: Any) -> None:
-        super().__init__(config, model.n_outputs_, warm_start=warm_start)
-        self.model = model
-        self._setup_observer(model)
-        self.problem = NMPCProblem(model, config, tol=tol, **options)
-        self.soft_problem = self.problem if config.mode == "soft" else NMPCProblem(
-            model, config.replace(mode="soft"), tol=tol, **options)
-        self.reset()
+        self.tol, self.options = tol, options
+        super().__init__(model, config, warm_start=warm_start)
+
+    def _setup(self) -> None:
+        self.problems = self.pair(lambda cfg: NMPCProblem(self.model, cfg, tol=self.tol, **self.options))
 
     def _solve(self, z: np.ndarray, u_prev: np.ndarray, r: np.ndarray, soft: bool,
                warm: WarmStart | None) -> Attempt:
         t0 = time.perf_counter_ns()
-        sol = (self.soft_problem if soft else self.problem).solve(z, u_prev, r, warm, d=self._d2, margin=self._margin)
+        sol = self.problems[soft].solve(z, u_prev, r, warm, d=self._d2, margin=self._margin)
         return Attempt(sol, None, {"t_solve_us": (time.perf_counter_ns() - t0) / 1e3})
 
     def _problem_violation(self, attempt: Attempt, z: np.ndarray, u_prev: np.ndarray, r: np.ndarray) -> float:
         x = attempt.solution.x
         assert x is not None
-        problem = self.soft_problem if x.shape[0] == self.soft_problem.n_du + self.soft_problem.n_slack else self.problem
-        return problem.violation_x(x, z, u_prev, r, self._d2, self._margin)
+        return self.problems[attempt.soft].violation_x(x, z, u_prev, r, self._d2, self._margin)
 
     def _next_warm(self, attempt: Attempt) -> WarmStart:
-        warm = self.problem.next_warm_start(attempt.solution)
+        warm = self.problems[attempt.soft].next_warm_start(attempt.solution)
         assert warm is not None  # an applied solution has an x
         return warm

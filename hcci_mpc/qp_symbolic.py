@@ -49,7 +49,7 @@ class SymbolicQP:
         self.offset = config.disturbance == "output"
 
     def builder(self, soft: bool) -> QPBuilder:
-        return self.traj.soft_builder if soft else self.traj.builder
+        return self.traj.builders[soft]
 
     # ------------------------------------------------------------ pieces
     def assemble_mat(self, b: QPBuilder, Su: Any) -> tuple[Any, Any]:

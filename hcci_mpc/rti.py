@@ -18,15 +18,16 @@
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 from typing import Any, Protocol
 
 import numpy as np
 
-from .controller import Attempt, Controller, SessionFactory
+from .controller import Attempt, Controller
 from .elm import ELM
 from .exceptions import InputRangeError
-from .ltv import Linearization, TrajectoryQP
+from .ltv import TrajectoryQP
 from .mpc_config import MPCConfig
 from .qp import ERROR, MAX_ITER, QP, SOLVED, Solution, WarmStart
 from .signals import CYCLE_BUDGET_MS
@@ -39,7 +40,7 @@ class NonlinearRows:
 
     def __init__(self, traj: TrajectoryQP, soft: bool) -> None:
         self.traj = traj
-        self.builder = traj.soft_builder if soft else traj.builder
+        self.builder = traj.builders[soft]
         c = traj.config
         self.q1, self.q2 = np.tile(np.asarray(c.q1, float), c.n_y), np.tile(np.asarray(c.q2, float), c.n_u)
         b = self.builder
@@ -81,8 +82,72 @@ def check_embedding(embedding: str) -> str:
     return embedding
 
 
+class RTIPlan:
+    """The RTI's plan between cycles and what each cycle's QP is linearized along (one policy for the numpy and the
+    compiled RTI, which differ only in ``linearize(x_bar0, U_bar, u_prev)`` and ``predict(x, u) -> f(x, u)``).
+
+    ``embedding="measurement"``: the shifted plan is linearized from the measured state in the feedback;
+    ``"prediction"``: after the step, from the predicted state (the classic split). Times [us]: ``prepared_us``
+    the preparation done after the previous step, ``inside_us`` the one the feedback had to do itself."""
+
+    def __init__(self, traj: TrajectoryQP, embedding: str, linearize: Callable[[np.ndarray, np.ndarray, np.ndarray], None],
+                 predict: Callable[[np.ndarray, np.ndarray], np.ndarray]) -> None:
+        self.traj, self.embedding = traj, check_embedding(embedding)
+        self.linearize, self.predict = linearize, predict
+        self._zero_du = np.zeros(traj.n_du)
+        self.reset()
+
+    def reset(self) -> None:
+        self.lin_u: np.ndarray | None = None  # the u(k-1) the prepared linearization is for
+        self.last: tuple[np.ndarray, np.ndarray, np.ndarray | None] | None = None  # last step's (x0, u(k-1), moves)
+        self.prepared_us = self.inside_us = 0.0
+
+    def ensure(self, z: np.ndarray, u_prev: np.ndarray) -> None:
+        """Linearized for this cycle: along the shifted plan from z (measurement embedding), the prepared one if it
+        was prepared for this u(k-1), the last plan again with another applied input, or (first cycle) at z held."""
+        if self.embedding == "measurement" and self.last is not None:
+            self.linearize(z, self.traj.shifted(self.inputs(self.last[1], u_prev, self.last[2])), u_prev)
+            return
+        if self.lin_u is not None and np.array_equal(self.lin_u, u_prev):
+            return
+        t0 = time.perf_counter_ns()
+        if self.last is not None:
+            self.prepare(*self.last[:2], u_prev, self.last[2])
+        else:
+            self.linearize(z, np.tile(u_prev, (self.traj.config.n_y, 1)), u_prev)
+            self.lin_u = u_prev.copy()
+        self.inside_us += (time.perf_counter_ns() - t0) / 1e3
+
+    def begin(self) -> None:
+        """Before a step: the preparation done after the previous one becomes this cycle's."""
+        self.prepared_us, self.inside_us = self.inside_us, 0.0
+
+    def end(self, x0: np.ndarray, u_prev: np.ndarray, u: np.ndarray, info: dict[str, Any]) -> None:
+        """After a step: its timings in ``info``, the plan kept, and (prediction embedding) the next preparation."""
+        info["t_prepare_us"] = self.prepared_us + self.inside_us  # the preparation this cycle's feedback used
+        info["t_feedback_us"] = info["t_step_us"] - self.inside_us  # without a preparation done inside it
+        t0 = time.perf_counter_ns()
+        self.last = (x0.copy(), np.asarray(u_prev, dtype=float).copy(), info["du_full"])
+        if self.embedding == "prediction":
+            self.prepare(*self.last[:2], u, info["du_full"])
+        self.inside_us = (time.perf_counter_ns() - t0) / 1e3
+
+    def inputs(self, u_prev: np.ndarray, u: np.ndarray, du_plan: np.ndarray | None) -> np.ndarray:
+        """The inputs of the last plan (moves ``du_plan`` from u_prev) with the input u actually applied first."""
+        plan = self.traj.inputs(u_prev, self._zero_du if du_plan is None else du_plan)
+        plan[0] = u
+        return plan
+
+    def prepare(self, x0: np.ndarray, u_prev: np.ndarray, u: np.ndarray, du_plan: np.ndarray | None) -> None:
+        """The plan of moves ``du_plan`` made at ``x0`` from u_prev, with u applied, shifted one stage, simulated from
+        the predicted next state f(x0, u) and linearized."""
+        U_bar = self.traj.shifted(self.inputs(u_prev, u, du_plan))
+        self.linearize(self.predict(x0, u), U_bar, u)
+        self.lin_u = u.copy()
+
+
 class RTIController(Controller):
-    """SQP-RTI: one QP per cycle along the shifted previous plan.
+    """SQP-RTI: one QP per cycle along the shifted previous plan (:class:`RTIPlan`).
 
     ``embedding="measurement"`` (default): the shifted plan is simulated and linearized from the measured
     state in the feedback phase (one QP per cycle at the measurement; the preparation is only the shift).
@@ -91,108 +156,63 @@ class RTIController(Controller):
     with the paper's noise: measurement 2.3e-6 median J_NL suboptimality, prediction 4.6e-4 (the noise
     makes z(k) - x_bar0 large enough for the linear embedding to cost accuracy)."""
 
-    def __init__(self, model: ELM, config: MPCConfig, solver: SessionFactory, *, embedding: str = "measurement",
+    def __init__(self, model: ELM, config: MPCConfig, solver: Any, *, embedding: str = "measurement",
                  keep_qp: bool = False, warm_start: bool = True, budget_ms: float = CYCLE_BUDGET_MS) -> None:
-        super().__init__(config, model.n_outputs_, warm_start=warm_start, keep_qp=keep_qp, budget_ms=budget_ms)
         self.embedding = check_embedding(embedding)
-        self.model, self.session_factory = model, solver
-        self._setup_observer(model)
-        self.traj = TrajectoryQP(model, config)
-        self.reset()
+        super().__init__(model, config, solver, warm_start=warm_start, keep_qp=keep_qp, budget_ms=budget_ms)
+
+    def _setup(self) -> None:
+        self.traj = TrajectoryQP(self.model, self.config)
+        self.plan = RTIPlan(self.traj, self.embedding, self._linearize, self._predict)
 
     def _reset_sessions(self) -> None:
-        self.session = self.session_factory()
-        self.soft_session = self.session if self.config.mode == "soft" else self.session_factory()
-        self._lin: Linearization | None = None  # prepared for the next cycle
-        self._lin_u: np.ndarray | None = None  # the u(k-1) it was prepared for
-        self._plan: tuple[np.ndarray, np.ndarray, np.ndarray | None] | None = None  # last step's (x0, u(k-1), moves)
-        self._t_prepare_us = 0.0
+        super()._reset_sessions()
+        self.plan.reset()
 
-    def _linearization(self, z: np.ndarray, u_prev: np.ndarray) -> Linearization:
-        """The prepared one if it was prepared for this u(k-1); if another input was applied, the last plan
-        prepared again with it; on the first cycle, at the measurement with the input held."""
-        if self.embedding == "measurement" and self._plan is not None:  # along the shifted plan, from z
-            self._lin = self.traj.linearize(z, self.traj.shifted(self._plan_inputs(self._plan[1], u_prev, self._plan[2])),
-                                            u_prev)
-            return self._lin
-        if self._lin is not None and self._lin_u is not None and np.array_equal(self._lin_u, u_prev):
-            return self._lin
-        t0 = time.perf_counter_ns()
-        if self._plan is not None:
-            self.prepare(*self._plan[:2], u_prev, self._plan[2])
-        else:
-            self._lin = self.traj.linearize(z, np.tile(u_prev, (self.config.n_y, 1)), u_prev)
-            self._lin_u = u_prev.copy()
-        self._t_prepare_us += (time.perf_counter_ns() - t0) / 1e3
-        assert self._lin is not None
-        return self._lin
+    def _linearize(self, x_bar0: np.ndarray, U_bar: np.ndarray, u_prev: np.ndarray) -> None:
+        self._lin = self.traj.linearize(x_bar0, U_bar, u_prev)
+
+    def _predict(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        return self.model.linearize(x, u)[0]
 
     def _solve(self, z: np.ndarray, u_prev: np.ndarray, r: np.ndarray, soft: bool,
                warm: WarmStart | None) -> Attempt:
         self._x0 = z
-        lin = self._linearization(z, u_prev)
+        self.plan.ensure(z, u_prev)
         t0 = time.perf_counter_ns()
-        qp = self.traj.qp(lin, z, u_prev, r, self._d2, self._margin, soft)
+        qp = self.traj.qp(self._lin, z, u_prev, r, self._d2, self._margin, soft)
         t1 = time.perf_counter_ns()
-        sol = (self.soft_session if soft else self.session).solve(qp, warm)
+        sol = self.sessions[soft].solve(qp, warm)
         t2 = time.perf_counter_ns()
         return Attempt(sol, qp, {"t_linearize_us": 0.0, "t_build_us": (t1 - t0) / 1e3, "t_solve_us": (t2 - t1) / 1e3})
 
-    def _problem_violation(self, attempt: Attempt, z: np.ndarray, u_prev: np.ndarray, r: np.ndarray) -> float:
-        assert attempt.qp is not None and attempt.solution.x is not None
-        return attempt.qp.primal_residual(attempt.solution.x)
-
-    def _next_warm(self, attempt: Attempt) -> WarmStart:
-        assert attempt.qp is not None
-        warm = attempt.qp.next_warm_start(attempt.solution)
-        assert warm is not None
-        return warm
-
     def step(self, z: Any, u_prev: Any, reference: Any) -> tuple[np.ndarray, dict[str, Any]]:
         """Feedback for this cycle, then the preparation of the next (timed apart, in the info)."""
-        prepared_us, self._t_prepare_us = self._t_prepare_us, 0.0  # done after the previous step
+        self.plan.begin()
         u, info = super().step(z, u_prev, reference)
-        info["t_prepare_us"] = prepared_us + self._t_prepare_us  # the preparation this cycle's feedback used
-        info["t_feedback_us"] = info["t_step_us"] - self._t_prepare_us  # without a preparation done inside it
-        t0 = time.perf_counter_ns()
-        self._plan = (self._x0.copy(), np.asarray(u_prev, dtype=float).copy(), info["du_full"])
-        if self.embedding == "prediction":
-            self.prepare(*self._plan[:2], u, info["du_full"])
-        self._t_prepare_us = (time.perf_counter_ns() - t0) / 1e3
+        self.plan.end(self._x0, u_prev, u, info)
         return u, info
-
-    def _plan_inputs(self, u_prev: np.ndarray, u: np.ndarray, du_plan: np.ndarray | None) -> np.ndarray:
-        """The inputs of the last plan (moves ``du_plan`` from u_prev) with the input u actually applied first."""
-        plan = self.traj.inputs(u_prev, np.zeros(self.n_du) if du_plan is None else du_plan)
-        plan[0] = u
-        return plan
-
-    def prepare(self, x0: np.ndarray, u_prev: np.ndarray, u: np.ndarray, du_plan: np.ndarray | None) -> None:
-        """Preparation for the next cycle: the plan of moves ``du_plan`` made at ``x0`` from u_prev, with u
-        applied, shifted one stage, simulated from the predicted next state and linearized."""
-        U_bar = self.traj.shifted(self._plan_inputs(u_prev, u, du_plan))
-        x_bar0 = self.model.linearize(x0, u)[0]  # the predicted next state
-        self._lin = self.traj.linearize(x_bar0, U_bar, u)
-        self._lin_u = u.copy()
 
 
 class SQPController(Controller):
-    """Gauss-Newton SQP to convergence at every cycle (merit line search; see the module docstring)."""
+    """Gauss-Newton SQP to convergence at every cycle (merit line search; see the module docstring).
 
-    def __init__(self, model: ELM, config: MPCConfig, solver: SessionFactory, *, warm_start: bool = True,
+    The loop (:func:`sqp`) runs on an evaluator (:class:`SQPEvaluator`) made by :meth:`_evaluator`: numpy here,
+    generated C in :class:`hcci_mpc.compiled.CompiledSQP`."""
+
+    def __init__(self, model: ELM, config: MPCConfig, solver: Any, *, warm_start: bool = True,
                  keep_qp: bool = False, budget_ms: float = CYCLE_BUDGET_MS, **options: Any) -> None:
-        super().__init__(config, model.n_outputs_, warm_start=warm_start, keep_qp=keep_qp, budget_ms=budget_ms)
-        self.model, self.session_factory = model, solver
         self.options = sqp_options(**options)
         self.watch = ReferenceWatch(self.options)
-        self._setup_observer(model)
-        self.traj = TrajectoryQP(model, config)
-        self.rows = {False: NonlinearRows(self.traj, config.mode == "soft"), True: NonlinearRows(self.traj, True)}
-        self.reset()
+        self._cycle_options = self.options
+        super().__init__(model, config, solver, warm_start=warm_start, keep_qp=keep_qp, budget_ms=budget_ms)
+
+    def _setup(self) -> None:
+        self.traj = TrajectoryQP(self.model, self.config)
+        self.rows = self.pair(lambda cfg: NonlinearRows(self.traj, cfg.mode == "soft"))
 
     def _reset_sessions(self) -> None:
-        self.session = self.session_factory()
-        self.soft_session = self.session if self.config.mode == "soft" else self.session_factory()
+        super()._reset_sessions()
         self.watch.reset()
         self._cycle_options = self.options
 
@@ -200,29 +220,32 @@ class SQPController(Controller):
         self._cycle_options = self.watch.for_cycle(reference)
         return super().step(z, u_prev, reference)
 
+    def _evaluator(self, soft: bool, z: np.ndarray, u_prev: np.ndarray, r: np.ndarray) -> SQPEvaluator:
+        return NumpySQPEvaluator(self.traj, self.rows[soft], self.sessions[soft], z, u_prev, r, self._d2, self._margin, soft)
+
+    def _start(self, n: int, warm: WarmStart | None) -> np.ndarray:
+        """The SQP's first point: the warm start's moves, or zero."""
+        return np.zeros(n) if warm is None or warm.x is None or warm.x.shape != (n,) else warm.x
+
     def _solve(self, z: np.ndarray, u_prev: np.ndarray, r: np.ndarray, soft: bool,
                warm: WarmStart | None) -> Attempt:
         t0 = time.perf_counter_ns()
-        builder = self.traj.soft_builder if soft else self.traj.builder
-        x = np.zeros(builder.n_vars) if warm is None or warm.x is None or warm.x.shape != (builder.n_vars,) else warm.x
-        ev = NumpySQPEvaluator(self.traj, self.rows[soft], self.soft_session if soft else self.session, z, u_prev, r,
-                               self._d2, self._margin, soft)
+        x = self._start(self.traj.builders[soft].n_vars, warm)
+        ev = self._evaluator(soft, z, u_prev, r)
         sol, qp = sqp(ev, x, None if warm is None else warm.y, self._cycle_options)
         sol.solve_time = (time.perf_counter_ns() - t0) / 1e9
-        return Attempt(sol, qp, {"t_solve_us": sol.solve_time * 1e6})
+        self._last_eval = ev
+        return Attempt(sol, self._kept_qp(soft, qp), {"t_solve_us": sol.solve_time * 1e6})
+
+    def _kept_qp(self, soft: bool, qp: QP | None) -> QP | None:
+        """The QP the attempt carries (its last one)."""
+        return qp
 
     def _problem_violation(self, attempt: Attempt, z: np.ndarray, u_prev: np.ndarray, r: np.ndarray) -> float:
         x = attempt.solution.x
         assert x is not None
-        soft = x.shape[0] != self.traj.builder.n_vars
-        g = self.rows[soft].evaluate(z, u_prev, r, x, self._d2, self._margin)[1]
+        g = self._last_eval.rows_at(x)
         return float(max(0.0, g.max())) if g.size else 0.0
-
-    def _next_warm(self, attempt: Attempt) -> WarmStart:
-        assert attempt.qp is not None
-        warm = attempt.qp.next_warm_start(attempt.solution)
-        assert warm is not None
-        return warm
 
 
 class SQPEvaluator(Protocol):
@@ -234,6 +257,10 @@ class SQPEvaluator(Protocol):
     def trial(self, x: np.ndarray) -> tuple[float, float, float]: ...
 
     def solve(self, warm_y: np.ndarray | None) -> tuple[Solution, np.ndarray, QP | None]: ...
+
+    def rows_at(self, x: np.ndarray) -> np.ndarray:
+        """The nonlinear rows g(x) (<= 0 when met) at the point the SQP returned."""
+        ...
 
 
 class NumpySQPEvaluator:
@@ -253,6 +280,9 @@ class NumpySQPEvaluator:
         lin = self.traj.linearize(self.x0, self.traj.inputs(self.u_prev, self.x), self.u_prev)
         qp = self.traj.qp(lin, self.x0, self.u_prev, self.R, self.d2, self.margin, self.soft)
         return self.session.solve(qp, WarmStart(None, warm_y)), qp.P @ self.x + qp.q, qp
+
+    def rows_at(self, x: np.ndarray) -> np.ndarray:
+        return self.rows.evaluate(self.x0, self.u_prev, self.R, x, self.d2, self.margin)[1]
 
 
 @dataclass(frozen=True)

@@ -33,8 +33,8 @@ def _states(model, case, cycles=60):
     ctrl = NonlinearMPC(model, cfg)
     res = run_closed_loop(make_plant("elm", model, cfg, 0), ctrl, ref)
     states = list(zip(res.z[:cycles], np.vstack([U_NOMINAL, res.u[:-1]]), horizon_windows(ref, cfg.n_y)))
-    J = [ctrl.problem.objective(i["du_full"], *s) for i, s in zip(res.infos, states)]
-    return states, np.array(J), ctrl.problem
+    J = [ctrl.problems[False].objective(i["du_full"], *s) for i, s in zip(res.infos, states)]
+    return states, np.array(J), ctrl.problems[False]
 
 
 @pytest.fixture(scope="module")
@@ -158,7 +158,7 @@ def test_compiled_step_checks_its_inputs_and_survives_a_failing_solver(model):
         def solve(self, warm_y=None):  # claims solved with a move far outside the increment bounds
             return Solution(np.full(9, 50.0), "solved", y=np.zeros(m_rows))
 
-    m_rows = ctrl._buf[False].h.size
+    m_rows = ctrl.sessions[False].h.size
     liar = CompiledLinearMPC(model, cfg, lambda P, G, q, h, **layout: Liar())
     u, info = liar.step(z, U_NOMINAL, R)
     assert not info["verified"] and liar.counters["rejected"] == 1 and np.all(np.abs(u - U_NOMINAL) <= 6.0 + 1e-9)

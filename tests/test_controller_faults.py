@@ -110,8 +110,8 @@ def test_nmpc_under_the_same_faults(model, kind, monkeypatch):
     def broken(z, u_prev, R, warm_start=None, x0=None):
         return fake(solvers_qp(ctrl, z, u_prev, R))
 
-    monkeypatch.setattr(ctrl.problem, "solve", broken)
-    monkeypatch.setattr(ctrl.soft_problem, "solve", broken)
+    monkeypatch.setattr(ctrl.problems[False], "solve", broken)
+    monkeypatch.setattr(ctrl.problems[True], "solve", broken)
     z, u_prev = (model.z_min_ + model.z_max_) / 2, np.array([22.0, -110.0, 320.0])
     u, info = ctrl.step(z, u_prev, [2.9, -7.0])
     assert_safe(u, u_prev, info, ctrl)
@@ -122,5 +122,5 @@ def solvers_qp(ctrl, z, u_prev, R):
     """A stand-in QP of the NLP's size, for the fault functions (they only read its size)."""
     from hcci_mpc.qp import QP
 
-    n = ctrl.problem.n_du + ctrl.problem.n_slack
+    n = ctrl.problems[False].n_du + ctrl.problems[False].n_slack
     return QP(np.eye(n), np.zeros(n), np.zeros((1, n)), np.ones(1))

@@ -108,7 +108,7 @@ def test_warm_start_is_shifted_between_cycles(model):
     ctrl.step(Z, U, R)
     warm = ctrl.warm_start()
     assert warm is not None and warm.y is not None
-    assert warm.y.shape == (ctrl.qp_at.builder.n_rows,)
+    assert warm.y.shape == (ctrl.qp_at[False].builder.n_rows,)
 
 
 # ------------------------------------------------------------------ one contract for every controller
