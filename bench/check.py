@@ -1,8 +1,8 @@
 """CI timing-regression check: ``hcci-mpc bench --check BASELINE`` / ``--update-baseline BASELINE``.
 
 The baseline stores, per (method, setting), the **timing ratio** median(solve_us) /
-median(kernel_us) (for the real-time controllers, ``rti-*``, ``sqp-*``, ``compiled-*``, median(step_us) /
-median(kernel_us): their cost is the generated code around the solve), where the calibration kernel
+median(kernel_us) (for the methods whose declared timing is a controller step, ``Capabilities.timing`` of
+``step`` or ``feedback``, median(step_us) / median(kernel_us): their cost is the code around the solve), where the calibration kernel
 (a fixed small solve of the QP's size) is timed
 in the same loop, cycle by cycle, interleaved with the solver; the ratio is the geometric mean
 over the quick bench's cases. It also stores the deterministic counters per (case, plant,
@@ -27,6 +27,7 @@ from hcci_mpc.exceptions import DataFileError
 from hcci_mpc.identify import load_default_model
 from hcci_mpc.io import atomic_write_text
 
+from .methods import capabilities_of
 from .run import BenchSettings, run_bench
 
 #: A ratio may grow by this factor before it counts as a regression. Chosen from repeated quick
@@ -37,8 +38,6 @@ ITER_TOL_REL, ITER_TOL_ABS = 0.2, 2  # median iterations
 STATUS_TOL = 0.02  # share of cycles whose status may change
 SUBOPT_TOL_ABS, SUBOPT_TOL_REL = 1e-6, 0.5  # median QP suboptimality
 TIMING_FAIL, COUNTER_FAIL = 3, 4
-#: Controllers timed as a whole step (their cost is the generated C around the solve, not the solve alone).
-STEP_TIMED = ("rti-", "sqp-", "compiled-")
 
 
 def extract(summary: dict) -> dict:
@@ -47,7 +46,7 @@ def extract(summary: dict) -> dict:
     counters = {}
     for r in summary["rows"]:
         key = f"{r['method']}|{r['setting']}"
-        ratio = r.get("step_ratio") if r["method"].startswith(STEP_TIMED) else r.get("solve_ratio")
+        ratio = r.get("step_ratio") if capabilities_of(r).controller_timed else r.get("solve_ratio")
         if ratio:
             ratios.setdefault(key, []).append(ratio)
         counters[f"case{r['case']}|{r['plant']}|{key}"] = {

@@ -12,23 +12,24 @@ from typing import Any
 
 from hcci_mpc.cases import get_case
 from hcci_mpc.closed_loop import ClosedLoopResult, run_closed_loop
-from hcci_mpc.controller import SessionFactory
 from hcci_mpc.elm import ELM
 from hcci_mpc.io import atomic_write_text
-from hcci_mpc.mpc import LinearMPC
 from hcci_mpc.plants import make_plant
 from hcci_mpc.signals import INPUT_NAMES, OUTPUT_NAMES
+
+from .methods import get_method
 
 CSV_COLUMNS = ("cycle", *OUTPUT_NAMES, *(f"{n}_true" for n in OUTPUT_NAMES), "IMEP_ref", "CA50_ref", *INPUT_NAMES,
                "status", "fallback", "verified", "violation", "step_us")
 
 
-def run_case(model: ELM, case: int, plant: str, solver: SessionFactory, n_cycles: int, seed: int,
+def run_case(model: ELM, case: int, plant: str, method: str, n_cycles: int, seed: int,
              **config_changes: Any) -> ClosedLoopResult:
-    """One seeded closed loop of a case on a plant with a linear MPC on the given solver sessions."""
+    """One seeded closed loop of a case on a plant with a registered method's controller (``hcci-mpc solvers``)."""
     c = get_case(case)
     cfg = c.config(**config_changes)
-    return run_closed_loop(make_plant(plant, model, cfg, seed), LinearMPC(model, cfg, solver), c.reference(n_cycles, seed))
+    controller = get_method(method).controller(model, cfg)
+    return run_closed_loop(make_plant(plant, model, cfg, seed), controller, c.reference(n_cycles, seed))
 
 
 def write_run(out: Path, name: str, res: ClosedLoopResult, meta: dict[str, Any]) -> None:

@@ -11,13 +11,13 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from typing import Any, Protocol
 
 import numpy as np
 
 from hcci_mpc import solvers
-from hcci_mpc.condense import LinearizedQP
+from hcci_mpc.condense import LinearizedQP, QPBuilder
 from hcci_mpc.controller import Controller, solve_budget_s
 from hcci_mpc.elm import ELM
 from hcci_mpc.exceptions import InputRangeError
@@ -44,16 +44,60 @@ class StateSolver(Protocol):
         ...
 
 
+FAMILIES = ("linear-mpc", "rti", "sqp", "nmpc")
+JUDGED_ON = ("paper-qp", "trajectory-qp", "nlp")
+TIMINGS = ("solve", "step", "feedback")
+Spec = tuple[str, list[Any], str]  # a library to generate: (name, CasADi functions, extra C)
+
+
+@dataclass(frozen=True)
+class Capabilities:
+    """What a method is, declared where it is registered; the runner, the check and the report read only this.
+
+    ``family``: the paper's linear MPC with a QP solver, RTI, SQP or NMPC. ``judged_on``: the problem it solves
+    (the paper's QP, the QP along a trajectory, the NLP). ``timing``: what the bench times as its cost
+    (``solve``: the solver call alone, the QP solver's or IPOPT's; ``step``: the whole controller step;
+    ``feedback``: the step's feedback phase, the preparation for the next cycle timed apart).
+    ``needs_compiler``: it runs generated C (its numpy twin where no compiler works). ``quick``: the quick bench
+    runs it. ``budget``: a budgeted method's budget, in words ("" = it runs to its own convergence)."""
+
+    family: str = "linear-mpc"
+    judged_on: str = "paper-qp"
+    timing: str = "solve"
+    needs_compiler: bool = False
+    quick: bool = True
+    budget: str = ""
+
+    def __post_init__(self) -> None:
+        for name, allowed in (("family", FAMILIES), ("judged_on", JUDGED_ON), ("timing", TIMINGS)):
+            if getattr(self, name) not in allowed:
+                raise InputRangeError(f"Capabilities.{name} must be one of {list(allowed)}, got {getattr(self, name)!r}")
+
+    @property
+    def controller_timed(self) -> bool:
+        """Timed as a whole controller step (its cost is the code around the solve too), not as a QP solve."""
+        return self.timing != "solve"
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> Capabilities:
+        return cls(**{k: d[k] for k in cls.__dataclass_fields__ if k in d})
+
+
 @dataclass(frozen=True)
 class Method:
-    """A bench method: its ladder, its state solver and its closed-loop controller."""
+    """A bench method: its ladder, its state solver, its closed-loop controller and its capabilities."""
 
     name: str
     ladder: Ladder
     state_solver: Callable[[ELM, MPCConfig, dict[str, Any]], StateSolver]
     controller: Callable[[ELM, MPCConfig], Controller]
-    judged_on_nlp: bool = False  # NMPC's own accuracy is judged on the nonlinear problem
+    capabilities: Capabilities = Capabilities()
     distributions: tuple[str, ...] = ()  # whose versions the bench header records
+    libraries: Callable[[ELM, MPCConfig], list[Spec]] | None = None  # generated C to compile ahead of any timing
+    description: str = ""
 
 
 class QPStateSolver:
@@ -97,13 +141,21 @@ class NMPCStateSolver:
         return qp, sol, (t1 - t0) / 1e3
 
 
+def qp_sizes(cfg: MPCConfig) -> list[tuple[int, int]]:
+    """The (n, m) of this configuration's hard and soft QPs."""
+    return sorted({(b.n_vars, b.n_rows) for b in (QPBuilder(cfg), QPBuilder(cfg.replace(mode="soft")))})
+
+
 def qp_method(backend: solvers.Backend) -> Method:
-    """The bench method of a registered QP backend."""
+    """The bench method of a registered QP backend (the paper's linear MPC with it)."""
+    libs = backend.libraries
     return Method(
         backend.name, backend.ladder,
         lambda model, cfg, settings: QPStateSolver(model, cfg, backend.session_factory(**settings)),
         lambda model, cfg: LinearMPC(model, cfg, backend.session_factory(budget_s=solve_budget_s())),
+        Capabilities(needs_compiler=libs is not None, quick=backend.quick),
         distributions=backend.distributions,
+        libraries=None if libs is None else (lambda model, cfg: libs(qp_sizes(cfg))), description=backend.description,
     )
 
 
@@ -111,7 +163,8 @@ NMPC_METHOD = Method(
     NMPC, tolerance_ladder(lambda tol: {"tol": tol}, IPOPT_TOLS, QUICK_IPOPT_TOLS, prefix="tol"),
     lambda model, cfg, settings: NMPCStateSolver(model, cfg, settings),
     lambda model, cfg: NonlinearMPC(model, cfg),
-    judged_on_nlp=True, distributions=("casadi",),
+    Capabilities(family="nmpc", judged_on="nlp"), distributions=("casadi",),
+    description="nonlinear MPC: IPOPT on the ELM, single shooting (the reference)",
 )
 
 
@@ -121,15 +174,21 @@ OTHER_METHODS: Registry[Method] = Registry("method", modules=OTHER_MODULES)
 OTHER_METHODS.register(NMPC, NMPC_METHOD)
 
 
-#: Not in the quick bench by default (the full bench and ``--solvers`` run them): the numpy twins of the compiled
-#: controllers and the paper's method generated to C (each costs seconds per case and adds nothing to a quick look).
-FULL_ONLY = ("rti-daqp", "rti-split-daqp", "sqp-daqp", "compiled-dual-paper", "compiled-dual-gradient-paper")
-
-
 def all_methods(quick: bool = False) -> list[str]:
-    """Every method that can run here: the QP solvers, then the others (NMPC); ``quick``: without FULL_ONLY."""
+    """Every method that can run here: the QP solvers, then the others (NMPC); ``quick``: those that declare it."""
     names = solvers.available() + [str(n) for n in OTHER_METHODS.names()]
-    return [n for n in names if not (quick and n in FULL_ONLY)]
+    return [n for n in names if not quick or get_method(n).capabilities.quick]
+
+
+def capabilities_of(row: dict[str, Any]) -> Capabilities:
+    """A result row's capabilities: as saved with it, else (results written before they were) the registered
+    method's, else a QP solver's."""
+    if isinstance(row.get("capabilities"), dict):
+        return Capabilities.from_dict(row["capabilities"])
+    try:
+        return get_method(str(row["method"])).capabilities
+    except UnknownNameError:
+        return Capabilities()
 
 
 def get_method(name: str) -> Method:

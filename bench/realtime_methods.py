@@ -12,14 +12,15 @@ says so (``compiled.available``), never a crash.
 from __future__ import annotations
 
 from collections.abc import Callable
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
 
-from hcci_mpc import codegen, solvers
+from hcci_mpc import solvers
 from hcci_mpc.codegen import CompilerUnavailable
 from hcci_mpc.compiled import CompiledLinearMPC, CompiledRTI, CompiledSQP, libraries_built, library_spec
-from hcci_mpc.condense import LinearizedQP, QPBuilder
+from hcci_mpc.condense import LinearizedQP
 from hcci_mpc.controller import Controller, solve_budget_s
 from hcci_mpc.elm import ELM
 from hcci_mpc.mpc import LinearMPC
@@ -30,10 +31,9 @@ from hcci_mpc.rti import RTIController, SQPController
 from hcci_mpc.solvers import compiled_dual
 from hcci_mpc.solvers.ladders import EXACT, Ladder
 
-from .methods import Method
+from .methods import Capabilities, Method, Spec, qp_sizes
 
 ControllerMaker = Callable[[ELM, MPCConfig, dict[str, Any]], Controller]
-Spec = tuple[str, list[Any], str]  # a library to generate: (name, CasADi functions, extra C)
 SQP_LADDER = Ladder(tuple((f"iter{k}", {"max_iter": k}) for k in (1, 2, 3, 5)), ("iter1",))
 
 
@@ -106,79 +106,75 @@ def _compiled_or_twin(compiled: ControllerMaker, twin: ControllerMaker) -> Contr
     return make
 
 
-MAKERS: dict[str, tuple[ControllerMaker, Ladder, str]] = {
-    "rti-daqp": (lambda mo, c, s: RTIController(mo, c, _daqp_sessions(), **s), EXACT,
-                 "SQP-RTI along the shifted plan, one DAQP QP per cycle (numpy)"),
-    "rti-split-daqp": (lambda mo, c, s: RTIController(mo, c, _daqp_sessions(), embedding="prediction", **s), EXACT,
-                       "SQP-RTI, classic split: prepared at the predicted state, z embedded linearly (numpy)"),
-    "sqp-daqp": (lambda mo, c, s: SQPController(mo, c, _daqp_sessions(), **s), SQP_LADDER,
-                 "Gauss-Newton SQP to convergence, merit line search, DAQP (numpy)"),
-    "compiled-daqp": (_compiled_or_twin(lambda mo, c, s: CompiledLinearMPC(mo, c, _daqp_buffers(), **s),
-                                        lambda mo, c, s: LinearMPC(mo, c, _daqp_sessions(), **s)), EXACT,
-                      "the paper's QP data in generated C, DAQP on preallocated buffers"),
-    "compiled-sqp-adaptive-daqp": (_compiled_or_twin(
+@dataclass(frozen=True)
+class Entry:
+    """One real-time controller method: how to make it, its ladder, what it is, what it needs generated."""
+
+    make: ControllerMaker
+    ladder: Ladder
+    description: str
+    capabilities: Capabilities
+    libraries: Callable[[ELM, MPCConfig], list[Spec]] | None = None
+
+
+def _kind(kind: str) -> Callable[[ELM, MPCConfig], list[Spec]]:
+    return lambda mo, c: [library_spec(mo, c, kind)]
+
+
+def _paper_and_dual(mo: ELM, c: MPCConfig) -> list[Spec]:
+    return [library_spec(mo, c, "paper"), *compiled_dual.libraries(qp_sizes(c))]
+
+
+RTI = Capabilities(family="rti", judged_on="trajectory-qp", timing="feedback")
+SQP = Capabilities(family="sqp", judged_on="nlp", timing="step")
+LINEAR_C = Capabilities(timing="step", needs_compiler=True)
+
+MAKERS: dict[str, Entry] = {
+    "rti-daqp": Entry(lambda mo, c, s: RTIController(mo, c, _daqp_sessions(), **s), EXACT,
+                      "SQP-RTI along the shifted plan, one DAQP QP per cycle (numpy)", replace(RTI, quick=False)),
+    "rti-split-daqp": Entry(lambda mo, c, s: RTIController(mo, c, _daqp_sessions(), embedding="prediction", **s), EXACT,
+                            "SQP-RTI, classic split: prepared at the predicted state, z embedded linearly (numpy)",
+                            replace(RTI, quick=False)),
+    "sqp-daqp": Entry(lambda mo, c, s: SQPController(mo, c, _daqp_sessions(), **s), SQP_LADDER,
+                      "Gauss-Newton SQP to convergence, merit line search, DAQP (numpy)", replace(SQP, quick=False)),
+    "compiled-daqp": Entry(_compiled_or_twin(lambda mo, c, s: CompiledLinearMPC(mo, c, _daqp_buffers(), **s),
+                                             lambda mo, c, s: LinearMPC(mo, c, _daqp_sessions(), **s)), EXACT,
+                           "the paper's QP data in generated C, DAQP on preallocated buffers", LINEAR_C, _kind("paper")),
+    "compiled-sqp-adaptive-daqp": Entry(_compiled_or_twin(
         lambda mo, c, s: CompiledSQP(mo, c, _daqp_buffers(), **{**ADAPTIVE, **s}),
         lambda mo, c, s: SQPController(mo, c, _daqp_sessions(), **{**ADAPTIVE, **s})), EXACT,
-        "SQP in generated C, one QP per cycle (RTI-like), up to 3 when the reference window changes"),
-    "compiled-dual-fast": (_compiled_or_twin(
+        "SQP in generated C, one QP per cycle (RTI-like), up to 3 when the reference window changes",
+        replace(SQP, needs_compiler=True, budget="1 QP per cycle, up to 3 when the reference window changes"), _kind("sqp")),
+    "compiled-dual-fast": Entry(_compiled_or_twin(
         lambda mo, c, s: CompiledLinearMPC(mo, c, _buffers("compiled-dual-gradient-fast", s), **_ctrl(s)),
         lambda mo, c, s: LinearMPC(mo, c, _sessions("dual-gradient-fast", s), **_ctrl(s))), DUAL_LADDER,
-        "the paper's QP data and the improved dual gradient method, both generated C, on buffers"),
-    "compiled-dual-paper": (_compiled_or_twin(
+        "the paper's QP data and the improved dual gradient method, both generated C, on buffers", LINEAR_C, _paper_and_dual),
+    "compiled-dual-paper": Entry(_compiled_or_twin(
         lambda mo, c, s: CompiledLinearMPC(mo, c, _buffers("compiled-dual-gradient-paper", s), **_ctrl(s)),
         lambda mo, c, s: LinearMPC(mo, c, _sessions("dual-gradient-paper", s), **_ctrl(s))), EXACT,
-        "the paper's QP data and the paper's dual gradient method, both generated C, on buffers"),
-    "compiled-rti-daqp": (_compiled_or_twin(lambda mo, c, s: CompiledRTI(mo, c, _daqp_buffers(), **s),
-                                            lambda mo, c, s: RTIController(mo, c, _daqp_sessions(), **s)), EXACT,
-                          "SQP-RTI, preparation and feedback in generated C, DAQP on buffers"),
-    "compiled-rti-split-daqp": (_compiled_or_twin(
+        "the paper's QP data and the paper's dual gradient method, both generated C, on buffers",
+        replace(LINEAR_C, quick=False), _paper_and_dual),
+    "compiled-rti-daqp": Entry(_compiled_or_twin(lambda mo, c, s: CompiledRTI(mo, c, _daqp_buffers(), **s),
+                                                 lambda mo, c, s: RTIController(mo, c, _daqp_sessions(), **s)), EXACT,
+                               "SQP-RTI, preparation and feedback in generated C, DAQP on buffers", replace(RTI, needs_compiler=True),
+                               _kind("ltv")),
+    "compiled-rti-split-daqp": Entry(_compiled_or_twin(
         lambda mo, c, s: CompiledRTI(mo, c, _daqp_buffers(), embedding="prediction", **s),
         lambda mo, c, s: RTIController(mo, c, _daqp_sessions(), embedding="prediction", **s)), EXACT,
-        "SQP-RTI, classic split in generated C: preparation after the step, feedback = q, h and the solve"),
-    "compiled-sqp-daqp": (_compiled_or_twin(lambda mo, c, s: CompiledSQP(mo, c, _daqp_buffers(), **s),
-                                            lambda mo, c, s: SQPController(mo, c, _daqp_sessions(), **s)), SQP_LADDER,
-                          "Gauss-Newton SQP, every QP and evaluation in generated C, DAQP on buffers"),
+        "SQP-RTI, classic split in generated C: preparation after the step, feedback = q, h and the solve",
+        replace(RTI, needs_compiler=True), _kind("ltv")),
+    "compiled-sqp-daqp": Entry(_compiled_or_twin(lambda mo, c, s: CompiledSQP(mo, c, _daqp_buffers(), **s),
+                                                 lambda mo, c, s: SQPController(mo, c, _daqp_sessions(), **s)), SQP_LADDER,
+                               "Gauss-Newton SQP, every QP and evaluation in generated C, DAQP on buffers",
+                               replace(SQP, needs_compiler=True), _kind("sqp")),
 }
 
 
-def _method(name: str, make: ControllerMaker, ladder: Ladder) -> Method:
-    return Method(name, ladder, lambda model, cfg, settings: ControllerStateSolver(model, cfg, lambda: make(model, cfg, settings)),
-                  lambda model, cfg: make(model, cfg, {}), judged_on_nlp=name.startswith(("sqp", "compiled-sqp")),
-                  distributions=("casadi", "daqp"))
-
-
-def _dual_specs(cfg: MPCConfig) -> list[Spec]:
-    """The dual-gradient libraries for the sizes of this configuration's hard and soft QPs."""
-    sizes = {(b.n_vars, b.n_rows) for b in (QPBuilder(cfg), QPBuilder(cfg.replace(mode="soft")))}
-    return [compiled_dual.library_spec(n, m) for n, m in sorted(sizes)]
-
-
-#: What each compiled method needs generated, per (model, configuration): compiled ahead of the timed runs.
-PREBUILD: dict[str, Callable[[ELM, MPCConfig], list[Spec]]] = {
-    "compiled-daqp": lambda mo, c: [library_spec(mo, c, "paper")],
-    "compiled-rti-daqp": lambda mo, c: [library_spec(mo, c, "ltv")],
-    "compiled-rti-split-daqp": lambda mo, c: [library_spec(mo, c, "ltv")],
-    "compiled-sqp-daqp": lambda mo, c: [library_spec(mo, c, "sqp")],
-    "compiled-sqp-adaptive-daqp": lambda mo, c: [library_spec(mo, c, "sqp")],
-    "compiled-dual-fast": lambda mo, c: [library_spec(mo, c, "paper"), *_dual_specs(c)],
-    "compiled-dual-paper": lambda mo, c: [library_spec(mo, c, "paper"), *_dual_specs(c)],
-    "compiled-dual-gradient-fast": lambda mo, c: _dual_specs(c),
-    "compiled-dual-gradient-paper": lambda mo, c: _dual_specs(c),
-}
-
-
-def compile_ahead(model: ELM, wanted: list[tuple[str, MPCConfig]]) -> dict[str, Any] | None:
-    """Compile every library the wanted (method, configuration) pairs need, in parallel, before any timing."""
-    specs: dict[str, Spec] = {}
-    for method, cfg in wanted:
-        for spec in PREBUILD.get(method, lambda mo, c: [])(model, cfg):
-            specs.setdefault(spec[0], spec)
-    if not specs:
-        return None
-    try:
-        return codegen.compile_ahead(list(specs.values()))
-    except CompilerUnavailable as exc:
-        return {"error": str(exc)}
+def _method(name: str, e: Entry) -> Method:
+    return Method(name, e.ladder,
+                  lambda model, cfg, settings: ControllerStateSolver(model, cfg, lambda: e.make(model, cfg, settings)),
+                  lambda model, cfg: e.make(model, cfg, {}), e.capabilities, distributions=("casadi", "daqp"),
+                  libraries=e.libraries, description=e.description)
 
 
 def built_libraries() -> list[dict[str, Any]]:
@@ -189,5 +185,5 @@ def built_libraries() -> list[dict[str, Any]]:
 
 
 def register(reg: Registry[Method]) -> None:
-    for name, (make, ladder, _description) in MAKERS.items():
-        reg.register(name, _method(name, make, ladder))
+    for name, entry in MAKERS.items():
+        reg.register(name, _method(name, entry))

@@ -35,17 +35,18 @@ from hcci_mpc.mpc_config import MPCConfig  # noqa: E402
 from hcci_mpc.nmpc import NonlinearMPC  # noqa: E402
 from hcci_mpc.plants import make_plant  # noqa: E402
 
-from .methods import get_method  # noqa: E402
-from .realtime_methods import MAKERS  # noqa: E402
+from .methods import all_methods, get_method  # noqa: E402
 from .run import bench_config  # noqa: E402
 
-CONTROLLERS = ("daqp-direct", "compiled-daqp", "compiled-dual-fast", "rti-daqp", "compiled-rti-daqp",
-               "compiled-rti-split-daqp", "sqp-daqp", "compiled-sqp-daqp", "compiled-sqp-adaptive-daqp")
+REFERENCE = "daqp-direct"  # the paper's linear MPC with DAQP through its Python API, the baseline of the ratios
+
+
+def controllers() -> list[str]:
+    """The reference and every registered method timed as a controller step (``Capabilities.controller_timed``)."""
+    return [REFERENCE, *(n for n in all_methods() if get_method(n).capabilities.controller_timed)]
 
 
 def _make(name: str) -> Callable[[Any, MPCConfig], Controller]:
-    if name in MAKERS:
-        return lambda model, cfg: MAKERS[name][0](model, cfg, {})
     return get_method(name).controller
 
 
@@ -94,14 +95,15 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     for label, cfg in (("noise", bench_config(2)), ("no_noise", bench_config(2).replace(noise_var=(0.0, 0.0)))):
         nm = run_closed_loop(make_plant("elm", model, cfg, 0), NonlinearMPC(model, cfg), ref)
         J_ref = float(closed_loop_cost(nm.z, nm.u, ref, cfg))
-        runs: dict[str, list[dict[str, Any]]] = {name: [] for name in CONTROLLERS}
+        names = controllers()
+        runs: dict[str, list[dict[str, Any]]] = {name: [] for name in names}
         costs: dict[str, float] = {}
         for r in range(args.repeats):  # interleaved: a noisy neighbour hits one repeat, not one controller
-            for name in CONTROLLERS:
+            for name in names:
                 row, costs[name] = measure(model, cfg, name, ref, 0, warm_up=r == 0)
                 runs[name].append(row)
         rows = {}
-        for name in CONTROLLERS:
+        for name in names:
             row = _least_disturbed(runs[name])
             row["closed_loop_loss_vs_nmpc"] = (costs[name] - J_ref) / J_ref
             rows[name] = row

@@ -20,7 +20,7 @@ from hcci_mpc.io import atomic_write_text  # noqa: E402
 from hcci_mpc.plots import Series, plot_closed_loop  # noqa: E402
 from hcci_mpc.signals import INPUT_NAMES, OUTPUT_NAMES, OUTPUT_UNITS, RMAX, RMAX_LIMIT  # noqa: E402
 
-from .methods import NMPC, all_methods, get_method  # noqa: E402
+from .methods import NMPC, all_methods, capabilities_of, get_method  # noqa: E402
 from .results import CYCLE_BUDGET_MS, load_summary, shifted_geomean  # noqa: E402
 
 PAPER, FAST = "dual-gradient-paper", "dual-gradient-fast"
@@ -171,12 +171,9 @@ def _plants_table(hdr: dict[str, Any]) -> list[str]:
     return lines + [""]
 
 
-REALTIME_PREFIXES = ("rti-", "sqp-", "compiled-")
-
-
 def _realtime_section(rows: list[dict[str, Any]], hdr: dict[str, Any]) -> list[str]:
     """The real-time controllers (step = feedback phase, preparation apart) and the compiled code's footprint."""
-    rt = [r for r in rows if r["setting"] == "default" and r["method"].startswith(REALTIME_PREFIXES)]
+    rt = [r for r in rows if r["setting"] == "default" and capabilities_of(r).controller_timed]
     comp = hdr.get("compiled") or {}
     if not rt and not comp.get("libraries"):
         return []
@@ -203,14 +200,14 @@ def _realtime_section(rows: list[dict[str, Any]], hdr: dict[str, Any]) -> list[s
 
 
 SQP_CROSS_CHECK = 1e-8  # relative J_NL disagreement between the SQP and IPOPT that the report names
-CONVERGED_SQP = ("sqp-daqp", "compiled-sqp-daqp")  # SQP to convergence at its default (not the real-time budgets)
 
 
 def _sqp_cross_check(out: Path, rows: list[dict[str, Any]]) -> list[str]:
     """The SQP as a second nonlinear reference: the cycles where its J_NL and IPOPT's differ by more than 1e-8."""
     lines = []
     for r in rows:
-        if r["setting"] != "default" or r["method"] not in CONVERGED_SQP:
+        cap = capabilities_of(r)  # an SQP run to convergence at its default (not a real-time budget)
+        if r["setting"] != "default" or cap.family != "sqp" or cap.budget:
             continue
         path = out / r["files"]["rows"]
         if not path.exists():

@@ -35,10 +35,10 @@ from typing import Any
 
 import numpy as np
 
-from hcci_mpc import __version__
+from hcci_mpc import __version__, codegen
 from hcci_mpc.cases import get_case
 from hcci_mpc.closed_loop import ClosedLoopResult, horizon_windows, run_closed_loop
-from hcci_mpc.codegen import compiler_status
+from hcci_mpc.codegen import CompilerUnavailable, compiler_status
 from hcci_mpc.condense import LinearizedQP
 from hcci_mpc.elm import ELM
 from hcci_mpc.io import atomic_write_npz, write_json
@@ -302,7 +302,7 @@ def run_group(model: ELM, key: GroupKey, settings: dict[str, Any], ref: dict[str
                 qp, sol, step_us = solver.solve_at(ref["z"][k], ref["u_prev"][k], ref["R"][k])
                 kern = kernel(Pk, Gk)
                 if timed:
-                    rows.append(cycle_row(key, k, ref, qp, sol, nl, step_us, kern, method.judged_on_nlp))
+                    rows.append(cycle_row(key, k, ref, qp, sol, nl, step_us, kern, method.capabilities.judged_on == "nlp"))
         finally:
             gc.enable()
     return rows
@@ -418,6 +418,7 @@ def _run_group_files(model: ELM, ctx: RunContext, key: GroupKey, settings: dict[
     write_rows(out / "rows" / f"{name}.csv", rows)
     summary = summarize(rows, st.budget_ms)
     summary["settings"] = settings
+    summary["capabilities"] = M.get_method(key.method).capabilities.to_dict()  # what the check and report read
     files = {"rows": f"rows/{name}.csv", "reference": str(rpath.relative_to(out))}
     if key.setting == "default" and st.closed_loop:
         summary.update(own_closed_loop(model, key, refs[rpath], st, out, name))
@@ -458,7 +459,17 @@ def run_bench(model: ELM, out: Path, st: BenchSettings, quiet: bool = False) -> 
 
 def compile_ahead(model: ELM, method_cases: list[tuple[str, int]]) -> dict[str, Any] | None:
     """Compile every generated library the planned (method, case) pairs need, in parallel, before any timing."""
-    return realtime_methods.compile_ahead(model, [(m, bench_config(c)) for m, c in method_cases])
+    specs: dict[str, M.Spec] = {}
+    for method, case in method_cases:
+        libs = M.get_method(method).libraries
+        for spec in [] if libs is None else libs(model, bench_config(case)):
+            specs.setdefault(spec[0], spec)
+    if not specs:
+        return None
+    try:
+        return codegen.compile_ahead(list(specs.values()))
+    except CompilerUnavailable as exc:
+        return {"error": str(exc)}
 
 
 def compiled_info(ahead: dict[str, Any] | None) -> dict[str, Any]:
@@ -467,5 +478,5 @@ def compiled_info(ahead: dict[str, Any] | None) -> dict[str, Any]:
     memory [bytes], instruction counts, library size."""
     status = compiler_status()
     if not status["available"]:
-        status["note"] = "no C compiler: the compiled-* methods ran their numpy twins"
+        status["note"] = "no C compiler: the methods that need one ran their numpy twins"
     return {**status, "compile_ahead": ahead, "libraries": realtime_methods.built_libraries()}

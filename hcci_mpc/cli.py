@@ -26,7 +26,6 @@ import numpy as np  # noqa: E402
 
 from . import cli_args as A  # noqa: E402
 from .cases import case_numbers, get_case  # noqa: E402
-from .controller import solve_budget_s  # noqa: E402
 from .exceptions import DataFileError, HcciMpcError, InputRangeError  # noqa: E402
 from .mpc_config import CONSTRAINT_MODES, DISTURBANCE_MODELS, MPCConfig  # noqa: E402
 from .plants import plant_names  # noqa: E402
@@ -66,7 +65,8 @@ def _add_closed_loop(sub: Any) -> None:
     c = sub.add_parser("closed-loop", help="run the paper's closed-loop cases and draw the paper's figures")
     c.add_argument("--case", choices=cases + ["all"], default="all", help="default all")
     c.add_argument("--plant", choices=plants + ["all"], default="all", help="default all (= elm and engine)")
-    c.add_argument("--solver", default="daqp-direct", help="solver name (see 'hcci-mpc solvers'; default daqp-direct)")
+    c.add_argument("--solver", default="daqp-direct",
+                   help="any registered method: a QP solver or a controller (see 'hcci-mpc solvers'; default daqp-direct)")
     c.add_argument("--cycles", type=A.int_at_least(2), default=1200, help="default 1200")
     c.add_argument("--seed", type=A.seed, default=0, help="default 0")
     c.add_argument("--out", type=A.out_dir, default=Path("closed_loop"), help="default ./closed_loop")
@@ -257,13 +257,13 @@ def _print_case2_moves(runs: dict[tuple[int, str], Any], plants: tuple[str, ...]
 
 
 def cmd_closed_loop(args: argparse.Namespace) -> int:
-    from . import solvers
     from .bench.closed_loop_run import run_case, write_run
+    from .bench.methods import get_method
     from .identify import load_default_model
     from .metrics import closed_loop_metrics, solver_metrics
     from .plots import plot_closed_loop
 
-    session = solvers.get(args.solver).session_factory(budget_s=solve_budget_s())  # unknown names fail first
+    get_method(args.solver)  # unknown names fail first
     changes = {"disturbance": args.disturbance, "backoff_kappa": args.backoff}
     MPCConfig(**changes)  # a bad combination fails before anything runs
     model = load_default_model(args.model)
@@ -275,7 +275,7 @@ def cmd_closed_loop(args: argparse.Namespace) -> int:
     for case in cases:
         cfg = get_case(case).config(**changes)
         for plant in plants:
-            res = run_case(model, case, plant, session, args.cycles, args.seed, **changes)
+            res = run_case(model, case, plant, args.solver, args.cycles, args.seed, **changes)
             runs[(case, plant)] = res
             m = {**closed_loop_metrics(res.z, res.u, res.reference, cfg, get_case(case).stepwise, res.z_true),
                  **solver_metrics(res)}
@@ -313,12 +313,17 @@ def cmd_qp_export(args: argparse.Namespace) -> int:
 
 
 def cmd_solvers(args: argparse.Namespace) -> int:
-    from . import solvers
+    """Every registered method: the QP solvers (each one the paper's linear MPC), then the other controllers, each
+    with its declared family, timing and needs."""
+    from .bench.methods import all_methods, get_method
 
-    items = list(solvers.registry().items())
-    width = max(len(str(name)) for name, _ in items)
-    for name, b in items:
-        print(f"{name!s:{width}s}  {b.description}")
+    methods = [get_method(n) for n in all_methods()]
+    width = max(len(m.name) for m in methods)
+    for m in methods:
+        c = m.capabilities
+        tags = f"{c.family}, timed by {c.timing}" + (", needs a C compiler" if c.needs_compiler else "")
+        tags += "" if c.quick else ", full bench only"
+        print(f"{m.name:{width}s}  {m.description} [{tags}]")
     return 0
 
 

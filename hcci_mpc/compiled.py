@@ -34,7 +34,6 @@ from .mpc_config import MPCConfig
 from .qp import QP, BufferSession, BufferSessionFactory, Solution, WarmStart, _dual_shift_index
 from .qp_symbolic import SymbolicQP
 from .rti import RTIController, SQPController, sqp
-from .signals import CYCLE_BUDGET_MS
 
 COMMON = lambda S: [S.verify(False), S.verify(True), *([S.observer()] if S.offset else [])]  # noqa: E731
 KINDS = {

@@ -108,6 +108,8 @@ class Backend:
     distributions: tuple[str, ...] = ()
     time_limit: Callable[[float], dict[str, Any]] | None = None  # settings that stop a solve after t seconds
     buffer_session: Callable[..., BufferSession] | None = None  # solve on preallocated buffers (compiled controllers)
+    quick: bool = True  # run by the quick bench (False: only the full bench and ``--solvers`` run it)
+    libraries: Callable[[list[tuple[int, int]]], list[Any]] | None = None  # generated C it needs per QP size (n, m)
 
     def solve(self, qp: QP, *, warm_start: WarmStart | None = None, **settings: Any) -> Solution:
         """One solve; settings pass through unchanged to the solver."""

@@ -274,10 +274,15 @@ def _on_copies(cls: type[FastSession] | type[PaperSession]) -> Any:
     return solve
 
 
+def libraries(sizes: list[tuple[int, int]]) -> list[tuple[str, list[Any], str]]:
+    """The generated libraries of the dual methods for QPs of these sizes (n, m), to compile ahead."""
+    return [library_spec(n, m) for n, m in sorted(set(sizes))]
+
+
 def register(reg: Registry[Backend]) -> None:
     reg.register(FAST, Backend(FAST, _on_copies(FastSession), ladder=iteration_ladder("fixed_iterations"),
-                               buffer_session=FastSession, time_limit=lambda t: {"time_limit": t},
+                               buffer_session=FastSession, time_limit=lambda t: {"time_limit": t}, libraries=libraries,
                                description="the improved dual gradient method generated to C (certified step)"))
     reg.register(PAPER, Backend(PAPER, _on_copies(PaperSession), ladder=iteration_ladder("max_iter"),
-                                buffer_session=PaperSession, time_limit=lambda t: {"time_limit": t},
-                                description="the paper's dual gradient method generated to C (certified step)"))
+                                buffer_session=PaperSession, time_limit=lambda t: {"time_limit": t}, libraries=libraries,
+                                quick=False, description="the paper's dual gradient method generated to C (certified step)"))

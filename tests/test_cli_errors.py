@@ -70,7 +70,7 @@ CASES = [
     (["engine", "--input", "{d}/in.csv", "--out", "{d}/o.csv", "--cycles", "5"], "with --input the file sets it"),
     (["engine", "--input", "{d}/in.csv", "--out", "{d}/in.csv"], "is the --input file"),
     (["engine", "--input", "{d}/nope.csv", "--out", "{d}/o.csv"], "--input: {d}/nope.csv: no such file"),
-    (["closed-loop", "--solver", "magic", "--out", "{d}/c"], "unknown solver 'magic'; available:"),
+    (["closed-loop", "--solver", "magic", "--out", "{d}/c"], "unknown method 'magic'; available:"),
     (["closed-loop", "--cycles", "1", "--out", "{d}/c"], "--cycles: expected an integer >= 2"),
     (["identify", "--out", "{d}/i", "--sizes", "10,400,400"], "sizes['train'] must be >= 50"),
     (["identify", "--out", "{d}/i", "--sizes", "1,2"], "--sizes: expected three integers"),

@@ -172,7 +172,7 @@ def test_no_compiler_is_a_clear_error_and_the_bench_runs_the_numpy_twin(model, m
         cfg = _cfg(2).replace(n_y=2, n_u=2)  # a configuration no test has compiled
         with pytest.raises(codegen.CompilerUnavailable, match="no C compiler"):
             CompiledLinearMPC(model, cfg, DAQP.buffer_session_factory())
-        ctrl = realtime_methods.MAKERS["compiled-daqp"][0](model, cfg, {})
+        ctrl = realtime_methods.MAKERS["compiled-daqp"].make(model, cfg, {})
         assert isinstance(ctrl, LinearMPC)
     finally:
         monkeypatch.delenv("HCCI_MPC_CC")
