@@ -179,9 +179,7 @@ def _method(name: str, e: Entry) -> Method:
 
 def built_libraries() -> list[dict[str, Any]]:
     """Every generated library this process loaded (controllers' and dual methods')."""
-    duals = [{"library": lib.path.name, "compile_s": lib.compile_s, "cached": lib.cached, **lib.footprint()}
-             for lib in compiled_dual._LIBS.values()]
-    return libraries_built() + duals
+    return libraries_built() + compiled_dual.libraries_built()
 
 
 def register(reg: Registry[Method]) -> None:

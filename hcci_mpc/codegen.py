@@ -92,6 +92,10 @@ class Library:
                for name, f in self.functions.items()}
         return {"library_bytes": self.path.stat().st_size, "functions": per}
 
+    def describe(self) -> dict[str, Any]:
+        """What the bench header records of a loaded library: name, compile seconds (0 when cached), footprint."""
+        return {"library": self.path.name, "compile_s": self.compile_s, "cached": self.cached, **self.footprint()}
+
 
 def generate(name: str, functions: list[Any], extra_c: str = "") -> tuple[str, Path]:
     """(the C source of ``functions`` plus ``extra_c``, the cached library's path for it on this compiler)."""

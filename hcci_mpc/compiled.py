@@ -31,7 +31,7 @@ from .controller import ACCEPTED, Attempt, Controller
 from .elm import ELM
 from .mpc import LinearMPC
 from .mpc_config import MPCConfig
-from .qp import QP, BufferSession, BufferSessionFactory, Solution, WarmStart, _dual_shift_index
+from .qp import QP, BufferSession, BufferSessionFactory, Solution, WarmStart, dual_shift_index
 from .qp_symbolic import SymbolicQP
 from .rti import RTIController, SQPController, sqp
 
@@ -64,8 +64,7 @@ def library(model: ELM, config: MPCConfig, kind: str) -> Library:
 
 def libraries_built() -> list[dict[str, Any]]:
     """What this process built or loaded: path, compile seconds (0 when cached) and footprint."""
-    return [{"library": lib.path.name, "compile_s": lib.compile_s, "cached": lib.cached, **lib.footprint()}
-            for lib in _LIBRARIES.values()]
+    return [lib.describe() for lib in _LIBRARIES.values()]
 
 
 class _BufferQP:
@@ -78,7 +77,7 @@ class _BufferQP:
         self.G = self.Gt.reshape(m, n)  # G' column-major = G row-major: a view
         self.P2 = self.P.reshape(n, n)
         self.session: BufferSession = solver(self.P2, self.G, self.q, self.h, blocks=builder.blocks, n_du=builder.n_du)
-        self.dual_shift = _dual_shift_index(builder.blocks, m)
+        self.dual_shift = dual_shift_index(builder.blocks, m)
         nd, mm = builder.n_du, len(builder.config.u_min)
         self.primal_shift = np.concatenate([np.arange(mm, nd), np.arange(nd - mm, nd), np.arange(nd, n)])
         self.primal_zero = np.zeros(n, dtype=bool)
@@ -149,18 +148,6 @@ class OnBuffers(Controller):
     def _write(self, soft: bool, z: np.ndarray, u_prev: np.ndarray, r: np.ndarray) -> float:
         """Write this cycle's hard or soft QP into its buffers; returns the time [us] (the feedback's build)."""
         raise NotImplementedError
-
-    def _solve(self, z: np.ndarray, u_prev: np.ndarray, r: np.ndarray, soft: bool, warm: WarmStart | None) -> Attempt:
-        t_build_us = self._write(soft, z, u_prev, r)
-        buf = self.sessions[soft]
-        t0 = time.perf_counter_ns()
-        sol = buf.solve(warm)
-        t_solve = (time.perf_counter_ns() - t0) / 1e3
-        return Attempt(sol, buf.qp() if self.keep_qp else None,
-                       {"t_linearize_us": 0.0, "t_build_us": t_build_us, "t_solve_us": t_solve})
-
-    def _problem_violation(self, attempt: Attempt, z: np.ndarray, u_prev: np.ndarray, r: np.ndarray) -> float:
-        return attempt.solution.primal_residual  # computed from x on this cycle's buffers by _BufferQP.solve
 
     def _next_warm(self, attempt: Attempt) -> WarmStart:
         return self.sessions[attempt.soft].next_warm(attempt.solution)
@@ -247,7 +234,23 @@ class OnBuffers(Controller):
         return u, self._finish(primary, primary, None, u - u_prev, u_prev + sol.x[: u.shape[0]], clip, t0)
 
 
-class CompiledLinearMPC(OnBuffers, LinearMPC):
+class OneQPOnBuffers(OnBuffers):
+    """A compiled controller that solves one QP per attempt on the buffers (the linear MPC, RTI)."""
+
+    def _solve(self, z: np.ndarray, u_prev: np.ndarray, r: np.ndarray, soft: bool, warm: WarmStart | None) -> Attempt:
+        t_build_us = self._write(soft, z, u_prev, r)
+        buf = self.sessions[soft]
+        t0 = time.perf_counter_ns()
+        sol = buf.solve(warm)
+        t_solve = (time.perf_counter_ns() - t0) / 1e3
+        return Attempt(sol, buf.qp() if self.keep_qp else None,
+                       {"t_linearize_us": 0.0, "t_build_us": t_build_us, "t_solve_us": t_solve})
+
+    def _problem_violation(self, attempt: Attempt, z: np.ndarray, u_prev: np.ndarray, r: np.ndarray) -> float:
+        return attempt.solution.primal_residual  # computed from x on this cycle's buffers by _BufferQP.solve
+
+
+class CompiledLinearMPC(OneQPOnBuffers, LinearMPC):
     """The paper's linearized MPC with the QP data generated in C: :class:`~hcci_mpc.mpc.LinearMPC` on buffers."""
 
     KIND = "paper"
@@ -267,7 +270,7 @@ class CompiledLinearMPC(OnBuffers, LinearMPC):
         return (time.perf_counter_ns() - t0) / 1e3
 
 
-class CompiledRTI(OnBuffers, RTIController):
+class CompiledRTI(OneQPOnBuffers, RTIController):
     """SQP-RTI with preparation and feedback in generated C: :class:`~hcci_mpc.rti.RTIController` (the same plan,
     :class:`~hcci_mpc.rti.RTIPlan`) with its linearization, prediction and QP data on buffers."""
 
@@ -347,8 +350,6 @@ class CompiledSQP(OnBuffers, SQPController):
     loop, :func:`~hcci_mpc.rti.sqp`) on an evaluator in C."""
 
     KIND = "sqp"
-    _solve = SQPController._solve  # the SQP loop, on the evaluator below
-    _problem_violation = SQPController._problem_violation  # the nonlinear rows at the SQP's point
 
     def _bind(self) -> None:
         super()._bind()
@@ -379,7 +380,7 @@ class CompiledSQP(OnBuffers, SQPController):
         t1 = time.perf_counter_ns()
         out = fn.output
         start = (float(out["J"][0]), float(out["viol"][0]), float(out["g_max"][0]))  # the trial at x just made
-        sol, _ = sqp(_CompiledSQPEvaluator(fn, self.sessions[False]), x, None if warm is None else warm.y, self._cycle_options,
+        sol, _ = sqp(_CompiledSQPEvaluator(fn, self.sessions[False]), x, None if warm is None else warm.y, self.cycle_options,
                      start)
         return sol, 0.0, (time.perf_counter_ns() - t1) / 1e3
 

@@ -18,12 +18,22 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
 from .mpc_config import MPCConfig
 from .qp import QP, RowBlock
+
+
+class BoundRows(NamedTuple):
+    """One bounded row set of the QP (``sign * (signal - bound) <= 0`` per stage), as data."""
+
+    rows: slice  # its rows of G and h
+    idx: np.ndarray  # its rows of the stacked signal prediction Y (Ny ns,)
+    sign: float  # +1 for an upper bound, -1 for a lower bound
+    bound: np.ndarray  # the bound of each row, tiled over the horizon
+    z_of_row: np.ndarray  # the z index of each row's signal (for the back-off margin)
 
 
 @dataclass(frozen=True)
@@ -143,28 +153,29 @@ class QPBuilder:
             G0[sb.start : sb.stop, nd:] = -np.eye(self.n_slack)
         self.G0 = G0
         self.h_static = np.concatenate([self.du_max, -self.du_min])
-        # per-cycle plan: (G/h rows, rows of the signal prediction, sign, tiled bounds)
-        self._sig = np.array(self.signals, dtype=int)
-        # per bounded row set: (rows of G/h, rows of the signal prediction, sign, tiled bounds, z index of each row)
-        self._row_plan = [
-            (b.rows, idx, sign, np.tile(vals, Ny), self._sig[idx % ns])
+        # The one description of the QP's rows and cost terms, read by every execution of it: the numpy assembly
+        # here, the CasADi expressions of hcci_mpc.qp_symbolic (generated C) and the nonlinear rows of the SQP.
+        self.signal_index = np.array(self.signals, dtype=int)  # z index of each predicted signal
+        self.bound_rows = [  # per bounded row set with rows
+            BoundRows(b.rows, idx, sign, np.tile(vals, Ny), self.signal_index[idx % ns])
             for (name, keep, vals, sign), idx, b in zip(self.row_sets, self.signal_rows, blocks[4:])
             if len(keep)
         ]
         p = len(c.tracked)
-        self._track_rows = (np.arange(Ny)[:, None] * len(self.signals) + np.arange(p)).ravel()
-        self._Q2x2 = 2.0 * np.diag(self.q2)
+        self.track_rows = (np.arange(Ny)[:, None] * len(self.signals) + np.arange(p)).ravel()  # tracked outputs in Y
+        self.P_moves = 2.0 * np.diag(self.q2)  # the move penalty's Hessian, 2 Q2
+        self.P_slack = np.zeros((nv, nv))  # soft mode: the slacks' quadratic penalty (the moves' block is W1)
+        self.q_slack = np.zeros(0)  # soft mode: the slacks' linear penalty
         if self.soft:
-            self._P_soft = np.zeros((nv, nv))
-            self._P_soft[nd:, nd:] = c.soft_l2 * np.eye(self.n_slack)
-            self._q_slack = np.full(self.n_slack, c.soft_l1)
+            self.P_slack[nd:, nd:] = c.soft_l2 * np.eye(self.n_slack)
+            self.q_slack = np.full(self.n_slack, c.soft_l1)
 
     def _responses(self, A: np.ndarray, B: np.ndarray, d1: np.ndarray, z: np.ndarray,
                    u_prev: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Free response (dU = 0) and step-response blocks Gamma_j of the signals over the horizon."""
         c = self.config
         Ny, Nu, m = c.n_y, c.n_u, self.m
-        sig = self._sig
+        sig = self.signal_index
         ns = len(sig)
         Su = np.zeros((Ny * ns, self.n_du))
         free = np.empty(Ny * ns)
@@ -205,14 +216,14 @@ class QPBuilder:
         (Ny ns, Nu m) to dU (rows stage by stage, signals = tracked then constrained states)."""
         c = self.config
         Ny, Nu = c.n_y, c.n_u
-        sig = self._sig
+        sig = self.signal_index
         nd = self.n_du
         if d2 is not None:
             free = free + np.tile(d2[sig], Ny)
-        Uc = Su[self._track_rows]
-        e = reference.ravel() - free[self._track_rows]
+        Uc = Su[self.track_rows]
+        e = reference.ravel() - free[self.track_rows]
         UQ = Uc.T * self.q1
-        W1 = 2.0 * (UQ @ Uc) + self._Q2x2
+        W1 = 2.0 * (UQ @ Uc) + self.P_moves
         W2 = -2.0 * (UQ @ e)
         const = float(e @ (self.q1 * e))
         U_prev = np.concatenate((u_prev,) * Nu)
@@ -221,16 +232,16 @@ class QPBuilder:
         h[2 * nd : 3 * nd] = self.u_max - U_prev
         h[3 * nd : 4 * nd] = U_prev - self.u_min
         G = self.G0.copy()
-        for rows, idx, sign, bound, z_of_row in self._row_plan:
+        for rows, idx, sign, bound, z_of_row in self.bound_rows:
             G[rows, :nd] = Su[idx] if sign > 0 else -Su[idx]
             h[rows] = sign * (bound - free[idx])
             if margin is not None:
                 h[rows] -= margin[z_of_row]
         if self.soft:
             h[self.n_rows - self.n_slack :] = 0.0
-            P = self._P_soft.copy()
+            P = self.P_slack.copy()
             P[:nd, :nd] = W1
-            q = np.concatenate([W2, self._q_slack])
+            q = np.concatenate([W2, self.q_slack])
         else:
             P, q = W1, W2
         return QP(P, q, G, h, self.blocks, nd, const, Nu)

@@ -56,7 +56,7 @@ class TrajectoryQP:
         for j in range(c.n_y):
             for i in range(min(j, c.n_u - 1) + 1):
                 self.cum[j, :, i * m : (i + 1) * m] = np.eye(m)
-        self._sig = self.builder._sig
+        self.signal_index = self.builder.signal_index
 
     def inputs(self, u_prev: np.ndarray, dU: np.ndarray) -> np.ndarray:
         """The inputs over the horizon (Ny, m) of moves ``dU`` (Nu m,) from u(k-1)."""
@@ -68,7 +68,7 @@ class TrajectoryQP:
 
     def linearize(self, x_bar0: np.ndarray, U_bar: np.ndarray, u_prev: np.ndarray) -> Linearization:
         """Simulate from ``x_bar0`` with ``U_bar``, linearize at every stage, condense the sensitivities."""
-        c, sig = self.config, self._sig
+        c, sig = self.config, self.signal_index
         n, ns = len(x_bar0), len(sig)
         X = np.empty((c.n_y + 1, n))
         X[0] = x_bar0

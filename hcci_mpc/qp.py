@@ -122,7 +122,7 @@ class QP:
 
     def shift_duals(self, y: np.ndarray) -> np.ndarray:
         """Multipliers shifted one stage forward (last stage repeated), for next cycle's warm start."""
-        return y[_dual_shift_index(self.blocks, self.m)]
+        return y[dual_shift_index(self.blocks, self.m)]
 
     def next_warm_start(self, sol: Solution) -> WarmStart | None:
         """Next cycle's warm start from a solution of this QP: moves and multipliers shifted one stage."""
@@ -198,7 +198,7 @@ def _check_blocks(blocks: tuple[RowBlock, ...], m: int) -> bool:
 
 
 @lru_cache(maxsize=64)
-def _dual_shift_index(blocks: tuple[RowBlock, ...], m: int) -> np.ndarray:
+def dual_shift_index(blocks: tuple[RowBlock, ...], m: int) -> np.ndarray:
     idx = np.arange(m)
     if not blocks:
         return idx

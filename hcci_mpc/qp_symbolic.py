@@ -56,13 +56,13 @@ class SymbolicQP:
         """(P, G) from the sensitivities (mirrors QPBuilder.assemble)."""
         ca = _ca()
         nd = b.n_du
-        Uc = Su[b._track_rows.tolist(), :]
-        W1 = 2.0 * ca.mtimes(Uc.T, ca.mtimes(ca.diag(ca.DM(b.q1)), Uc)) + ca.DM(b._Q2x2)
+        Uc = Su[b.track_rows.tolist(), :]
+        W1 = 2.0 * ca.mtimes(Uc.T, ca.mtimes(ca.diag(ca.DM(b.q1)), Uc)) + ca.DM(b.P_moves)
         G = ca.SX(ca.DM(b.G0))
-        for rows, idx, sign, _bound, _z in b._row_plan:
+        for rows, idx, sign, _bound, _z in b.bound_rows:
             G[list(range(rows.start, rows.stop)), list(range(nd))] = sign * Su[idx.tolist(), :]
         if b.soft:
-            P = ca.SX(ca.DM(b._P_soft))
+            P = ca.SX(ca.DM(b.P_slack))
             P[list(range(nd)), list(range(nd))] = W1
         else:
             P = W1
@@ -71,16 +71,16 @@ class SymbolicQP:
     def assemble_vec(self, b: QPBuilder, free: Any, Su: Any, u_prev: Any, R: Any, d2: Any, margin: Any) -> tuple[Any, Any, Any]:
         """(q, h, const) from the free response (mirrors QPBuilder.assemble)."""
         ca = _ca()
-        c, sig = self.config, b._sig
+        c, sig = self.config, b.signal_index
         if self.offset:
             free = free + ca.repmat(d2[sig.tolist()], c.n_y, 1)
-        Uc = Su[b._track_rows.tolist(), :]
-        e = R - free[b._track_rows.tolist()]
+        Uc = Su[b.track_rows.tolist(), :]
+        e = R - free[b.track_rows.tolist()]
         W2 = -2.0 * ca.mtimes(Uc.T, ca.DM(b.q1) * e)
         const = ca.dot(e, ca.DM(b.q1) * e)
         U_prev = ca.repmat(u_prev, c.n_u, 1)
         parts = [ca.DM(b.h_static), ca.DM(b.u_max) - U_prev, U_prev - ca.DM(b.u_min)]
-        for _rows, idx, sign, bound, z_of_row in b._row_plan:
+        for _rows, idx, sign, bound, z_of_row in b.bound_rows:
             hr = sign * (ca.DM(bound) - free[idx.tolist()])
             if self.offset:
                 hr = hr - margin[z_of_row.tolist()]
@@ -88,7 +88,7 @@ class SymbolicQP:
         if b.soft:
             parts.append(ca.DM.zeros(b.n_slack))
         h = ca.vertcat(*parts)
-        q = ca.vertcat(W2, ca.DM(b._q_slack)) if b.soft else W2
+        q = ca.vertcat(W2, ca.DM(b.q_slack)) if b.soft else W2
         return q, h, const
 
     def paper_responses(self, z: Any, u_prev: Any) -> tuple[Any, Any]:
@@ -97,7 +97,7 @@ class SymbolicQP:
         c, b, m = self.config, self.traj.builder, self.m
         f0, A, B = self.lin(z, u_prev)
         d1 = f0 - ca.mtimes(A, z) - ca.mtimes(B, u_prev)
-        sig = b._sig.tolist()
+        sig = b.signal_index.tolist()
         ns = len(sig)
         Su = ca.SX.zeros(c.n_y * ns, b.n_du)
         free = []
@@ -115,7 +115,7 @@ class SymbolicQP:
     def ltv_responses(self, x_bar0: Any, U_bar: Any, u_prev: Any) -> tuple[Any, Any, Any]:
         """(free0, Phi, Su) along the rollout (mirrors TrajectoryQP.linearize)."""
         ca = _ca()
-        c, sig = self.config, self.traj.builder._sig.tolist()
+        c, sig = self.config, self.traj.builder.signal_index.tolist()
         n, m = self.n, self.m
         Phi, ct, M = ca.SX.eye(n), ca.SX.zeros(n), ca.SX.zeros(n, self.traj.n_du)
         x, free, Phis, Sus = x_bar0, [], [], []
@@ -165,7 +165,7 @@ class SymbolicQP:
 
     def _ltv_shapes(self) -> dict[str, Any]:
         ca, c = _ca(), self.config
-        ns = len(self.traj.builder._sig)
+        ns = len(self.traj.builder.signal_index)
         return {"x0": ca.SX.sym("x0", self.n), "x_bar0": ca.SX.sym("x_bar0", self.n),
                 "free0": ca.SX.sym("free0", c.n_y * ns), "Phi": ca.SX.sym("Phi", c.n_y * ns, self.n),
                 "Su": ca.SX.sym("Su", c.n_y * ns, self.traj.n_du)}
@@ -207,20 +207,20 @@ class SymbolicQP:
     def _nl_expr(self, s: dict[str, Any], b: QPBuilder, x: Any) -> tuple[Any, Any]:
         """J_NL and the nonlinear rows g(x) <= 0 (mirrors hcci_mpc.rti.NonlinearRows.evaluate)."""
         ca, c = _ca(), self.config
-        U, sig, zj, Y = self.inputs(s["u_prev"], x), b._sig.tolist(), s["z"], []
+        U, sig, zj, Y = self.inputs(s["u_prev"], x), b.signal_index.tolist(), s["z"], []
         for j in range(c.n_y):
             zj = self.f(zj, U[j * self.m : (j + 1) * self.m])
             Y.append(zj[sig])
         Yv = ca.vertcat(*Y)
         if self.offset:
             Yv = Yv + ca.repmat(s["d2"][sig], c.n_y, 1)
-        e = s["R"] - Yv[b._track_rows.tolist()]
+        e = s["R"] - Yv[b.track_rows.tolist()]
         du, eps = x[: b.n_du], x[b.n_du :]
         J = ca.dot(e, ca.DM(b.q1) * e) + ca.dot(du, ca.DM(np.tile(np.asarray(c.q2, float), c.n_u)) * du)
         if b.soft:
             J = J + c.soft_l1 * ca.sum1(eps) + 0.5 * c.soft_l2 * ca.dot(eps, eps)
         g = []
-        for rows, idx, sign, bound, zr in b._row_plan:
+        for rows, idx, sign, bound, zr in b.bound_rows:
             gr = sign * (Yv[idx.tolist()] - ca.DM(bound))
             if b.soft:
                 gr = gr + ca.mtimes(ca.DM(b.G0[rows, b.n_du :]), eps)

@@ -44,12 +44,12 @@ class NonlinearRows:
         c = traj.config
         self.q1, self.q2 = np.tile(np.asarray(c.q1, float), c.n_y), np.tile(np.asarray(c.q2, float), c.n_u)
         b = self.builder
-        self.plan = [(b.G0[rows, b.n_du:], idx, sign, bound, z_of_row) for rows, idx, sign, bound, z_of_row in b._row_plan]
+        self.plan = [(b.G0[rows, b.n_du:], idx, sign, bound, z_of_row) for rows, idx, sign, bound, z_of_row in b.bound_rows]
 
     def signals(self, x0: np.ndarray, u_prev: np.ndarray, x: np.ndarray) -> np.ndarray:
         """The predicted signals (Ny ns,) of the moves in ``x``, simulated with the nonlinear model."""
         U = self.traj.inputs(u_prev, x)
-        sig, z, out = self.traj._sig, x0, []
+        sig, z, out = self.traj.signal_index, x0, []
         for j in range(U.shape[0]):
             z = self.traj.model.linearize(z, U[j])[0]
             out.append(z[sig])
@@ -61,8 +61,8 @@ class NonlinearRows:
         b = self.builder
         Y = self.signals(x0, u_prev, x)
         if d2 is not None:
-            Y = Y + np.tile(d2[b._sig], self.traj.config.n_y)
-        e = R.ravel() - Y[b._track_rows]
+            Y = Y + np.tile(d2[b.signal_index], self.traj.config.n_y)
+        e = R.ravel() - Y[b.track_rows]
         du, eps = x[: b.n_du], x[b.n_du :]
         J = float(e @ (self.q1 * e) + du @ (self.q2 * du))
         if eps.size:
@@ -204,7 +204,7 @@ class SQPController(Controller):
                  keep_qp: bool = False, budget_ms: float = CYCLE_BUDGET_MS, **options: Any) -> None:
         self.options = sqp_options(**options)
         self.watch = ReferenceWatch(self.options)
-        self._cycle_options = self.options
+        self.cycle_options = self.options
         super().__init__(model, config, solver, warm_start=warm_start, keep_qp=keep_qp, budget_ms=budget_ms)
 
     def _setup(self) -> None:
@@ -214,10 +214,10 @@ class SQPController(Controller):
     def _reset_sessions(self) -> None:
         super()._reset_sessions()
         self.watch.reset()
-        self._cycle_options = self.options
+        self.cycle_options = self.options
 
     def step(self, z: Any, u_prev: Any, reference: Any) -> tuple[np.ndarray, dict[str, Any]]:
-        self._cycle_options = self.watch.for_cycle(reference)
+        self.cycle_options = self.watch.for_cycle(reference)
         return super().step(z, u_prev, reference)
 
     def _evaluator(self, soft: bool, z: np.ndarray, u_prev: np.ndarray, r: np.ndarray) -> SQPEvaluator:
@@ -232,7 +232,7 @@ class SQPController(Controller):
         t0 = time.perf_counter_ns()
         x = self._start(self.traj.builders[soft].n_vars, warm)
         ev = self._evaluator(soft, z, u_prev, r)
-        sol, qp = sqp(ev, x, None if warm is None else warm.y, self._cycle_options)
+        sol, qp = sqp(ev, x, None if warm is None else warm.y, self.cycle_options)
         sol.solve_time = (time.perf_counter_ns() - t0) / 1e9
         self._last_eval = ev
         return Attempt(sol, self._kept_qp(soft, qp), {"t_solve_us": sol.solve_time * 1e6})

@@ -173,6 +173,11 @@ def library(n: int, m: int) -> Library:
     return _LIBS[(n, m)]
 
 
+def libraries_built() -> list[dict[str, Any]]:
+    """What this process built or loaded: path, compile seconds (0 when cached) and footprint."""
+    return [lib.describe() for lib in _LIBS.values()]
+
+
 def _ptr(a: np.ndarray) -> int:
     return a.ctypes.data
 

@@ -150,7 +150,8 @@ def test_compiled_step_checks_its_inputs_and_survives_a_failing_solver(model):
         def solve(self, warm_y=None):
             raise RuntimeError("solver crashed")
 
-    bad = CompiledLinearMPC(model, cfg, lambda P, G, q, h, **layout: solvers.base._GuardedBufferSession("broken", Broken()))
+    broken = solvers.Backend("broken", lambda qp, **kw: None, buffer_session=lambda P, G, q, h, **layout: Broken())
+    bad = CompiledLinearMPC(model, cfg, broken.buffer_session_factory())
     u, info = bad.step(z, U_NOMINAL, R)
     assert info["fallback"] == "hold" and np.array_equal(u, U_NOMINAL) and info["status"] == ERROR
 
@@ -260,7 +261,7 @@ def test_sqp_options_are_checked_and_the_adaptive_budget_follows_the_reference(m
     for k in range(4):
         ref = R if k < 3 else R + np.array([0.3, 0.0])  # the setpoint moves at cycle 3
         _, info = ctrl.step(z, U_NOMINAL, ref)
-        budgets.append(ctrl._cycle_options.max_iter)
+        budgets.append(ctrl.cycle_options.max_iter)
         assert info["iterations"] <= budgets[-1]
     assert budgets == [4, 1, 1, 4]
 
