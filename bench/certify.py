@@ -25,11 +25,11 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):  # b
 import numpy as np  # noqa: E402
 
 from hcci_mpc import solvers  # noqa: E402
-from hcci_mpc.condense import LinearizedQP  # noqa: E402
-from hcci_mpc.identify import load_default_model  # noqa: E402
 from hcci_mpc.io import atomic_write_text  # noqa: E402
+from hcci_mpc.model.identify import load_default_model  # noqa: E402
+from hcci_mpc.problem.condense import LinearizedQP  # noqa: E402
 from hcci_mpc.qp import QP, WarmStart  # noqa: E402
-from hcci_mpc.qp_set import QPCase, closed_loop_qps  # noqa: E402
+from hcci_mpc.sim.qp_set import QPCase, closed_loop_qps  # noqa: E402
 from hcci_mpc.solvers import exact_solve  # noqa: E402
 
 from .run import bench_config  # noqa: E402

@@ -24,8 +24,8 @@ from typing import Any
 import numpy as np
 
 from hcci_mpc.exceptions import DataFileError
-from hcci_mpc.identify import load_default_model
 from hcci_mpc.io import atomic_write_text
+from hcci_mpc.model.identify import load_default_model
 
 from .methods import capabilities_of
 from .run import BenchSettings, run_bench

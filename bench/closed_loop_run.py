@@ -1,7 +1,7 @@
 """Closed-loop runs of the registered cases on the registered plants, and their trajectory files.
 
 Used by ``hcci-mpc closed-loop`` and by the bench (each method's own closed loop). Metrics
-come from :mod:`hcci_mpc.metrics`; figures from :func:`hcci_mpc.plots.plot_closed_loop`.
+come from :mod:`hcci_mpc.sim.metrics`; figures from :func:`hcci_mpc.sim.plots.plot_closed_loop`.
 """
 
 from __future__ import annotations
@@ -10,12 +10,12 @@ import json
 from pathlib import Path
 from typing import Any
 
-from hcci_mpc.cases import get_case
-from hcci_mpc.closed_loop import ClosedLoopResult, run_closed_loop
-from hcci_mpc.elm import ELM
+from hcci_mpc.constants import INPUT_NAMES, OUTPUT_NAMES
 from hcci_mpc.io import atomic_write_text
-from hcci_mpc.plants import make_plant
-from hcci_mpc.signals import INPUT_NAMES, OUTPUT_NAMES
+from hcci_mpc.model.elm import ELM
+from hcci_mpc.problem.cases import get_case
+from hcci_mpc.sim.closed_loop import ClosedLoopResult, run_closed_loop
+from hcci_mpc.sim.plants import make_plant
 
 from .methods import get_method
 

@@ -11,10 +11,10 @@ import json
 
 import numpy as np
 
-from hcci_mpc.engine import VirtualEngine, steady_state
-from hcci_mpc.experiments import aprbs
+from hcci_mpc.constants import CA50, IMEP, OUTPUT_NAMES, PAPER_NOISE_STD, RMAX, RMAX_LIMIT, U_MAX, U_MIN, U_NOMINAL
+from hcci_mpc.engine.virtual import VirtualEngine, steady_state
 from hcci_mpc.io import atomic_write_text
-from hcci_mpc.signals import CA50, IMEP, OUTPUT_NAMES, PAPER_NOISE_STD, RMAX, RMAX_LIMIT, U_MAX, U_MIN, U_NOMINAL
+from hcci_mpc.model.experiments import aprbs
 
 
 def calibration(seed: int = 0) -> dict:

@@ -16,10 +16,10 @@ import time
 
 import numpy as np
 
-from hcci_mpc.engine import VirtualEngine
-from hcci_mpc.experiments import aprbs
+from hcci_mpc.constants import U_MAX, U_MIN
+from hcci_mpc.engine.virtual import VirtualEngine
 from hcci_mpc.io import atomic_write_text
-from hcci_mpc.signals import U_MAX, U_MIN
+from hcci_mpc.model.experiments import aprbs
 
 
 def measure(batch: int, n_cycles: int, repeats: int = 5, seed: int = 0) -> dict:

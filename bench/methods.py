@@ -17,13 +17,13 @@ from typing import Any, Protocol
 import numpy as np
 
 from hcci_mpc import solvers
-from hcci_mpc.condense import LinearizedQP, QPBuilder
-from hcci_mpc.controller import Controller, solve_budget_s
-from hcci_mpc.elm import ELM
+from hcci_mpc.control.contract import Controller, solve_budget_s
+from hcci_mpc.control.linear_mpc import LinearMPC
+from hcci_mpc.control.nmpc import NMPCProblem, NonlinearMPC
 from hcci_mpc.exceptions import InputRangeError
-from hcci_mpc.mpc import LinearMPC
-from hcci_mpc.mpc_config import MPCConfig
-from hcci_mpc.nmpc import NMPCProblem, NonlinearMPC
+from hcci_mpc.model.elm import ELM
+from hcci_mpc.problem.condense import LinearizedQP, QPBuilder
+from hcci_mpc.problem.config import MPCConfig
 from hcci_mpc.qp import QP, Solution, SolverSession, WarmStart
 from hcci_mpc.registry import Registry, UnknownNameError
 from hcci_mpc.solvers import Ladder

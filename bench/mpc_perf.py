@@ -27,15 +27,15 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):  # b
 import numpy as np  # noqa: E402
 
 from hcci_mpc import solvers  # noqa: E402
-from hcci_mpc.cases import get_case  # noqa: E402
-from hcci_mpc.closed_loop import run_closed_loop  # noqa: E402
-from hcci_mpc.elm import ELM  # noqa: E402
-from hcci_mpc.identify import load_default_model  # noqa: E402
+from hcci_mpc.control.linear_mpc import LinearMPC  # noqa: E402
 from hcci_mpc.io import atomic_write_text  # noqa: E402
-from hcci_mpc.mpc import LinearMPC  # noqa: E402
-from hcci_mpc.plants import make_plant  # noqa: E402
+from hcci_mpc.model.elm import ELM  # noqa: E402
+from hcci_mpc.model.identify import load_default_model  # noqa: E402
+from hcci_mpc.problem.cases import get_case  # noqa: E402
 from hcci_mpc.qp import WarmStart  # noqa: E402
-from hcci_mpc.qp_set import QPCase, closed_loop_qps  # noqa: E402
+from hcci_mpc.sim.closed_loop import run_closed_loop  # noqa: E402
+from hcci_mpc.sim.plants import make_plant  # noqa: E402
+from hcci_mpc.sim.qp_set import QPCase, closed_loop_qps  # noqa: E402
 
 
 def pct(a: Any, q: float) -> float:

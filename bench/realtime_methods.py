@@ -19,15 +19,16 @@ import numpy as np
 
 from hcci_mpc import solvers
 from hcci_mpc.codegen import CompilerUnavailable
-from hcci_mpc.compiled import CompiledLinearMPC, CompiledRTI, CompiledSQP, libraries_built, library_spec
-from hcci_mpc.condense import LinearizedQP
-from hcci_mpc.controller import Controller, solve_budget_s
-from hcci_mpc.elm import ELM
-from hcci_mpc.mpc import LinearMPC
-from hcci_mpc.mpc_config import MPCConfig
+from hcci_mpc.control.compiled import CompiledLinearMPC, CompiledRTI, CompiledSQP, libraries_built, library_spec
+from hcci_mpc.control.contract import Controller, solve_budget_s
+from hcci_mpc.control.linear_mpc import LinearMPC
+from hcci_mpc.control.rti import RTIController
+from hcci_mpc.control.sqp import SQPController
+from hcci_mpc.model.elm import ELM
+from hcci_mpc.problem.condense import LinearizedQP
+from hcci_mpc.problem.config import MPCConfig
 from hcci_mpc.qp import QP, Solution
 from hcci_mpc.registry import Registry
-from hcci_mpc.rti import RTIController, SQPController
 from hcci_mpc.solvers import compiled_dual
 from hcci_mpc.solvers.ladders import EXACT, Ladder
 

@@ -25,15 +25,15 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):  # b
 
 import numpy as np  # noqa: E402
 
-from hcci_mpc.cases import get_case  # noqa: E402
-from hcci_mpc.closed_loop import run_closed_loop  # noqa: E402
-from hcci_mpc.controller import Controller  # noqa: E402
-from hcci_mpc.identify import load_default_model  # noqa: E402
+from hcci_mpc.control.contract import Controller  # noqa: E402
+from hcci_mpc.control.nmpc import NonlinearMPC  # noqa: E402
 from hcci_mpc.io import atomic_write_text  # noqa: E402
-from hcci_mpc.metrics import closed_loop_cost  # noqa: E402
-from hcci_mpc.mpc_config import MPCConfig  # noqa: E402
-from hcci_mpc.nmpc import NonlinearMPC  # noqa: E402
-from hcci_mpc.plants import make_plant  # noqa: E402
+from hcci_mpc.model.identify import load_default_model  # noqa: E402
+from hcci_mpc.problem.cases import get_case  # noqa: E402
+from hcci_mpc.problem.config import MPCConfig  # noqa: E402
+from hcci_mpc.sim.closed_loop import run_closed_loop  # noqa: E402
+from hcci_mpc.sim.metrics import closed_loop_cost  # noqa: E402
+from hcci_mpc.sim.plants import make_plant  # noqa: E402
 
 from .methods import all_methods, get_method  # noqa: E402
 from .run import bench_config  # noqa: E402

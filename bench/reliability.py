@@ -27,17 +27,17 @@ from typing import Any  # noqa: E402
 import numpy as np  # noqa: E402
 
 from hcci_mpc import solvers  # noqa: E402
-from hcci_mpc.cases import case_numbers, get_case  # noqa: E402
-from hcci_mpc.closed_loop import horizon_windows  # noqa: E402
-from hcci_mpc.controller import solve_budget_s  # noqa: E402
-from hcci_mpc.elm import ELM  # noqa: E402
+from hcci_mpc.constants import CYCLE_BUDGET_MS, U_NOMINAL  # noqa: E402
+from hcci_mpc.control.contract import solve_budget_s  # noqa: E402
+from hcci_mpc.control.linear_mpc import LinearMPC  # noqa: E402
 from hcci_mpc.exceptions import InputRangeError  # noqa: E402
-from hcci_mpc.identify import load_default_model  # noqa: E402
 from hcci_mpc.io import write_json  # noqa: E402
-from hcci_mpc.mpc import LinearMPC  # noqa: E402
-from hcci_mpc.mpc_config import MPCConfig  # noqa: E402
-from hcci_mpc.plants import make_plant, plant_names  # noqa: E402
-from hcci_mpc.signals import CYCLE_BUDGET_MS, U_NOMINAL  # noqa: E402
+from hcci_mpc.model.elm import ELM  # noqa: E402
+from hcci_mpc.model.identify import load_default_model  # noqa: E402
+from hcci_mpc.problem.cases import case_numbers, get_case  # noqa: E402
+from hcci_mpc.problem.config import MPCConfig  # noqa: E402
+from hcci_mpc.sim.closed_loop import horizon_windows  # noqa: E402
+from hcci_mpc.sim.plants import make_plant, plant_names  # noqa: E402
 
 EXTRA_SETTINGS: dict[str, list[dict[str, Any]]] = {
     "dual-gradient-fast": [{"fixed_iterations": 3}],

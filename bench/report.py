@@ -16,9 +16,9 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from hcci_mpc.constants import INPUT_NAMES, OUTPUT_NAMES, OUTPUT_UNITS, RMAX, RMAX_LIMIT  # noqa: E402
 from hcci_mpc.io import atomic_write_text  # noqa: E402
-from hcci_mpc.plots import Series, plot_closed_loop  # noqa: E402
-from hcci_mpc.signals import INPUT_NAMES, OUTPUT_NAMES, OUTPUT_UNITS, RMAX, RMAX_LIMIT  # noqa: E402
+from hcci_mpc.sim.plots import Series, method_style, plot_closed_loop  # noqa: E402
 
 from .methods import NMPC, all_methods, capabilities_of, get_method  # noqa: E402
 from .results import CYCLE_BUDGET_MS, load_summary, shifted_geomean  # noqa: E402
@@ -307,13 +307,6 @@ def write_report(out: Path | str) -> Path:
     return path
 
 
-MARKERS = ("o", "s", "^", "v", "D", "P", "X", "<", ">", "h", "*", "p", "d", "8")
-
-
-def method_style(methods: list[str]) -> dict[str, dict[str, Any]]:
-    """A distinct colour and marker per method (tab20 colours, 14 markers), stable for a set of methods."""
-    cmap = plt.get_cmap("tab20")
-    return {m: {"color": cmap(i % 20), "marker": MARKERS[i % len(MARKERS)]} for i, m in enumerate(sorted(methods))}
 
 
 def _ladder_points(method: str, settings: dict[str, list[dict[str, Any]]], key: str,

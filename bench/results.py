@@ -34,9 +34,9 @@ from pathlib import Path
 
 import numpy as np
 
+from hcci_mpc.constants import CYCLE_BUDGET_MS
 from hcci_mpc.exceptions import DataFileError
 from hcci_mpc.io import atomic_write_text, write_json
-from hcci_mpc.signals import CYCLE_BUDGET_MS
 
 ROW_FIELDS = [
     "case", "plant", "method", "setting", "cycle",

@@ -25,12 +25,12 @@ from typing import Any
 
 import numpy as np
 
-from hcci_mpc.cases import get_case
-from hcci_mpc.closed_loop import run_closed_loop
-from hcci_mpc.identify import load_default_model
 from hcci_mpc.io import write_json
-from hcci_mpc.metrics import closed_loop_metrics
-from hcci_mpc.plants import make_plant
+from hcci_mpc.model.identify import load_default_model
+from hcci_mpc.problem.cases import get_case
+from hcci_mpc.sim.closed_loop import run_closed_loop
+from hcci_mpc.sim.metrics import closed_loop_metrics
+from hcci_mpc.sim.plants import make_plant
 
 from . import methods as M
 from .store import digest, locked
@@ -105,11 +105,11 @@ def _execute(todo: list[Task], workers: int, scheduler: str | None) -> Iterator[
 def run_sweep(out: Path, tasks: list[Task], workers: int = 2, scheduler: str | None = None,
               progress: Callable[[int, int], None] | None = None) -> dict[str, Any]:
     """Run (or resume) the tasks into ``out``; returns the summary of exactly these tasks."""
-    from .run import _commit
+    from .environment import commit
 
     out = Path(out)
     with locked(out):
-        code, model_sha = _commit(), digest(_model().to_dict())
+        code, model_sha = commit(), digest(_model().to_dict())
         path = {t: out / "sweep" / f"{digest(t.key(code, model_sha))}.json" for t in tasks}
         todo = [t for t in tasks if not path[t].exists()]
         for i, (t, row) in enumerate(_execute(todo, workers, scheduler), start=1):

@@ -11,8 +11,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
 from hcci_mpc.io import atomic_write_text  # noqa: E402
-
-from .report import method_style  # noqa: E402
+from hcci_mpc.sim.plots import method_style  # noqa: E402
 
 SHOWN = (("closed_loop_loss_vs_nmpc", "closed-loop loss vs NMPC", 100.0, "%"),
          ("rmse_imep", "RMSE IMEP", 1.0, "bar"), ("rmse_ca50", "RMSE CA50", 1.0, "deg"),

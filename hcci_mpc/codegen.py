@@ -30,7 +30,7 @@ from typing import Any
 
 import numpy as np
 
-from .exceptions import HcciMpcError
+from hcci_mpc.exceptions import HcciMpcError
 
 FLAGS = ("-O3", "-fPIC", "-shared")
 

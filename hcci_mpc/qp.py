@@ -21,7 +21,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from .exceptions import InputRangeError, ShapeError
+from hcci_mpc.exceptions import InputRangeError, ShapeError
 
 #: Solver statuses: every backend and controller reports one of these. ``inaccurate``: the solver
 #: stopped on its own with a solution it says misses the requested accuracy (OSQP's "solved

@@ -15,7 +15,7 @@ import importlib
 from collections.abc import Callable, Hashable, Iterator
 from typing import Generic, TypeVar
 
-from .exceptions import HcciMpcError
+from hcci_mpc.exceptions import HcciMpcError
 
 T = TypeVar("T")
 

@@ -4,10 +4,10 @@ import numpy as np
 import pytest
 
 from hcci_mpc import solvers
-from hcci_mpc.cases import get_case
-from hcci_mpc.condense import LinearizedQP
-from hcci_mpc.identify import load_default_model
-from hcci_mpc.qp_set import QPCase, closed_loop_qps
+from hcci_mpc.model.identify import load_default_model
+from hcci_mpc.problem.cases import get_case
+from hcci_mpc.problem.condense import LinearizedQP
+from hcci_mpc.sim.qp_set import QPCase, closed_loop_qps
 from hcci_mpc.solvers import exact_solve
 
 

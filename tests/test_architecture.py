@@ -9,8 +9,8 @@ import numpy as np
 
 from hcci_mpc import solvers
 from hcci_mpc.bench.run import BenchSettings, run_bench
-from hcci_mpc.cases import CASES, START_LEVEL, Case
-from hcci_mpc.plants import PLANTS, ELMPlant, PlantSpec
+from hcci_mpc.problem.cases import CASES, START_LEVEL, Case
+from hcci_mpc.sim.plants import PLANTS, ELMPlant, PlantSpec
 from hcci_mpc.solvers import Backend, Ladder
 from hcci_mpc.solvers import dual_gradient_fast as dgf
 
@@ -20,7 +20,14 @@ MAX_FUNCTION_LINES = 60
 
 
 def _sources(folder: Path) -> list[Path]:
-    return sorted(p for p in folder.glob("*.py"))  # the symlinked subpackages are scanned as their own layer
+    """Every module of a layer, its subpackages included (the symlinked solvers/ and bench/ are their own layers)."""
+    return sorted(p for p in folder.rglob("*.py") if not any(part in ("solvers", "bench") for part in p.relative_to(folder).parts[:-1]))
+
+
+def _module(path: Path, package: str, folder: Path) -> str:
+    """The dotted package a file's relative imports resolve in."""
+    rel = path.relative_to(folder).parts[:-1]
+    return ".".join([package, *rel])
 
 
 def _imports(path: Path, package: str) -> set[str]:
@@ -34,7 +41,11 @@ def _imports(path: Path, package: str) -> set[str]:
             if node.level:
                 parts = package.split(".")[: len(package.split(".")) - node.level + 1]
                 base = ".".join(parts + ([base] if base else []))
-            out |= {f"{base}.{a.name}" for a in node.names} | {base}
+            folder = ROOT.joinpath(*base.split("."))
+            subs = {a.name for a in node.names if (folder / f"{a.name}.py").exists() or (folder / a.name).is_dir()}
+            out |= {f"{base}.{a.name}" for a in node.names}
+            if len(subs) < len(node.names):  # a name defined in the package itself, not only its submodules
+                out.add(base)
     return out
 
 
@@ -45,8 +56,8 @@ def test_imports_point_one_way():
     for layer, folder in LAYERS.items():
         package = "hcci_mpc" if layer == "hcci_mpc" else f"hcci_mpc.{layer}"
         for path in _sources(folder):
-            names = _imports(path, package)
-            if layer == "hcci_mpc" and path.name != "cli.py":
+            names = _imports(path, _module(path, package, folder))
+            if layer == "hcci_mpc" and path.relative_to(folder).parts[0] != "cli":
                 bad += [f"{path.name} -> {n}" for n in names if n.startswith(("hcci_mpc.solvers", "hcci_mpc.bench"))]
             if layer == "solvers":
                 bad += [f"solvers/{path.name} -> {n}" for n in names if n.startswith("hcci_mpc.bench")]
@@ -117,3 +128,55 @@ def test_the_report_renders_when_a_method_fails_on_every_cycle(model, tmp_path):
                                                  n_cycles=20, quick=True, ladder=False), quiet=True)
         text = write_report(tmp_path).read_text()
     assert "| always-error | no (no solution on any cycle) | 100.0 % |" in text and "| 20 of 20 | 20 |" in text
+
+
+def _module_graph() -> dict[str, set[str]]:
+    """Module -> the package modules it imports (anywhere in the file, lazy imports included)."""
+    graph: dict[str, set[str]] = {}
+    for layer, folder in LAYERS.items():
+        package = "hcci_mpc" if layer == "hcci_mpc" else f"hcci_mpc.{layer}"
+        for path in _sources(folder):
+            pkg = _module(path, package, folder)
+            name = pkg if path.name == "__init__.py" else f"{pkg}.{path.stem}"
+            graph[name] = _imports(path, pkg)
+    return {m: {n for n in deps if n in graph and n != m} for m, deps in graph.items()}
+
+
+def _cycles(graph: dict[str, set[str]]) -> list[list[str]]:
+    """The strongly connected components with more than one module (Tarjan)."""
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    out: list[list[str]] = []
+
+    def visit(v: str) -> None:
+        index[v] = low[v] = len(index)
+        stack.append(v)
+        for w in graph[v]:
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in stack:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            comp = []
+            while True:
+                w = stack.pop()
+                comp.append(w)
+                if w == v:
+                    break
+            if len(comp) > 1:
+                out.append(sorted(comp))
+
+    for v in sorted(graph):
+        if v not in index:
+            visit(v)
+    return out
+
+
+def test_no_import_cycles():
+    """No two modules import each other, directly or through others (a package __init__ re-exporting a module
+    of its own is not a cycle: the module never imports it back)."""
+    graph = _module_graph()
+    assert len(graph) > 60  # the scan sees the subpackages
+    assert _cycles(graph) == []

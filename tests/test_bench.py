@@ -8,13 +8,15 @@ import pytest
 from hcci_mpc import solvers
 from hcci_mpc.bench import check as check_mod
 from hcci_mpc.bench import run as run_mod
+from hcci_mpc.bench import settings as settings_mod
 from hcci_mpc.bench.report import write_report
 from hcci_mpc.bench.results import shifted_geomean
-from hcci_mpc.bench.run import BenchSettings, GroupKey, cycle_row, run_bench
-from hcci_mpc.cases import get_case
-from hcci_mpc.cli import main
-from hcci_mpc.condense import LinearizedQP
-from hcci_mpc.nmpc import NMPCProblem
+from hcci_mpc.bench.run import BenchSettings, GroupKey, run_bench
+from hcci_mpc.bench.scoring import cycle_row
+from hcci_mpc.cli.main import main
+from hcci_mpc.control.nmpc import NMPCProblem
+from hcci_mpc.problem.cases import get_case
+from hcci_mpc.problem.condense import LinearizedQP
 from hcci_mpc.qp import SOLVED, Solution
 
 Z = np.array([2.9, -7.0, 35.0, 2.8, 31.0, 1.2])
@@ -62,7 +64,7 @@ def test_known_perturbation_gives_the_known_gap(state):
     assert row["first_move_err_FM"] == pytest.approx(abs(x_star[0] + 0.01 - ref["du_nl"][0][0]), rel=1e-9)
     # a false "solved" claim is untruthful once the gap exceeds the truth threshold
     big = cycle_row(KEY, 0, ref, qp, Solution(x_star + 30 * delta, SOLVED), nl, 1.0, 1.0)
-    assert big["subopt_qp"] > run_mod.TRUTH_SUBOPT and big["truthful"] == 0
+    assert big["subopt_qp"] > settings_mod.TRUTH_SUBOPT and big["truthful"] == 0
     honest = cycle_row(KEY, 0, ref, qp, Solution(x_star + 30 * delta, "max_iterations"), nl, 1.0, 1.0)
     assert honest["truthful"] == 1
 

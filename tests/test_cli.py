@@ -8,8 +8,8 @@ import sys
 import numpy as np
 import pytest
 
-from hcci_mpc.cli import main
-from hcci_mpc.signals import OUTPUT_NAMES
+from hcci_mpc.cli.main import main
+from hcci_mpc.constants import OUTPUT_NAMES
 
 
 def write_csv(path, rows, header=("FM", "EVC", "SOI")):
@@ -75,7 +75,7 @@ def test_bad_options_give_clear_messages(argv, message, capsys):
 
 def test_identify_cli_small_run(tmp_path):
     out = tmp_path / "ident"
-    cmd = [sys.executable, "-m", "hcci_mpc.cli", "identify", "--out", str(out), "--sizes", "1000,400,400",
+    cmd = [sys.executable, "-m", "hcci_mpc.cli.main", "identify", "--out", str(out), "--sizes", "1000,400,400",
            "--horizon", "100", "--no-plots", "--quiet"]
     res = subprocess.run(cmd, capture_output=True, text=True)
     assert res.returncode == 0, res.stderr
@@ -86,7 +86,7 @@ def test_identify_cli_small_run(tmp_path):
 
 def test_qp_export_round_trip(tmp_path):
     from hcci_mpc import solvers
-    from hcci_mpc.qp_set import load_qps
+    from hcci_mpc.sim.qp_set import load_qps
 
     out = tmp_path / "qps.npz"
     assert main(["qp-export", "--case", "2", "--cycles", "40", "--out", str(out)]) == 0

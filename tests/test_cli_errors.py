@@ -4,9 +4,9 @@ import json
 
 import pytest
 
-from hcci_mpc.cli import main
+from hcci_mpc.cli.main import main
 from hcci_mpc.exceptions import InputRangeError
-from hcci_mpc.mpc_config import MPCConfig
+from hcci_mpc.problem.config import MPCConfig
 
 
 @pytest.fixture()

@@ -4,12 +4,12 @@ import numpy as np
 import pytest
 
 from hcci_mpc import solvers
-from hcci_mpc.cases import get_case, step_starts
-from hcci_mpc.closed_loop import run_closed_loop
-from hcci_mpc.metrics import settle_cycles
-from hcci_mpc.mpc import LinearMPC
-from hcci_mpc.mpc_config import MPCConfig
-from hcci_mpc.plants import ELMPlant, EnginePlant
+from hcci_mpc.control.linear_mpc import LinearMPC
+from hcci_mpc.problem.cases import get_case, step_starts
+from hcci_mpc.problem.config import MPCConfig
+from hcci_mpc.sim.closed_loop import run_closed_loop
+from hcci_mpc.sim.metrics import settle_cycles
+from hcci_mpc.sim.plants import ELMPlant, EnginePlant
 
 K = 1200  # 20 reference steps of 60 cycles
 
@@ -118,7 +118,7 @@ def test_the_plant_reports_its_truth_beside_the_measurement(model):
 
 
 def test_rmax_figures_on_a_known_trajectory():
-    from hcci_mpc.metrics import rmax_figures
+    from hcci_mpc.sim.metrics import rmax_figures
 
     z = np.zeros((41, 6))
     z[1:, 3] = 3.0
@@ -130,7 +130,7 @@ def test_rmax_figures_on_a_known_trajectory():
 
 
 def test_tail_errors_on_a_known_trajectory():
-    from hcci_mpc.metrics import tail_errors
+    from hcci_mpc.sim.metrics import tail_errors
 
     z, ref = np.zeros((121, 6)), np.zeros((121, 2))
     ref[60:] = [1.0, 2.0]

@@ -5,18 +5,19 @@ import pytest
 
 from hcci_mpc import codegen, solvers
 from hcci_mpc.bench import realtime_methods
-from hcci_mpc.cases import get_case
-from hcci_mpc.closed_loop import horizon_windows, run_closed_loop
-from hcci_mpc.compiled import CompiledLinearMPC, CompiledRTI, CompiledSQP, library
-from hcci_mpc.condense import LinearizedQP
+from hcci_mpc.constants import U_NOMINAL
+from hcci_mpc.control.compiled import CompiledLinearMPC, CompiledRTI, CompiledSQP, library
+from hcci_mpc.control.linear_mpc import LinearMPC
+from hcci_mpc.control.nmpc import NonlinearMPC
+from hcci_mpc.control.rti import RTIController
+from hcci_mpc.control.sqp import SQPController
 from hcci_mpc.exceptions import InputRangeError, ShapeError
-from hcci_mpc.ltv import TrajectoryQP
-from hcci_mpc.mpc import LinearMPC
-from hcci_mpc.nmpc import NonlinearMPC
-from hcci_mpc.plants import make_plant
+from hcci_mpc.problem.cases import get_case
+from hcci_mpc.problem.condense import LinearizedQP
+from hcci_mpc.problem.trajectory import TrajectoryQP
 from hcci_mpc.qp import ERROR, Solution
-from hcci_mpc.rti import RTIController, SQPController
-from hcci_mpc.signals import U_NOMINAL
+from hcci_mpc.sim.closed_loop import horizon_windows, run_closed_loop
+from hcci_mpc.sim.plants import make_plant
 
 TWIN = 1e-10
 DAQP = solvers.get("daqp-direct")

@@ -7,10 +7,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from hcci_mpc.cases import get_case
-from hcci_mpc.condense import QPBuilder, prediction_matrices
 from hcci_mpc.exceptions import InputRangeError, ShapeError
-from hcci_mpc.mpc_config import MPCConfig
+from hcci_mpc.problem.cases import get_case
+from hcci_mpc.problem.condense import QPBuilder, prediction_matrices
+from hcci_mpc.problem.config import MPCConfig
 from hcci_mpc.qp import QP
 
 

@@ -8,10 +8,10 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from hcci_mpc import solvers
-from hcci_mpc.cases import get_case
+from hcci_mpc.control.linear_mpc import LinearMPC
+from hcci_mpc.control.nmpc import NonlinearMPC
 from hcci_mpc.exceptions import InputRangeError
-from hcci_mpc.mpc import LinearMPC
-from hcci_mpc.nmpc import NonlinearMPC
+from hcci_mpc.problem.cases import get_case
 from hcci_mpc.qp import ERROR, SOLVED, STATUSES, Solution
 from hcci_mpc.solvers import Backend
 

@@ -10,8 +10,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from hcci_mpc.elm import ARX, ELM, features, ridge_solve, rmse_scaled
 from hcci_mpc.exceptions import InputRangeError, ModelFormatError, NotFittedError, ShapeError
+from hcci_mpc.model.elm import ARX, ELM, features, ridge_solve, rmse_scaled
 
 
 def toy_system(K=3000, seed=0):

@@ -3,10 +3,10 @@
 import numpy as np
 import pytest
 
-from hcci_mpc.engine import EngineParams, VirtualEngine, steady_state
+from hcci_mpc.constants import CA50, IMEP, LAMBDA, PAPER_NOISE_STD, PMAX, RMAX, U_MAX, U_MIN, U_NOMINAL
+from hcci_mpc.engine.virtual import EngineParams, VirtualEngine, steady_state
 from hcci_mpc.exceptions import InputRangeError, ShapeError
-from hcci_mpc.experiments import aprbs
-from hcci_mpc.signals import CA50, IMEP, LAMBDA, PAPER_NOISE_STD, PMAX, RMAX, U_MAX, U_MIN, U_NOMINAL
+from hcci_mpc.model.experiments import aprbs
 
 NOMINAL = np.array([22.0, -110.0, 320.0])
 

@@ -2,10 +2,10 @@
 
 import numpy as np
 
-from hcci_mpc import engine_variants as V
-from hcci_mpc.engine import VirtualEngine, steady_state
-from hcci_mpc.plants import plant_names
-from hcci_mpc.signals import CA50, IMEP, U_NOMINAL
+from hcci_mpc.constants import CA50, IMEP, U_NOMINAL
+from hcci_mpc.engine import variants as V
+from hcci_mpc.engine.virtual import VirtualEngine, steady_state
+from hcci_mpc.sim.plants import plant_names
 
 NOMINAL = steady_state(U_NOMINAL)
 

@@ -5,9 +5,9 @@ import json
 import numpy as np
 import pytest
 
+from hcci_mpc.constants import U_MAX, U_MIN
 from hcci_mpc.exceptions import DataFileError, InputRangeError
-from hcci_mpc.experiments import PROTOCOLS, aprbs, load_dataset, make_datasets, run_experiment, save_dataset
-from hcci_mpc.signals import U_MAX, U_MIN
+from hcci_mpc.model.experiments import PROTOCOLS, aprbs, load_dataset, make_datasets, run_experiment, save_dataset
 
 
 def hold_lengths(x):

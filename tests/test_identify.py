@@ -6,10 +6,10 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from hcci_mpc.elm import ELM
 from hcci_mpc.exceptions import InputRangeError
-from hcci_mpc.experiments import run_experiment
-from hcci_mpc.identify import (
+from hcci_mpc.model.elm import ELM
+from hcci_mpc.model.experiments import run_experiment
+from hcci_mpc.model.identify import (
     DEFAULT_MODEL_DIR,
     MODEL_FILES,
     IdentifySettings,

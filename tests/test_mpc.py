@@ -4,11 +4,11 @@ import numpy as np
 import pytest
 
 from hcci_mpc import solvers
-from hcci_mpc.cases import get_case
-from hcci_mpc.condense import LinearizedQP
+from hcci_mpc.control.linear_mpc import LinearMPC
+from hcci_mpc.control.nmpc import NonlinearMPC
 from hcci_mpc.exceptions import InputRangeError, ShapeError
-from hcci_mpc.mpc import LinearMPC
-from hcci_mpc.nmpc import NonlinearMPC
+from hcci_mpc.problem.cases import get_case
+from hcci_mpc.problem.condense import LinearizedQP
 from hcci_mpc.qp import SOLVED, Solution
 from hcci_mpc.solvers import Backend
 

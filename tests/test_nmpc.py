@@ -5,10 +5,10 @@ import itertools
 import numpy as np
 import pytest
 
-from hcci_mpc.cases import get_case
-from hcci_mpc.closed_loop import run_closed_loop
-from hcci_mpc.nmpc import NMPCProblem, NonlinearMPC, multistart
-from hcci_mpc.plants import ELMPlant
+from hcci_mpc.control.nmpc import NMPCProblem, NonlinearMPC, multistart
+from hcci_mpc.problem.cases import get_case
+from hcci_mpc.sim.closed_loop import run_closed_loop
+from hcci_mpc.sim.plants import ELMPlant
 
 Z = np.array([2.9, -7.0, 35.0, 3.4, 31.0, 1.2])
 U = np.array([22.0, -110.0, 320.0])

@@ -4,15 +4,15 @@ import numpy as np
 import pytest
 
 from hcci_mpc import solvers
-from hcci_mpc.cases import get_case
-from hcci_mpc.closed_loop import run_closed_loop
-from hcci_mpc.condense import LinearizedQP
-from hcci_mpc.estimation import OutputDisturbanceObserver
+from hcci_mpc.constants import IMEP, RMAX, U_NOMINAL
+from hcci_mpc.control.estimation import OutputDisturbanceObserver
+from hcci_mpc.control.linear_mpc import LinearMPC
+from hcci_mpc.control.nmpc import NonlinearMPC
 from hcci_mpc.exceptions import InputRangeError
-from hcci_mpc.mpc import LinearMPC
-from hcci_mpc.mpc_config import MPCConfig
-from hcci_mpc.nmpc import NonlinearMPC
-from hcci_mpc.signals import IMEP, RMAX, U_NOMINAL
+from hcci_mpc.problem.cases import get_case
+from hcci_mpc.problem.condense import LinearizedQP
+from hcci_mpc.problem.config import MPCConfig
+from hcci_mpc.sim.closed_loop import run_closed_loop
 
 DAQP = solvers.get("daqp-direct").session_factory()
 BIAS = np.array([0.08, 0.0, 0.0, 0.3, 0.0, 0.0])  # the plant's IMEP is 0.08 bar and its Rmax 0.3 bar/deg above the model

@@ -54,7 +54,7 @@ def test_a_second_writer_is_refused_and_a_stale_lock_taken_over(tmp_path):
 
 
 def _bench_cmd(out):
-    return [sys.executable, "-m", "hcci_mpc.cli", "bench", "--quick", "--quiet", "--cases", "1", "--cycles", "40",
+    return [sys.executable, "-m", "hcci_mpc.cli.main", "bench", "--quick", "--quiet", "--cases", "1", "--cycles", "40",
             "--solvers", "daqp-direct,dual-gradient-fast,osqp-direct", "--no-ladder", "--out", str(out)]
 
 

@@ -5,7 +5,7 @@ import json
 import pytest
 
 from hcci_mpc.bench import sweep as S
-from hcci_mpc.cli import main
+from hcci_mpc.cli.main import main
 
 TASKS = dict(seeds=2, cases=(2,), plants=("elm", "engine-lhv+5"), methods=("daqp-direct",),
              disturbances=("none", "output"), cycles=30)

@@ -1,0 +1,144 @@
+"""Command-line arguments checked at the edge: every value and path before any work is done.
+
+Each ``argparse`` type below raises ``argparse.ArgumentTypeError`` with the allowed range, so a bad
+value exits 2 with one line naming the flag (argparse adds it); checks that involve two flags raise
+:class:`UsageError`, which the CLI reports the same way. Nothing is written before these pass.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+from pathlib import Path
+
+from hcci_mpc.constants import CYCLE_BUDGET_MS
+from hcci_mpc.exceptions import HcciMpcError
+
+SEED_LIMIT = 2**32  # numpy's SeedSequence takes any non-negative int; the bench records 32-bit seeds
+
+
+class UsageError(HcciMpcError, ValueError):
+    """A combination of command-line arguments that cannot work (the message names the flags)."""
+
+
+def seed(value: str) -> int:
+    """A seed in [0, 2^32)."""
+    try:
+        n = int(value)
+    except ValueError:
+        n = -1
+    if not 0 <= n < SEED_LIMIT:
+        raise argparse.ArgumentTypeError(f"expected an integer seed in [0, {SEED_LIMIT - 1}], got {value!r}")
+    return n
+
+
+def int_at_least(low: int):  # noqa: ANN201 - an argparse type factory
+    def parse(value: str) -> int:
+        try:
+            n = int(value)
+        except ValueError:
+            n = low - 1
+        if n < low:
+            raise argparse.ArgumentTypeError(f"expected an integer >= {low}, got {value!r}")
+        return n
+
+    parse.__name__ = f"integer >= {low}"
+    return parse
+
+
+positive_int = int_at_least(1)
+
+
+def budget_ms(value: str) -> float:
+    """An embedded deadline [ms]: finite, > 0, and not the 48 ms cycle budget (reported anyway)."""
+    try:
+        b = float(value)
+    except ValueError:
+        b = math.nan
+    if not (math.isfinite(b) and b > 0):
+        raise argparse.ArgumentTypeError(f"expected a finite deadline > 0 ms, got {value!r}")
+    if b == CYCLE_BUDGET_MS:
+        raise argparse.ArgumentTypeError(f"{value} ms is the cycle budget, which every report shows already; "
+                                         f"choose another embedded deadline")
+    return b
+
+
+def non_negative(value: str) -> float:
+    try:
+        v = float(value)
+    except ValueError:
+        v = math.nan
+    if not (math.isfinite(v) and v >= 0):
+        raise argparse.ArgumentTypeError(f"expected a finite number >= 0, got {value!r}")
+    return v
+
+
+def on_off(value: str) -> bool:
+    v = value.lower()
+    if v in ("on", "true", "1", "yes"):
+        return True
+    if v in ("off", "false", "0", "no"):
+        return False
+    raise argparse.ArgumentTypeError(f"expected on or off, got {value!r}")
+
+
+def sizes(value: str) -> dict[str, int]:
+    parts = value.split(",")
+    try:
+        n = [int(p) for p in parts]
+    except ValueError:
+        n = []
+    if len(n) != 3:
+        raise argparse.ArgumentTypeError(f"expected three integers TRAIN,TEST,MSAP, got {value!r}")
+    return dict(zip(("train", "test", "msap"), n))
+
+
+def _writable_parent(path: Path) -> None:
+    parent = path.resolve().parent
+    while not parent.exists():
+        parent = parent.parent
+    if not parent.is_dir() or not os.access(parent, os.W_OK | os.X_OK):
+        raise argparse.ArgumentTypeError(f"{path}: cannot write there ({parent} is not a writable folder)")
+
+
+def out_dir(value: str) -> Path:
+    """A results folder: new, or an existing writable folder (never a file)."""
+    path = Path(value)
+    if path.exists() and not path.is_dir():
+        raise argparse.ArgumentTypeError(f"{value} is a file; expected a folder")
+    if path.is_dir():
+        if not os.access(path, os.W_OK | os.X_OK):
+            raise argparse.ArgumentTypeError(f"{value}: the folder is not writable")
+    else:
+        _writable_parent(path)
+    return path
+
+
+def out_file(value: str) -> Path:
+    """An output file: new or an existing file (never a folder), in a writable folder."""
+    path = Path(value)
+    if path.is_dir() or value.endswith(os.sep):
+        raise argparse.ArgumentTypeError(f"{value} is a folder; expected a file name")
+    if path.exists() and not os.access(path, os.W_OK):
+        raise argparse.ArgumentTypeError(f"{value}: the file is not writable")
+    _writable_parent(path)
+    return path
+
+
+def in_file(value: str) -> Path:
+    """An existing, readable file."""
+    path = Path(value)
+    if not path.is_file():
+        raise argparse.ArgumentTypeError(f"{value}: no such file")
+    if not os.access(path, os.R_OK):
+        raise argparse.ArgumentTypeError(f"{value}: the file is not readable")
+    return path
+
+
+def in_dir(value: str) -> Path:
+    """An existing folder."""
+    path = Path(value)
+    if not path.is_dir():
+        raise argparse.ArgumentTypeError(f"{value}: no such folder")
+    return path

@@ -1,0 +1,1 @@
+"""The ELM, the identification experiments on the virtual engine, and the identification pipeline."""

@@ -1,0 +1,180 @@
+"""The paper's MPC configuration as data, in one place, with validation that names the field.
+
+Defaults are the paper's section V: Ny = Nu = 3, Q1 = diag(500, 1) per step on (IMEP, CA50),
+Q2 = diag(20, 1, 1) per step on (dFM, dEVC, dSOI), the actuator box, increment limits,
+output bounds, the Rmax bound of case 2 and the measurement-noise variances.
+Change any of it with keyword arguments (``MPCConfig(n_y=5)``, ``config.replace(mode="soft")``)
+or a TOML file (:meth:`MPCConfig.from_toml`). The paper's three cases are registered in
+:mod:`hcci_mpc.problem.cases` (``get_case(2).config()`` adds Rmax <= 3.5 bar/deg).
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, fields, replace
+from pathlib import Path
+from typing import Any, TypeVar
+
+from hcci_mpc.constants import N_INPUTS, N_OUTPUTS, OUTPUT_NAMES, PAPER_NOISE_VAR, U_MAX, U_MIN
+from hcci_mpc.exceptions import InputRangeError
+from hcci_mpc.io import read_text
+
+T = TypeVar("T")
+
+CONSTRAINT_MODES = ("hard", "soft")
+DISTURBANCE_MODELS = ("none", "output")
+
+
+@dataclass(frozen=True)
+class MPCConfig:
+    """Linear MPC of the paper (units: bar, deg, mg/cycle, bar/deg)."""
+
+    n_y: int = 3  # prediction horizon Ny [cycles]
+    n_u: int = 3  # control horizon Nu [cycles], 1 <= Nu <= Ny
+    q1: tuple[float, ...] = (500.0, 1.0)  # weights per step on the tracked outputs (IMEP, CA50)
+    q2: tuple[float, ...] = (20.0, 1.0, 1.0)  # weights per step on (dFM, dEVC, dSOI)
+    u_min: tuple[float, ...] = tuple(float(v) for v in U_MIN)  # the paper's actuator box
+    u_max: tuple[float, ...] = tuple(float(v) for v in U_MAX)
+    du_min: tuple[float, ...] = (-6.0, -22.0, -103.0)
+    du_max: tuple[float, ...] = (6.0, 22.0, 103.0)
+    tracked: tuple[int, ...] = (0, 1)  # indices of z tracked as y (C selects IMEP and CA50)
+    y_min: tuple[float, ...] = (2.1, -14.0)
+    y_max: tuple[float, ...] = (3.55, -2.0)
+    constrained_states: tuple[int, ...] = ()  # indices of z bounded but not tracked (case 2: (3,) = Rmax)
+    x_min: tuple[float, ...] = ()  # bounds of those states (-inf allowed)
+    x_max: tuple[float, ...] = ()
+    mode: str = "hard"  # "hard" (the paper's) or "soft" (slacks on output and state rows)
+    soft_l1: float = 1e4  # exact l1 penalty per unit of slack (per bar, deg, bar/deg)
+    soft_l2: float = 10.0  # small quadratic slack term (makes the QP strictly convex in the slacks)
+    noise_var: tuple[float, ...] = (PAPER_NOISE_VAR["IMEP"], PAPER_NOISE_VAR["CA50"])  # [bar^2, deg^2] on tracked outputs
+    # offset-free prediction (hcci_mpc.control.estimation); the default chosen by measurement (README, "The MPC"):
+    disturbance: str = "output"  # "output" (observer, offset-free) or "none" (the paper's: linearize at z(k))
+    observer_state_gain: float = 0.5  # share of the innovation taken into the state estimate, (0, 1]
+    observer_disturbance_gain: float = 0.1  # share taken into the output-disturbance estimate, (0, 1]
+    backoff_kappa: float = 1.0  # with "output": state bounds tightened by kappa innovation spreads
+
+    def __post_init__(self) -> None:
+        self._validate()
+
+    # ---------------------------------------------------------------- checks
+    def _validate(self) -> None:
+        def bad(name: str, why: str):
+            raise InputRangeError(f"MPCConfig.{name}: {why} (got {getattr(self, name)!r})")
+
+        for name in ("n_y", "n_u"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or isinstance(v, bool) or not (1 <= v <= 50):
+                bad(name, "must be an integer in [1, 50]")
+        if self.n_u > self.n_y:
+            bad("n_u", f"must satisfy 1 <= n_u <= n_y = {self.n_y}")
+        p, m = len(self.tracked), N_INPUTS
+        for name, size in (("q2", m), ("u_min", m), ("u_max", m), ("du_min", m), ("du_max", m)):
+            if len(getattr(self, name)) != size:
+                bad(name, f"must have {size} entries, one per input")
+        if not (1 <= p <= N_OUTPUTS) or len(set(self.tracked)) != p or not all(0 <= i < N_OUTPUTS for i in self.tracked):
+            bad("tracked", f"must be distinct output indices in [0, {N_OUTPUTS - 1}]")
+        for name in ("q1", "y_min", "y_max", "noise_var"):
+            if len(getattr(self, name)) != p:
+                bad(name, f"must have {p} entries, one per tracked output")
+        s = len(self.constrained_states)
+        if len(set(self.constrained_states)) != s or not all(0 <= i < N_OUTPUTS for i in self.constrained_states):
+            bad("constrained_states", f"must be distinct state indices in [0, {N_OUTPUTS - 1}]")
+        for name in ("x_min", "x_max"):
+            if len(getattr(self, name)) != s:
+                bad(name, f"must have {s} entries, one per constrained state")
+        for name in ("q1", "q2"):
+            if not all(math.isfinite(w) and w > 0 for w in getattr(self, name)):
+                bad(name, "weights must be finite and > 0 (the QP Hessian must be positive definite)")
+        for name in ("u_min", "u_max", "du_min", "du_max"):
+            if not all(math.isfinite(v) for v in getattr(self, name)):
+                bad(name, "must be finite")
+        for lo_name, hi_name in (("u_min", "u_max"), ("du_min", "du_max"), ("y_min", "y_max"), ("x_min", "x_max")):
+            lo, hi = getattr(self, lo_name), getattr(self, hi_name)
+            for name, values in ((lo_name, lo), (hi_name, hi)):
+                if any(not isinstance(v, (int, float)) or math.isnan(v) for v in values):
+                    bad(name, "must be numbers, not NaN (inf allowed for output and state bounds)")
+            if any(a > b for a, b in zip(lo, hi)):
+                bad(lo_name, f"must be <= {hi_name} entry by entry")
+        if not all(a <= 0 <= b for a, b in zip(self.du_min, self.du_max)):
+            bad("du_min", "increment bounds must contain 0 (du_min <= 0 <= du_max)")
+        if self.mode not in CONSTRAINT_MODES:
+            bad("mode", f"must be one of {list(CONSTRAINT_MODES)}")
+        if not (math.isfinite(self.soft_l1) and self.soft_l1 > 0):
+            bad("soft_l1", "must be finite and > 0")
+        if not (math.isfinite(self.soft_l2) and self.soft_l2 > 0):
+            bad("soft_l2", "must be finite and > 0")
+        if not all(math.isfinite(v) and v >= 0 for v in self.noise_var):
+            bad("noise_var", "variances must be finite and >= 0")
+        if self.disturbance not in DISTURBANCE_MODELS:
+            bad("disturbance", f"must be one of {list(DISTURBANCE_MODELS)}")
+        for name in ("observer_state_gain", "observer_disturbance_gain"):
+            if not (isinstance(getattr(self, name), (int, float)) and 0 < getattr(self, name) <= 1):
+                bad(name, "must be a gain in (0, 1]")
+        if not (math.isfinite(self.backoff_kappa) and self.backoff_kappa >= 0):
+            bad("backoff_kappa", "must be finite and >= 0")
+
+    # ----------------------------------------------------------- constructors
+    def replace(self, **changes: Any) -> MPCConfig:
+        """A validated copy with some fields changed; unknown names are an error."""
+        unknown = set(changes) - {f.name for f in fields(self)}
+        if unknown:
+            raise InputRangeError(f"unknown MPCConfig field(s): {sorted(unknown)}; known: {[f.name for f in fields(self)]}")
+        return replace(self, **{k: _as_field(v) for k, v in changes.items()})
+
+    def pair(self, make: Callable[[MPCConfig], T]) -> dict[bool, T]:
+        """The (primary, soft-constrained) problem pair ``{False: make(self), True: make(soft)}``: the one object
+        twice when this configuration is already soft (what the failure policy re-solves on a failed cycle)."""
+        primary = make(self)
+        return {False: primary, True: primary if self.mode == "soft" else make(self.replace(mode="soft"))}
+
+    @classmethod
+    def from_toml(cls, path: Path | str, base: MPCConfig | None = None) -> MPCConfig:
+        """Read fields from a TOML file (top-level keys named as the fields; 'inf' allowed) over ``base``."""
+        if sys.version_info >= (3, 11):
+            import tomllib
+        else:  # Python 3.10
+            import tomli as tomllib
+        text = read_text(path, "MPC config", InputRangeError)
+        try:
+            data = tomllib.loads(text)
+        except tomllib.TOMLDecodeError as exc:
+            raise InputRangeError(f"MPC config {path} is not valid TOML: {exc}") from exc
+        return (base or cls()).replace(**data)
+
+    def to_dict(self) -> dict:
+        """Plain dict (JSON-ready; infinities as strings)."""
+        return {k: _json_safe(v) for k, v in asdict(self).items()}
+
+    @property
+    def tracked_names(self) -> list[str]:
+        return [OUTPUT_NAMES[i] for i in self.tracked]
+
+    @property
+    def constrained_names(self) -> list[str]:
+        return [OUTPUT_NAMES[i] for i in self.constrained_states]
+
+
+def _as_field(v):
+    """Lists (from TOML or JSON) become tuples; strings such as 'inf' become floats."""
+    if isinstance(v, list):
+        return tuple(_as_number(x) for x in v)
+    return v
+
+
+def _as_number(x):
+    if isinstance(x, str):
+        try:
+            return float(x)
+        except ValueError:
+            raise InputRangeError(f"MPCConfig: {x!r} is not a number") from None
+    return x
+
+
+def _json_safe(v):
+    if isinstance(v, tuple):
+        return [_json_safe(x) for x in v]
+    if isinstance(v, float) and not math.isfinite(v):
+        return str(v)
+    return v

@@ -1,0 +1,293 @@
+"""The controllers' QP data as CasADi SX functions, for code generation (:mod:`hcci_mpc.codegen`).
+
+Each function mirrors a numpy twin and must match it to round-off (tests/test_compiled.py):
+
+* ``paper_qp_{hard,soft}(z, u_prev, R, d2, margin) -> (P, Gt, q, h, const)``: the paper's QP,
+  linearized at (z, u_prev) (:class:`hcci_mpc.problem.condense.LinearizedQP`);
+* ``ltv_lin(x_bar0, U_bar, u_prev) -> (free0, Phi, Su)``: the preparation of :class:`hcci_mpc.problem.trajectory.TrajectoryQP`;
+* ``ltv_mat_{hard,soft}(Su) -> (P, Gt)`` and ``ltv_vec_{hard,soft}(x0, x_bar0, free0, Phi, Su, u_prev, R, d2,
+  margin) -> (q, h, const)``: the feedback phase;
+* ``sqp_qp_{hard,soft}(z, u_prev, x, R, d2, margin) -> (P, Gt, q, h, const, J, g, grad, viol, g_max, ok)``: the
+  QP along the rollout of the moves ``x`` and J_NL and the nonlinear rows there (one SQP trial point;
+  mirrors :class:`hcci_mpc.control.sqp.NonlinearRows`);
+* ``verify_{hard,soft}``, ``observer``, ``elm_f``: the solution check, the observer update, one model step.
+
+``Gt`` is G transposed (n x m): its column-major data are G's rows, the layout DAQP reads. ``R`` is the
+(Ny, p) reference window stage by stage, ``U_bar`` the (Ny, m) inputs stage by stage. Without an
+output-disturbance model, ``d2`` and ``margin`` are ignored by the twin (pass zeros).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from hcci_mpc.problem.condense import QPBuilder
+from hcci_mpc.problem.config import MPCConfig
+from hcci_mpc.problem.trajectory import TrajectoryQP
+
+
+def _ca() -> Any:
+    import casadi as ca
+
+    return ca
+
+
+class SymbolicQP:
+    """SX expressions of the QP pieces for one (model, configuration)."""
+
+    def __init__(self, model: Any, config: MPCConfig) -> None:
+        ca = _ca()
+        self.model, self.config = model, config
+        self.traj = TrajectoryQP(model, config)
+        self.n, self.m, self.p = model.n_outputs_, model.n_inputs_, len(config.tracked)
+        self.f, _ = model.to_casadi()
+        z, u = ca.SX.sym("z", self.n), ca.SX.sym("u", self.m)
+        zn = self.f(z, u)
+        self.lin = ca.Function("elm_lin", [z, u], [zn, ca.jacobian(zn, z), ca.jacobian(zn, u)])
+        self.offset = config.disturbance == "output"
+
+    def builder(self, soft: bool) -> QPBuilder:
+        return self.traj.builders[soft]
+
+    # ------------------------------------------------------------ pieces
+    def assemble_mat(self, b: QPBuilder, Su: Any) -> tuple[Any, Any]:
+        """(P, G) from the sensitivities (mirrors QPBuilder.assemble)."""
+        ca = _ca()
+        nd = b.n_du
+        Uc = Su[b.track_rows.tolist(), :]
+        W1 = 2.0 * ca.mtimes(Uc.T, ca.mtimes(ca.diag(ca.DM(b.q1)), Uc)) + ca.DM(b.P_moves)
+        G = ca.SX(ca.DM(b.G0))
+        for rows, idx, sign, _bound, _z in b.bound_rows:
+            G[list(range(rows.start, rows.stop)), list(range(nd))] = sign * Su[idx.tolist(), :]
+        if b.soft:
+            P = ca.SX(ca.DM(b.P_slack))
+            P[list(range(nd)), list(range(nd))] = W1
+        else:
+            P = W1
+        return P, G
+
+    def assemble_vec(self, b: QPBuilder, free: Any, Su: Any, u_prev: Any, R: Any, d2: Any, margin: Any) -> tuple[Any, Any, Any]:
+        """(q, h, const) from the free response (mirrors QPBuilder.assemble)."""
+        ca = _ca()
+        c, sig = self.config, b.signal_index
+        if self.offset:
+            free = free + ca.repmat(d2[sig.tolist()], c.n_y, 1)
+        Uc = Su[b.track_rows.tolist(), :]
+        e = R - free[b.track_rows.tolist()]
+        W2 = -2.0 * ca.mtimes(Uc.T, ca.DM(b.q1) * e)
+        const = ca.dot(e, ca.DM(b.q1) * e)
+        U_prev = ca.repmat(u_prev, c.n_u, 1)
+        parts = [ca.DM(b.h_static), ca.DM(b.u_max) - U_prev, U_prev - ca.DM(b.u_min)]
+        for _rows, idx, sign, bound, z_of_row in b.bound_rows:
+            hr = sign * (ca.DM(bound) - free[idx.tolist()])
+            if self.offset:
+                hr = hr - margin[z_of_row.tolist()]
+            parts.append(hr)
+        if b.soft:
+            parts.append(ca.DM.zeros(b.n_slack))
+        h = ca.vertcat(*parts)
+        q = ca.vertcat(W2, ca.DM(b.q_slack)) if b.soft else W2
+        return q, h, const
+
+    def paper_responses(self, z: Any, u_prev: Any) -> tuple[Any, Any]:
+        """Free response and sensitivities of the paper's LTI prediction (mirrors QPBuilder._responses)."""
+        ca = _ca()
+        c, b, m = self.config, self.traj.builder, self.m
+        f0, A, B = self.lin(z, u_prev)
+        d1 = f0 - ca.mtimes(A, z) - ca.mtimes(B, u_prev)
+        sig = b.signal_index.tolist()
+        ns = len(sig)
+        Su = ca.SX.zeros(c.n_y * ns, b.n_du)
+        free = []
+        Bu = ca.mtimes(B, u_prev) + d1
+        zj, S_B, AB = z, B, B
+        for j in range(c.n_y):
+            zj = ca.mtimes(A, zj) + Bu
+            free.append(zj[sig])
+            for i in range(min(c.n_u, c.n_y - j)):
+                Su[list(range((j + i) * ns, (j + i + 1) * ns)), list(range(i * m, (i + 1) * m))] = S_B[sig, :]
+            AB = ca.mtimes(A, AB)
+            S_B = S_B + AB
+        return ca.vertcat(*free), Su
+
+    def ltv_responses(self, x_bar0: Any, U_bar: Any, u_prev: Any) -> tuple[Any, Any, Any]:
+        """(free0, Phi, Su) along the rollout (mirrors TrajectoryQP.linearize)."""
+        ca = _ca()
+        c, sig = self.config, self.traj.builder.signal_index.tolist()
+        n, m = self.n, self.m
+        Phi, ct, M = ca.SX.eye(n), ca.SX.zeros(n), ca.SX.zeros(n, self.traj.n_du)
+        x, free, Phis, Sus = x_bar0, [], [], []
+        for j in range(c.n_y):
+            uj = U_bar[j * m : (j + 1) * m]
+            f, A, B = self.lin(x, uj)
+            Phi, ct = ca.mtimes(A, Phi), ca.mtimes(A, ct) + ca.mtimes(B, u_prev - uj)
+            M = ca.mtimes(A, M) + ca.mtimes(B, ca.DM(self.traj.cum[j]))
+            free.append((f + ct)[sig])
+            Phis.append(Phi[sig, :])
+            Sus.append(M[sig, :])
+            x = f
+        return ca.vertcat(*free), ca.vertcat(*Phis), ca.vertcat(*Sus)
+
+    def inputs(self, u_prev: Any, x: Any) -> Any:
+        """The inputs over the horizon (stage by stage) of the moves in x."""
+        ca = _ca()
+        return ca.vertcat(*[u_prev + ca.mtimes(ca.DM(self.traj.cum[j]), x[: self.traj.n_du]) for j in range(self.config.n_y)])
+
+    # ------------------------------------------------------------ functions
+    def _sym(self) -> dict[str, Any]:
+        ca, c = _ca(), self.config
+        n, m = self.n, self.m
+        return {"z": ca.SX.sym("z", n), "u_prev": ca.SX.sym("u_prev", m), "R": ca.SX.sym("R", c.n_y * self.p),
+                "d2": ca.SX.sym("d2", n), "margin": ca.SX.sym("margin", n)}
+
+    def _dense(self, name: str, ins: list[Any], outs: list[Any], in_names: list[str], out_names: list[str]) -> Any:
+        ca = _ca()
+        return ca.Function(name, ins, [ca.densify(o) for o in outs], in_names, out_names, {"cse": True})
+
+    def paper_qp(self, soft: bool) -> Any:
+        s, b = self._sym(), self.builder(soft)
+        free, Su = self.paper_responses(s["z"], s["u_prev"])
+        P, G = self.assemble_mat(b, Su)
+        q, h, const = self.assemble_vec(b, free, Su, s["u_prev"], s["R"], s["d2"], s["margin"])
+        names = ["z", "u_prev", "R", "d2", "margin"]
+        return self._dense(f"paper_qp_{'soft' if soft else 'hard'}", [s[k] for k in names],
+                           [P, G.T, q, h, const, self._ok(s["z"], s["u_prev"], s["R"])], names,
+                           ["P", "Gt", "q", "h", "const", "ok"])
+
+    def ltv_lin(self) -> Any:
+        ca, c = _ca(), self.config
+        x_bar0, U_bar, u_prev = ca.SX.sym("x_bar0", self.n), ca.SX.sym("U_bar", c.n_y * self.m), ca.SX.sym("u_prev", self.m)
+        free0, Phi, Su = self.ltv_responses(x_bar0, U_bar, u_prev)
+        return self._dense("ltv_lin", [x_bar0, U_bar, u_prev], [free0, Phi, Su], ["x_bar0", "U_bar", "u_prev"],
+                           ["free0", "Phi", "Su"])
+
+    def _ltv_shapes(self) -> dict[str, Any]:
+        ca, c = _ca(), self.config
+        ns = len(self.traj.builder.signal_index)
+        return {"x0": ca.SX.sym("x0", self.n), "x_bar0": ca.SX.sym("x_bar0", self.n),
+                "free0": ca.SX.sym("free0", c.n_y * ns), "Phi": ca.SX.sym("Phi", c.n_y * ns, self.n),
+                "Su": ca.SX.sym("Su", c.n_y * ns, self.traj.n_du)}
+
+    def ltv_mat(self, soft: bool) -> Any:
+        Su = self._ltv_shapes()["Su"]
+        P, G = self.assemble_mat(self.builder(soft), Su)
+        return self._dense(f"ltv_mat_{'soft' if soft else 'hard'}", [Su], [P, G.T], ["Su"], ["P", "Gt"])
+
+    def ltv_vec(self, soft: bool) -> Any:
+        ca = _ca()
+        s, t = self._sym(), self._ltv_shapes()
+        free = t["free0"] + ca.mtimes(t["Phi"], t["x0"] - t["x_bar0"])
+        q, h, const = self.assemble_vec(self.builder(soft), free, t["Su"], s["u_prev"], s["R"], s["d2"], s["margin"])
+        names = ["x0", "x_bar0", "free0", "Phi", "Su"]
+        ins = [t[k] for k in names] + [s[k] for k in ("u_prev", "R", "d2", "margin")]
+        return self._dense(f"ltv_vec_{'soft' if soft else 'hard'}", ins, [q, h, const, self._ok(t["x0"], s["u_prev"], s["R"])],
+                           names + ["u_prev", "R", "d2", "margin"], ["q", "h", "const", "ok"])
+
+    def sqp_qp(self, soft: bool) -> Any:
+        """The QP along the rollout of the moves ``x``, its gradient P x + q there (= J_NL's) and J_NL, g at ``x``
+        (so a trial point of the line search, once accepted, has its next QP built already)."""
+        ca = _ca()
+        s, b = self._sym(), self.builder(soft)
+        x = ca.SX.sym("x", b.n_vars)
+        free, _Phi, Su = self.ltv_responses(s["z"], self.inputs(s["u_prev"], x), s["u_prev"])
+        P, G = self.assemble_mat(b, Su)
+        q, h, const = self.assemble_vec(b, free, Su, s["u_prev"], s["R"], s["d2"], s["margin"])
+        J, g = self._nl_expr(s, b, x)
+        names = ["z", "u_prev", "x", "R", "d2", "margin"]
+        ins = [s["z"], s["u_prev"], x, s["R"], s["d2"], s["margin"]]
+        viol = ca.sum1(ca.fmax(g, 0)) if g.numel() else ca.SX(0)
+        g_max = ca.fmax(0, ca.mmax(g)) if g.numel() else ca.SX(0)
+        return self._dense(f"sqp_qp_{'soft' if soft else 'hard'}", ins,
+                           [P, G.T, q, h, const, J, g, ca.mtimes(P, x) + q, viol, g_max,
+                            self._ok(s["z"], s["u_prev"], s["R"])], names,
+                           ["P", "Gt", "q", "h", "const", "J", "g", "grad", "viol", "g_max", "ok"])
+
+    def _nl_expr(self, s: dict[str, Any], b: QPBuilder, x: Any) -> tuple[Any, Any]:
+        """J_NL and the nonlinear rows g(x) <= 0 (mirrors hcci_mpc.control.sqp.NonlinearRows.evaluate)."""
+        ca, c = _ca(), self.config
+        U, sig, zj, Y = self.inputs(s["u_prev"], x), b.signal_index.tolist(), s["z"], []
+        for j in range(c.n_y):
+            zj = self.f(zj, U[j * self.m : (j + 1) * self.m])
+            Y.append(zj[sig])
+        Yv = ca.vertcat(*Y)
+        if self.offset:
+            Yv = Yv + ca.repmat(s["d2"][sig], c.n_y, 1)
+        e = s["R"] - Yv[b.track_rows.tolist()]
+        du, eps = x[: b.n_du], x[b.n_du :]
+        J = ca.dot(e, ca.DM(b.q1) * e) + ca.dot(du, ca.DM(np.tile(np.asarray(c.q2, float), c.n_u)) * du)
+        if b.soft:
+            J = J + c.soft_l1 * ca.sum1(eps) + 0.5 * c.soft_l2 * ca.dot(eps, eps)
+        g = []
+        for rows, idx, sign, bound, zr in b.bound_rows:
+            gr = sign * (Yv[idx.tolist()] - ca.DM(bound))
+            if b.soft:
+                gr = gr + ca.mtimes(ca.DM(b.G0[rows, b.n_du :]), eps)
+            if self.offset:
+                gr = gr + s["margin"][zr.tolist()]
+            g.append(gr)
+        return J, (ca.vertcat(*g) if g else ca.SX.zeros(0))
+
+    def elm_f(self) -> Any:
+        ca = _ca()
+        z, u = ca.SX.sym("z", self.n), ca.SX.sym("u", self.m)
+        return self._dense("elm_f", [z, u], [self.f(z, u)], ["z", "u"], ["z_next"])
+
+    def verify(self, soft: bool) -> Any:
+        """Check a solution on the buffers: (QP residual, hard-bound violation, objective, gap, applied u, clip).
+
+        Mirrors the controller's verification (:meth:`hcci_mpc.control.contract.Controller._verified`) and the
+        clipping of the first move (``step``)."""
+        ca, c, b = _ca(), self.config, self.builder(soft)
+        n, m_rows, nd, mm = b.n_vars, b.n_rows, b.n_du, self.m
+        x, y, P, Gt = ca.SX.sym("x", n), ca.SX.sym("y", m_rows), ca.SX.sym("P", n, n), ca.SX.sym("Gt", n, m_rows)
+        q, h, const, u_prev = ca.SX.sym("q", n), ca.SX.sym("h", m_rows), ca.SX.sym("const"), ca.SX.sym("u_prev", mm)
+        finite = ca.fabs(ca.sum1(x)) < 1e300  # NaN or inf anywhere in x makes the residual inf (fmax drops NaN)
+        res = ca.if_else(finite, ca.fmax(0, ca.mmax(ca.mtimes(Gt.T, x) - h)), ca.inf)
+        Px = ca.mtimes(P, x)
+        xPx, qx = ca.dot(x, Px), ca.dot(q, x)
+        du = x[:nd]
+        v = ca.vertcat(du, ca.repmat(u_prev, c.n_u, 1) + ca.mtimes(ca.DM(b.H), du))
+        lo = ca.DM(np.concatenate([np.tile(c.du_min, c.n_u), np.tile(c.u_min, c.n_u)]))
+        hi = ca.DM(np.concatenate([np.tile(c.du_max, c.n_u), np.tile(c.u_max, c.n_u)]))
+        hard = ca.fmax(0, ca.fmax(ca.mmax(v - hi), ca.mmax(lo - v)))
+        du0 = x[:mm]
+        u = ca.fmin(ca.fmax(u_prev + ca.fmin(ca.fmax(du0, ca.DM(c.du_min)), ca.DM(c.du_max)), ca.DM(c.u_min)), ca.DM(c.u_max))
+        clip = ca.mmax(ca.fabs(u - (u_prev + du0)))
+        names = ["x", "y", "P", "Gt", "q", "h", "const", "u_prev"]
+        return self._dense(f"verify_{'soft' if soft else 'hard'}", [x, y, P, Gt, q, h, const, u_prev],
+                           [res, hard, 0.5 * xPx + qx + const, ca.fabs(xPx + qx + ca.dot(h, y)), u, clip], names,
+                           ["residual", "hard", "objective", "gap", "u", "clip"])
+
+    def _ok(self, z: Any, u_prev: Any, R: Any) -> Any:
+        ca, c = _ca(), self.config
+        s = {"z": z, "u_prev": u_prev, "R": R}
+        tol = 1e-9 * np.maximum(1.0, np.abs(np.asarray(c.u_max, float)))
+        conds = [ca.fabs(s["z"][i]) < 1e300 for i in range(self.n)]
+        conds += [s["u_prev"][i] >= c.u_min[i] - tol[i] for i in range(self.m)]
+        conds += [s["u_prev"][i] <= c.u_max[i] + tol[i] for i in range(self.m)]
+        for j in range(c.n_y):
+            for i in range(self.p):
+                r = s["R"][j * self.p + i]
+                conds += [r >= c.y_min[i], r <= c.y_max[i]]
+        ok = conds[0]
+        for cond in conds[1:]:
+            ok = ca.logic_and(ok, cond)
+        return ok
+
+    def observer(self) -> Any:
+        """One update of the output-disturbance observer (mirrors hcci_mpc.control.estimation.OutputDisturbanceObserver
+        after its first measurement) and the back-off margin kappa * innovation spread."""
+        from hcci_mpc.control.estimation import VAR_WEIGHT
+
+        ca, c = _ca(), self.config
+        z, u_prev = ca.SX.sym("z", self.n), ca.SX.sym("u_prev", self.m)
+        x_prev, d_prev, var_prev = ca.SX.sym("x_prev", self.n), ca.SX.sym("d_prev", self.n), ca.SX.sym("var_prev", self.n)
+        x_pred = self.f(x_prev, u_prev)
+        e = z - x_pred - d_prev
+        var = (1.0 - VAR_WEIGHT) * var_prev + VAR_WEIGHT * e * e
+        return self._dense("observer", [z, u_prev, x_prev, d_prev, var_prev],
+                           [x_pred + c.observer_state_gain * e, d_prev + c.observer_disturbance_gain * e, var,
+                            c.backoff_kappa * ca.sqrt(var)],
+                           ["z", "u_prev", "x_prev", "d_prev", "var_prev"], ["x", "d", "var", "margin"])

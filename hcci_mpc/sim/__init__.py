@@ -1,0 +1,1 @@
+"""Plants, closed loops, closed-loop metrics and figures, closed-loop QP test sets."""
