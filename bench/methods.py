@@ -27,7 +27,7 @@ from hcci_mpc.problem.config import MPCConfig
 from hcci_mpc.qp import QP, Solution, SolverSession, WarmStart
 from hcci_mpc.registry import Registry, UnknownNameError
 from hcci_mpc.solvers import Ladder
-from hcci_mpc.solvers.ladders import tolerance_ladder
+from hcci_mpc.solvers.ladders import EXACT, tolerance_ladder
 
 NMPC = "nmpc-ipopt"
 IPOPT_TOLS = (1e-4, 1e-6, 1e-8)
@@ -139,6 +139,41 @@ class NMPCStateSolver:
         t1 = time.perf_counter_ns()
         self.warm = self.problem.next_warm_start(sol)
         return qp, sol, (t1 - t0) / 1e3
+
+
+class ControllerStateSolver:
+    """A controller stepped on the bench's states; its info becomes the row's solution and timings."""
+
+    def __init__(self, model: ELM, config: MPCConfig, make: Callable[[], Controller]) -> None:
+        self.qp_at = LinearizedQP(model, config)
+        self.make = make
+        self.reset()
+
+    def reset(self) -> None:
+        self.controller = self.make()
+
+    def solve_at(self, z: np.ndarray, u_prev: np.ndarray, R: np.ndarray) -> tuple[QP, Solution, float]:
+        _, info = self.controller.step(z, u_prev, R)
+        qp = self.qp_at.build(z, u_prev, R)  # for the QP metrics, outside the timed step
+        x = None if info["du_full"] is None else np.concatenate([info["du_full"], np.zeros(qp.n - len(info["du_full"]))])
+        sol = Solution(x, info["status"], iterations=int(info["iterations"]), solve_time=info["t_solve_us"] / 1e6,
+                       primal_tol=info["primal_tol"],
+                       extras={"t_prepare_us": info.get("t_prepare_us", 0.0), "verified": bool(info["verified"])})
+        return qp, sol, float(info.get("t_feedback_us", info["t_step_us"]))
+
+
+ControllerMaker = Callable[[ELM, MPCConfig, dict[str, Any]], Controller]  # (model, config, settings) -> controller
+
+
+def controller_method(name: str, make: ControllerMaker, ladder: Ladder = EXACT, capabilities: Capabilities = Capabilities(),
+                      description: str = "", libraries: Callable[[ELM, MPCConfig], list[Spec]] | None = None,
+                      distributions: tuple[str, ...] = ()) -> Method:
+    """The bench method of a controller: stepped on the bench's states by its own ``step`` (plan, warm starts and
+    preparation carry over as in its loop), and in its own closed loop with its default settings."""
+    return Method(name, ladder,
+                  lambda model, cfg, settings: ControllerStateSolver(model, cfg, lambda: make(model, cfg, settings)),
+                  lambda model, cfg: make(model, cfg, {}), capabilities, distributions=distributions, libraries=libraries,
+                  description=description)
 
 
 def qp_sizes(cfg: MPCConfig) -> list[tuple[int, int]]:

@@ -15,8 +15,6 @@ from collections.abc import Callable
 from dataclasses import dataclass, replace
 from typing import Any
 
-import numpy as np
-
 from hcci_mpc import solvers
 from hcci_mpc.codegen import CompilerUnavailable
 from hcci_mpc.control.compiled import CompiledLinearMPC, CompiledRTI, CompiledSQP, libraries_built, library_spec
@@ -25,38 +23,14 @@ from hcci_mpc.control.linear_mpc import LinearMPC
 from hcci_mpc.control.rti import RTIController
 from hcci_mpc.control.sqp import SQPController
 from hcci_mpc.model.elm import ELM
-from hcci_mpc.problem.condense import LinearizedQP
 from hcci_mpc.problem.config import MPCConfig
-from hcci_mpc.qp import QP, Solution
 from hcci_mpc.registry import Registry
 from hcci_mpc.solvers import compiled_dual
 from hcci_mpc.solvers.ladders import EXACT, Ladder
 
-from .methods import Capabilities, Method, Spec, qp_sizes
+from .methods import Capabilities, ControllerMaker, Method, Spec, controller_method, qp_sizes
 
-ControllerMaker = Callable[[ELM, MPCConfig, dict[str, Any]], Controller]
 SQP_LADDER = Ladder(tuple((f"iter{k}", {"max_iter": k}) for k in (1, 2, 3, 5)), ("iter1",))
-
-
-class ControllerStateSolver:
-    """A controller stepped on the bench's states; its info becomes the row's solution and timings."""
-
-    def __init__(self, model: ELM, config: MPCConfig, make: Callable[[], Controller]) -> None:
-        self.qp_at = LinearizedQP(model, config)
-        self.make = make
-        self.reset()
-
-    def reset(self) -> None:
-        self.controller = self.make()
-
-    def solve_at(self, z: np.ndarray, u_prev: np.ndarray, R: np.ndarray) -> tuple[QP, Solution, float]:
-        _, info = self.controller.step(z, u_prev, R)
-        qp = self.qp_at.build(z, u_prev, R)  # for the QP metrics, outside the timed step
-        x = None if info["du_full"] is None else np.concatenate([info["du_full"], np.zeros(qp.n - len(info["du_full"]))])
-        sol = Solution(x, info["status"], iterations=int(info["iterations"]), solve_time=info["t_solve_us"] / 1e6,
-                       primal_tol=info["primal_tol"],
-                       extras={"t_prepare_us": info.get("t_prepare_us", 0.0), "verified": bool(info["verified"])})
-        return qp, sol, float(info.get("t_feedback_us", info["t_step_us"]))
 
 
 def _daqp_sessions() -> Any:
@@ -172,10 +146,7 @@ MAKERS: dict[str, Entry] = {
 
 
 def _method(name: str, e: Entry) -> Method:
-    return Method(name, e.ladder,
-                  lambda model, cfg, settings: ControllerStateSolver(model, cfg, lambda: e.make(model, cfg, settings)),
-                  lambda model, cfg: e.make(model, cfg, {}), e.capabilities, distributions=("casadi", "daqp"),
-                  libraries=e.libraries, description=e.description)
+    return controller_method(name, e.make, e.ladder, e.capabilities, e.description, e.libraries, ("casadi", "daqp"))
 
 
 def built_libraries() -> list[dict[str, Any]]:

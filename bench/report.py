@@ -18,6 +18,8 @@ import numpy as np  # noqa: E402
 
 from hcci_mpc.constants import INPUT_NAMES, OUTPUT_NAMES, OUTPUT_UNITS, RMAX, RMAX_LIMIT  # noqa: E402
 from hcci_mpc.io import atomic_write_text  # noqa: E402
+from hcci_mpc.sim.metrics import bench_keys  # noqa: E402
+from hcci_mpc.sim.metrics import labels as metric_labels  # noqa: E402
 from hcci_mpc.sim.plots import Series, method_style, plot_closed_loop  # noqa: E402
 
 from .methods import NMPC, all_methods, capabilities_of, get_method  # noqa: E402
@@ -264,6 +266,21 @@ def _defaults_table(rows: list[dict[str, Any]]) -> list[str]:
     return lines
 
 
+def _extension_metrics_table(rows: list[dict[str, Any]]) -> list[str]:
+    """Every registered closed-loop metric with a report label that the bench keeps, beyond the defaults table."""
+    fixed = {"rmse_imep", "rmse_ca50", "steps", "steps_settled", "rmax_excursions", "rmax_excursions_true"}
+    keys = [k for k in bench_keys() if k in metric_labels() and k not in fixed]
+    defaults = [r for r in rows if r["setting"] == "default" and any(k in r for k in keys)]
+    if not keys or not defaults:
+        return []
+    head = " | ".join(f"{metric_labels()[k][0]} [{metric_labels()[k][2]}]" for k in keys)
+    lines = ["", "## More closed-loop metrics", "", f"| case | plant | method | {head} |", "|---|---|---|" + "---|" * len(keys)]
+    for r in defaults:
+        cells = " | ".join(_fmt(None if r.get(k) is None else metric_labels()[k][1] * r[k], ".4g") for k in keys)
+        lines.append(f"| {r['case']} | {r['plant']} | {r['method']} | {cells} |")
+    return lines
+
+
 def _plots_section(out: Path, rows: list[dict[str, Any]], hdr: dict[str, Any], best: str | None) -> list[str]:
     plots = out / "plots"
     plots.mkdir(parents=True, exist_ok=True)
@@ -300,7 +317,7 @@ def write_report(out: Path | str) -> Path:
     lines = _intro(hdr) + _verdict(rows, hdr) + _summary_table(rows, hdr)
     lines += ["", f"Best QP method (lowest p99 step time among truthful, exact-to-1e-4 defaults): **{best}**.", ""]
     lines += _realtime_section(rows, hdr) + _sqp_cross_check(out, rows) + _multistart_text(hdr) + _plants_table(hdr)
-    lines += _defaults_table(rows)
+    lines += _defaults_table(rows) + _extension_metrics_table(rows)
     lines += _plots_section(out, rows, hdr, best)
     path = out / "report.md"
     atomic_write_text(path, "\n".join(lines) + "\n")

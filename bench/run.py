@@ -33,7 +33,7 @@ from hcci_mpc.io import write_json
 from hcci_mpc.model.elm import ELM
 from hcci_mpc.problem.cases import get_case
 from hcci_mpc.sim.closed_loop import run_closed_loop
-from hcci_mpc.sim.metrics import closed_loop_metrics
+from hcci_mpc.sim.metrics import bench_keys, closed_loop_metrics
 from hcci_mpc.sim.plants import make_plant
 
 from . import methods as M
@@ -95,9 +95,7 @@ def own_closed_loop(model: ELM, key: GroupKey, ref: dict[str, np.ndarray], st: B
         write_run(out / "closed_loop", name, res, {"case": key.case, "plant": key.plant, "method": key.method})
     m = closed_loop_metrics(z, u, r, cfg, stepwise=case.stepwise, z_true=z_true)
     J, J_ref = m["closed_loop_cost"], float(ref["cl_cost"])
-    keep = ("rmse_imep", "rmse_ca50", "closed_loop_cost", "steps", "steps_settled", "rmax_excursions",
-            "rmax_excursions_true", "rmax_window_share", "rmax_window_share_true")
-    return {**{k: m[k] for k in keep}, "closed_loop_loss_vs_nmpc": (J - J_ref) / J_ref, "fallbacks": int(fallbacks),
+    return {**{k: m.get(k) for k in bench_keys()}, "closed_loop_loss_vs_nmpc": (J - J_ref) / J_ref, "fallbacks": int(fallbacks),
             **counters}
 
 

@@ -29,15 +29,23 @@ from hcci_mpc.io import write_json
 from hcci_mpc.model.identify import load_default_model
 from hcci_mpc.problem.cases import get_case
 from hcci_mpc.sim.closed_loop import run_closed_loop
-from hcci_mpc.sim.metrics import closed_loop_metrics
+from hcci_mpc.sim.metrics import closed_loop_metrics, sweep_keys
 from hcci_mpc.sim.plants import make_plant
 
 from . import methods as M
 from .store import digest, locked
 
-METRICS = ("rmse_imep", "rmse_ca50", "tail_err_imep", "tail_err_ca50", "closed_loop_cost", "rmax_share",
-           "rmax_share_true", "rmax_window_share_true", "fallbacks", "rejected")
-SUMMARY_METRICS = METRICS + ("closed_loop_loss_vs_nmpc",)
+COUNTERS = ("fallbacks", "rejected")  # the controller's counters each task records beside the registered metrics
+
+
+def metrics() -> tuple[str, ...]:
+    """What each task records: the registered metrics' sweep keys (:mod:`hcci_mpc.sim.metrics`) and the counters."""
+    return (*sweep_keys(), *COUNTERS)
+
+
+def summary_metrics() -> tuple[str, ...]:
+    """What the summary gives intervals for: every task metric and the loss against NMPC's loop."""
+    return (*metrics(), "closed_loop_loss_vs_nmpc")
 
 
 @dataclass(frozen=True)
@@ -71,7 +79,7 @@ def run_task(task: Task) -> dict[str, Any]:
     m = closed_loop_metrics(res.z, res.u, res.reference, cfg, case.stepwise, res.z_true)
     m["fallbacks"] = res.counters["fallback_soft"] + res.counters["fallback_hold"]
     m["rejected"] = res.counters["rejected"]
-    return {**asdict(task), **{k: m[k] for k in METRICS}}
+    return {**asdict(task), **{k: m.get(k) for k in metrics()}}
 
 
 def plan(seeds: int, cases: tuple[int, ...], plants: tuple[str, ...], methods: tuple[str, ...],
@@ -154,5 +162,5 @@ def aggregate(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
     for r in with_loss_vs_nmpc(rows):
         groups.setdefault((r["case"], r["plant"], r["method"], r["disturbance"]), []).append(r)
     return [{"case": c, "plant": p, "method": m, "disturbance": d,
-             **{k: ci95([r.get(k) for r in rs]) for k in SUMMARY_METRICS}}
+             **{k: ci95([r.get(k) for r in rs]) for k in summary_metrics()}}
             for (c, p, m, d), rs in sorted(groups.items())]

@@ -11,6 +11,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
 from hcci_mpc.io import atomic_write_text  # noqa: E402
+from hcci_mpc.sim.metrics import labels, sweep_keys  # noqa: E402
 from hcci_mpc.sim.plots import method_style  # noqa: E402
 
 SHOWN = (("closed_loop_loss_vs_nmpc", "closed-loop loss vs NMPC", 100.0, "%"),
@@ -20,6 +21,12 @@ SHOWN = (("closed_loop_loss_vs_nmpc", "closed-loop loss vs NMPC", 100.0, "%"),
          ("rmax_share_true", "true Rmax above the limit", 100.0, "% of cycles"),
          ("rmax_window_share_true", "20-cycle windows above the limit", 100.0, "%"),
          ("fallbacks", "fallbacks", 1.0, "cycles"))
+
+
+def shown() -> tuple[tuple[str, str, float, str], ...]:
+    """The built-in columns, then every registered metric's labelled sweep key."""
+    extra = [(k, *lab) for k, lab in labels().items() if k in sweep_keys() and k not in {c[0] for c in SHOWN}]
+    return (*SHOWN, *extra)
 
 
 def _cell(stats: dict[str, Any], scale: float) -> str:
@@ -41,11 +48,12 @@ def _holds(a: dict[str, Any]) -> str:
 
 
 def _table(agg: list[dict[str, Any]]) -> list[str]:
-    head = " | ".join(f"{label} [{unit}]" for _, label, _, unit in SHOWN)
+    columns = shown()
+    head = " | ".join(f"{label} [{unit}]" for _, label, _, unit in columns)
     lines = [f"| case | plant | method | disturbance | n | holds Rmax | {head} |",
-             "|---|---|---|---|---|---|" + "---|" * len(SHOWN)]
+             "|---|---|---|---|---|---|" + "---|" * len(columns)]
     for a in agg:
-        cells = " | ".join(_cell(a[k], scale) for k, _, scale, _ in SHOWN)
+        cells = " | ".join(_cell(a.get(k) or {}, scale) for k, _, scale, _ in columns)
         lines.append(f"| {a['case']} | {a['plant']} | {a['method']} | {a['disturbance']} | "
                      f"{a['rmse_imep']['n']} | {_holds(a)} | {cells} |")
     return lines

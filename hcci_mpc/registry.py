@@ -41,9 +41,13 @@ class Registry(Generic[T]):
         if self._modules:
             modules, self._modules = self._modules, ()
             for name in modules:
-                loader: Callable[[Registry[T]], None] = importlib.import_module(name).register
-                loader(self)
+                self._load(name)
         return self._entries
+
+    def _load(self, module: str) -> None:
+        """Import an extension module and call its ``register(registry)``."""
+        loader: Callable[[Registry[T]], None] = importlib.import_module(module).register
+        loader(self)
 
     def register(self, name: Hashable, entry: T) -> T:
         """Add ``entry`` under ``name`` (a second entry of the same name is an error)."""
@@ -83,3 +87,29 @@ class Registry(Generic[T]):
             yield entry
         finally:
             self._entries.pop(name, None)
+
+    @contextlib.contextmanager
+    def temporary_module(self, module: str) -> Iterator[list[Hashable]]:
+        """Load an extension module for a ``with`` block exactly as if it were named in ``modules`` (the test of
+        "one file and one line"); yields the names it registered, which are removed afterwards."""
+        before = set(self._loaded())
+        self._load(module)
+        added = [n for n in self._entries if n not in before]
+        try:
+            yield added
+        finally:
+            for name in added:
+                self._entries.pop(name, None)
+
+    @contextlib.contextmanager
+    def swapped(self, name: Hashable, entry: T) -> Iterator[T]:
+        """``entry`` in place of the registered ``name`` for a ``with`` block (a benchmark's fault injection)."""
+        entries = self._loaded()
+        if name not in entries:
+            raise self._error(f"unknown {self.kind} {name!r}; available: {', '.join(str(k) for k in entries)}")
+        old = entries[name]
+        entries[name] = entry
+        try:
+            yield entry
+        finally:
+            entries[name] = old

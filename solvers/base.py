@@ -10,7 +10,6 @@ exception, None or NaN from a solver into ``status="error"``, never an exception
 from __future__ import annotations
 
 import functools
-import os
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -22,22 +21,6 @@ from hcci_mpc.exceptions import InputRangeError
 from hcci_mpc.qp import ERROR, QP, SOLVED, BufferSession, BufferSessionFactory, Solution, SolverSession, WarmStart
 
 from .ladders import EXACT, Ladder
-
-
-def _parse_slowdown(text: str) -> dict[str, float]:
-    """HCCI_MPC_SLOWDOWN="name=factor[,name=factor]": a test hook that makes solvers slower."""
-    out = {}
-    for part in filter(None, (p.strip() for p in text.split(","))):
-        name, _, factor = part.partition("=")
-        try:
-            out[name.strip()] = float(factor)
-        except ValueError:
-            pass
-    return out
-
-
-#: Injected slowdown per solver name (for the timing-regression check's own test); empty normally.
-SLOWDOWN: dict[str, float] = _parse_slowdown(os.environ.get("HCCI_MPC_SLOWDOWN", ""))
 
 
 def finalize(qp: QP, sol: Solution) -> Solution:
@@ -75,12 +58,6 @@ def guarded(name: str, fn: Callable[..., Solution | None], qp: QP, *args: Any, *
         return Solution(None, ERROR, solve_time=time.perf_counter() - t0, message=f"{type(exc).__name__}: {exc}", solver=name)
     if sol is None:
         return Solution(None, ERROR, solve_time=time.perf_counter() - t0, message="solver returned None", solver=name)
-    if SLOWDOWN and name in SLOWDOWN:  # busy-wait so the solve takes `factor` times as long
-        factor = SLOWDOWN[name]
-        end = time.perf_counter() + (factor - 1.0) * sol.solve_time
-        while time.perf_counter() < end:
-            pass
-        sol.solve_time *= factor
     sol.solver = name
     return finalize(qp, sol)
 

@@ -5,14 +5,9 @@ import subprocess
 import sys
 from pathlib import Path
 
-import numpy as np
-
 from hcci_mpc import solvers
 from hcci_mpc.bench.run import BenchSettings, run_bench
-from hcci_mpc.problem.cases import CASES, START_LEVEL, Case
-from hcci_mpc.sim.plants import PLANTS, ELMPlant, PlantSpec
-from hcci_mpc.solvers import Backend, Ladder
-from hcci_mpc.solvers import dual_gradient_fast as dgf
+from hcci_mpc.solvers import Backend
 
 ROOT = Path(__file__).resolve().parents[1]
 LAYERS = {"hcci_mpc": ROOT / "hcci_mpc", "solvers": ROOT / "solvers", "bench": ROOT / "bench"}
@@ -89,34 +84,6 @@ def test_functions_are_short():
                     if n > MAX_FUNCTION_LINES:
                         long.append(f"{path.relative_to(ROOT)}:{node.lineno} {node.name} ({n} lines)")
     assert long == []
-
-
-# ------------------------------------------------------------------ a toy of each extension point
-def toy_solve(qp, *, warm_start=None, budget=20):
-    """A toy solver: the fast dual method run for exactly ``budget`` iterations."""
-    return dgf.solve(qp, warm_start=warm_start, fixed_iterations=budget)
-
-
-TOY_SOLVER = Backend("toy-fixed-dual", toy_solve, ladder=Ladder((("k5", {"budget": 5}), ("k50", {"budget": 50})), ("k50",)),
-                     description="a toy for the registry test")
-TOY_PLANT = PlantSpec("toy-noiseless-elm", "the ELM without measurement noise",
-                      lambda model, cfg, seed: ELMPlant(model, noise=False, seed=seed))
-TOY_CASE = Case(9, "a constant reference", lambda n, rng: np.tile(START_LEVEL, (n + 1, 1)), stepwise=False)
-
-
-def test_a_toy_solver_plant_and_case_run_through_the_quick_bench(model, tmp_path):
-    with (solvers.registry().temporary(TOY_SOLVER.name, TOY_SOLVER), PLANTS.temporary(TOY_PLANT.name, TOY_PLANT),
-          CASES.temporary(TOY_CASE.number, TOY_CASE)):
-        st = BenchSettings(cases=(9,), plants=(TOY_PLANT.name,), methods=(TOY_SOLVER.name, "daqp-direct"),
-                           n_cycles=30, quick=True)
-        summary = run_bench(model, tmp_path, st, quiet=True)
-    rows = {(r["method"], r["setting"]): r for r in summary["rows"]}
-    assert set(rows) == {("toy-fixed-dual", "default"), ("toy-fixed-dual", "k50"), ("daqp-direct", "default")}
-    toy, exact = rows[("toy-fixed-dual", "k50")], rows[("daqp-direct", "default")]
-    assert toy["n_cycles"] == 30 and toy["iterations"]["max"] == 50  # the ladder's setting reached the solver
-    assert exact["subopt_qp"]["max"] <= 1e-9 and toy["subopt_qp"]["median"] >= 0
-    assert rows[("toy-fixed-dual", "default")]["rmse_imep"] >= 0  # its own closed loop ran on the toy plant
-    assert TOY_SOLVER.name not in solvers.available() and 9 not in CASES and TOY_PLANT.name not in PLANTS
 
 
 def test_the_report_renders_when_a_method_fails_on_every_cycle(model, tmp_path):

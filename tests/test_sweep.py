@@ -23,7 +23,7 @@ def test_a_local_cluster_gives_the_serial_rows_bit_for_bit(tmp_path):
 
 
 def test_intervals_and_loss_against_nmpc_of_the_same_seed():
-    others = [k for k in S.METRICS if k != "closed_loop_cost"]
+    others = [k for k in S.metrics() if k != "closed_loop_cost"]
     rows = [{"seed": s, "case": 2, "plant": "elm", "method": m, "disturbance": "none", **dict.fromkeys(others, 1.0),
              "closed_loop_cost": c}
             for s, (a, b) in enumerate([(10.0, 11.0), (20.0, 21.0), (40.0, 44.0)])

@@ -354,13 +354,15 @@ def _bench_settings(args: argparse.Namespace) -> Any:
 def cmd_bench(args: argparse.Namespace) -> int:
     from hcci_mpc.bench.report import write_report
     from hcci_mpc.bench.run import run_bench
+    from hcci_mpc.bench.slowdown import from_environment
     from hcci_mpc.model.identify import load_default_model
 
     st = _bench_settings(args)
     if args.check is not None or args.update_baseline is not None:
         from hcci_mpc.bench.check import run_check
 
-        return run_check(st, baseline=args.check, update=args.update_baseline, out=args.out, quiet=args.quiet)
+        with from_environment():  # the CI's injected slowdown, if it asks for one
+            return run_check(st, baseline=args.check, update=args.update_baseline, out=args.out, quiet=args.quiet)
     out = args.out or Path("bench_quick" if st.quick else "bench_results")
     t0 = time.perf_counter()
     summary = run_bench(load_default_model(), out, st, quiet=args.quiet)

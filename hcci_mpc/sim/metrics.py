@@ -8,6 +8,8 @@ sum ||y(k+1) - r(k+1)||^2_Q1 + ||du(k)||^2_Q2 of the measured outputs and applie
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -15,6 +17,7 @@ import numpy as np
 from hcci_mpc.constants import CA50, IMEP, RMAX, RMAX_LIMIT, U_NOMINAL
 from hcci_mpc.problem.cases import step_starts
 from hcci_mpc.problem.config import MPCConfig
+from hcci_mpc.registry import Registry
 from hcci_mpc.sim.closed_loop import ClosedLoopResult
 
 SETTLE_TOL = (0.05, 1.5)  # bar, deg: 5-cycle moving-average band after a step
@@ -69,27 +72,92 @@ def rmax_figures(z: np.ndarray, suffix: str = "") -> dict[str, Any]:
     }
 
 
+@dataclass(frozen=True)
+class LoopData:
+    """One closed loop as every metric sees it: outputs z(0..K), inputs u(0..K-1), reference r(0..K), its
+    configuration, whether the reference is stepwise, and the plant's truth (None when it has none)."""
+
+    z: np.ndarray
+    u: np.ndarray
+    reference: np.ndarray
+    config: MPCConfig
+    stepwise: bool
+    z_true: np.ndarray | None
+
+
+@dataclass(frozen=True)
+class Metric:
+    """A closed-loop metric: ``compute(loop) -> {key: value}`` (one or more keys). ``bench``: the keys the bench keeps
+    in its summary rows; ``sweep``: the keys the sweep gives intervals for; ``labels``: key -> (label, scale, unit)
+    for the reports (a key with a label is shown)."""
+
+    compute: Callable[[LoopData], dict[str, Any]]
+    bench: tuple[str, ...] = ()
+    sweep: tuple[str, ...] = ()
+    labels: dict[str, tuple[str, float, str]] = field(default_factory=dict)
+
+
+def _tracking(d: LoopData) -> dict[str, Any]:
+    e = d.z[1:, list(d.config.tracked)] - d.reference[1:]
+    return {"rmse_imep": float(np.sqrt(np.mean(e[:, 0] ** 2))), "rmse_ca50": float(np.sqrt(np.mean(e[:, 1] ** 2)))}
+
+
+def _starts(d: LoopData) -> np.ndarray:
+    return step_starts(d.reference) if d.stepwise else np.array([], dtype=int)
+
+
+def _settling(d: LoopData) -> dict[str, Any]:
+    starts = _starts(d)
+    settled = [t for t in (settle_cycles(d.z, d.reference, int(s)) for s in starts) if t is not None]
+    return {"steps": len(starts), "steps_settled": len(settled),
+            "settle_cycles_median": float(np.median(settled)) if settled else None,
+            "settle_cycles_max": int(max(settled)) if settled else None}
+
+
+def _tail(d: LoopData) -> dict[str, Any]:
+    tail_imep, tail_ca50 = tail_errors(d.z, d.reference, list(_starts(d))) if d.stepwise else (None, None)
+    return {"tail_err_imep": tail_imep, "tail_err_ca50": tail_ca50}
+
+
+#: Extension modules, each with ``register(registry)`` adding a :class:`Metric` (CONTRIBUTING.md).
+METRIC_MODULES: tuple[str, ...] = ()
+METRICS: Registry[Metric] = Registry("closed-loop metric", modules=METRIC_MODULES)
+METRICS.register("tracking", Metric(_tracking, bench=("rmse_imep", "rmse_ca50"), sweep=("rmse_imep", "rmse_ca50")))
+METRICS.register("settling", Metric(_settling, bench=("steps", "steps_settled")))
+METRICS.register("rmax", Metric(lambda d: rmax_figures(d.z), bench=("rmax_excursions", "rmax_window_share"),
+                                sweep=("rmax_share",)))
+METRICS.register("rmax_true", Metric(lambda d: rmax_figures(d.z_true, "_true") if d.z_true is not None else {},
+                                     bench=("rmax_excursions_true", "rmax_window_share_true"),
+                                     sweep=("rmax_share_true", "rmax_window_share_true")))
+METRICS.register("tail", Metric(_tail, sweep=("tail_err_imep", "tail_err_ca50")))
+METRICS.register("cost", Metric(lambda d: {"closed_loop_cost": closed_loop_cost(d.z, d.u, d.reference, d.config)},
+                                bench=("closed_loop_cost",), sweep=("closed_loop_cost",)))
+
+
 def closed_loop_metrics(z: np.ndarray, u: np.ndarray, reference: np.ndarray, config: MPCConfig,
                         stepwise: bool = True, z_true: np.ndarray | None = None) -> dict[str, Any]:
-    """Tracking, settling (step references only), Rmax excursions (measured, and true when the plant's
-    truth ``z_true`` is given) and cost of one run."""
-    e = z[1:, list(config.tracked)] - reference[1:]
-    starts = step_starts(reference) if stepwise else np.array([], dtype=int)
-    settled = [t for t in (settle_cycles(z, reference, int(s)) for s in starts) if t is not None]
-    tail_imep, tail_ca50 = tail_errors(z, reference, list(starts)) if stepwise else (None, None)
-    return {
-        "rmse_imep": float(np.sqrt(np.mean(e[:, 0] ** 2))),
-        "rmse_ca50": float(np.sqrt(np.mean(e[:, 1] ** 2))),
-        "steps": len(starts),
-        "steps_settled": len(settled),
-        "settle_cycles_median": float(np.median(settled)) if settled else None,
-        "settle_cycles_max": int(max(settled)) if settled else None,
-        **rmax_figures(z),
-        **(rmax_figures(z_true, "_true") if z_true is not None else {}),
-        "tail_err_imep": tail_imep,
-        "tail_err_ca50": tail_ca50,
-        "closed_loop_cost": closed_loop_cost(z, u, reference, config),
-    }
+    """Every registered metric of one run: tracking, settling (step references only), Rmax excursions (measured,
+    and true when the plant's truth ``z_true`` is given), steady tracking error, cost, and any extension."""
+    d = LoopData(z, u, reference, config, stepwise, z_true)
+    out: dict[str, Any] = {}
+    for _, metric in METRICS.items():
+        out.update(metric.compute(d))
+    return out
+
+
+def bench_keys() -> list[str]:
+    """The closed-loop keys the bench keeps, in registration order."""
+    return [k for _, m in METRICS.items() for k in m.bench]
+
+
+def sweep_keys() -> list[str]:
+    """The closed-loop keys the sweep gives intervals for, in registration order."""
+    return [k for _, m in METRICS.items() for k in m.sweep]
+
+
+def labels() -> dict[str, tuple[str, float, str]]:
+    """Every metric key with a report label: (label, scale, unit)."""
+    return {k: v for _, m in METRICS.items() for k, v in m.labels.items()}
 
 
 def solver_metrics(res: ClosedLoopResult) -> dict[str, Any]:

@@ -1,0 +1,58 @@
+"""CONTRIBUTING's recipes, proven: each toy in ``tests/recipes/`` is one file, loaded by one registration (the line
+a contributor adds to the registry's module list, done here with ``Registry.temporary_module``), and then runs
+through the quick bench, its report, the closed-loop command and a sweep task with nothing else changed."""
+
+import json
+from contextlib import ExitStack
+
+from hcci_mpc import solvers
+from hcci_mpc.bench.methods import OTHER_METHODS, get_method
+from hcci_mpc.bench.report import write_report
+from hcci_mpc.bench.run import BenchSettings, run_bench
+from hcci_mpc.bench.sweep import Task, run_task
+from hcci_mpc.cli import main
+from hcci_mpc.problem.cases import CASES
+from hcci_mpc.sim.metrics import METRICS
+from hcci_mpc.sim.plants import PLANTS
+
+#: (registry, the module a contributor names in its module list) for solver, plant, case, metric, controller
+RECIPES = ((solvers.registry(), "tests.recipes.toy_solver"), (PLANTS, "tests.recipes.toy_plant"),
+           (CASES, "tests.recipes.toy_case"), (METRICS, "tests.recipes.toy_metric"),
+           (OTHER_METHODS, "tests.recipes.toy_controller"))
+
+
+def _extended() -> ExitStack:
+    stack = ExitStack()
+    for registry, module in RECIPES:
+        stack.enter_context(registry.temporary_module(module))
+    return stack
+
+
+def test_each_recipe_is_one_file_and_one_registration(model, tmp_path):
+    with _extended():
+        st = BenchSettings(cases=(9,), plants=("toy-noiseless",), methods=("toy-fixed-dual", "toy-first-move", "daqp-direct"),
+                           n_cycles=40, quick=True)
+        summary = run_bench(model, tmp_path / "bench", st, quiet=True)
+        report = write_report(tmp_path / "bench").read_text()
+        assert get_method("toy-first-move").capabilities.timing == "step"
+        assert main(["closed-loop", "--case", "9", "--plant", "toy-noiseless", "--solver", "toy-first-move", "--cycles", "40",
+                     "--disturbance", "none", "--backoff", "0", "--out", str(tmp_path / "cl")]) == 0
+        task = run_task(Task(seed=0, case=9, plant="toy-noiseless", method="toy-fixed-dual", disturbance="none", cycles=40))
+    rows = {(r["method"], r["setting"]): r for r in summary["rows"]}
+    # the solver's ladder reached it; the controller ran on the bench's states and in its own loop on the toy plant
+    assert set(rows) == {("toy-fixed-dual", "default"), ("toy-fixed-dual", "k50"), ("toy-first-move", "default"),
+                         ("daqp-direct", "default")}
+    assert rows[("toy-fixed-dual", "k50")]["iterations"]["max"] == 50
+    toy = rows[("toy-first-move", "default")]
+    assert toy["capabilities"]["timing"] == "step" and toy["n_cycles"] == 40
+    assert toy["subopt_qp"]["median"] > 0  # it gives up the later moves, so it is worse than the full QP
+    assert rows[("daqp-direct", "default")]["subopt_qp"]["max"] <= 1e-9
+    # the case's one step was seen, the metric is in every consumer: bench summary, report, closed loop, sweep
+    assert toy["steps"] == 1 and toy["fm_move_max"] > 0
+    assert "largest FM move [mg]" in report and "| 9 | toy-noiseless | toy-first-move |" in report
+    cl = json.loads((tmp_path / "cl" / "case9_toy-noiseless.json").read_text())
+    assert cl["metrics"]["fm_move_max"] == toy["fm_move_max"]  # the same loop, the same number
+    assert task["fm_move_max"] > 0
+    # and nothing stays registered afterwards
+    assert "toy-fixed-dual" not in solvers.available() and 9 not in CASES and "toy-noiseless" not in PLANTS
+    assert "fm_move" not in METRICS and "toy-first-move" not in OTHER_METHODS
