@@ -119,11 +119,19 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     K_cold = max((d["cold"] or 1 << 30) for d in per_set.values())
     K_warm = max((d["warm"] or 1 << 30) for d in per_set.values())
     paper_its = [solvers.solve(c.qp, "compiled-dual-gradient-paper").iterations for c in everything]
-    doc.update({"per_set": per_set, "K_cold": K_cold, "K_warm": K_warm,
-                "paper_iterations": {"median": float(np.median(paper_its)), "max": int(max(paper_its))},
-                "time_us": {"fast_at_K_cold": _times(everything, FAST, fixed_iterations=K_cold),
-                            "fast_at_K_warm_budget": _times(everything, FAST, fixed_iterations=K_warm),
-                            "daqp_buffers": _times(everything, "daqp-direct")}})
+    doc.update(
+        {
+            "per_set": per_set,
+            "K_cold": K_cold,
+            "K_warm": K_warm,
+            "paper_iterations": {"median": float(np.median(paper_its)), "max": int(max(paper_its))},
+            "time_us": {
+                "fast_at_K_cold": _times(everything, FAST, fixed_iterations=K_cold),
+                "fast_at_K_warm_budget": _times(everything, FAST, fixed_iterations=K_warm),
+                "daqp_buffers": _times(everything, "daqp-direct"),
+            },
+        }
+    )
     print(json.dumps(doc, indent=1))
     if args.out:
         atomic_write_text(args.out, json.dumps(doc, indent=1) + "\n")

@@ -87,8 +87,16 @@ def compare(base: dict, cur: dict) -> tuple[list[dict], bool, bool]:
         keys = set(b["status_counts"]) | set(c["status_counts"])
         diff = sum(abs(b["status_counts"].get(s, 0) - c["status_counts"].get(s, 0)) for s in keys) / 2
         if diff > STATUS_TOL * n:
-            moved.append({"what": k, "kind": "status counts", "baseline": b["status_counts"], "now": c["status_counts"],
-                          "change": diff, "fail": True})
+            moved.append(
+                {
+                    "what": k,
+                    "kind": "status counts",
+                    "baseline": b["status_counts"],
+                    "now": c["status_counts"],
+                    "change": diff,
+                    "fail": True,
+                }
+            )
             c_fail = True
         bs, cs = b["subopt_qp_median"], c["subopt_qp_median"]
         if bs is not None and cs is not None and abs(cs - bs) > SUBOPT_TOL_ABS + SUBOPT_TOL_REL * abs(bs):
@@ -114,8 +122,12 @@ def load_baseline(path: Path) -> dict[str, Any]:
         doc = json.loads(Path(path).read_text())
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise DataFileError(f"cannot read baseline {path}: {exc}") from None
-    if not (isinstance(doc, dict) and doc.get("format") == "hcci-mpc/bench-baseline"
-            and isinstance(doc.get("timing_ratio"), dict) and isinstance(doc.get("counters"), dict)):
+    if not (
+        isinstance(doc, dict)
+        and doc.get("format") == "hcci-mpc/bench-baseline"
+        and isinstance(doc.get("timing_ratio"), dict)
+        and isinstance(doc.get("counters"), dict)
+    ):
         raise DataFileError(f"{path} is not an hcci-mpc bench baseline (write one with --update-baseline)")
     return doc
 
@@ -131,8 +143,9 @@ def _quick_run(st: BenchSettings, out: Path | None, quiet: bool) -> dict[str, An
         return run_bench(load_default_model(), Path(tmp), st, quiet=quiet)
 
 
-def run_check(st: BenchSettings, baseline: Path | None, update: Path | None, out: Path | None = None,
-              quiet: bool = False, retries: int = 1) -> int:
+def run_check(
+    st: BenchSettings, baseline: Path | None, update: Path | None, out: Path | None = None, quiet: bool = False, retries: int = 1
+) -> int:
     """Update or check a baseline; returns the process exit code."""
     base = load_baseline(baseline) if update is None and baseline is not None else None
     if update is None and base is None:
@@ -140,11 +153,21 @@ def run_check(st: BenchSettings, baseline: Path | None, update: Path | None, out
     cur = extract(_quick_run(st, out, quiet))
     if update is not None:
         doc = {
-            "format": "hcci-mpc/bench-baseline", "format_version": 1,
-            "tolerances": {"timing_ratio_growth": TIMING_TOLERANCE, "iterations": [ITER_TOL_ABS, ITER_TOL_REL],
-                           "status_share": STATUS_TOL, "subopt_qp": [SUBOPT_TOL_ABS, SUBOPT_TOL_REL]},
-            "settings": {"cases": list(st.cases), "plants": list(st.plants), "methods": list(st.methods),
-                         "cycles": st.cycles, "seed": st.seed},
+            "format": "hcci-mpc/bench-baseline",
+            "format_version": 1,
+            "tolerances": {
+                "timing_ratio_growth": TIMING_TOLERANCE,
+                "iterations": [ITER_TOL_ABS, ITER_TOL_REL],
+                "status_share": STATUS_TOL,
+                "subopt_qp": [SUBOPT_TOL_ABS, SUBOPT_TOL_REL],
+            },
+            "settings": {
+                "cases": list(st.cases),
+                "plants": list(st.plants),
+                "methods": list(st.methods),
+                "cycles": st.cycles,
+                "seed": st.seed,
+            },
             **cur,
         }
         atomic_write_text(update, json.dumps(doc, indent=1))

@@ -19,12 +19,22 @@ from hcci_mpc.sim.plants import make_plant
 
 from .methods import get_method
 
-CSV_COLUMNS = ("cycle", *OUTPUT_NAMES, *(f"{n}_true" for n in OUTPUT_NAMES), "IMEP_ref", "CA50_ref", *INPUT_NAMES,
-               "status", "fallback", "verified", "violation", "step_us")
+CSV_COLUMNS = (
+    "cycle",
+    *OUTPUT_NAMES,
+    *(f"{n}_true" for n in OUTPUT_NAMES),
+    "IMEP_ref",
+    "CA50_ref",
+    *INPUT_NAMES,
+    "status",
+    "fallback",
+    "verified",
+    "violation",
+    "step_us",
+)
 
 
-def run_case(model: ELM, case: int, plant: str, method: str, n_cycles: int, seed: int,
-             **config_changes: Any) -> ClosedLoopResult:
+def run_case(model: ELM, case: int, plant: str, method: str, n_cycles: int, seed: int, **config_changes: Any) -> ClosedLoopResult:
     """One seeded closed loop of a case on a plant with a registered method's controller (``hcci-mpc solvers``)."""
     c = get_case(case)
     cfg = c.config(**config_changes)
@@ -46,8 +56,7 @@ def write_run(out: Path, name: str, res: ClosedLoopResult, meta: dict[str, Any])
         if k < res.u.shape[0]:
             i = res.infos[k]
             u = ",".join(f"{v:.6g}" for v in res.u[k])
-            tail = (f"{u},{i['status']},{i['fallback'] or ''},{int(i['verified'])},{i['violation']:.3g},"
-                    f"{i['t_step_us']:.1f}")
+            tail = f"{u},{i['status']},{i['fallback'] or ''},{int(i['verified'])},{i['violation']:.3g},{i['t_step_us']:.1f}"
         else:
             tail = ",,,,,,,"
         lines.append(f"{k},{z},{r},{tail}")

@@ -3,6 +3,7 @@ generated C (compiled ahead of any timing)."""
 
 from __future__ import annotations
 
+import contextlib
 import os
 import platform
 import subprocess
@@ -25,7 +26,6 @@ from .results import CYCLE_BUDGET_MS
 from .settings import SHIFT_US, TRUTH_SUBOPT, TRUTH_VIOLATION, BenchSettings, bench_config
 
 CORE_DISTRIBUTIONS = ("numpy", "scipy", "casadi")  # whose versions every header records
-
 
 
 def kernel_setup() -> tuple[np.ndarray, np.ndarray]:
@@ -62,17 +62,14 @@ def _versions(method_names: list[str]) -> dict[str, str]:
         dists += [d for d in M.get_method(name).distributions if d not in dists]
     out = {"python": platform.python_version(), "hcci-mpc": __version__}
     for dist in dists:
-        try:
+        with contextlib.suppress(PackageNotFoundError):
             out[dist] = version(dist)
-        except PackageNotFoundError:
-            pass
     return out
 
 
 def _git(*args: str) -> str:
     try:
-        return subprocess.run(["git", *args], capture_output=True, text=True, cwd=Path(__file__).resolve().parent,
-                              timeout=5).stdout.strip()
+        return subprocess.run(["git", *args], capture_output=True, text=True, cwd=Path(__file__).resolve().parent, timeout=5).stdout.strip()
     except (OSError, subprocess.SubprocessError):
         return ""
 
@@ -87,11 +84,18 @@ def header(st: BenchSettings) -> dict[str, Any]:
     """Machine, CPU, library versions, commit, budget and shift."""
     return {
         "machine": {"platform": platform.platform(), "cpu": _cpu_name(), "cores": os.cpu_count()},
-        "versions": _versions(list(st.methods) or M.all_methods()), "commit": commit(),
-        "budget_ms": st.budget_ms, "cycle_budget_ms": CYCLE_BUDGET_MS,
-        "shift_us": SHIFT_US, "blas_threads": os.environ.get("OPENBLAS_NUM_THREADS", "unset"),
-        "quick": st.quick, "seed": st.seed, "cases": list(st.cases), "plants": list(st.plants),
-        "cycles": st.cycles, "truthful": {"violation": TRUTH_VIOLATION, "subopt_qp": TRUTH_SUBOPT},
+        "versions": _versions(list(st.methods) or M.all_methods()),
+        "commit": commit(),
+        "budget_ms": st.budget_ms,
+        "cycle_budget_ms": CYCLE_BUDGET_MS,
+        "shift_us": SHIFT_US,
+        "blas_threads": os.environ.get("OPENBLAS_NUM_THREADS", "unset"),
+        "quick": st.quick,
+        "seed": st.seed,
+        "cases": list(st.cases),
+        "plants": list(st.plants),
+        "cycles": st.cycles,
+        "truthful": {"violation": TRUTH_VIOLATION, "subopt_qp": TRUTH_SUBOPT},
     }
 
 
@@ -101,8 +105,7 @@ def plant_info(model: ELM, names: list[str]) -> dict[str, dict[str, Any]]:
     for name in names:
         spec = PLANTS.get(name)
         z = spec.nominal(model) if spec.nominal is not None else None
-        out[name] = {"description": spec.description,
-                     "nominal_outputs": None if z is None else dict(zip(OUTPUT_NAMES, map(float, z)))}
+        out[name] = {"description": spec.description, "nominal_outputs": None if z is None else dict(zip(OUTPUT_NAMES, map(float, z)))}
     return out
 
 

@@ -156,24 +156,41 @@ class ControllerStateSolver:
         _, info = self.controller.step(z, u_prev, R)
         qp = self.qp_at.build(z, u_prev, R)  # for the QP metrics, outside the timed step
         x = None if info["du_full"] is None else np.concatenate([info["du_full"], np.zeros(qp.n - len(info["du_full"]))])
-        sol = Solution(x, info["status"], iterations=int(info["iterations"]), solve_time=info["t_solve_us"] / 1e6,
-                       primal_tol=info["primal_tol"],
-                       extras={"t_prepare_us": info.get("t_prepare_us", 0.0), "verified": bool(info["verified"])})
+        sol = Solution(
+            x,
+            info["status"],
+            iterations=int(info["iterations"]),
+            solve_time=info["t_solve_us"] / 1e6,
+            primal_tol=info["primal_tol"],
+            extras={"t_prepare_us": info.get("t_prepare_us", 0.0), "verified": bool(info["verified"])},
+        )
         return qp, sol, float(info.get("t_feedback_us", info["t_step_us"]))
 
 
 ControllerMaker = Callable[[ELM, MPCConfig, dict[str, Any]], Controller]  # (model, config, settings) -> controller
 
 
-def controller_method(name: str, make: ControllerMaker, ladder: Ladder = EXACT, capabilities: Capabilities = Capabilities(),
-                      description: str = "", libraries: Callable[[ELM, MPCConfig], list[Spec]] | None = None,
-                      distributions: tuple[str, ...] = ()) -> Method:
+def controller_method(
+    name: str,
+    make: ControllerMaker,
+    ladder: Ladder = EXACT,
+    capabilities: Capabilities = Capabilities(),
+    description: str = "",
+    libraries: Callable[[ELM, MPCConfig], list[Spec]] | None = None,
+    distributions: tuple[str, ...] = (),
+) -> Method:
     """The bench method of a controller: stepped on the bench's states by its own ``step`` (plan, warm starts and
     preparation carry over as in its loop), and in its own closed loop with its default settings."""
-    return Method(name, ladder,
-                  lambda model, cfg, settings: ControllerStateSolver(model, cfg, lambda: make(model, cfg, settings)),
-                  lambda model, cfg: make(model, cfg, {}), capabilities, distributions=distributions, libraries=libraries,
-                  description=description)
+    return Method(
+        name,
+        ladder,
+        lambda model, cfg, settings: ControllerStateSolver(model, cfg, lambda: make(model, cfg, settings)),
+        lambda model, cfg: make(model, cfg, {}),
+        capabilities,
+        distributions=distributions,
+        libraries=libraries,
+        description=description,
+    )
 
 
 def qp_sizes(cfg: MPCConfig) -> list[tuple[int, int]]:
@@ -185,20 +202,24 @@ def qp_method(backend: solvers.Backend) -> Method:
     """The bench method of a registered QP backend (the paper's linear MPC with it)."""
     libs = backend.libraries
     return Method(
-        backend.name, backend.ladder,
+        backend.name,
+        backend.ladder,
         lambda model, cfg, settings: QPStateSolver(model, cfg, backend.session_factory(**settings)),
         lambda model, cfg: LinearMPC(model, cfg, backend.session_factory(budget_s=solve_budget_s())),
         Capabilities(needs_compiler=libs is not None, quick=backend.quick),
         distributions=backend.distributions,
-        libraries=None if libs is None else (lambda model, cfg: libs(qp_sizes(cfg))), description=backend.description,
+        libraries=None if libs is None else (lambda model, cfg: libs(qp_sizes(cfg))),
+        description=backend.description,
     )
 
 
 NMPC_METHOD = Method(
-    NMPC, tolerance_ladder(lambda tol: {"tol": tol}, IPOPT_TOLS, QUICK_IPOPT_TOLS, prefix="tol"),
+    NMPC,
+    tolerance_ladder(lambda tol: {"tol": tol}, IPOPT_TOLS, QUICK_IPOPT_TOLS, prefix="tol"),
     lambda model, cfg, settings: NMPCStateSolver(model, cfg, settings),
     lambda model, cfg: NonlinearMPC(model, cfg),
-    Capabilities(family="nmpc", judged_on="nlp"), distributions=("casadi",),
+    Capabilities(family="nmpc", judged_on="nlp"),
+    distributions=("casadi",),
     description="nonlinear MPC: IPOPT on the ELM, single shooting (the reference)",
 )
 

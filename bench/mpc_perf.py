@@ -57,8 +57,10 @@ def controller_step(model: ELM, cycles: int) -> dict[str, Any]:
     step = res.times_us("t_step_us")
     print(f"linearize + build: median {np.median(lin_build):.1f} us, p99 {pct(lin_build, 99):.1f} us (target median <= 100)")
     print(f"controller step with DAQP: median {np.median(step):.1f} us, p99 {pct(step, 99):.1f} us (target p99 <= 300)")
-    return {"linearize_build_us": {"median": float(np.median(lin_build)), "p99": pct(lin_build, 99)},
-            "step_daqp_us": {"median": float(np.median(step)), "p99": pct(step, 99), "max": float(step.max())}}
+    return {
+        "linearize_build_us": {"median": float(np.median(lin_build)), "p99": pct(lin_build, 99)},
+        "step_daqp_us": {"median": float(np.median(step)), "p99": pct(step, 99), "max": float(step.max())},
+    }
 
 
 def _iteration_stats(n_it: list[int]) -> dict[str, Any]:
@@ -70,8 +72,7 @@ def iterations_to_tolerance(cases: list[QPCase], active: list[QPCase]) -> dict[s
     its: dict[str, Any] = {}
     for label, subset in (("all", cases), ("active", active)):
         for name in ("dual-gradient-paper", "dual-gradient-fast"):
-            its[f"{name}/{label}"] = _iteration_stats(
-                [solvers.solve(c.qp, name, eps_primal=1e-6, eps_gap=1e-6).iterations for c in subset])
+            its[f"{name}/{label}"] = _iteration_stats([solvers.solve(c.qp, name, eps_primal=1e-6, eps_gap=1e-6).iterations for c in subset])
     # the fast method as it runs in the loop: warm-started from the previous cycle's shifted multipliers
     warm, n_it = None, []
     for c in cases:
@@ -104,10 +105,15 @@ def osqp_direct_vs_qpsolvers(cases: list[QPCase]) -> dict[str, float]:
     finally:
         gc.enable()
     ratio = float(np.median(t_wrapped) / np.median(t_direct))
-    print(f"OSQP per cycle: direct {np.median(t_direct) / 1e3:.1f} us, qpsolvers {np.median(t_wrapped) / 1e3:.1f} us, "
-          f"speed-up {ratio:.1f}x (target >= 3x)")
-    return {"direct_median": float(np.median(t_direct)) / 1e3, "qpsolvers_median": float(np.median(t_wrapped)) / 1e3,
-            "speedup_median": ratio}
+    print(
+        f"OSQP per cycle: direct {np.median(t_direct) / 1e3:.1f} us, qpsolvers {np.median(t_wrapped) / 1e3:.1f} us, "
+        f"speed-up {ratio:.1f}x (target >= 3x)"
+    )
+    return {
+        "direct_median": float(np.median(t_direct)) / 1e3,
+        "qpsolvers_median": float(np.median(t_wrapped)) / 1e3,
+        "speedup_median": ratio,
+    }
 
 
 def agreement(sample: list[QPCase]) -> dict[str, Any]:
@@ -125,10 +131,17 @@ def agreement(sample: list[QPCase]) -> dict[str, Any]:
                 prs.append(s.primal_residual)
                 if np.isfinite(s.duality_gap):
                     gaps.append(s.duality_gap)
-        table[name] = {"max_abs_x_err": max(errs) if errs else None, "max_primal_residual": max(prs) if prs else None,
-                       "max_duality_gap": max(gaps) if gaps else None, "status_counts": st, "n_qps": len(sample)}
-        print(f"{name:22s} max|x-x*| {max(errs, default=float('nan')):.2e} max residual {max(prs, default=float('nan')):.2e} "
-              f"max gap {max(gaps, default=float('nan')):.2e} {st}")
+        table[name] = {
+            "max_abs_x_err": max(errs) if errs else None,
+            "max_primal_residual": max(prs) if prs else None,
+            "max_duality_gap": max(gaps) if gaps else None,
+            "status_counts": st,
+            "n_qps": len(sample),
+        }
+        print(
+            f"{name:22s} max|x-x*| {max(errs, default=float('nan')):.2e} max residual {max(prs, default=float('nan')):.2e} "
+            f"max gap {max(gaps, default=float('nan')):.2e} {st}"
+        )
     return table
 
 
@@ -139,8 +152,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     model = load_default_model()
     out: dict[str, Any] = {"benchmark": "mpc_perf", "cycles": args.cycles, **controller_step(model, args.cycles)}
-    cases = closed_loop_qps(model, 2, args.cycles, session=solvers.get("daqp-direct").session_factory(),
-                            exact=solvers.exact_solve, seed=0)
+    cases = closed_loop_qps(model, 2, args.cycles, session=solvers.get("daqp-direct").session_factory(), exact=solvers.exact_solve, seed=0)
     active = [c for c in cases if c.x_star is not None and np.max(c.qp.G @ c.x_star - c.qp.h) > -1e-7]
     out["iterations_to_1e-6"] = iterations_to_tolerance(cases, active)
     out["osqp_per_cycle_us"] = osqp_direct_vs_qpsolvers(cases)

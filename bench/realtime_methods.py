@@ -73,11 +73,13 @@ def _sessions(name: str, settings: dict[str, Any]) -> Any:
 
 def _compiled_or_twin(compiled: ControllerMaker, twin: ControllerMaker) -> ControllerMaker:
     """The compiled controller; its numpy twin where no C compiler works (the header says so)."""
+
     def make(model: ELM, cfg: MPCConfig, settings: dict[str, Any]) -> Controller:
         try:
             return compiled(model, cfg, settings)
         except CompilerUnavailable:
             return twin(model, cfg, settings)
+
     return make
 
 
@@ -105,43 +107,91 @@ SQP = Capabilities(family="sqp", judged_on="nlp", timing="step")
 LINEAR_C = Capabilities(timing="step", needs_compiler=True)
 
 MAKERS: dict[str, Entry] = {
-    "rti-daqp": Entry(lambda mo, c, s: RTIController(mo, c, _daqp_sessions(), **s), EXACT,
-                      "SQP-RTI along the shifted plan, one DAQP QP per cycle (numpy)", replace(RTI, quick=False)),
-    "rti-split-daqp": Entry(lambda mo, c, s: RTIController(mo, c, _daqp_sessions(), embedding="prediction", **s), EXACT,
-                            "SQP-RTI, classic split: prepared at the predicted state, z embedded linearly (numpy)",
-                            replace(RTI, quick=False)),
-    "sqp-daqp": Entry(lambda mo, c, s: SQPController(mo, c, _daqp_sessions(), **s), SQP_LADDER,
-                      "Gauss-Newton SQP to convergence, merit line search, DAQP (numpy)", replace(SQP, quick=False)),
-    "compiled-daqp": Entry(_compiled_or_twin(lambda mo, c, s: CompiledLinearMPC(mo, c, _daqp_buffers(), **s),
-                                             lambda mo, c, s: LinearMPC(mo, c, _daqp_sessions(), **s)), EXACT,
-                           "the paper's QP data in generated C, DAQP on preallocated buffers", LINEAR_C, _kind("paper")),
-    "compiled-sqp-adaptive-daqp": Entry(_compiled_or_twin(
-        lambda mo, c, s: CompiledSQP(mo, c, _daqp_buffers(), **{**ADAPTIVE, **s}),
-        lambda mo, c, s: SQPController(mo, c, _daqp_sessions(), **{**ADAPTIVE, **s})), EXACT,
+    "rti-daqp": Entry(
+        lambda mo, c, s: RTIController(mo, c, _daqp_sessions(), **s),
+        EXACT,
+        "SQP-RTI along the shifted plan, one DAQP QP per cycle (numpy)",
+        replace(RTI, quick=False),
+    ),
+    "rti-split-daqp": Entry(
+        lambda mo, c, s: RTIController(mo, c, _daqp_sessions(), embedding="prediction", **s),
+        EXACT,
+        "SQP-RTI, classic split: prepared at the predicted state, z embedded linearly (numpy)",
+        replace(RTI, quick=False),
+    ),
+    "sqp-daqp": Entry(
+        lambda mo, c, s: SQPController(mo, c, _daqp_sessions(), **s),
+        SQP_LADDER,
+        "Gauss-Newton SQP to convergence, merit line search, DAQP (numpy)",
+        replace(SQP, quick=False),
+    ),
+    "compiled-daqp": Entry(
+        _compiled_or_twin(
+            lambda mo, c, s: CompiledLinearMPC(mo, c, _daqp_buffers(), **s), lambda mo, c, s: LinearMPC(mo, c, _daqp_sessions(), **s)
+        ),
+        EXACT,
+        "the paper's QP data in generated C, DAQP on preallocated buffers",
+        LINEAR_C,
+        _kind("paper"),
+    ),
+    "compiled-sqp-adaptive-daqp": Entry(
+        _compiled_or_twin(
+            lambda mo, c, s: CompiledSQP(mo, c, _daqp_buffers(), **{**ADAPTIVE, **s}),
+            lambda mo, c, s: SQPController(mo, c, _daqp_sessions(), **{**ADAPTIVE, **s}),
+        ),
+        EXACT,
         "SQP in generated C, one QP per cycle (RTI-like), up to 3 when the reference window changes",
-        replace(SQP, needs_compiler=True, budget="1 QP per cycle, up to 3 when the reference window changes"), _kind("sqp")),
-    "compiled-dual-fast": Entry(_compiled_or_twin(
-        lambda mo, c, s: CompiledLinearMPC(mo, c, _buffers("compiled-dual-gradient-fast", s), **_ctrl(s)),
-        lambda mo, c, s: LinearMPC(mo, c, _sessions("dual-gradient-fast", s), **_ctrl(s))), DUAL_LADDER,
-        "the paper's QP data and the improved dual gradient method, both generated C, on buffers", LINEAR_C, _paper_and_dual),
-    "compiled-dual-paper": Entry(_compiled_or_twin(
-        lambda mo, c, s: CompiledLinearMPC(mo, c, _buffers("compiled-dual-gradient-paper", s), **_ctrl(s)),
-        lambda mo, c, s: LinearMPC(mo, c, _sessions("dual-gradient-paper", s), **_ctrl(s))), EXACT,
+        replace(SQP, needs_compiler=True, budget="1 QP per cycle, up to 3 when the reference window changes"),
+        _kind("sqp"),
+    ),
+    "compiled-dual-fast": Entry(
+        _compiled_or_twin(
+            lambda mo, c, s: CompiledLinearMPC(mo, c, _buffers("compiled-dual-gradient-fast", s), **_ctrl(s)),
+            lambda mo, c, s: LinearMPC(mo, c, _sessions("dual-gradient-fast", s), **_ctrl(s)),
+        ),
+        DUAL_LADDER,
+        "the paper's QP data and the improved dual gradient method, both generated C, on buffers",
+        LINEAR_C,
+        _paper_and_dual,
+    ),
+    "compiled-dual-paper": Entry(
+        _compiled_or_twin(
+            lambda mo, c, s: CompiledLinearMPC(mo, c, _buffers("compiled-dual-gradient-paper", s), **_ctrl(s)),
+            lambda mo, c, s: LinearMPC(mo, c, _sessions("dual-gradient-paper", s), **_ctrl(s)),
+        ),
+        EXACT,
         "the paper's QP data and the paper's dual gradient method, both generated C, on buffers",
-        replace(LINEAR_C, quick=False), _paper_and_dual),
-    "compiled-rti-daqp": Entry(_compiled_or_twin(lambda mo, c, s: CompiledRTI(mo, c, _daqp_buffers(), **s),
-                                                 lambda mo, c, s: RTIController(mo, c, _daqp_sessions(), **s)), EXACT,
-                               "SQP-RTI, preparation and feedback in generated C, DAQP on buffers", replace(RTI, needs_compiler=True),
-                               _kind("ltv")),
-    "compiled-rti-split-daqp": Entry(_compiled_or_twin(
-        lambda mo, c, s: CompiledRTI(mo, c, _daqp_buffers(), embedding="prediction", **s),
-        lambda mo, c, s: RTIController(mo, c, _daqp_sessions(), embedding="prediction", **s)), EXACT,
+        replace(LINEAR_C, quick=False),
+        _paper_and_dual,
+    ),
+    "compiled-rti-daqp": Entry(
+        _compiled_or_twin(
+            lambda mo, c, s: CompiledRTI(mo, c, _daqp_buffers(), **s), lambda mo, c, s: RTIController(mo, c, _daqp_sessions(), **s)
+        ),
+        EXACT,
+        "SQP-RTI, preparation and feedback in generated C, DAQP on buffers",
+        replace(RTI, needs_compiler=True),
+        _kind("ltv"),
+    ),
+    "compiled-rti-split-daqp": Entry(
+        _compiled_or_twin(
+            lambda mo, c, s: CompiledRTI(mo, c, _daqp_buffers(), embedding="prediction", **s),
+            lambda mo, c, s: RTIController(mo, c, _daqp_sessions(), embedding="prediction", **s),
+        ),
+        EXACT,
         "SQP-RTI, classic split in generated C: preparation after the step, feedback = q, h and the solve",
-        replace(RTI, needs_compiler=True), _kind("ltv")),
-    "compiled-sqp-daqp": Entry(_compiled_or_twin(lambda mo, c, s: CompiledSQP(mo, c, _daqp_buffers(), **s),
-                                                 lambda mo, c, s: SQPController(mo, c, _daqp_sessions(), **s)), SQP_LADDER,
-                               "Gauss-Newton SQP, every QP and evaluation in generated C, DAQP on buffers",
-                               replace(SQP, needs_compiler=True), _kind("sqp")),
+        replace(RTI, needs_compiler=True),
+        _kind("ltv"),
+    ),
+    "compiled-sqp-daqp": Entry(
+        _compiled_or_twin(
+            lambda mo, c, s: CompiledSQP(mo, c, _daqp_buffers(), **s), lambda mo, c, s: SQPController(mo, c, _daqp_sessions(), **s)
+        ),
+        SQP_LADDER,
+        "Gauss-Newton SQP, every QP and evaluation in generated C, DAQP on buffers",
+        replace(SQP, needs_compiler=True),
+        _kind("sqp"),
+    ),
 }
 
 

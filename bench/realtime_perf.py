@@ -69,9 +69,15 @@ def measure(model: Any, cfg: MPCConfig, name: str, ref: np.ndarray, seed: int, w
     solve = res.times_us("t_solve_us")
     prep = np.array([i.get("t_prepare_us", 0.0) for i in res.infos])
     its = [i["iterations"] for i in res.infos]
-    row = {"step_us": _stats(step), "prepare_us": _stats(prep), "build_us": _stats(build), "solve_us": _stats(solve),
-           "python_around_us": float(np.median(step - build - solve)), "iterations_median": float(np.median(its)),
-           "counters": res.counters}
+    row = {
+        "step_us": _stats(step),
+        "prepare_us": _stats(prep),
+        "build_us": _stats(build),
+        "solve_us": _stats(solve),
+        "python_around_us": float(np.median(step - build - solve)),
+        "iterations_median": float(np.median(its)),
+        "counters": res.counters,
+    }
     return row, float(closed_loop_cost(res.z, res.u, ref, cfg))
 
 
@@ -107,9 +113,11 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             row = _least_disturbed(runs[name])
             row["closed_loop_loss_vs_nmpc"] = (costs[name] - J_ref) / J_ref
             rows[name] = row
-            print(f"{label:9s} {name:26s} step {row['step_us']['median']:8.1f} us (p99 {row['step_us']['p99']:8.1f}), "
-                  f"prepare {row['prepare_us']['median']:6.1f}, python {row['python_around_us']:6.1f}, "
-                  f"loss vs NMPC {100 * row['closed_loop_loss_vs_nmpc']:+.3f} %")
+            print(
+                f"{label:9s} {name:26s} step {row['step_us']['median']:8.1f} us (p99 {row['step_us']['p99']:8.1f}), "
+                f"prepare {row['prepare_us']['median']:6.1f}, python {row['python_around_us']:6.1f}, "
+                f"loss vs NMPC {100 * row['closed_loop_loss_vs_nmpc']:+.3f} %"
+            )
         doc[label] = rows
     if args.out:
         atomic_write_text(args.out, json.dumps(doc, indent=1) + "\n")

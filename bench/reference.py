@@ -26,7 +26,6 @@ from .store import array_digest, digest
 MULTISTART_STARTS = 8  # random starts per sampled cycle of the NMPC local-minimum check
 
 
-
 def _exact_optima(model: ELM, case: int, prob: NMPCProblem, states: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
     """The linear MPC's QP at each state: its exact optimum, J_QP* and the J_NL of that optimum."""
     qp_at = LinearizedQP(model, bench_config(case))
@@ -43,16 +42,23 @@ def _exact_optima(model: ELM, case: int, prob: NMPCProblem, states: dict[str, np
         du_qp.append(x)
         J_qp.append(qp.objective(x) - qp.const)
         J_nl_qp.append(prob.objective(x[: prob.n_du], z, u_prev, R))
-    return {"du_qp": np.stack(du_qp), "J_qp": np.array(J_qp), "J_nl_qp": np.array(J_nl_qp),
-            "exact_status": np.array(status)}
+    return {"du_qp": np.stack(du_qp), "J_qp": np.array(J_qp), "J_nl_qp": np.array(J_nl_qp), "exact_status": np.array(status)}
 
 
 def reference_key(ctx: RunContext, case: int, plant: str, st: BenchSettings) -> dict[str, Any]:
     """Every setting the NMPC reference of a (case, plant) depends on."""
     c = get_case(case)
-    return {"case": case, "plant": plant, "cycles": st.cycles, "seed": st.seed,
-            "reference_sha256": array_digest(c.reference(st.cycles, st.seed)), "config": bench_config(case).to_dict(),
-            "model_sha256": ctx.model_sha256, "versions": ctx.versions, "code": ctx.code}
+    return {
+        "case": case,
+        "plant": plant,
+        "cycles": st.cycles,
+        "seed": st.seed,
+        "reference_sha256": array_digest(c.reference(st.cycles, st.seed)),
+        "config": bench_config(case).to_dict(),
+        "model_sha256": ctx.model_sha256,
+        "versions": ctx.versions,
+        "code": ctx.code,
+    }
 
 
 def reference_path(out: Path, ctx: RunContext, case: int, plant: str, st: BenchSettings) -> Path:
@@ -80,19 +86,25 @@ def reference(model: ELM, case: int, plant: str, st: BenchSettings, path: Path) 
     du_nl = np.stack([i["du_full"] if i["du_full"] is not None else np.zeros(prob.n_du) for i in res.infos])
     J_nl = np.array([prob.objective(du_nl[k], states["z"][k], states["u_prev"][k], states["R"][k]) for k in range(K)])
     data = {
-        **states, "du_nl": du_nl, "J_nl": J_nl, **_exact_optima(model, case, prob, states),
-        "z_cl": res.z, "u_cl": res.u, "ref": ref, "z_true_cl": _truth(res),
+        **states,
+        "du_nl": du_nl,
+        "J_nl": J_nl,
+        **_exact_optima(model, case, prob, states),
+        "z_cl": res.z,
+        "u_cl": res.u,
+        "ref": ref,
+        "z_true_cl": _truth(res),
         "cl_cost": np.array(closed_loop_cost(res.z, res.u, ref, cfg)),
         "cl_step_us": res.times_us(),
         "cl_fallbacks": np.array(res.counters["fallback_soft"] + res.counters["fallback_hold"]),
-        "cl_rejected": np.array(res.counters["rejected"]), "cl_overruns": np.array(res.counters["overruns"]),
+        "cl_rejected": np.array(res.counters["rejected"]),
+        "cl_overruns": np.array(res.counters["overruns"]),
     }
     atomic_write_npz(path, data)
     return data
 
 
-def multistart_sample(model: ELM, case: int, plant: str, ref: dict[str, np.ndarray], st: BenchSettings,
-                      path: Path) -> dict[str, Any]:
+def multistart_sample(model: ELM, case: int, plant: str, ref: dict[str, np.ndarray], st: BenchSettings, path: Path) -> dict[str, Any]:
     """On a sample of the reference states, multistart IPOPT: did any start beat the reference optimum?"""
     if path.exists():
         doc: dict[str, Any] = json.loads(path.read_text())
@@ -107,7 +119,13 @@ def multistart_sample(model: ELM, case: int, plant: str, ref: dict[str, np.ndarr
         gain = (J_ref - ms["best_objective"]) / max(abs(J_ref), 1e-9)
         gains.append(gain)
         n_better += int(gain > 1e-8)
-    doc = {"case": case, "plant": plant, "sampled_cycles": [int(k) for k in idx], "starts_per_cycle": MULTISTART_STARTS,
-           "cycles_with_a_better_start": n_better, "max_relative_gain": float(max(gains))}
+    doc = {
+        "case": case,
+        "plant": plant,
+        "sampled_cycles": [int(k) for k in idx],
+        "starts_per_cycle": MULTISTART_STARTS,
+        "cycles_with_a_better_start": n_better,
+        "max_relative_gain": float(max(gains)),
+    }
     write_json(path, doc)
     return doc

@@ -48,8 +48,12 @@ EXTRA_SETTINGS: dict[str, list[dict[str, Any]]] = {
 
 def _hard_violation(u: np.ndarray, u_prev: np.ndarray, cfg: MPCConfig) -> bool:
     du = u - u_prev
-    return bool(np.any(u < np.array(cfg.u_min)) or np.any(u > np.array(cfg.u_max))
-                or np.any(du < np.array(cfg.du_min)) or np.any(du > np.array(cfg.du_max)))
+    return bool(
+        np.any(u < np.array(cfg.u_min))
+        or np.any(u > np.array(cfg.u_max))
+        or np.any(du < np.array(cfg.du_min))
+        or np.any(du > np.array(cfg.du_max))
+    )
 
 
 def _corrupt(z: np.ndarray, last: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, str]:
@@ -77,8 +81,16 @@ def fuzz_loop(model: ELM, seed: int, cycles: int) -> dict[str, Any]:
     windows = horizon_windows(case.reference(cycles, seed), cfg.n_y)
     z = last = plant.reset(U_NOMINAL)
     u_prev = U_NOMINAL.copy()
-    counts = {"crashes": 0, "hard_violations": 0, "solved_claims": 0, "solved_unverified_unflagged": 0,
-              "stuck": 0, "outlier": 0, "dropped": 0, "cycles": cycles}
+    counts = {
+        "crashes": 0,
+        "hard_violations": 0,
+        "solved_claims": 0,
+        "solved_unverified_unflagged": 0,
+        "stuck": 0,
+        "outlier": 0,
+        "dropped": 0,
+        "cycles": cycles,
+    }
     for k in range(cycles):
         seen, fault = _corrupt(z, last, rng)
         if fault:
@@ -119,9 +131,16 @@ def infeasible_loop(model: ELM, name: str, cycles: int) -> dict[str, Any]:
     finally:
         gc.enable()
     t = np.array(steps)
-    return {"solver": name, "cycles": cycles, "step_us_median": float(np.median(t)), "step_us_max": float(t.max()),
-            "over_48ms": int(np.sum(t > CYCLE_BUDGET_MS * 1e3)), "hard_violations": violations, "statuses": statuses,
-            "counters": dict(ctrl.counters)}
+    return {
+        "solver": name,
+        "cycles": cycles,
+        "step_us_median": float(np.median(t)),
+        "step_us_max": float(t.max()),
+        "over_48ms": int(np.sum(t > CYCLE_BUDGET_MS * 1e3)),
+        "hard_violations": violations,
+        "statuses": statuses,
+        "counters": dict(ctrl.counters),
+    }
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -132,13 +151,17 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     model = load_default_model()
     loops = [fuzz_loop(model, seed, args.cycles) for seed in range(args.loops)]
-    total = {k: sum(r[k] for r in loops) for k in ("cycles", "crashes", "hard_violations", "solved_claims",
-                                                   "solved_unverified_unflagged", "stuck", "outlier", "dropped")}
+    total = {
+        k: sum(r[k] for r in loops)
+        for k in ("cycles", "crashes", "hard_violations", "solved_claims", "solved_unverified_unflagged", "stuck", "outlier", "dropped")
+    }
     print(f"fuzzed closed loops: {args.loops} loops x {args.cycles} cycles: {total}")
     infeasible = [infeasible_loop(model, name, 60) for name in solvers.available()]
     for r in infeasible:
-        print(f"infeasible QPs {r['solver']:22s} step median {r['step_us_median']:9.0f} us, max {r['step_us_max']:9.0f} us, "
-              f"over 48 ms {r['over_48ms']}, hard violations {r['hard_violations']}, {r['statuses']}")
+        print(
+            f"infeasible QPs {r['solver']:22s} step median {r['step_us_median']:9.0f} us, max {r['step_us_max']:9.0f} us, "
+            f"over 48 ms {r['over_48ms']}, hard violations {r['hard_violations']}, {r['statuses']}"
+        )
     if args.out:
         write_json(args.out, {"fuzz": {"total": total, "loops": loops}, "infeasible": infeasible})
     return 0

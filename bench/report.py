@@ -39,8 +39,14 @@ def _fmt(x, spec=".2e"):
 
 def best_qp_method(rows: list[dict]) -> str | None:
     """The QP method (not the dual methods, not NMPC) with the lowest p99 step time among truthful, accurate defaults."""
-    cands = [r for r in rows if r["setting"] == "default" and r["method"] not in (PAPER, FAST, NMPC)
-             and r["truthful_rate"] == 1.0 and (_g(r["subopt_qp"], "max", 1.0) or 0) <= 1e-4]
+    cands = [
+        r
+        for r in rows
+        if r["setting"] == "default"
+        and r["method"] not in (PAPER, FAST, NMPC)
+        and r["truthful_rate"] == 1.0
+        and (_g(r["subopt_qp"], "max", 1.0) or 0) <= 1e-4
+    ]
     if not cands:
         return None
     agg: dict[str, list] = {}
@@ -104,26 +110,35 @@ def _verdict_line(method: str, rs: list[dict[str, Any]], budget_ms: float) -> st
     loss = [r["closed_loop_loss_vs_nmpc"] for r in rs if r.get("closed_loop_loss_vs_nmpc") is not None]
     failures = sum(n for r in rs for st, n in r["status_counts"].items() if st != "solved")
     cycles = sum(r["n_cycles"] for r in rs)
-    return (f"| {method} | {exact} | {100 * min(r['truthful_rate'] for r in rs):.1f} % | {_us(p99)} | "
-            f"{'yes' if p99 <= CYCLE_BUDGET_MS * 1e3 else 'no'} | {'yes' if p99 <= budget_ms * 1e3 else 'no'} | "
-            f"{'-' if not loss else f'{100 * float(np.mean(loss)):+.2f} %'} | {failures} of {cycles} | "
-            f"{sum(r.get('fallbacks') or 0 for r in rs)} |")
+    return (
+        f"| {method} | {exact} | {100 * min(r['truthful_rate'] for r in rs):.1f} % | {_us(p99)} | "
+        f"{'yes' if p99 <= CYCLE_BUDGET_MS * 1e3 else 'no'} | {'yes' if p99 <= budget_ms * 1e3 else 'no'} | "
+        f"{'-' if not loss else f'{100 * float(np.mean(loss)):+.2f} %'} | {failures} of {cycles} | "
+        f"{sum(r.get('fallbacks') or 0 for r in rs)} |"
+    )
 
 
 def _verdict(rows: list[dict[str, Any]], hdr: dict[str, Any]) -> list[str]:
     """One row per method at its default settings, over all cases and plants: the first thing to read."""
     budget = hdr["budget_ms"]
-    lines = ["## Verdict (each method at its default settings, all cases and plants)", "",
-             f"| method | exact to 1e-4 (QP) | truthful | p99 step | p99 within 48 ms | p99 within {budget:g} ms | "
-             "closed-loop loss vs NMPC | cycles not `solved` | fallbacks |",
-             "|---|---|---|---|---|---|---|---|---|"]
+    lines = [
+        "## Verdict (each method at its default settings, all cases and plants)",
+        "",
+        f"| method | exact to 1e-4 (QP) | truthful | p99 step | p99 within 48 ms | p99 within {budget:g} ms | "
+        "closed-loop loss vs NMPC | cycles not `solved` | fallbacks |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
     by_method: dict[str, list[dict[str, Any]]] = {}
     for r in (r for r in rows if r["setting"] == "default"):
         by_method.setdefault(r["method"], []).append(r)
     lines += [_verdict_line(m, rs, budget) for m, rs in sorted(by_method.items(), key=lambda kv: kv[0] == NMPC)]
-    return lines + ["", "Truthful: the share of `solved` claims backed by the exact QP (violation <= 1e-5, "
-                    "suboptimality <= 1e-4). Loss vs NMPC: the method's own closed-loop cost against NMPC's on "
-                    "the same noise. Fallbacks: soft re-solves and held inputs of the method's own closed loop.", ""]
+    return lines + [
+        "",
+        "Truthful: the share of `solved` claims backed by the exact QP (violation <= 1e-5, "
+        "suboptimality <= 1e-4). Loss vs NMPC: the method's own closed-loop cost against NMPC's on "
+        "the same noise. Fallbacks: soft re-solves and held inputs of the method's own closed loop.",
+        "",
+    ]
 
 
 def _misses(r: dict[str, Any], budget_ms: float) -> int:
@@ -148,11 +163,14 @@ def _summary_line(method: str, setting: str, rs: list[dict[str, Any]], hdr: dict
 
 def _summary_table(rows: list[dict[str, Any]], hdr: dict[str, Any]) -> list[str]:
     """Aggregate over cases and plants (shifted geometric mean of times, max of errors)."""
-    lines = ["## Summary over all cases and plants", "",
-             "| method | setting | subopt_qp med | subopt_qp max | subopt_nl med | subopt_nl max | violation max | truthful | "
-             "solve med [us] | step p99 [us] (sgm) | step max [us] | budget share | misses 48 ms | misses "
-             f"{hdr['budget_ms']:g} ms | loss vs NMPC |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    lines = [
+        "## Summary over all cases and plants",
+        "",
+        "| method | setting | subopt_qp med | subopt_qp max | subopt_nl med | subopt_nl max | violation max | truthful | "
+        "solve med [us] | step p99 [us] (sgm) | step max [us] | budget share | misses 48 ms | misses "
+        f"{hdr['budget_ms']:g} ms | loss vs NMPC |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
     groups: dict[tuple[str, str], list[dict[str, Any]]] = {}
     for r in rows:
         groups.setdefault((r["method"], r["setting"]), []).append(r)
@@ -164,9 +182,12 @@ def _plants_table(hdr: dict[str, Any]) -> list[str]:
     info = hdr.get("plant_info") or {}
     if not info:
         return []
-    lines = ["## Plants (noise-free outputs at the nominal input FM 22 mg, EVC -110 deg, SOI 320 deg)", "",
-             "| plant | what | " + " | ".join(f"{n} [{u}]" for n, u in zip(OUTPUT_NAMES, OUTPUT_UNITS)) + " |",
-             "|---|---|" + "---|" * len(OUTPUT_NAMES)]
+    lines = [
+        "## Plants (noise-free outputs at the nominal input FM 22 mg, EVC -110 deg, SOI 320 deg)",
+        "",
+        "| plant | what | " + " | ".join(f"{n} [{u}]" for n, u in zip(OUTPUT_NAMES, OUTPUT_UNITS)) + " |",
+        "|---|---|" + "---|" * len(OUTPUT_NAMES),
+    ]
     for name, d in info.items():
         z = d.get("nominal_outputs") or {}
         lines.append(f"| {name} | {d['description']} | " + " | ".join(_fmt(z.get(n), ".3g") for n in OUTPUT_NAMES) + " |")
@@ -179,22 +200,38 @@ def _realtime_section(rows: list[dict[str, Any]], hdr: dict[str, Any]) -> list[s
     comp = hdr.get("compiled") or {}
     if not rt and not comp.get("libraries"):
         return []
-    lines = ["## Real-time controllers", "",
-             "Step = `controller.step` (for RTI its feedback phase; the preparation for the next cycle is timed apart).", "",
-             "| method | case | plant | step median [us] | step p99 [us] | preparation median [us] | J_NL subopt median | p95 | max |",
-             "|---|---|---|---|---|---|---|---|---|"]
+    lines = [
+        "## Real-time controllers",
+        "",
+        "Step = `controller.step` (for RTI its feedback phase; the preparation for the next cycle is timed apart).",
+        "",
+        "| method | case | plant | step median [us] | step p99 [us] | preparation median [us] | J_NL subopt median | p95 | max |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
     for r in rt:
         sn = r["subopt_nl"]
-        lines.append(f"| {r['method']} | {r['case']} | {r['plant']} | {r['step_us']['median']:.1f} | {r['step_us']['p99']:.1f} | "
-                     f"{_g(r.get('prepare_us') or {}, 'median', 0.0):.1f} | {_fmt(_g(sn, 'median'))} | {_fmt(_g(sn, 'p95'))} | "
-                     f"{_fmt(_g(sn, 'max'))} |")
+        lines.append(
+            f"| {r['method']} | {r['case']} | {r['plant']} | {r['step_us']['median']:.1f} | {r['step_us']['p99']:.1f} | "
+            f"{_g(r.get('prepare_us') or {}, 'median', 0.0):.1f} | {_fmt(_g(sn, 'median'))} | {_fmt(_g(sn, 'p95'))} | "
+            f"{_fmt(_g(sn, 'max'))} |"
+        )
     if comp:
-        lines += ["", "Compiled code: " + (f"{comp.get('version', '')} ({comp.get('compiler', '')}), flags `{comp.get('flags', '')}`"
-                                           if comp.get("available") else str(comp.get("note") or comp.get("reason"))), ""]
+        lines += [
+            "",
+            "Compiled code: "
+            + (
+                f"{comp.get('version', '')} ({comp.get('compiler', '')}), flags `{comp.get('flags', '')}`"
+                if comp.get("available")
+                else str(comp.get("note") or comp.get("reason"))
+            ),
+            "",
+        ]
     libs = comp.get("libraries") or []
     if libs:
-        lines += ["| library | compile [s] | cached | size [bytes] | function: work memory [bytes] / instructions |",
-                  "|---|---|---|---|---|"]
+        lines += [
+            "| library | compile [s] | cached | size [bytes] | function: work memory [bytes] / instructions |",
+            "|---|---|---|---|---|",
+        ]
         for lib in libs:
             per = ", ".join(f"{n}: {f['work_bytes']} / {f['instructions']}" for n, f in lib["functions"].items())
             lines.append(f"| {lib['library']} | {lib['compile_s']:.2f} | {lib['cached']} | {lib['library_bytes']} | {per} |")
@@ -216,11 +253,12 @@ def _sqp_cross_check(out: Path, rows: list[dict[str, Any]]) -> list[str]:
             continue
         with open(path) as fh:
             cyc = list(csv.DictReader(fh))
-        bad = [(int(c["cycle"]), float(c["subopt_nl"]), c["status"]) for c in cyc
-               if not abs(float(c["subopt_nl"])) <= SQP_CROSS_CHECK]
+        bad = [(int(c["cycle"]), float(c["subopt_nl"]), c["status"]) for c in cyc if not abs(float(c["subopt_nl"])) <= SQP_CROSS_CHECK]
         named = ", ".join(f"cycle {k} ({v:+.1e}, {st})" for k, v, st in bad[:5]) + (" ..." if len(bad) > 5 else "")
-        lines.append(f"- {r['method']}, case {r['case']}, {r['plant']}: {len(cyc) - len(bad)} of {len(cyc)} cycles agree with "
-                     f"IPOPT to {SQP_CROSS_CHECK:g} in J_NL" + (f"; disagree: {named}" if bad else ""))
+        lines.append(
+            f"- {r['method']}, case {r['case']}, {r['plant']}: {len(cyc) - len(bad)} of {len(cyc)} cycles agree with "
+            f"IPOPT to {SQP_CROSS_CHECK:g} in J_NL" + (f"; disagree: {named}" if bad else "")
+        )
     if not lines:
         return []
     return ["SQP against IPOPT, cycle by cycle (positive: the SQP's J_NL is higher, negative: IPOPT's is):", "", *lines, ""]
@@ -233,9 +271,12 @@ def _multistart_text(hdr: dict[str, Any]) -> list[str]:
     n = sum(len(m["sampled_cycles"]) for m in ms)
     better = sum(m["cycles_with_a_better_start"] for m in ms)
     starts = ms[0].get("starts_per_cycle", 8)
-    return [f"NMPC local-minimum check: on {n} sampled cycles, {starts} random starts each in the increment box, "
-            f"a start beat the reference NMPC optimum on {better} cycles (largest relative gain "
-            f"{max(m['max_relative_gain'] for m in ms):.1e}).", ""]
+    return [
+        f"NMPC local-minimum check: on {n} sampled cycles, {starts} random starts each in the increment box, "
+        f"a start beat the reference NMPC optimum on {better} cycles (largest relative gain "
+        f"{max(m['max_relative_gain'] for m in ms):.1e}).",
+        "",
+    ]
 
 
 def _iterations(r: dict[str, Any]) -> str:
@@ -247,11 +288,14 @@ def _iterations(r: dict[str, Any]) -> str:
 
 def _defaults_table(rows: list[dict[str, Any]]) -> list[str]:
     """Default settings per case and plant, with the closed-loop figures."""
-    lines = ["## Default settings per case and plant", "",
-             "| case | plant | method | subopt_qp med/p95/max | subopt_nl med | first-move err p95 | iterations med/max | "
-             f"solve med [us] | step p99 [us] | RMSE IMEP | RMSE CA50 | settled | Rmax>{RMAX_LIMIT:g} measured / true | "
-             "fallbacks | loss vs NMPC |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    lines = [
+        "## Default settings per case and plant",
+        "",
+        "| case | plant | method | subopt_qp med/p95/max | subopt_nl med | first-move err p95 | iterations med/max | "
+        f"solve med [us] | step p99 [us] | RMSE IMEP | RMSE CA50 | settled | Rmax>{RMAX_LIMIT:g} measured / true | "
+        "fallbacks | loss vs NMPC |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
     for r in (r for r in rows if r["setting"] == "default"):
         sq = r["subopt_qp"]
         lines.append(
@@ -286,12 +330,16 @@ def _plots_section(out: Path, rows: list[dict[str, Any]], hdr: dict[str, Any], b
     plots.mkdir(parents=True, exist_ok=True)
     p1 = plot_accuracy_vs_speed(rows, plots / "accuracy_vs_speed.png", hdr["budget_ms"], hdr["shift_us"])
     p2 = plot_time_distributions(out, rows, plots / "time_distributions.png", hdr["budget_ms"])
-    lines = ["", "## Plots", "", f"![accuracy vs speed]({p1.relative_to(out)})", "",
-             f"![time distributions]({p2.relative_to(out)})", ""]
+    lines = ["", "## Plots", "", f"![accuracy vs speed]({p1.relative_to(out)})", "", f"![time distributions]({p2.relative_to(out)})", ""]
     for case, plant in sorted({(r["case"], r["plant"]) for r in rows}):
         name = f"case{case}-{plant}"
-        shown = [r for r in rows if (r["case"], r["plant"]) == (case, plant) and r["setting"] == "default"
-                 and r["method"] in ([PAPER, best] if best else [PAPER])]
+        shown = [
+            r
+            for r in rows
+            if (r["case"], r["plant"]) == (case, plant)
+            and r["setting"] == "default"
+            and r["method"] in ([PAPER, best] if best else [PAPER])
+        ]
         fig_paths = plot_case(out, name, _first(rows, case, plant), shown, plots)
         lines += [f"### {name}: NMPC, the paper's method and the best QP method", ""]
         lines += [f"![{p.stem}]({p.relative_to(out)})" for p in fig_paths] + [""]
@@ -324,10 +372,7 @@ def write_report(out: Path | str) -> Path:
     return path
 
 
-
-
-def _ladder_points(method: str, settings: dict[str, list[dict[str, Any]]], key: str,
-                   shift_us: float) -> list[tuple[float, float, str]]:
+def _ladder_points(method: str, settings: dict[str, list[dict[str, Any]]], key: str, shift_us: float) -> list[tuple[float, float, str]]:
     """(p99 step [us], p95 suboptimality, setting) along the method's ladder, finite points only."""
     pts = []
     for setting, rs in settings.items():
@@ -346,8 +391,10 @@ def plot_accuracy_vs_speed(rows, path: Path, budget_ms: float, shift_us: float) 
     for r in rows:
         by_method.setdefault(r["method"], {}).setdefault(r["setting"], []).append(r)
     style = method_style(list(by_method))
-    panels = (("subopt_qp", "QP suboptimality p95 (against the exact QP optimum), max over cases"),
-              ("subopt_nl", "nonlinear suboptimality p95 (against NMPC), max over cases"))
+    panels = (
+        ("subopt_qp", "QP suboptimality p95 (against the exact QP optimum), max over cases"),
+        ("subopt_nl", "nonlinear suboptimality p95 (against NMPC), max over cases"),
+    )
     for ax, (key, ylabel) in zip(axes, panels):
         for method, settings in by_method.items():
             if key == "subopt_qp" and method == NMPC:
@@ -420,6 +467,5 @@ def plot_case(out: Path, name: str, first: dict[str, Any], rows: list[dict[str, 
         if p.is_file():
             series[r["method"]] = _read_cl(p)
     limit = RMAX_LIMIT if RMAX in first["key"]["config"]["constrained_states"] else None
-    paths = plot_closed_loop(series, ref, plots / f"{name}_states.png", plots / f"{name}_inputs.png", name,
-                             rmax_limit=limit)
+    paths = plot_closed_loop(series, ref, plots / f"{name}_states.png", plots / f"{name}_inputs.png", name, rmax_limit=limit)
     return list(paths)

@@ -39,11 +39,46 @@ from hcci_mpc.exceptions import DataFileError
 from hcci_mpc.io import atomic_write_text, write_json
 
 ROW_FIELDS = [
-    "case", "plant", "method", "setting", "cycle",
-    "IMEP", "CA50", "Pmax", "Rmax", "torque", "lambda", "FM_prev", "EVC_prev", "SOI_prev", "IMEP_ref", "CA50_ref",
-    "dFM", "dEVC", "dSOI", "J_NL", "J_NL_star", "J_QP", "J_QP_star", "subopt_qp", "subopt_nl", "lin_loss",
-    "solver_inexactness", "violation", "nl_violation", "first_move_err_FM", "first_move_err_EVC", "first_move_err_SOI",
-    "status", "truthful", "iterations", "solve_us", "step_us", "prepare_us", "kernel_us", "exact_status",
+    "case",
+    "plant",
+    "method",
+    "setting",
+    "cycle",
+    "IMEP",
+    "CA50",
+    "Pmax",
+    "Rmax",
+    "torque",
+    "lambda",
+    "FM_prev",
+    "EVC_prev",
+    "SOI_prev",
+    "IMEP_ref",
+    "CA50_ref",
+    "dFM",
+    "dEVC",
+    "dSOI",
+    "J_NL",
+    "J_NL_star",
+    "J_QP",
+    "J_QP_star",
+    "subopt_qp",
+    "subopt_nl",
+    "lin_loss",
+    "solver_inexactness",
+    "violation",
+    "nl_violation",
+    "first_move_err_FM",
+    "first_move_err_EVC",
+    "first_move_err_SOI",
+    "status",
+    "truthful",
+    "iterations",
+    "solve_us",
+    "step_us",
+    "prepare_us",
+    "kernel_us",
+    "exact_status",
     "key_hash",  # the group's settings key (its full text is in the group's summary row, "key")
 ]
 
@@ -95,20 +130,25 @@ def summarize(rows: list[dict], budget_ms: float) -> dict:
     first = rows[0]
     ts = time_stats(step)
     return {
-        "case": int(first["case"]), "plant": first["plant"], "method": first["method"], "setting": first["setting"],
+        "case": int(first["case"]),
+        "plant": first["plant"],
+        "method": first["method"],
+        "setting": first["setting"],
         "n_cycles": len(rows),
-        "subopt_qp": stats(col("subopt_qp")), "subopt_nl": stats(col("subopt_nl")),
-        "lin_loss": stats(col("lin_loss")), "solver_inexactness": stats(col("solver_inexactness")),
+        "subopt_qp": stats(col("subopt_qp")),
+        "subopt_nl": stats(col("subopt_nl")),
+        "lin_loss": stats(col("lin_loss")),
+        "solver_inexactness": stats(col("solver_inexactness")),
         "first_move_err": stats([max(r["first_move_err_FM"], r["first_move_err_EVC"], r["first_move_err_SOI"]) for r in rows]),
         "violation_max": stats(col("violation"))["max"],
         "nl_violation_max": stats(col("nl_violation"))["max"],
         "truthful_rate": float(np.mean(col("truthful"))),
         "iterations": stats(col("iterations")),
-        "solve_us": time_stats(solve), "step_us": ts,
+        "solve_us": time_stats(solve),
+        "step_us": ts,
         "prepare_us": time_stats(np.array([r.get("prepare_us", 0.0) for r in rows], dtype=float)),
         "budget_share": ts["p99"] / (CYCLE_BUDGET_MS * 1e3),
-        "deadline_misses": {"48ms": int(np.sum(step > CYCLE_BUDGET_MS * 1e3)),
-                            f"{budget_ms:g}ms": int(np.sum(step > budget_ms * 1e3))},
+        "deadline_misses": {"48ms": int(np.sum(step > CYCLE_BUDGET_MS * 1e3)), f"{budget_ms:g}ms": int(np.sum(step > budget_ms * 1e3))},
         "status_counts": status_counts,
         "kernel_us": kernel,
         "solve_ratio": float(np.median(solve)) / kernel if kernel > 0 else None,
@@ -129,10 +169,17 @@ def load_summary(out: Path) -> dict:
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise DataFileError(f"{p} is not a bench summary (not valid JSON: {exc})") from None
     rows = doc.get("rows") if isinstance(doc, dict) else None
-    if not (isinstance(doc, dict) and isinstance(doc.get("header"), dict) and isinstance(rows, list) and rows
-            and all(isinstance(r, dict) and all(k in r for k in SUMMARY_ROW_KEYS) for r in rows)):
-        raise DataFileError(f"{p} is not an hcci-mpc bench summary with rows (need 'header' and 'rows' with "
-                            f"{', '.join(SUMMARY_ROW_KEYS)}); rerun 'hcci-mpc bench --out {out}'")
+    if not (
+        isinstance(doc, dict)
+        and isinstance(doc.get("header"), dict)
+        and isinstance(rows, list)
+        and rows
+        and all(isinstance(r, dict) and all(k in r for k in SUMMARY_ROW_KEYS) for r in rows)
+    ):
+        raise DataFileError(
+            f"{p} is not an hcci-mpc bench summary with rows (need 'header' and 'rows' with "
+            f"{', '.join(SUMMARY_ROW_KEYS)}); rerun 'hcci-mpc bench --out {out}'"
+        )
     return doc
 
 
@@ -148,8 +195,14 @@ def assemble(out: Path, header: dict, groups: list[Path]) -> dict:
     for name in ("cycles", "seed", "budget_ms"):
         values = sorted({k[name] for k in keys})
         header[name] = values[0] if len(values) == 1 else values
-    header.update({"cases": sorted({k["case"] for k in keys}), "plants": sorted({k["plant"] for k in keys}),
-                   "methods": sorted({k["method"] for k in keys}), "model_sha256": sorted({k["model_sha256"] for k in keys})})
+    header.update(
+        {
+            "cases": sorted({k["case"] for k in keys}),
+            "plants": sorted({k["plant"] for k in keys}),
+            "methods": sorted({k["method"] for k in keys}),
+            "model_sha256": sorted({k["model_sha256"] for k in keys}),
+        }
+    )
     summary = {"header": header, "rows": rows}
     write_json(Path(out) / "summary.json", summary)
     flat = [_flatten(r) for r in rows]

@@ -49,8 +49,14 @@ from .store import digest, locked
 
 def group_key(ctx: RunContext, key: GroupKey, settings: dict[str, Any], st: BenchSettings) -> dict[str, Any]:
     """Every setting a group's rows and summary depend on (the reference's key included)."""
-    return {**reference_key(ctx, key.case, key.plant, st), "method": key.method, "setting": key.setting,
-            "settings": settings, "budget_ms": st.budget_ms, "closed_loop": st.closed_loop}
+    return {
+        **reference_key(ctx, key.case, key.plant, st),
+        "method": key.method,
+        "setting": key.setting,
+        "settings": settings,
+        "budget_ms": st.budget_ms,
+        "closed_loop": st.closed_loop,
+    }
 
 
 def run_group(model: ELM, key: GroupKey, settings: dict[str, Any], ref: dict[str, np.ndarray]) -> list[dict[str, Any]]:
@@ -76,14 +82,13 @@ def run_group(model: ELM, key: GroupKey, settings: dict[str, Any], ref: dict[str
     return rows
 
 
-def own_closed_loop(model: ELM, key: GroupKey, ref: dict[str, np.ndarray], st: BenchSettings,
-                    out: Path, name: str) -> dict[str, Any]:
+def own_closed_loop(model: ELM, key: GroupKey, ref: dict[str, np.ndarray], st: BenchSettings, out: Path, name: str) -> dict[str, Any]:
     """The method's own closed loop (default setting) on the same noise sequence, scored against NMPC's."""
     case = get_case(key.case)
     cfg = bench_config(key.case)
     if key.method == M.NMPC:  # NMPC's own loop is the reference loop
         z, u, r = ref["z_cl"], ref["u_cl"], ref["ref"]
-        z_true = ref["z_true_cl"] if "z_true_cl" in ref else None
+        z_true = ref.get("z_true_cl")
         fallbacks = int(ref["cl_fallbacks"]) if "cl_fallbacks" in ref else 0
         counters = {k: int(ref[f"cl_{k}"]) for k in ("rejected", "overruns") if f"cl_{k}" in ref}
     else:
@@ -95,8 +100,7 @@ def own_closed_loop(model: ELM, key: GroupKey, ref: dict[str, np.ndarray], st: B
         write_run(out / "closed_loop", name, res, {"case": key.case, "plant": key.plant, "method": key.method})
     m = closed_loop_metrics(z, u, r, cfg, stepwise=case.stepwise, z_true=z_true)
     J, J_ref = m["closed_loop_cost"], float(ref["cl_cost"])
-    return {**{k: m.get(k) for k in bench_keys()}, "closed_loop_loss_vs_nmpc": (J - J_ref) / J_ref, "fallbacks": int(fallbacks),
-            **counters}
+    return {**{k: m.get(k) for k in bench_keys()}, "closed_loop_loss_vs_nmpc": (J - J_ref) / J_ref, "fallbacks": int(fallbacks), **counters}
 
 
 def plan(st: BenchSettings) -> list[tuple[GroupKey, dict[str, Any]]]:
@@ -110,8 +114,16 @@ def plan(st: BenchSettings) -> list[tuple[GroupKey, dict[str, Any]]]:
     return out
 
 
-def _run_group_files(model: ELM, ctx: RunContext, key: GroupKey, settings: dict[str, Any], st: BenchSettings,
-                     out: Path, refs: dict[Path, dict[str, np.ndarray]], bar: Progress) -> Path:
+def _run_group_files(
+    model: ELM,
+    ctx: RunContext,
+    key: GroupKey,
+    settings: dict[str, Any],
+    st: BenchSettings,
+    out: Path,
+    refs: dict[Path, dict[str, np.ndarray]],
+    bar: Progress,
+) -> Path:
     """The group's summary file, computed unless a file of the same key exists (resume)."""
     gkey = group_key(ctx, key, settings, st)
     name = f"{group_name(key.case, key.plant, key.method, key.setting)}-{digest(gkey)}"
@@ -159,8 +171,7 @@ def run_bench(model: ELM, out: Path, st: BenchSettings, quiet: bool = False) -> 
             bar.tick()
         bar.show("done")
         bar.close()
-        multistarts = sorted({reference_path(out, ctx, k.case, k.plant, st).with_suffix(".multistart.json")
-                              for k, _ in todo})
+        multistarts = sorted({reference_path(out, ctx, k.case, k.plant, st).with_suffix(".multistart.json") for k, _ in todo})
         hdr["multistart"] = [json.loads(p.read_text()) for p in multistarts if p.exists()]
         hdr["plant_info"] = plant_info(model, sorted({k.plant for k, _ in todo}))
         hdr["compiled"] = compiled_info(ahead)

@@ -41,6 +41,7 @@ def _slowed(fn: Callable[..., Any], factor: float) -> Callable[..., Any]:
                 pass
             sol.solve_time *= factor
         return sol
+
     return slow
 
 
@@ -49,6 +50,7 @@ def _slowed_session(cls: Callable[..., Any], factor: float) -> Callable[..., Any
         inner = cls(**settings)
         inner.solve = _slowed(inner.solve, factor)
         return inner
+
     return make
 
 
@@ -60,7 +62,10 @@ def from_environment() -> Iterator[dict[str, float]]:
     with contextlib.ExitStack() as stack:
         for name, factor in factors.items():
             b = solvers.get(name)
-            slowed = dataclasses.replace(b, solve_fn=_slowed(b.solve_fn, factor),
-                                         session_cls=None if b.session_cls is None else _slowed_session(b.session_cls, factor))
+            slowed = dataclasses.replace(
+                b,
+                solve_fn=_slowed(b.solve_fn, factor),
+                session_cls=None if b.session_cls is None else _slowed_session(b.session_cls, factor),
+            )
             stack.enter_context(reg.swapped(name, slowed))
         yield factors

@@ -70,8 +70,9 @@ def locked(out: Path) -> Iterator[None]:
             except (OSError, ValueError):
                 pid = 0
             if pid and pid != os.getpid() and _alive(pid):
-                raise OutputBusyError(f"{out} is being written by another hcci-mpc process (pid {pid}); "
-                                      f"wait for it, or choose another --out") from None
+                raise OutputBusyError(
+                    f"{out} is being written by another hcci-mpc process (pid {pid}); wait for it, or choose another --out"
+                ) from None
             path.unlink(missing_ok=True)  # stale: its writer is gone
             continue
         with os.fdopen(fd, "w") as fh:

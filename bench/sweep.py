@@ -60,8 +60,12 @@ class Task:
     cycles: int
 
     def key(self, code: str, model_sha256: str) -> dict[str, Any]:
-        return {**asdict(self), "code": code, "model_sha256": model_sha256,
-                "config": get_case(self.case).config(disturbance=self.disturbance).to_dict()}
+        return {
+            **asdict(self),
+            "code": code,
+            "model_sha256": model_sha256,
+            "config": get_case(self.case).config(disturbance=self.disturbance).to_dict(),
+        }
 
 
 @lru_cache(maxsize=1)
@@ -82,12 +86,12 @@ def run_task(task: Task) -> dict[str, Any]:
     return {**asdict(task), **{k: m.get(k) for k in metrics()}}
 
 
-def plan(seeds: int, cases: tuple[int, ...], plants: tuple[str, ...], methods: tuple[str, ...],
-         disturbances: tuple[str, ...], cycles: int) -> list[Task]:
+def plan(
+    seeds: int, cases: tuple[int, ...], plants: tuple[str, ...], methods: tuple[str, ...], disturbances: tuple[str, ...], cycles: int
+) -> list[Task]:
     """Every task, NMPC's reference loops included (once per seed, case, plant and disturbance)."""
     names = list(dict.fromkeys([*methods, M.NMPC]))
-    return [Task(s, c, p, m, d, cycles) for s in range(seeds) for c in cases for p in plants for m in names
-            for d in disturbances]
+    return [Task(s, c, p, m, d, cycles) for s in range(seeds) for c in cases for p in plants for m in names for d in disturbances]
 
 
 def _execute(todo: list[Task], workers: int, scheduler: str | None) -> Iterator[tuple[Task, dict[str, Any]]]:
@@ -100,8 +104,7 @@ def _execute(todo: list[Task], workers: int, scheduler: str | None) -> Iterator[
         return
     from distributed import Client, LocalCluster, as_completed
 
-    cluster = None if scheduler else LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
-                                                 dashboard_address=None)
+    cluster = None if scheduler else LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None)
     with Client(scheduler or cluster) as client:
         futures = {client.submit(run_task, t, pure=False): t for t in todo}
         for fut in as_completed(futures):
@@ -110,8 +113,9 @@ def _execute(todo: list[Task], workers: int, scheduler: str | None) -> Iterator[
         cluster.close()
 
 
-def run_sweep(out: Path, tasks: list[Task], workers: int = 2, scheduler: str | None = None,
-              progress: Callable[[int, int], None] | None = None) -> dict[str, Any]:
+def run_sweep(
+    out: Path, tasks: list[Task], workers: int = 2, scheduler: str | None = None, progress: Callable[[int, int], None] | None = None
+) -> dict[str, Any]:
     """Run (or resume) the tasks into ``out``; returns the summary of exactly these tasks."""
     from .environment import commit
 
@@ -125,10 +129,19 @@ def run_sweep(out: Path, tasks: list[Task], workers: int = 2, scheduler: str | N
             if progress:
                 progress(i, len(todo))
         rows = [json.loads(path[t].read_text()) for t in tasks]
-        summary = {"header": {"kind": "sweep", "code": code, "model_sha256": model_sha, "tasks": len(tasks),
-                              "workers": workers, "scheduler": scheduler,
-                              "timing": "not measured: the workers share the machine (the bench measures time)"},
-                   "rows": rows, "aggregate": aggregate(rows)}
+        summary = {
+            "header": {
+                "kind": "sweep",
+                "code": code,
+                "model_sha256": model_sha,
+                "tasks": len(tasks),
+                "workers": workers,
+                "scheduler": scheduler,
+                "timing": "not measured: the workers share the machine (the bench measures time)",
+            },
+            "rows": rows,
+            "aggregate": aggregate(rows),
+        }
         write_json(out / "summary.json", summary)
         return summary
 
@@ -161,6 +174,7 @@ def aggregate(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
     groups: dict[tuple[Any, ...], list[dict[str, Any]]] = {}
     for r in with_loss_vs_nmpc(rows):
         groups.setdefault((r["case"], r["plant"], r["method"], r["disturbance"]), []).append(r)
-    return [{"case": c, "plant": p, "method": m, "disturbance": d,
-             **{k: ci95([r.get(k) for r in rs]) for k in summary_metrics()}}
-            for (c, p, m, d), rs in sorted(groups.items())]
+    return [
+        {"case": c, "plant": p, "method": m, "disturbance": d, **{k: ci95([r.get(k) for r in rs]) for k in summary_metrics()}}
+        for (c, p, m, d), rs in sorted(groups.items())
+    ]

@@ -14,13 +14,16 @@ from hcci_mpc.io import atomic_write_text  # noqa: E402
 from hcci_mpc.sim.metrics import labels, sweep_keys  # noqa: E402
 from hcci_mpc.sim.plots import method_style  # noqa: E402
 
-SHOWN = (("closed_loop_loss_vs_nmpc", "closed-loop loss vs NMPC", 100.0, "%"),
-         ("rmse_imep", "RMSE IMEP", 1.0, "bar"), ("rmse_ca50", "RMSE CA50", 1.0, "deg"),
-         ("tail_err_imep", "IMEP error, last 30 cycles of each step", 1.0, "bar"),
-         ("tail_err_ca50", "CA50 error, last 30 cycles of each step", 1.0, "deg"),
-         ("rmax_share_true", "true Rmax above the limit", 100.0, "% of cycles"),
-         ("rmax_window_share_true", "20-cycle windows above the limit", 100.0, "%"),
-         ("fallbacks", "fallbacks", 1.0, "cycles"))
+SHOWN = (
+    ("closed_loop_loss_vs_nmpc", "closed-loop loss vs NMPC", 100.0, "%"),
+    ("rmse_imep", "RMSE IMEP", 1.0, "bar"),
+    ("rmse_ca50", "RMSE CA50", 1.0, "deg"),
+    ("tail_err_imep", "IMEP error, last 30 cycles of each step", 1.0, "bar"),
+    ("tail_err_ca50", "CA50 error, last 30 cycles of each step", 1.0, "deg"),
+    ("rmax_share_true", "true Rmax above the limit", 100.0, "% of cycles"),
+    ("rmax_window_share_true", "20-cycle windows above the limit", 100.0, "%"),
+    ("fallbacks", "fallbacks", 1.0, "cycles"),
+)
 
 
 def shown() -> tuple[tuple[str, str, float, str], ...]:
@@ -50,12 +53,10 @@ def _holds(a: dict[str, Any]) -> str:
 def _table(agg: list[dict[str, Any]]) -> list[str]:
     columns = shown()
     head = " | ".join(f"{label} [{unit}]" for _, label, _, unit in columns)
-    lines = [f"| case | plant | method | disturbance | n | holds Rmax | {head} |",
-             "|---|---|---|---|---|---|" + "---|" * len(columns)]
+    lines = [f"| case | plant | method | disturbance | n | holds Rmax | {head} |", "|---|---|---|---|---|---|" + "---|" * len(columns)]
     for a in agg:
         cells = " | ".join(_cell(a.get(k) or {}, scale) for k, _, scale, _ in columns)
-        lines.append(f"| {a['case']} | {a['plant']} | {a['method']} | {a['disturbance']} | "
-                     f"{a['rmse_imep']['n']} | {_holds(a)} | {cells} |")
+        lines.append(f"| {a['case']} | {a['plant']} | {a['method']} | {a['disturbance']} | {a['rmse_imep']['n']} | {_holds(a)} | {cells} |")
     return lines
 
 
@@ -66,8 +67,10 @@ def _box(rows: list[dict[str, Any]], metric: str, label: str, scale: float, path
     style = method_style(sorted({k[0] for k in keys}))
     fig, axes = plt.subplots(1, len(plants), figsize=(5 * len(plants), 0.4 * len(keys) + 2), squeeze=False)
     for ax, plant in zip(axes[0], plants):
-        data = [[scale * r[metric] for r in rows if (r["method"], r["disturbance"]) == k and r["plant"] == plant
-                 and r.get(metric) is not None] for k in keys]
+        data = [
+            [scale * r[metric] for r in rows if (r["method"], r["disturbance"]) == k and r["plant"] == plant and r.get(metric) is not None]
+            for k in keys
+        ]
         parts = ax.boxplot([d or [float("nan")] for d in data], orientation="horizontal", patch_artist=True)
         for patch, k in zip(parts["boxes"], keys):
             patch.set_facecolor(style[k[0]]["color"])
@@ -89,14 +92,21 @@ def write_sweep_report(out: Path, summary: dict[str, Any]) -> Path:
     hdr = summary["header"]
     plots = out / "plots"
     plots.mkdir(parents=True, exist_ok=True)
-    lines = ["# hcci-mpc sweep report", "",
-             f"Code `{hdr['code']}`; {hdr['tasks']} closed loops; {hdr['timing']}.", "",
-             "Each cell: mean [95 % t-interval of the mean] across seeds. Holds Rmax (case 2): the true Rmax above "
-             f"the limit on at most {100 * HOLDS[0]:g} % of cycles and {100 * HOLDS[1]:g} % of 20-cycle windows.", "",
-             *_table(summary["aggregate"]), "", "## Plots", ""]
+    lines = [
+        "# hcci-mpc sweep report",
+        "",
+        f"Code `{hdr['code']}`; {hdr['tasks']} closed loops; {hdr['timing']}.",
+        "",
+        "Each cell: mean [95 % t-interval of the mean] across seeds. Holds Rmax (case 2): the true Rmax above "
+        f"the limit on at most {100 * HOLDS[0]:g} % of cycles and {100 * HOLDS[1]:g} % of 20-cycle windows.",
+        "",
+        *_table(summary["aggregate"]),
+        "",
+        "## Plots",
+        "",
+    ]
     for metric, label, scale, unit in (SHOWN[0], SHOWN[5]):
-        p = _box([r for r in rows if r.get(metric) is not None], metric, f"{label} [{unit}]", scale,
-                 plots / f"sweep_{metric}.png")
+        p = _box([r for r in rows if r.get(metric) is not None], metric, f"{label} [{unit}]", scale, plots / f"sweep_{metric}.png")
         lines += [f"![{label}]({p.relative_to(out)})", ""]
     path = out / "report.md"
     atomic_write_text(path, "\n".join(lines) + "\n")

@@ -81,15 +81,16 @@ class Library:
     cached: bool
     handle: ctypes.CDLL = field(repr=False)
 
-    def function(self, name: str, inputs: dict[str, np.ndarray] | None = None,
-                 outputs: dict[str, np.ndarray] | None = None) -> CFunction:
+    def function(self, name: str, inputs: dict[str, np.ndarray] | None = None, outputs: dict[str, np.ndarray] | None = None) -> CFunction:
         """``name`` bound to buffers; ``inputs``/``outputs`` by argument name share buffers given by the caller."""
         return CFunction(self, name, inputs, outputs)
 
     def footprint(self) -> dict[str, Any]:
         """Static work memory [bytes] and instruction count of each function, and the library's size."""
-        per = {name: {"work_bytes": 8 * int(f.sz_w()) + 8 * int(f.sz_iw()), "instructions": int(f.n_instructions())}
-               for name, f in self.functions.items()}
+        per = {
+            name: {"work_bytes": 8 * int(f.sz_w()) + 8 * int(f.sz_iw()), "instructions": int(f.n_instructions())}
+            for name, f in self.functions.items()
+        }
         return {"library_bytes": self.path.stat().st_size, "functions": per}
 
     def describe(self) -> dict[str, Any]:
@@ -118,8 +119,9 @@ def build_library(name: str, functions: list[Any], extra_c: str = "") -> Library
     t0, cached = time.perf_counter(), lib_path.exists()
     if not cached:
         _compile(compiler()[0], source, lib_path)
-    return Library(lib_path, {f.name(): f for f in functions}, 0.0 if cached else time.perf_counter() - t0, cached,
-                   ctypes.CDLL(str(lib_path)))
+    return Library(
+        lib_path, {f.name(): f for f in functions}, 0.0 if cached else time.perf_counter() - t0, cached, ctypes.CDLL(str(lib_path))
+    )
 
 
 def compile_ahead(specs: list[tuple[str, list[Any], str]], jobs: int | None = None) -> dict[str, Any]:
@@ -167,15 +169,18 @@ class CFunction:
     """One generated function bound to buffers allocated once: ``inputs[i]``, ``outputs[i]`` (numpy,
     column-major data of each CasADi argument, dense). ``__call__`` runs it on them; returns 0 on success."""
 
-    def __init__(self, lib: Library, name: str, inputs: dict[str, np.ndarray] | None = None,
-                 outputs: dict[str, np.ndarray] | None = None) -> None:
+    def __init__(
+        self, lib: Library, name: str, inputs: dict[str, np.ndarray] | None = None, outputs: dict[str, np.ndarray] | None = None
+    ) -> None:
         f = lib.functions[name]
         self.name = name
         given_in, given_out = inputs or {}, outputs or {}
-        self.inputs = [_buffer(given_in.get(f.name_in(i)), f.size1_in(i) * f.size2_in(i), f"{name}.{f.name_in(i)}")
-                       for i in range(f.n_in())]
-        self.outputs = [_buffer(given_out.get(f.name_out(i)), f.size1_out(i) * f.size2_out(i), f"{name}.{f.name_out(i)}")
-                        for i in range(f.n_out())]
+        self.inputs = [
+            _buffer(given_in.get(f.name_in(i)), f.size1_in(i) * f.size2_in(i), f"{name}.{f.name_in(i)}") for i in range(f.n_in())
+        ]
+        self.outputs = [
+            _buffer(given_out.get(f.name_out(i)), f.size1_out(i) * f.size2_out(i), f"{name}.{f.name_out(i)}") for i in range(f.n_out())
+        ]
         self.input = {f.name_in(i): b for i, b in enumerate(self.inputs)}
         self.output = {f.name_out(i): b for i, b in enumerate(self.outputs)}
         for i in range(f.n_in()):
@@ -199,5 +204,14 @@ class CFunction:
         return int(self._fn(*self._args))
 
 
-__all__ = ["CFunction", "CompilerUnavailable", "Library", "build_library", "cache_dir", "compile_ahead", "compiler",
-           "compiler_status", "generate"]
+__all__ = [
+    "CFunction",
+    "CompilerUnavailable",
+    "Library",
+    "build_library",
+    "cache_dir",
+    "compile_ahead",
+    "compiler",
+    "compiler_status",
+    "generate",
+]

@@ -59,25 +59,11 @@ class QP:
     n_stages_du: int = 1  # control horizon Nu, for shifting x
 
     def __post_init__(self) -> None:
-        n = self.q.shape[0] if np.ndim(self.q) == 1 else -1
-        if n < 1:
-            raise ShapeError(f"QP.q must be a 1-D array, got shape {np.shape(self.q)}")
-        if np.shape(self.P) != (n, n):
-            raise ShapeError(f"QP.P must have shape ({n}, {n}), got {np.shape(self.P)}")
-        if np.ndim(self.G) != 2 or self.G.shape[1] != n:
-            raise ShapeError(f"QP.G must have shape (m, {n}), got {np.shape(self.G)}")
-        m = self.G.shape[0]
-        if np.shape(self.h) != (m,):
-            raise ShapeError(f"QP.h must have shape ({m},), got {np.shape(self.h)}")
+        n, m = self._check_shapes()
         # one cheap test on the fast path (a NaN or inf anywhere makes the sum non-finite)
         total = self.P.sum() + self.q.sum() + self.G.sum() + self.h.sum() + self.const
         if not math.isfinite(total):
-            for name in ("P", "q", "G", "h"):
-                if not np.isfinite(getattr(self, name)).all():
-                    raise InputRangeError(f"QP.{name} contains NaN or inf")
-            if not math.isfinite(self.const):
-                raise InputRangeError("QP.const must be finite")
-            raise InputRangeError("QP data too large: its sum overflows")
+            self._explain_non_finite()
         if np.abs(self.P - self.P.T).max() > 1e-9 * max(1.0, np.abs(self.P).max()):
             raise InputRangeError("QP.P must be symmetric")
         try:  # strictly convex: P positive definite (a Cholesky factorization exists)
@@ -90,6 +76,28 @@ class QP:
             object.__setattr__(self, "n_du", n)
         elif not (1 <= self.n_du <= n):
             raise ShapeError(f"QP.n_du must be in [1, {n}], got {self.n_du}")
+
+    def _check_shapes(self) -> tuple[int, int]:
+        """(n, m) once P, q, G and h have consistent shapes."""
+        n = self.q.shape[0] if np.ndim(self.q) == 1 else -1
+        if n < 1:
+            raise ShapeError(f"QP.q must be a 1-D array, got shape {np.shape(self.q)}")
+        if np.shape(self.P) != (n, n):
+            raise ShapeError(f"QP.P must have shape ({n}, {n}), got {np.shape(self.P)}")
+        if np.ndim(self.G) != 2 or self.G.shape[1] != n:
+            raise ShapeError(f"QP.G must have shape (m, {n}), got {np.shape(self.G)}")
+        m = self.G.shape[0]
+        if np.shape(self.h) != (m,):
+            raise ShapeError(f"QP.h must have shape ({m},), got {np.shape(self.h)}")
+        return n, m
+
+    def _explain_non_finite(self) -> None:
+        for name in ("P", "q", "G", "h"):
+            if not np.isfinite(getattr(self, name)).all():
+                raise InputRangeError(f"QP.{name} contains NaN or inf")
+        if not math.isfinite(self.const):
+            raise InputRangeError("QP.const must be finite")
+        raise InputRangeError("QP data too large: its sum overflows")
 
     @property
     def n(self) -> int:

@@ -30,8 +30,7 @@ class UnknownNameError(HcciMpcError, KeyError):
 class Registry(Generic[T]):
     """An ordered name -> entry map; ``loader`` fills it on first use (for optional imports)."""
 
-    def __init__(self, kind: str, modules: tuple[str, ...] = (),
-                 error: type[UnknownNameError] = UnknownNameError) -> None:
+    def __init__(self, kind: str, modules: tuple[str, ...] = (), error: type[UnknownNameError] = UnknownNameError) -> None:
         self.kind = kind
         self._entries: dict[Hashable, T] = {}
         self._modules = modules  # extension modules, each with register(registry); loaded on first lookup

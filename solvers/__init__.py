@@ -59,6 +59,20 @@ def solve(qp: QP, solver: str, *, warm_start: WarmStart | None = None, **setting
 
 
 __all__ = [
-    "Backend", "Solution", "WarmStart", "SolverNotFound", "Ladder", "EXACT", "available", "get", "registry", "solve",
-    "exact_solve", "SOLVED", "MAX_ITER", "INFEASIBLE", "ERROR", "STATUSES",
+    "Backend",
+    "Solution",
+    "WarmStart",
+    "SolverNotFound",
+    "Ladder",
+    "EXACT",
+    "available",
+    "get",
+    "registry",
+    "solve",
+    "exact_solve",
+    "SOLVED",
+    "MAX_ITER",
+    "INFEASIBLE",
+    "ERROR",
+    "STATUSES",
 ]

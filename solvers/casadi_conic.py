@@ -94,9 +94,7 @@ class ConicSession:
     def _build(self, qp: QP) -> None:
         import casadi as ca
 
-        self.S = ca.conic(
-            "S", self.plugin, {"h": ca.Sparsity.dense(qp.n, qp.n), "a": ca.Sparsity.dense(qp.m, qp.n)}, self.options
-        )
+        self.S = ca.conic("S", self.plugin, {"h": ca.Sparsity.dense(qp.n, qp.n), "a": ca.Sparsity.dense(qp.m, qp.n)}, self.options)
         self.shape = (qp.n, qp.m)
         self.lba = np.full(qp.m, -np.inf)
         self.first_call = True
@@ -125,8 +123,16 @@ class ConicSession:
         y = np.maximum(np.array(out["lam_a"]).ravel(), 0.0)
         it = stats.get("iter_count", stats.get("n_iter", 0))
         tol = 1e-6 if self.plugin == "daqp" else 1e-9 * max(1.0, float(np.max(np.abs(qp.h))))  # active-set: exact
-        return Solution(x if status == SOLVED else None, status, iterations=max(int(it or 0), 0), solve_time=dt, y=y,
-                        primal_tol=tol, message="" if status == SOLVED else text, extras={"status_text": text})
+        return Solution(
+            x if status == SOLVED else None,
+            status,
+            iterations=max(int(it or 0), 0),
+            solve_time=dt,
+            y=y,
+            primal_tol=tol,
+            message="" if status == SOLVED else text,
+            extras={"status_text": text},
+        )
 
 
 def make_solve(plugin: str) -> Callable[..., Solution]:
@@ -140,6 +146,13 @@ def make_solve(plugin: str) -> Callable[..., Solution]:
 def register(reg: Registry[Backend]) -> None:
     """One backend per CasADi conic plugin present here, named ``casadi-<plugin>``."""
     for p in available():
-        reg.register(f"casadi-{p}", Backend(f"casadi-{p}", make_solve(p), partial(ConicSession, p),
-                                            distributions=("casadi",),
-                                            description=f"CasADi conic plugin {p}" + (" (hot start)" if p == "qpoases" else "")))
+        reg.register(
+            f"casadi-{p}",
+            Backend(
+                f"casadi-{p}",
+                make_solve(p),
+                partial(ConicSession, p),
+                distributions=("casadi",),
+                description=f"CasADi conic plugin {p}" + (" (hot start)" if p == "qpoases" else ""),
+            ),
+        )

@@ -101,8 +101,13 @@ def _symbolic(n: int, m: int, prefix: str) -> list[Any]:
     y = ca.fmax(y0, 0) / D
     x = -Pinv_q - ca.mtimes(Bs, y)
     g = ca.mtimes(Gst.T, x) - hs
-    setup = ca.Function(f"{prefix}_fast_setup", [P, Gt, q, h, y0], [Gst, hs, Bs, Pinv_q, D, invL, y, g, x],
-                        ["P", "Gt", "q", "h", "y0"], ["Gst", "hs", "Bs", "Pq", "D", "invL", "y", "g", "x"])
+    setup = ca.Function(
+        f"{prefix}_fast_setup",
+        [P, Gt, q, h, y0],
+        [Gst, hs, Bs, Pinv_q, D, invL, y, g, x],
+        ["P", "Gt", "q", "h", "y0"],
+        ["Gst", "hs", "Bs", "Pq", "D", "invL", "y", "g", "x"],
+    )
     return [setup, *_fast_kernels(ca, n, m, prefix), *_paper_functions(ca, n, m, prefix, P, Gt, q, h)]
 
 
@@ -126,9 +131,12 @@ def _fast_kernels(ca: Any, n: int, m: int, prefix: str) -> list[Any]:
     g_new = ca.mtimes(Gst.T, x_new) - hs
     restart = ca.dot(y_new - w, y_new - y) < 0
     th_next = 0.5 * (ca.sqrt(theta**4 + 4.0 * theta**2) - theta**2)
-    it = ca.Function(f"{prefix}_fast_iter", [y, y_prev, g, g_prev, theta, theta_prev, Gst, hs, Bs, Pq, par],
-                     [y_new, g_new, x_new, ca.if_else(restart, 1.0, th_next), ca.if_else(restart, 1.0, theta), restart],
-                     {"cse": True})
+    it = ca.Function(
+        f"{prefix}_fast_iter",
+        [y, y_prev, g, g_prev, theta, theta_prev, Gst, hs, Bs, Pq, par],
+        [y_new, g_new, x_new, ca.if_else(restart, 1.0, th_next), ca.if_else(restart, 1.0, theta), restart],
+        {"cse": True},
+    )
     x, D, q, eps = ca.SX.sym("x", n), ca.SX.sym("D", m), ca.SX.sym("q", n), ca.SX.sym("eps", 2)
     J = 0.5 * ca.dot(q, x) - 0.5 * ca.dot(y, g + hs)
     conv = ca.logic_and(ca.mmax(g / D) <= eps[0], ca.fabs(ca.dot(y, g)) <= eps[1] * ca.fmax(1.0, ca.fabs(J)))
@@ -140,11 +148,19 @@ def _paper_functions(ca: Any, n: int, m: int, prefix: str, P: Any, Gt: Any, q: A
     Wet, Ww = rhs[:, :m], rhs[:, m]  # W1^-1 E', W1^-1 W2
     Lam1, Lam2 = -ca.mtimes(Gt.T, Wet), -h - ca.mtimes(Gt.T, Ww)
     step = 1.0 / _trace_bound(ca, ca.mtimes(Wet, Gt.T))
-    setup = ca.Function(f"{prefix}_paper_setup", [P, Gt, q, h], [Lam1, Lam2, Wet, Ww, step],
-                        ["P", "Gt", "q", "h"], ["Lam1", "Lam2", "Wet", "Ww", "step"])
-    lam, L1, L2, We, Wv, hh, qq, par = (ca.MX.sym("lam", m), ca.MX.sym("Lam1", m, m), ca.MX.sym("Lam2", m),
-                                        ca.MX.sym("Wet", n, m), ca.MX.sym("Ww", n), ca.MX.sym("h", m), ca.MX.sym("q", n),
-                                        ca.MX.sym("par", 5))
+    setup = ca.Function(
+        f"{prefix}_paper_setup", [P, Gt, q, h], [Lam1, Lam2, Wet, Ww, step], ["P", "Gt", "q", "h"], ["Lam1", "Lam2", "Wet", "Ww", "step"]
+    )
+    lam, L1, L2, We, Wv, hh, qq, par = (
+        ca.MX.sym("lam", m),
+        ca.MX.sym("Lam1", m, m),
+        ca.MX.sym("Lam2", m),
+        ca.MX.sym("Wet", n, m),
+        ca.MX.sym("Ww", n),
+        ca.MX.sym("h", m),
+        ca.MX.sym("q", n),
+        ca.MX.sym("par", 5),
+    )
     g = ca.mtimes(L1, lam) + L2
     x = -(Wv + ca.mtimes(We, lam))
     J = 0.5 * ca.dot(qq, x) - 0.5 * ca.dot(lam, g + hh)
@@ -203,23 +219,35 @@ class _Session:
 class FastSession(_Session):
     """compiled-dual-gradient-fast on buffers (see the module docstring)."""
 
-    def __init__(self, P: np.ndarray, G: np.ndarray, q: np.ndarray, h: np.ndarray, *, fixed_iterations: int | None = None,
-                 max_iter: int = 5000, eps_primal: float = 1e-6, eps_gap: float = 1e-6, time_limit: float | None = None,
-                 blocks: tuple[RowBlock, ...] = (), n_du: int | None = None) -> None:
+    def __init__(
+        self,
+        P: np.ndarray,
+        G: np.ndarray,
+        q: np.ndarray,
+        h: np.ndarray,
+        *,
+        fixed_iterations: int | None = None,
+        max_iter: int = 5000,
+        eps_primal: float = 1e-6,
+        eps_gap: float = 1e-6,
+        time_limit: float | None = None,
+        blocks: tuple[RowBlock, ...] = (),
+        n_du: int | None = None,
+    ) -> None:
         super().__init__(P, G, q, h, time_limit)
         self.setup = self.lib.function(f"{self.prefix}_fast_setup", inputs=self.buffers)
         o = self.setup.output
         self.y0, self.y, self.x, self.D = self.setup.input["y0"], o["y"], o["x"], o["D"]
         check = fixed_iterations is None
         K = max_iter if fixed_iterations is None else int(fixed_iterations)
-        self.par = np.array([0.0, K, float(check), eps_primal, eps_gap,
-                             self.time_limit])
+        self.par = np.array([0.0, K, float(check), eps_primal, eps_gap, self.time_limit])
         self.invL = o["invL"]
         # fixed K: the feasibility the certified K guarantees (bench/certify.py), else the stopping rule's
         self.eps_primal = eps_primal if check else max(eps_primal, CERTIFIED_VIOLATION)
         run = self._runner("fast_run", 11)
-        args = tuple(_ptr(a) for a in (o["Gst"], o["hs"], o["Bs"], o["Pq"], o["D"], q, self.par, o["y"], o["g"], o["x"],
-                                        self.out))  # the buffers never move: pointers taken once
+        args = tuple(
+            _ptr(a) for a in (o["Gst"], o["hs"], o["Bs"], o["Pq"], o["D"], q, self.par, o["y"], o["g"], o["x"], self.out)
+        )  # the buffers never move: pointers taken once
         self._run = lambda: run(*args)
         sb = next((b for b in blocks if b.name == "slack"), None)
         self._slack = None if sb is None or n_du is None or sb.stop - sb.start != q.shape[0] - n_du else (sb.rows, n_du)
@@ -235,17 +263,34 @@ class FastSession(_Session):
         self.setup()
         self.par[0] = self.invL[0]
         flag = self._run()
-        return Solution(self.x.copy(), SOLVED if flag else MAX_ITER, iterations=int(self.out[0]),
-                        solve_time=time.perf_counter() - t0, y=self.y * self.D, primal_tol=self.eps_primal,
-                        extras={"L": 1.0 / float(self.invL[0]), "restarts": int(self.out[1])})
+        return Solution(
+            self.x.copy(),
+            SOLVED if flag else MAX_ITER,
+            iterations=int(self.out[0]),
+            solve_time=time.perf_counter() - t0,
+            y=self.y * self.D,
+            primal_tol=self.eps_primal,
+            extras={"L": 1.0 / float(self.invL[0]), "restarts": int(self.out[1])},
+        )
 
 
 class PaperSession(_Session):
     """compiled-dual-gradient-paper on buffers (see the module docstring)."""
 
-    def __init__(self, P: np.ndarray, G: np.ndarray, q: np.ndarray, h: np.ndarray, *, max_iter: int = 20000,
-                 eps_primal: float = 1e-6, eps_gap: float = 1e-6, time_limit: float | None = None,
-                 blocks: tuple[RowBlock, ...] = (), n_du: int | None = None) -> None:
+    def __init__(
+        self,
+        P: np.ndarray,
+        G: np.ndarray,
+        q: np.ndarray,
+        h: np.ndarray,
+        *,
+        max_iter: int = 20000,
+        eps_primal: float = 1e-6,
+        eps_gap: float = 1e-6,
+        time_limit: float | None = None,
+        blocks: tuple[RowBlock, ...] = (),
+        n_du: int | None = None,
+    ) -> None:
         super().__init__(P, G, q, h, time_limit)
         self.setup = self.lib.function(f"{self.prefix}_paper_setup", inputs=self.buffers)
         o = self.setup.output
@@ -265,17 +310,25 @@ class PaperSession(_Session):
         self.setup()
         self.par[0] = self.step[0]
         flag = self._run()
-        return Solution(self.x.copy(), SOLVED if flag else MAX_ITER, iterations=int(self.out[0]),
-                        solve_time=time.perf_counter() - t0, y=self.lam.copy(), primal_tol=self.eps_primal,
-                        extras={"step": float(self.step[0])})
+        return Solution(
+            self.x.copy(),
+            SOLVED if flag else MAX_ITER,
+            iterations=int(self.out[0]),
+            solve_time=time.perf_counter() - t0,
+            y=self.lam.copy(),
+            primal_tol=self.eps_primal,
+            extras={"step": float(self.step[0])},
+        )
 
 
 def _on_copies(cls: type[FastSession] | type[PaperSession]) -> Any:
     """A cold ``solve(qp, warm_start=None, **settings)`` that copies the QP into fresh buffers."""
+
     def solve(qp: QP, *, warm_start: WarmStart | None = None, **settings: Any) -> Solution:
         P, G, q, h = (np.ascontiguousarray(a, dtype=float).copy() for a in (qp.P, qp.G, qp.q, qp.h))
         session = cls(P, G, q, h, blocks=qp.blocks, n_du=qp.n_du, **settings)
         return session.solve(None if warm_start is None else warm_start.y)
+
     return solve
 
 
@@ -285,9 +338,28 @@ def libraries(sizes: list[tuple[int, int]]) -> list[tuple[str, list[Any], str]]:
 
 
 def register(reg: Registry[Backend]) -> None:
-    reg.register(FAST, Backend(FAST, _on_copies(FastSession), ladder=iteration_ladder("fixed_iterations"),
-                               buffer_session=FastSession, time_limit=lambda t: {"time_limit": t}, libraries=libraries,
-                               description="the improved dual gradient method generated to C (certified step)"))
-    reg.register(PAPER, Backend(PAPER, _on_copies(PaperSession), ladder=iteration_ladder("max_iter"),
-                                buffer_session=PaperSession, time_limit=lambda t: {"time_limit": t}, libraries=libraries,
-                                quick=False, description="the paper's dual gradient method generated to C (certified step)"))
+    reg.register(
+        FAST,
+        Backend(
+            FAST,
+            _on_copies(FastSession),
+            ladder=iteration_ladder("fixed_iterations"),
+            buffer_session=FastSession,
+            time_limit=lambda t: {"time_limit": t},
+            libraries=libraries,
+            description="the improved dual gradient method generated to C (certified step)",
+        ),
+    )
+    reg.register(
+        PAPER,
+        Backend(
+            PAPER,
+            _on_copies(PaperSession),
+            ladder=iteration_ladder("max_iter"),
+            buffer_session=PaperSession,
+            time_limit=lambda t: {"time_limit": t},
+            libraries=libraries,
+            quick=False,
+            description="the paper's dual gradient method generated to C (certified step)",
+        ),
+    )

@@ -35,8 +35,13 @@ def solve(qp: QP, *, warm_start: WarmStart | None = None, **settings: Any) -> So
         kw["dual_start"] = np.ascontiguousarray(warm_start.y, dtype=float)
     t0 = time.perf_counter()
     x, fval, flag, info = daqp.solve(
-        np.ascontiguousarray(qp.P), np.ascontiguousarray(qp.q), np.ascontiguousarray(qp.G),
-        np.ascontiguousarray(qp.h), np.full(qp.m, -1e30), np.zeros(qp.m, dtype=np.int32), **kw,
+        np.ascontiguousarray(qp.P),
+        np.ascontiguousarray(qp.q),
+        np.ascontiguousarray(qp.G),
+        np.ascontiguousarray(qp.h),
+        np.full(qp.m, -1e30),
+        np.zeros(qp.m, dtype=np.int32),
+        **kw,
     )
     dt = time.perf_counter() - t0
     status = exitflag_status(flag)
@@ -56,8 +61,9 @@ class BufferSession:
     """DAQP through its Python API on the caller's preallocated buffers (no copies on our side; DAQP's
     wrapper allocates its result arrays and sets its workspace up per call: about 3 us here)."""
 
-    def __init__(self, P: np.ndarray, G: np.ndarray, q: np.ndarray, h: np.ndarray, *, blocks: Any = (),
-                 n_du: int | None = None, **settings: Any) -> None:
+    def __init__(
+        self, P: np.ndarray, G: np.ndarray, q: np.ndarray, h: np.ndarray, *, blocks: Any = (), n_du: int | None = None, **settings: Any
+    ) -> None:
         import daqp
 
         self._solve = daqp.solve
@@ -79,14 +85,21 @@ class BufferSession:
         dt = time.perf_counter() - t0
         status = EXITFLAGS.get(flag, ERROR)
         if status != SOLVED:
-            return Solution(None, status, solve_time=dt, primal_tol=self.primal_tol, message=f"DAQP exitflag {flag}",
-                            solver=NAME)
+            return Solution(None, status, solve_time=dt, primal_tol=self.primal_tol, message=f"DAQP exitflag {flag}", solver=NAME)
         y = info["lam"]
         np.maximum(y, 0.0, out=y)
-        return Solution(x, SOLVED, iterations=info["iterations"], solve_time=dt, y=y, primal_tol=self.primal_tol,
-                        solver=NAME)
+        return Solution(x, SOLVED, iterations=info["iterations"], solve_time=dt, y=y, primal_tol=self.primal_tol, solver=NAME)
 
 
 def register(reg: Registry[Backend]) -> None:
-    reg.register(NAME, Backend(NAME, solve, distributions=("daqp",), buffer_session=BufferSession, time_limit=lambda t: {"time_limit": t},
-                               description="DAQP's own API"))
+    reg.register(
+        NAME,
+        Backend(
+            NAME,
+            solve,
+            distributions=("daqp",),
+            buffer_session=BufferSession,
+            time_limit=lambda t: {"time_limit": t},
+            description="DAQP's own API",
+        ),
+    )

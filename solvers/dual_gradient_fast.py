@@ -43,8 +43,7 @@ Iterate = tuple[np.ndarray, np.ndarray, np.ndarray]  # (x, scaled multipliers y,
 class _ScaledDual:
     """Setup: the Jacobi-scaled dual of one QP, and the tests every phase uses."""
 
-    def __init__(self, qp: QP, precondition: bool, eps_primal: float, eps_gap: float, eps_inf: float,
-                 lipschitz: str = "eig") -> None:
+    def __init__(self, qp: QP, precondition: bool, eps_primal: float, eps_gap: float, eps_inf: float, lipschitz: str = "eig") -> None:
         self.qp = qp
         P, q, G, h = qp.P, qp.q, qp.G, qp.h
         Lc = np.linalg.cholesky(P)
@@ -133,9 +132,22 @@ class _ScaledDual:
         )
 
 
-def _iterate(sd: _ScaledDual, x: np.ndarray, y: np.ndarray, g: np.ndarray, n_iter: int, check: bool,
-             accelerate: bool, restart: bool, polish: bool, check_every: int,
-             deadline: float | None = None, detect_infeasible: bool = True) -> tuple[Iterate, str, int, int]:
+# One loop on purpose (the stated exception to C901 <= 10): a helper call per iteration would cost a Python call per
+# iteration of the hot path, and move the timing figures this bench reports.
+def _iterate(  # noqa: C901
+    sd: _ScaledDual,
+    x: np.ndarray,
+    y: np.ndarray,
+    g: np.ndarray,
+    n_iter: int,
+    check: bool,
+    accelerate: bool,
+    restart: bool,
+    polish: bool,
+    check_every: int,
+    deadline: float | None = None,
+    detect_infeasible: bool = True,
+) -> tuple[Iterate, str, int, int]:
     """Iterate: GPAD with adaptive restart, periodic polishing and the infeasibility test; stop at ``deadline``."""
     inv_L = 1.0 / sd.L
     y_prev, g_prev, y_check = y, g, y
@@ -209,12 +221,28 @@ def solve(
         (x, y, g), status, it, restarts = start, SOLVED, 0, 0
     else:
         deadline = None if time_limit is None else t0 + time_limit
-        (x, y, g), status, it, restarts = _iterate(sd, x, y, g, n_iter, check, accelerate, restart, polish, check_every,
-                                                   deadline, detect_infeasible)
-    return Solution(x, status, iterations=it, solve_time=time.perf_counter() - t0, y=y * sd.D, primal_tol=eps_primal,
-                    extras={"L": sd.L, "restarts": restarts})
+        (x, y, g), status, it, restarts = _iterate(
+            sd, x, y, g, n_iter, check, accelerate, restart, polish, check_every, deadline, detect_infeasible
+        )
+    return Solution(
+        x,
+        status,
+        iterations=it,
+        solve_time=time.perf_counter() - t0,
+        y=y * sd.D,
+        primal_tol=eps_primal,
+        extras={"L": sd.L, "restarts": restarts},
+    )
 
 
 def register(reg: Registry[Backend]) -> None:
-    reg.register(NAME, Backend(NAME, solve, ladder=iteration_ladder(), time_limit=lambda t: {"time_limit": t},
-                               description="GPAD + restart + Jacobi + warm start + infeasibility detection"))
+    reg.register(
+        NAME,
+        Backend(
+            NAME,
+            solve,
+            ladder=iteration_ladder(),
+            time_limit=lambda t: {"time_limit": t},
+            description="GPAD + restart + Jacobi + warm start + infeasibility detection",
+        ),
+    )

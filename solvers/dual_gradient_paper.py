@@ -65,10 +65,17 @@ def solve(
             break
         lam = np.maximum(lam + s * g, 0.0)
     x = -(W1inv_W2 + W1inv_Et @ lam)  # the primal point of the last multipliers
-    return Solution(x, status, iterations=it, solve_time=time.perf_counter() - t0, y=lam, primal_tol=eps_primal,
-                    extras={"L": L, "step": s})
+    return Solution(x, status, iterations=it, solve_time=time.perf_counter() - t0, y=lam, primal_tol=eps_primal, extras={"L": L, "step": s})
 
 
 def register(reg: Registry[Backend]) -> None:
-    reg.register(NAME, Backend(NAME, solve, ladder=iteration_ladder(), time_limit=lambda t: {"time_limit": t},
-                               description="the paper's projected dual gradient, as published"))
+    reg.register(
+        NAME,
+        Backend(
+            NAME,
+            solve,
+            ladder=iteration_ladder(),
+            time_limit=lambda t: {"time_limit": t},
+            description="the paper's projected dual gradient, as published",
+        ),
+    )

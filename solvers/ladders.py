@@ -45,8 +45,11 @@ def iteration_ladder(param: str = "max_iter") -> Ladder:
     return Ladder(tuple((f"iter{k}", {param: k}) for k in BUDGETS), tuple(f"iter{k}" for k in QUICK_BUDGETS))
 
 
-def tolerance_ladder(settings_for: Callable[[float], Settings], tolerances: tuple[float, ...] = EPSILONS,
-                     quick: tuple[float, ...] = QUICK_EPSILONS, prefix: str = "eps") -> Ladder:
+def tolerance_ladder(
+    settings_for: Callable[[float], Settings],
+    tolerances: tuple[float, ...] = EPSILONS,
+    quick: tuple[float, ...] = QUICK_EPSILONS,
+    prefix: str = "eps",
+) -> Ladder:
     """A tolerance ladder; ``settings_for(eps)`` names the solver's own tolerance settings."""
-    return Ladder(tuple((f"{prefix}{e:.0e}", settings_for(e)) for e in tolerances),
-                  tuple(f"{prefix}{e:.0e}" for e in quick))
+    return Ladder(tuple((f"{prefix}{e:.0e}", settings_for(e)) for e in tolerances), tuple(f"{prefix}{e:.0e}" for e in quick))

@@ -55,9 +55,7 @@ class OSQPSession:
         self.p_rows, self.p_cols = iu[order], ju[order]
         indptr = np.concatenate([[0], np.cumsum(np.bincount(self.p_cols, minlength=n))])
         P = sp.csc_matrix((qp.P[self.p_rows, self.p_cols], self.p_rows, indptr), shape=(n, n))
-        A = sp.csc_matrix(
-            (qp.G.ravel(order="F"), np.tile(np.arange(m), n), np.arange(0, m * n + 1, m)), shape=(m, n)
-        )
+        A = sp.csc_matrix((qp.G.ravel(order="F"), np.tile(np.arange(m), n), np.arange(0, m * n + 1, m)), shape=(m, n))
         self.solver = osqp.OSQP()
         self.solver.setup(P, qp.q, A, np.full(m, -np.inf), qp.h, **self.settings)
         self.shape = (n, m)
@@ -67,9 +65,7 @@ class OSQPSession:
         if self.solver is None or self.shape != (qp.n, qp.m):
             self._setup(qp)
         else:
-            self.solver.update(
-                q=qp.q, u=qp.h, Px=qp.P[self.p_rows, self.p_cols], Ax=qp.G.ravel(order="F")
-            )
+            self.solver.update(q=qp.q, u=qp.h, Px=qp.P[self.p_rows, self.p_cols], Ax=qp.G.ravel(order="F"))
         if warm_start is not None and (warm_start.x is not None or warm_start.y is not None):
             self.solver.warm_start(x=warm_start.x, y=warm_start.y)
         res = self.solver.solve(raise_error=False)  # failures are statuses here
@@ -79,8 +75,16 @@ class OSQPSession:
         x = None if res.x is None or res.x[0] is None else np.array(res.x, dtype=float)
         y = None if res.y is None else np.maximum(np.array(res.y, dtype=float), 0.0)
         tol = self.settings.get("eps_abs", 1e-3) + self.settings.get("eps_rel", 1e-3) * max(1.0, float(np.max(np.abs(qp.h))))
-        return Solution(x, status, iterations=int(res.info.iter), solve_time=dt, y=y, primal_tol=tol,
-                        message="" if status == SOLVED else text, extras={"status_text": text})
+        return Solution(
+            x,
+            status,
+            iterations=int(res.info.iter),
+            solve_time=dt,
+            y=y,
+            primal_tol=tol,
+            message="" if status == SOLVED else text,
+            extras={"status_text": text},
+        )
 
 
 def solve(qp: QP, *, warm_start: WarmStart | None = None, **settings) -> Solution:
@@ -89,6 +93,15 @@ def solve(qp: QP, *, warm_start: WarmStart | None = None, **settings) -> Solutio
 
 
 def register(reg: Registry[Backend]) -> None:
-    reg.register(NAME, Backend(NAME, solve, OSQPSession, ladder=LADDER, distributions=("osqp",),
-                               time_limit=lambda t: {"time_limit": t},
-                               description="OSQP setup once, update + warm start per cycle"))
+    reg.register(
+        NAME,
+        Backend(
+            NAME,
+            solve,
+            OSQPSession,
+            ladder=LADDER,
+            distributions=("osqp",),
+            time_limit=lambda t: {"time_limit": t},
+            description="OSQP setup once, update + warm start per cycle",
+        ),
+    )

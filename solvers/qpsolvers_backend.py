@@ -23,8 +23,7 @@ from .ladders import EXACT, Ladder, Settings, tolerance_ladder
 
 CANDIDATES = ("osqp", "clarabel", "proxqp", "daqp", "quadprog", "piqp")
 #: The distribution (PyPI name) behind each qpsolvers backend, for the bench's versions header.
-DISTRIBUTIONS = {"osqp": "osqp", "clarabel": "clarabel", "proxqp": "proxsuite", "daqp": "daqp",
-                 "quadprog": "quadprog", "piqp": "piqp"}
+DISTRIBUTIONS = {"osqp": "osqp", "clarabel": "clarabel", "proxqp": "proxsuite", "daqp": "daqp", "quadprog": "quadprog", "piqp": "piqp"}
 #: Each iterative backend's own tolerance settings at one accuracy eps (active-set ones have none).
 TOLERANCE_SETTINGS: dict[str, Callable[[float], Settings]] = {
     "osqp": lambda eps: {"eps_abs": eps, "eps_rel": eps},
@@ -115,8 +114,9 @@ def make_solve(solver: str) -> Callable[..., Solution]:
         x = res.x if status in (SOLVED, MAX_ITER, INACCURATE) else None  # no x from a failed solve
         msg = "" if status == SOLVED else (text or "qpsolvers reported found=False without a reason")
         tol = PRIMAL_TOL[solver](settings, max(1.0, float(np.max(np.abs(qp.h)))))
-        return Solution(x, status, iterations=_iterations(extras), solve_time=dt, y=res.z, message=msg,
-                        primal_tol=tol, extras={"status_text": text})
+        return Solution(
+            x, status, iterations=_iterations(extras), solve_time=dt, y=res.z, message=msg, primal_tol=tol, extras={"status_text": text}
+        )
 
     solve.__name__ = f"solve_{solver}"
     return solve
@@ -125,10 +125,17 @@ def make_solve(solver: str) -> Callable[..., Solution]:
 def register(reg: Registry[Backend]) -> None:
     """One backend per solver qpsolvers can import here, named ``qpsolvers-<solver>``."""
     for s in available():
-        reg.register(f"qpsolvers-{s}", Backend(f"qpsolvers-{s}", make_solve(s), ladder=ladder(s),
-                                               distributions=("qpsolvers", DISTRIBUTIONS[s]),
-                                               time_limit=_time_limit(s),
-                                               description=f"{s} through qpsolvers"))
+        reg.register(
+            f"qpsolvers-{s}",
+            Backend(
+                f"qpsolvers-{s}",
+                make_solve(s),
+                ladder=ladder(s),
+                distributions=("qpsolvers", DISTRIBUTIONS[s]),
+                time_limit=_time_limit(s),
+                description=f"{s} through qpsolvers",
+            ),
+        )
 
 
 def _time_limit(solver: str) -> Callable[[float], Settings] | None:

@@ -19,8 +19,15 @@ def model():
 @pytest.fixture(scope="session")
 def hard_qps(model):
     """About 300 hard-mode case-2 QPs: every one with an active constraint, plus every 10th other."""
-    cases = closed_loop_qps(model, 2, 1200, session=solvers.get("daqp-direct").session_factory(),
-                            exact=exact_solve, seed=0, config=get_case(2).config(disturbance="none"))
+    cases = closed_loop_qps(
+        model,
+        2,
+        1200,
+        session=solvers.get("daqp-direct").session_factory(),
+        exact=exact_solve,
+        seed=0,
+        config=get_case(2).config(disturbance="none"),
+    )
     active = [c for c in cases if c.x_star is not None and np.max(c.qp.G @ c.x_star - c.qp.h) > -1e-7]
     rest = [c for c in cases if c not in active][::10]
     return active + rest

@@ -1,9 +1,12 @@
 """The structure the code promises: imports point one way, registries extend by one entry, short functions."""
 
 import ast
+import graphlib
 import subprocess
 import sys
 from pathlib import Path
+
+import pytest
 
 from hcci_mpc import solvers
 from hcci_mpc.bench.run import BenchSettings, run_bench
@@ -68,8 +71,10 @@ def test_solvers_import_nothing_but_the_core_types():
 
 
 def test_no_generic_top_level_names_are_installed(tmp_path):
-    code = ("import importlib.util as u; import hcci_mpc.solvers, hcci_mpc.bench.run; "
-            "print(u.find_spec('solvers') is None, u.find_spec('bench') is None)")
+    code = (
+        "import importlib.util as u; import hcci_mpc.solvers, hcci_mpc.bench.run; "
+        "print(u.find_spec('solvers') is None, u.find_spec('bench') is None)"
+    )
     out = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True, check=True)
     assert out.stdout.split() == ["True", "True"], out.stdout + out.stderr
 
@@ -91,8 +96,12 @@ def test_the_report_renders_when_a_method_fails_on_every_cycle(model, tmp_path):
 
     broken = Backend("always-error", lambda qp, **kw: (_ for _ in ()).throw(RuntimeError("down")))
     with solvers.registry().temporary(broken.name, broken):
-        run_bench(model, tmp_path, BenchSettings(cases=(1,), plants=("elm",), methods=(broken.name, "daqp-direct"),
-                                                 n_cycles=20, quick=True, ladder=False), quiet=True)
+        run_bench(
+            model,
+            tmp_path,
+            BenchSettings(cases=(1,), plants=("elm",), methods=(broken.name, "daqp-direct"), n_cycles=20, quick=True, ladder=False),
+            quiet=True,
+        )
         text = write_report(tmp_path).read_text()
     assert "| always-error | no (no solution on any cycle) | 100.0 % |" in text and "| 20 of 20 | 20 |" in text
 
@@ -109,41 +118,13 @@ def _module_graph() -> dict[str, set[str]]:
     return {m: {n for n in deps if n in graph and n != m} for m, deps in graph.items()}
 
 
-def _cycles(graph: dict[str, set[str]]) -> list[list[str]]:
-    """The strongly connected components with more than one module (Tarjan)."""
-    index: dict[str, int] = {}
-    low: dict[str, int] = {}
-    stack: list[str] = []
-    out: list[list[str]] = []
-
-    def visit(v: str) -> None:
-        index[v] = low[v] = len(index)
-        stack.append(v)
-        for w in graph[v]:
-            if w not in index:
-                visit(w)
-                low[v] = min(low[v], low[w])
-            elif w in stack:
-                low[v] = min(low[v], index[w])
-        if low[v] == index[v]:
-            comp = []
-            while True:
-                w = stack.pop()
-                comp.append(w)
-                if w == v:
-                    break
-            if len(comp) > 1:
-                out.append(sorted(comp))
-
-    for v in sorted(graph):
-        if v not in index:
-            visit(v)
-    return out
-
-
 def test_no_import_cycles():
-    """No two modules import each other, directly or through others (a package __init__ re-exporting a module
-    of its own is not a cycle: the module never imports it back)."""
+    """No two modules import each other, directly or through others (``from pkg import submodule`` imports the
+    submodule, not the package's own names)."""
     graph = _module_graph()
     assert len(graph) > 60  # the scan sees the subpackages
-    assert _cycles(graph) == []
+    try:
+        order = list(graphlib.TopologicalSorter(graph).static_order())
+    except graphlib.CycleError as exc:
+        pytest.fail(f"import cycle: {' -> '.join(exc.args[1])}")
+    assert len(order) == len(graph)

@@ -24,8 +24,7 @@ U = np.array([22.0, -110.0, 320.0])
 R = np.tile([2.95, -7.2], (3, 1))  # close to the state: the QP optimum is interior
 KEY = GroupKey(1, "elm", "m", "s")
 
-SMALL = dict(cases=(1,), plants=("elm",), methods=("daqp-direct", "dual-gradient-fast"), n_cycles=70, ladder=False,
-             quick=True)
+SMALL = dict(cases=(1,), plants=("elm",), methods=("daqp-direct", "dual-gradient-fast"), n_cycles=70, ladder=False, quick=True)
 
 
 @pytest.fixture(scope="module")
@@ -36,9 +35,13 @@ def state(model):
     nl = NMPCProblem(model, cfg)
     nl_sol = nl.solve(Z, U, R)
     ref = {
-        "z": Z[None, :], "u_prev": U[None, :], "R": R[None, :, :],
-        "J_qp": np.array([qp.objective(x_star) - qp.const]), "J_nl": np.array([nl_sol.objective]),
-        "J_nl_qp": np.array([nl.objective(x_star, Z, U, R)]), "du_nl": nl_sol.x[None, :9],
+        "z": Z[None, :],
+        "u_prev": U[None, :],
+        "R": R[None, :, :],
+        "J_qp": np.array([qp.objective(x_star) - qp.const]),
+        "J_nl": np.array([nl_sol.objective]),
+        "J_nl_qp": np.array([nl.objective(x_star, Z, U, R)]),
+        "du_nl": nl_sol.x[None, :9],
     }
     return qp, x_star, nl, nl_sol, ref
 
@@ -90,9 +93,25 @@ def test_small_run_writes_summary_with_documented_fields(small_run):
     assert ms["starts_per_cycle"] == 8 and len(ms["sampled_cycles"]) == 4
     assert 0 <= ms["cycles_with_a_better_start"] <= 4
     assert len(doc["rows"]) == 2
-    need = {"case", "plant", "method", "setting", "subopt_qp", "subopt_nl", "violation_max", "truthful_rate",
-            "iterations", "solve_us", "step_us", "budget_share", "deadline_misses", "closed_loop_loss_vs_nmpc",
-            "rmse_imep", "rmse_ca50", "status_counts"}
+    need = {
+        "case",
+        "plant",
+        "method",
+        "setting",
+        "subopt_qp",
+        "subopt_nl",
+        "violation_max",
+        "truthful_rate",
+        "iterations",
+        "solve_us",
+        "step_us",
+        "budget_share",
+        "deadline_misses",
+        "closed_loop_loss_vs_nmpc",
+        "rmse_imep",
+        "rmse_ca50",
+        "status_counts",
+    }
     for r in doc["rows"]:
         assert need <= r.keys()
         assert {"median", "p95", "max"} <= r["subopt_qp"].keys() and {"median", "p95", "p99", "max"} <= r["step_us"].keys()
@@ -135,9 +154,17 @@ def test_interrupted_run_resumes_without_redoing_finished_groups(model, tmp_path
 
 
 def _doc(ratio, iterations=10.0):
-    return {"timing_ratio": {"m|default": ratio},
-            "counters": {"case1|elm|m|default": {"iterations_median": iterations, "status_counts": {"solved": 100},
-                                                 "subopt_qp_median": 0.0, "n_cycles": 100}}}
+    return {
+        "timing_ratio": {"m|default": ratio},
+        "counters": {
+            "case1|elm|m|default": {
+                "iterations_median": iterations,
+                "status_counts": {"solved": 100},
+                "subopt_qp_median": 0.0,
+                "n_cycles": 100,
+            }
+        },
+    }
 
 
 def test_check_compares_timing_ratios_against_the_tolerance():

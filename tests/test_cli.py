@@ -75,8 +75,20 @@ def test_bad_options_give_clear_messages(argv, message, capsys):
 
 def test_identify_cli_small_run(tmp_path):
     out = tmp_path / "ident"
-    cmd = [sys.executable, "-m", "hcci_mpc.cli.main", "identify", "--out", str(out), "--sizes", "1000,400,400",
-           "--horizon", "100", "--no-plots", "--quiet"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "hcci_mpc.cli.main",
+        "identify",
+        "--out",
+        str(out),
+        "--sizes",
+        "1000,400,400",
+        "--horizon",
+        "100",
+        "--no-plots",
+        "--quiet",
+    ]
     res = subprocess.run(cmd, capture_output=True, text=True)
     assert res.returncode == 0, res.stderr
     assert "one-step RMSE" in res.stdout

@@ -15,8 +15,7 @@ def disk(tmp_path):
     (tmp_path / "results").mkdir()
     (tmp_path / "results" / "summary.json").write_text('{"header": {}, "rows": []}')
     (tmp_path / "results" / "my_notes.txt").write_text("do not lose me")
-    (tmp_path / "baseline.json").write_text(json.dumps({"format": "hcci-mpc/bench-baseline", "timing_ratio": {},
-                                                        "counters": {}}))
+    (tmp_path / "baseline.json").write_text(json.dumps({"format": "hcci-mpc/bench-baseline", "timing_ratio": {}, "counters": {}}))
     (tmp_path / "in.csv").write_text("FM,EVC,SOI\n22,-110,320\n")
     (tmp_path / "dup.csv").write_text("FM,EVC,SOI,FM\n22,-110,320,22\n")
     (tmp_path / "binary.csv").write_bytes(bytes(range(256)) * 4)

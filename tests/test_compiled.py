@@ -67,8 +67,14 @@ def test_generated_qp_data_match_the_numpy_twins(model, case_states, case, soft)
         paper()
         o = paper.output
         assert o["ok"][0] == 1.0
-        worst = max(worst, _rel(o["P"].reshape(qp.n, qp.n), qp.P), _rel(o["Gt"].reshape(qp.m, qp.n), qp.G),
-                    _rel(o["q"], qp.q), _rel(o["h"], qp.h), abs(o["const"][0] - qp.const) / max(1.0, qp.const))
+        worst = max(
+            worst,
+            _rel(o["P"].reshape(qp.n, qp.n), qp.P),
+            _rel(o["Gt"].reshape(qp.m, qp.n), qp.G),
+            _rel(o["q"], qp.q),
+            _rel(o["h"], qp.h),
+            abs(o["const"][0] - qp.const) / max(1.0, qp.const),
+        )
         U_bar = u_prev + rng.uniform(-2, 2, (cfg.n_y, 3))
         x_bar0 = z + rng.normal(0, 0.02, 6) * (model.z_max_ - model.z_min_)
         lt = traj.linearize(x_bar0, U_bar, u_prev)
@@ -82,20 +88,33 @@ def test_generated_qp_data_match_the_numpy_twins(model, case_states, case, soft)
         for name, v in zip(("x0", "x_bar0", "u_prev", "R", "d2", "margin"), (z, x_bar0, u_prev, R.ravel(), d2, margin)):
             vec.input[name][:] = v
         vec()
-        worst = max(worst, _rel(mat.output["P"].reshape(qt.n, qt.n), qt.P), _rel(mat.output["Gt"].reshape(qt.m, qt.n), qt.G),
-                    _rel(vec.output["q"], qt.q), _rel(vec.output["h"], qt.h))
+        worst = max(
+            worst,
+            _rel(mat.output["P"].reshape(qt.n, qt.n), qt.P),
+            _rel(mat.output["Gt"].reshape(qt.m, qt.n), qt.G),
+            _rel(vec.output["q"], qt.q),
+            _rel(vec.output["h"], qt.h),
+        )
     assert worst <= TWIN
 
 
-@pytest.mark.parametrize("numpy_twin, compiled", [
-    (lambda m, c: LinearMPC(m, c, DAQP.session_factory()), lambda m, c: CompiledLinearMPC(m, c, DAQP.buffer_session_factory())),
-    (lambda m, c: RTIController(m, c, DAQP.session_factory()), lambda m, c: CompiledRTI(m, c, DAQP.buffer_session_factory())),
-    (lambda m, c: RTIController(m, c, DAQP.session_factory(), embedding="prediction"),
-     lambda m, c: CompiledRTI(m, c, DAQP.buffer_session_factory(), embedding="prediction")),
-    (lambda m, c: SQPController(m, c, DAQP.session_factory()), lambda m, c: CompiledSQP(m, c, DAQP.buffer_session_factory())),
-    (lambda m, c: SQPController(m, c, DAQP.session_factory(), max_iter=1, change_max_iter=3),
-     lambda m, c: CompiledSQP(m, c, DAQP.buffer_session_factory(), max_iter=1, change_max_iter=3)),
-], ids=["paper", "rti", "rti-split", "sqp", "sqp-adaptive"])
+@pytest.mark.parametrize(
+    "numpy_twin, compiled",
+    [
+        (lambda m, c: LinearMPC(m, c, DAQP.session_factory()), lambda m, c: CompiledLinearMPC(m, c, DAQP.buffer_session_factory())),
+        (lambda m, c: RTIController(m, c, DAQP.session_factory()), lambda m, c: CompiledRTI(m, c, DAQP.buffer_session_factory())),
+        (
+            lambda m, c: RTIController(m, c, DAQP.session_factory(), embedding="prediction"),
+            lambda m, c: CompiledRTI(m, c, DAQP.buffer_session_factory(), embedding="prediction"),
+        ),
+        (lambda m, c: SQPController(m, c, DAQP.session_factory()), lambda m, c: CompiledSQP(m, c, DAQP.buffer_session_factory())),
+        (
+            lambda m, c: SQPController(m, c, DAQP.session_factory(), max_iter=1, change_max_iter=3),
+            lambda m, c: CompiledSQP(m, c, DAQP.buffer_session_factory(), max_iter=1, change_max_iter=3),
+        ),
+    ],
+    ids=["paper", "rti", "rti-split", "sqp", "sqp-adaptive"],
+)
 @pytest.mark.parametrize("disturbance", ["none", "output"])
 def test_compiled_controllers_match_their_numpy_twins_in_closed_loop(model, numpy_twin, compiled, disturbance):
     cfg = get_case(2).config(disturbance=disturbance)
@@ -123,10 +142,11 @@ def test_sqp_reproduces_ipopt_on_every_cycle(model, case_states):
 def test_rti_is_close_to_the_nonlinear_optimum_and_linear_mpc_is_not(model, case_states):
     states, J_star, prob = case_states[2]
     sub = {}
-    for name, ctrl in (("rti", CompiledRTI(model, _cfg(2), DAQP.buffer_session_factory())),
-                       ("paper", CompiledLinearMPC(model, _cfg(2), DAQP.buffer_session_factory()))):
-        s = [(prob.objective(ctrl.step(z, u, R)[1]["du_full"], z, u, R) - J) / max(abs(J), 1e-9)
-             for (z, u, R), J in zip(states, J_star)]
+    for name, ctrl in (
+        ("rti", CompiledRTI(model, _cfg(2), DAQP.buffer_session_factory())),
+        ("paper", CompiledLinearMPC(model, _cfg(2), DAQP.buffer_session_factory())),
+    ):
+        s = [(prob.objective(ctrl.step(z, u, R)[1]["du_full"], z, u, R) - J) / max(abs(J), 1e-9) for (z, u, R), J in zip(states, J_star)]
         sub[name] = float(np.median(s))
     assert sub["rti"] < 1e-4 < sub["paper"] or sub["rti"] < sub["paper"] / 10
 
@@ -197,11 +217,15 @@ def test_libraries_are_cached_by_source_and_reloaded(model, tmp_path, monkeypatc
     assert again.footprint()["functions"]["twice_plus"]["instructions"] > 0
 
 
-@pytest.mark.parametrize("name, twin, settings", [
-    ("compiled-dual-gradient-fast", "dual-gradient-fast", {"max_iter": 2000}),
-    ("compiled-dual-gradient-fast", "dual-gradient-fast", {"fixed_iterations": 40}),
-    ("compiled-dual-gradient-paper", "dual-gradient-paper", {"max_iter": 1500}),
-], ids=["fast-stopping-test", "fast-fixed-K", "paper"])
+@pytest.mark.parametrize(
+    "name, twin, settings",
+    [
+        ("compiled-dual-gradient-fast", "dual-gradient-fast", {"max_iter": 2000}),
+        ("compiled-dual-gradient-fast", "dual-gradient-fast", {"fixed_iterations": 40}),
+        ("compiled-dual-gradient-paper", "dual-gradient-paper", {"max_iter": 1500}),
+    ],
+    ids=["fast-stopping-test", "fast-fixed-K", "paper"],
+)
 def test_compiled_dual_methods_match_their_numpy_twins_on_the_qp_sets(hard_qps, soft_qps, name, twin, settings):
     extra = {"polish": False, "detect_infeasible": False} if twin == "dual-gradient-fast" else {}
     worst, warm = 0.0, None
@@ -274,8 +298,10 @@ def test_compiled_dual_methods_match_their_twins_in_cases_1_and_3(model, case_st
     qp_at, worst = LinearizedQP(model, cfg), 0.0
     for z, u_prev, R in case_states[case][0][::3]:
         qp = qp_at.build(z, u_prev, R)
-        for name, twin, kw in (("compiled-dual-gradient-fast", "dual-gradient-fast", {"fixed_iterations": 60}),
-                               ("compiled-dual-gradient-paper", "dual-gradient-paper", {"max_iter": 1000})):
+        for name, twin, kw in (
+            ("compiled-dual-gradient-fast", "dual-gradient-fast", {"fixed_iterations": 60}),
+            ("compiled-dual-gradient-paper", "dual-gradient-paper", {"max_iter": 1000}),
+        ):
             extra = {"polish": False, "detect_infeasible": False} if twin == "dual-gradient-fast" else {}
             a, b = solvers.solve(qp, name, **kw), solvers.solve(qp, twin, lipschitz="trace16", **extra, **kw)
             assert (a.status, a.iterations) == (b.status, b.iterations)

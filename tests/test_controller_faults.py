@@ -85,6 +85,7 @@ def _fault(kind):
             time.sleep(0.06)  # past the 48 ms cycle budget
             return solvers.get("daqp-direct").solve(qp)
         raise AssertionError(kind)
+
     return Backend(f"fault-{kind}", solve).session_factory()
 
 

@@ -28,8 +28,20 @@ SMALL = IdentifySettings(
 )
 
 REQUIRED_KEYS = {
-    "rmse_one_step", "rmse_600_step", "rmse_arx_one_step", "rmse_arx_600_step", "noise_floor",
-    "n_params", "hyperparameters", "cv_table", "protocol", "seeds", "z_min", "z_max", "u_min", "u_max",
+    "rmse_one_step",
+    "rmse_600_step",
+    "rmse_arx_one_step",
+    "rmse_arx_600_step",
+    "noise_floor",
+    "n_params",
+    "hyperparameters",
+    "cv_table",
+    "protocol",
+    "seeds",
+    "z_min",
+    "z_max",
+    "u_min",
+    "u_max",
 }
 
 

@@ -71,6 +71,7 @@ def test_solver_error_is_a_status_and_holds_the_input(model):
 
 def test_a_false_solved_claim_is_rejected_and_never_applied(model):
     """A solver that says solved with dFM = +100 mg (far outside the increment bound) is not trusted."""
+
     def overshoot(qp, **kw):
         x = np.zeros(qp.n)
         x[0] = 100.0
@@ -86,6 +87,7 @@ def test_a_false_solved_claim_is_rejected_and_never_applied(model):
 def test_round_off_outside_the_box_is_clipped_and_counted(model):
     """A verified move a hair outside the input box (within the stated tolerance) is clipped, and counted."""
     qp = LinearizedQP(model, get_case(1).config()).build(Z, np.array([25.0, -110.0, 320.0]), np.tile(R, (3, 1)))
+
     def edge(qp, **kw):
         x = np.zeros(qp.n)
         x[0] = 1e-7  # FM 25 + 1e-7 mg: over u_max by less than the 1e-6 tolerance
@@ -134,8 +136,19 @@ def test_every_controller_falls_back_the_same_way_and_restarts_cold(model):
         assert ctrl.counters["fallback_soft"] == 1 and ctrl.counters["cycles"] == 1, name
         assert ctrl.warm_start(soft=False) is None and ctrl.warm_start(soft=True) is not None, name
         assert np.all(u >= ctrl.u_min) and np.all(u <= ctrl.u_max), name
-        assert set(info) >= {"status", "fallback", "du", "du_full", "u_raw", "bound_clip", "iterations",
-                             "t_linearize_us", "t_build_us", "t_solve_us", "t_step_us"}, name
+        assert set(info) >= {
+            "status",
+            "fallback",
+            "du",
+            "du_full",
+            "u_raw",
+            "bound_clip",
+            "iterations",
+            "t_linearize_us",
+            "t_build_us",
+            "t_solve_us",
+            "t_step_us",
+        }, name
 
 
 def test_every_controller_counts_an_inexact_solution(model):

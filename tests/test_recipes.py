@@ -16,9 +16,13 @@ from hcci_mpc.sim.metrics import METRICS
 from hcci_mpc.sim.plants import PLANTS
 
 #: (registry, the module a contributor names in its module list) for solver, plant, case, metric, controller
-RECIPES = ((solvers.registry(), "tests.recipes.toy_solver"), (PLANTS, "tests.recipes.toy_plant"),
-           (CASES, "tests.recipes.toy_case"), (METRICS, "tests.recipes.toy_metric"),
-           (OTHER_METHODS, "tests.recipes.toy_controller"))
+RECIPES = (
+    (solvers.registry(), "tests.recipes.toy_solver"),
+    (PLANTS, "tests.recipes.toy_plant"),
+    (CASES, "tests.recipes.toy_case"),
+    (METRICS, "tests.recipes.toy_metric"),
+    (OTHER_METHODS, "tests.recipes.toy_controller"),
+)
 
 
 def _extended() -> ExitStack:
@@ -30,18 +34,43 @@ def _extended() -> ExitStack:
 
 def test_each_recipe_is_one_file_and_one_registration(model, tmp_path):
     with _extended():
-        st = BenchSettings(cases=(9,), plants=("toy-noiseless",), methods=("toy-fixed-dual", "toy-first-move", "daqp-direct"),
-                           n_cycles=40, quick=True)
+        st = BenchSettings(
+            cases=(9,), plants=("toy-noiseless",), methods=("toy-fixed-dual", "toy-first-move", "daqp-direct"), n_cycles=40, quick=True
+        )
         summary = run_bench(model, tmp_path / "bench", st, quiet=True)
         report = write_report(tmp_path / "bench").read_text()
         assert get_method("toy-first-move").capabilities.timing == "step"
-        assert main(["closed-loop", "--case", "9", "--plant", "toy-noiseless", "--solver", "toy-first-move", "--cycles", "40",
-                     "--disturbance", "none", "--backoff", "0", "--out", str(tmp_path / "cl")]) == 0
+        assert (
+            main(
+                [
+                    "closed-loop",
+                    "--case",
+                    "9",
+                    "--plant",
+                    "toy-noiseless",
+                    "--solver",
+                    "toy-first-move",
+                    "--cycles",
+                    "40",
+                    "--disturbance",
+                    "none",
+                    "--backoff",
+                    "0",
+                    "--out",
+                    str(tmp_path / "cl"),
+                ]
+            )
+            == 0
+        )
         task = run_task(Task(seed=0, case=9, plant="toy-noiseless", method="toy-fixed-dual", disturbance="none", cycles=40))
     rows = {(r["method"], r["setting"]): r for r in summary["rows"]}
     # the solver's ladder reached it; the controller ran on the bench's states and in its own loop on the toy plant
-    assert set(rows) == {("toy-fixed-dual", "default"), ("toy-fixed-dual", "k50"), ("toy-first-move", "default"),
-                         ("daqp-direct", "default")}
+    assert set(rows) == {
+        ("toy-fixed-dual", "default"),
+        ("toy-fixed-dual", "k50"),
+        ("toy-first-move", "default"),
+        ("daqp-direct", "default"),
+    }
     assert rows[("toy-fixed-dual", "k50")]["iterations"]["max"] == 50
     toy = rows[("toy-first-move", "default")]
     assert toy["capabilities"]["timing"] == "step" and toy["n_cycles"] == 40

@@ -17,11 +17,19 @@ ACCURATE = {
     "qpsolvers-osqp": dict(eps_abs=1e-9, eps_rel=1e-9, max_iter=200000),
     "qpsolvers-proxqp": dict(eps_abs=1e-10),
 }
-TOL_X = {"daqp-direct": 1e-9, "qpsolvers-daqp": 1e-9, "qpsolvers-quadprog": 1e-9, "casadi-qpoases": 1e-9,
-         "casadi-daqp": 1e-9}
+TOL_X = {"daqp-direct": 1e-9, "qpsolvers-daqp": 1e-9, "qpsolvers-quadprog": 1e-9, "casadi-qpoases": 1e-9, "casadi-daqp": 1e-9}
 DEFAULT_TOL_X = 1e-4  # interior-point and first-order methods at the settings above
-CAN_CERTIFY_INFEASIBILITY = {"dual-gradient-fast", "daqp-direct", "osqp-direct", "qpsolvers-osqp", "qpsolvers-clarabel",
-                             "qpsolvers-proxqp", "qpsolvers-piqp", "casadi-qpoases", "casadi-daqp"}
+CAN_CERTIFY_INFEASIBILITY = {
+    "dual-gradient-fast",
+    "daqp-direct",
+    "osqp-direct",
+    "qpsolvers-osqp",
+    "qpsolvers-clarabel",
+    "qpsolvers-proxqp",
+    "qpsolvers-piqp",
+    "casadi-qpoases",
+    "casadi-daqp",
+}
 ALL = solvers.available()
 PAPER_METHODS = ("dual-gradient-paper", "compiled-dual-gradient-paper")  # slow by design: judged on truthfulness
 

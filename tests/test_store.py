@@ -23,8 +23,7 @@ def non_timing(summary):
 
 def test_a_rerun_with_other_settings_never_mixes_rows(model, tmp_path):
     first = run_bench(model, tmp_path, BenchSettings(**SMALL, n_cycles=40, seed=0), quiet=True)
-    second = run_bench(model, tmp_path, BenchSettings(**{**SMALL, "methods": ("daqp-direct",)}, n_cycles=50, seed=3),
-                       quiet=True)
+    second = run_bench(model, tmp_path, BenchSettings(**{**SMALL, "methods": ("daqp-direct",)}, n_cycles=50, seed=3), quiet=True)
     assert {r["n_cycles"] for r in first["rows"]} == {40} and {r["n_cycles"] for r in second["rows"]} == {50}
     assert [r["method"] for r in second["rows"]] == ["daqp-direct"]  # a method not asked for is not in the table
     assert second["header"]["cycles"] == 50 and second["header"]["seed"] == 3  # the header says what the rows are
@@ -42,9 +41,8 @@ def test_a_second_writer_is_refused_and_a_stale_lock_taken_over(tmp_path):
     holder = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(30)"])
     try:
         (tmp_path / LOCK_NAME).write_text(str(holder.pid))
-        with pytest.raises(OutputBusyError, match=f"pid {holder.pid}"):
-            with locked(tmp_path):
-                pass
+        with pytest.raises(OutputBusyError, match=f"pid {holder.pid}"), locked(tmp_path):
+            pass
     finally:
         holder.kill()
         holder.wait()
@@ -54,13 +52,29 @@ def test_a_second_writer_is_refused_and_a_stale_lock_taken_over(tmp_path):
 
 
 def _bench_cmd(out):
-    return [sys.executable, "-m", "hcci_mpc.cli.main", "bench", "--quick", "--quiet", "--cases", "1", "--cycles", "40",
-            "--solvers", "daqp-direct,dual-gradient-fast,osqp-direct", "--no-ladder", "--out", str(out)]
+    return [
+        sys.executable,
+        "-m",
+        "hcci_mpc.cli.main",
+        "bench",
+        "--quick",
+        "--quiet",
+        "--cases",
+        "1",
+        "--cycles",
+        "40",
+        "--solvers",
+        "daqp-direct,dual-gradient-fast,osqp-direct",
+        "--no-ladder",
+        "--out",
+        str(out),
+    ]
 
 
 def test_killed_at_random_moments_the_resumed_run_equals_an_uninterrupted_one(model, tmp_path):
-    st = BenchSettings(cases=(1,), plants=("elm",), methods=("daqp-direct", "dual-gradient-fast", "osqp-direct"),
-                       quick=True, ladder=False, n_cycles=40)
+    st = BenchSettings(
+        cases=(1,), plants=("elm",), methods=("daqp-direct", "dual-gradient-fast", "osqp-direct"), quick=True, ladder=False, n_cycles=40
+    )
     reference = run_bench(model, tmp_path / "uninterrupted", st, quiet=True)
     rng = np.random.default_rng(7)
     for i, delay in enumerate(rng.uniform(1.5, 4.0, size=2)):  # SIGKILL: no handler, no cleanup

@@ -7,8 +7,7 @@ import pytest
 from hcci_mpc.bench import sweep as S
 from hcci_mpc.cli.main import main
 
-TASKS = dict(seeds=2, cases=(2,), plants=("elm", "engine-lhv+5"), methods=("daqp-direct",),
-             disturbances=("none", "output"), cycles=30)
+TASKS = dict(seeds=2, cases=(2,), plants=("elm", "engine-lhv+5"), methods=("daqp-direct",), disturbances=("none", "output"), cycles=30)
 
 
 def test_a_local_cluster_gives_the_serial_rows_bit_for_bit(tmp_path):
@@ -24,10 +23,11 @@ def test_a_local_cluster_gives_the_serial_rows_bit_for_bit(tmp_path):
 
 def test_intervals_and_loss_against_nmpc_of_the_same_seed():
     others = [k for k in S.metrics() if k != "closed_loop_cost"]
-    rows = [{"seed": s, "case": 2, "plant": "elm", "method": m, "disturbance": "none", **dict.fromkeys(others, 1.0),
-             "closed_loop_cost": c}
-            for s, (a, b) in enumerate([(10.0, 11.0), (20.0, 21.0), (40.0, 44.0)])
-            for m, c in (("nmpc-ipopt", a), ("daqp-direct", b))]
+    rows = [
+        {"seed": s, "case": 2, "plant": "elm", "method": m, "disturbance": "none", **dict.fromkeys(others, 1.0), "closed_loop_cost": c}
+        for s, (a, b) in enumerate([(10.0, 11.0), (20.0, 21.0), (40.0, 44.0)])
+        for m, c in (("nmpc-ipopt", a), ("daqp-direct", b))
+    ]
     agg = {a["method"]: a for a in S.aggregate(rows)}
     loss = agg["daqp-direct"]["closed_loop_loss_vs_nmpc"]
     assert loss["n"] == 3 and loss["mean"] == pytest.approx((0.1 + 0.05 + 0.1) / 3)
@@ -38,8 +38,29 @@ def test_intervals_and_loss_against_nmpc_of_the_same_seed():
 
 def test_the_sweep_command_writes_a_report(tmp_path, capsys):
     out = tmp_path / "sw"
-    assert main(["sweep", "--seeds", "2", "--cases", "1", "--plants", "elm", "--cycles", "20", "--workers", "0",
-                 "--disturbance", "none", "--out", str(out), "--quiet"]) == 0
+    assert (
+        main(
+            [
+                "sweep",
+                "--seeds",
+                "2",
+                "--cases",
+                "1",
+                "--plants",
+                "elm",
+                "--cycles",
+                "20",
+                "--workers",
+                "0",
+                "--disturbance",
+                "none",
+                "--out",
+                str(out),
+                "--quiet",
+            ]
+        )
+        == 0
+    )
     text = (out / "report.md").read_text()
     assert "| 1 | elm | daqp-direct | none | 2 | - |" in text and (out / "plots" / "sweep_rmax_share_true.png").exists()
     assert main(["report", str(out)]) == 0  # report renders a sweep too

@@ -59,8 +59,9 @@ def budget_ms(value: str) -> float:
     if not (math.isfinite(b) and b > 0):
         raise argparse.ArgumentTypeError(f"expected a finite deadline > 0 ms, got {value!r}")
     if b == CYCLE_BUDGET_MS:
-        raise argparse.ArgumentTypeError(f"{value} ms is the cycle budget, which every report shows already; "
-                                         f"choose another embedded deadline")
+        raise argparse.ArgumentTypeError(
+            f"{value} ms is the cycle budget, which every report shows already; choose another embedded deadline"
+        )
     return b
 
 

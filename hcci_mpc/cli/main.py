@@ -40,8 +40,7 @@ def _add_identify(sub: Any) -> None:
     q.add_argument("--protocol", choices=PROTOCOLS, default=DEFAULT_PROTOCOL, help=f"default {DEFAULT_PROTOCOL}")
     q.add_argument("--seed", type=A.seed, default=0, help="data-set seed (default 0)")
     q.add_argument("--elm-seed", type=A.seed, default=0, help="ELM random_state (default 0)")
-    q.add_argument("--sizes", type=A.sizes, default=dict(PAPER_SIZES),
-                   help="TRAIN,TEST,MSAP cycles (default: the paper's 16000,7000,2400)")
+    q.add_argument("--sizes", type=A.sizes, default=dict(PAPER_SIZES), help="TRAIN,TEST,MSAP cycles (default: the paper's 16000,7000,2400)")
     q.add_argument("--horizon", type=A.positive_int, default=600, help="multi-step prediction horizon (default 600)")
     q.add_argument("--select", choices=("paper", "cv"), default="paper", help="the paper's (20, 1e-3, 1) or the CV winner (default paper)")
     q.add_argument("--no-data", action="store_true", help="do not write the data sets")
@@ -65,17 +64,28 @@ def _add_closed_loop(sub: Any) -> None:
     c = sub.add_parser("closed-loop", help="run the paper's closed-loop cases and draw the paper's figures")
     c.add_argument("--case", choices=cases + ["all"], default="all", help="default all")
     c.add_argument("--plant", choices=plants + ["all"], default="all", help="default all (= elm and engine)")
-    c.add_argument("--solver", default="daqp-direct",
-                   help="any registered method: a QP solver or a controller (see 'hcci-mpc solvers'; default daqp-direct)")
+    c.add_argument(
+        "--solver",
+        default="daqp-direct",
+        help="any registered method: a QP solver or a controller (see 'hcci-mpc solvers'; default daqp-direct)",
+    )
     c.add_argument("--cycles", type=A.int_at_least(2), default=1200, help="default 1200")
     c.add_argument("--seed", type=A.seed, default=0, help="default 0")
     c.add_argument("--out", type=A.out_dir, default=Path("closed_loop"), help="default ./closed_loop")
     c.add_argument("--model", type=A.in_dir, default=None, help="model folder (default: the shipped model)")
-    c.add_argument("--disturbance", choices=DISTURBANCE_MODELS, default=MPCConfig().disturbance,
-                   help=f"output (offset-free prediction) or none (the paper's); default {MPCConfig().disturbance}")
-    c.add_argument("--backoff", type=A.non_negative, default=MPCConfig().backoff_kappa, metavar="KAPPA",
-                   help=f"with --disturbance output: tighten the state bounds by KAPPA innovation spreads "
-                        f"(default {MPCConfig().backoff_kappa:g})")
+    c.add_argument(
+        "--disturbance",
+        choices=DISTURBANCE_MODELS,
+        default=MPCConfig().disturbance,
+        help=f"output (offset-free prediction) or none (the paper's); default {MPCConfig().disturbance}",
+    )
+    c.add_argument(
+        "--backoff",
+        type=A.non_negative,
+        default=MPCConfig().backoff_kappa,
+        metavar="KAPPA",
+        help=f"with --disturbance output: tighten the state bounds by KAPPA innovation spreads (default {MPCConfig().backoff_kappa:g})",
+    )
 
 
 def _add_qp_export(sub: Any) -> None:
@@ -94,8 +104,9 @@ def _add_bench(sub: Any) -> None:
     b.add_argument("--quick", action="store_true", help="short scenarios and a subset of the ladder (< 60 s)")
     b.add_argument("--solvers", default=None, help="comma-separated methods (default: all available)")
     b.add_argument("--cases", default=",".join(str(c) for c in case_numbers()), help="comma-separated case numbers (default all)")
-    b.add_argument("--plant", choices=plant_names() + ["all"], default=None,
-                   help="plant (default: elm with --quick, all = elm and engine otherwise)")
+    b.add_argument(
+        "--plant", choices=plant_names() + ["all"], default=None, help="plant (default: elm with --quick, all = elm and engine otherwise)"
+    )
     b.add_argument("--seed", type=A.seed, default=0, help="reference and noise seed (default 0)")
     b.add_argument("--out", type=A.out_dir, default=None, help="results folder (default: bench_results or bench_quick)")
     b.add_argument("--budget-ms", type=A.budget_ms, default=1.0, help="embedded deadline [ms], besides the 48 ms cycle (default 1)")
@@ -112,8 +123,9 @@ def _add_sweep(sub: Any) -> None:
     w.add_argument("--cases", default=",".join(str(c) for c in case_numbers()), help="comma-separated (default all)")
     w.add_argument("--plants", default="elm,engine", help="comma-separated registered plants (default elm,engine)")
     w.add_argument("--solvers", default="daqp-direct", help="comma-separated methods (default daqp-direct; NMPC always)")
-    w.add_argument("--disturbance", default=MPCConfig().disturbance,
-                   help=f"comma-separated from none,output (default {MPCConfig().disturbance})")
+    w.add_argument(
+        "--disturbance", default=MPCConfig().disturbance, help=f"comma-separated from none,output (default {MPCConfig().disturbance})"
+    )
     w.add_argument("--cycles", type=A.int_at_least(10), default=600, help="cycles per loop (default 600)")
     w.add_argument("--out", type=A.out_dir, default=Path("sweep_results"), help="default ./sweep_results")
     g = w.add_mutually_exclusive_group()
@@ -158,28 +170,28 @@ def read_input_csv(path: Path) -> np.ndarray:
     if missing:
         raise DataFileError(f"{path} line 1: missing column(s) {', '.join(missing)}; header is {header}")
     cols = [header.index(n) for n in INPUT_NAMES]
-    rows = []
-    for lineno, row in enumerate(reader, start=2):
-        if not row or all(not c.strip() for c in row):
-            continue
-        values = []
-        for j, name in zip(cols, INPUT_NAMES):
-            if j >= len(row):
-                raise DataFileError(f"{path} line {lineno}, column {name}: value missing")
-            try:
-                v = float(row[j])
-            except ValueError:
-                raise DataFileError(f"{path} line {lineno}, column {name}: {row[j]!r} is not a number") from None
-            k = INPUT_NAMES.index(name)
-            if not np.isfinite(v) or not (U_MIN[k] <= v <= U_MAX[k]):
-                raise DataFileError(
-                    f"{path} line {lineno}, column {name}: {row[j].strip()} is outside [{U_MIN[k]:g}, {U_MAX[k]:g}]"
-                )
-            values.append(v)
-        rows.append(values)
+    rows = [
+        _input_row(path, lineno, row, cols) for lineno, row in enumerate(reader, start=2) if row and not all(not c.strip() for c in row)
+    ]
     if not rows:
         raise DataFileError(f"{path}: no data rows after the header")
     return np.array(rows)
+
+
+def _input_row(path: Path, lineno: int, row: list[str], cols: list[int]) -> list[float]:
+    """One data row's FM, EVC, SOI, each a number inside the actuator box; errors name the line and column."""
+    values = []
+    for k, (j, name) in enumerate(zip(cols, INPUT_NAMES)):
+        if j >= len(row):
+            raise DataFileError(f"{path} line {lineno}, column {name}: value missing")
+        try:
+            v = float(row[j])
+        except ValueError:
+            raise DataFileError(f"{path} line {lineno}, column {name}: {row[j]!r} is not a number") from None
+        if not np.isfinite(v) or not (U_MIN[k] <= v <= U_MAX[k]):
+            raise DataFileError(f"{path} line {lineno}, column {name}: {row[j].strip()} is outside [{U_MIN[k]:g}, {U_MAX[k]:g}]")
+        values.append(v)
+    return values
 
 
 LONG_RUN = 50_000  # cycles: an engine run this long (about 13 s and more) reports its progress
@@ -199,9 +211,7 @@ def cmd_engine(args: argparse.Namespace) -> int:
     else:
         rng = np.random.default_rng(np.random.SeedSequence(args.seed).spawn(2)[1])
         U = aprbs(args.cycles or 2000, U_MIN, U_MAX, 5, 25, rng)
-    eng = VirtualEngine(
-        process_noise=args.process_noise, measurement_noise=args.measurement_noise, seed=args.seed
-    )
+    eng = VirtualEngine(process_noise=args.process_noise, measurement_noise=args.measurement_noise, seed=args.seed)
     Z = np.empty((len(U), len(OUTPUT_NAMES)))
     tenth = max(1, len(U) // 10)
     for k, u in enumerate(U):
@@ -251,9 +261,11 @@ def _print_case2_moves(runs: dict[tuple[int, str], Any], plants: tuple[str, ...]
         if hot.any():
             du = (r2.u[hot] - r1.u[hot]).mean(axis=0)
             dz = (r2.z[1:][hot] - r1.z[1:][hot]).mean(axis=0)
-            print(f"case 2 vs case 1 ({plant}) over the {int(hot.sum())} cycles where case 1 had Rmax > {RMAX_LIMIT:g}: "
-                  f"dFM {du[FM]:+.2f} mg, dEVC {du[EVC]:+.2f} deg, dSOI {du[SOI]:+.2f} deg -> "
-                  f"CA50 {dz[CA50]:+.2f} deg, Rmax {dz[RMAX]:+.2f} bar/deg, IMEP {dz[IMEP]:+.3f} bar")
+            print(
+                f"case 2 vs case 1 ({plant}) over the {int(hot.sum())} cycles where case 1 had Rmax > {RMAX_LIMIT:g}: "
+                f"dFM {du[FM]:+.2f} mg, dEVC {du[EVC]:+.2f} deg, dSOI {du[SOI]:+.2f} deg -> "
+                f"CA50 {dz[CA50]:+.2f} deg, Rmax {dz[RMAX]:+.2f} bar/deg, IMEP {dz[IMEP]:+.3f} bar"
+            )
 
 
 def cmd_closed_loop(args: argparse.Namespace) -> int:
@@ -269,24 +281,45 @@ def cmd_closed_loop(args: argparse.Namespace) -> int:
     model = load_default_model(args.model)
     cases = tuple(case_numbers()) if args.case == "all" else (int(args.case),)
     plants = tuple(plant_names(all_only=True)) if args.plant == "all" else (args.plant,)
-    print(f"{'run':16s} {'RMSE IMEP':>9s} {'RMSE CA50':>9s} {'settled':>8s} {'Rmax>' + format(RMAX_LIMIT, 'g'):>8s} "
-          f"{'true':>5s} {'fallbacks':>9s} {'step p99 us':>11s}")
+    print(
+        f"{'run':16s} {'RMSE IMEP':>9s} {'RMSE CA50':>9s} {'settled':>8s} {'Rmax>' + format(RMAX_LIMIT, 'g'):>8s} "
+        f"{'true':>5s} {'fallbacks':>9s} {'step p99 us':>11s}"
+    )
     runs = {}
     for case in cases:
         cfg = get_case(case).config(**changes)
         for plant in plants:
             res = run_case(model, case, plant, args.solver, args.cycles, args.seed, **changes)
             runs[(case, plant)] = res
-            m = {**closed_loop_metrics(res.z, res.u, res.reference, cfg, get_case(case).stepwise, res.z_true),
-                 **solver_metrics(res)}
+            m = {**closed_loop_metrics(res.z, res.u, res.reference, cfg, get_case(case).stepwise, res.z_true), **solver_metrics(res)}
             name = f"case{case}_{plant}"
-            write_run(args.out, name, res, {"case": case, "plant": plant, "solver": args.solver, "seed": args.seed,
-                                            "cycles": args.cycles, "metrics": m, "config": cfg.to_dict()})
-            plot_closed_loop({args.solver: (res.z, res.u)}, res.reference, args.out / f"{name}_states.png",
-                             args.out / f"{name}_inputs.png", f"Case {case}, plant: {plant}, solver: {args.solver}",
-                             u_min=cfg.u_min, u_max=cfg.u_max)
-            print(f"{name:16s} {m['rmse_imep']:9.3f} {m['rmse_ca50']:9.2f} {m['steps_settled']:>3d}/{m['steps']:<4d} "
-                  f"{m['rmax_excursions']:8d} {m['rmax_excursions_true']:5d} {m['fallbacks']:9d} {m['step_us_p99']:11.0f}")
+            write_run(
+                args.out,
+                name,
+                res,
+                {
+                    "case": case,
+                    "plant": plant,
+                    "solver": args.solver,
+                    "seed": args.seed,
+                    "cycles": args.cycles,
+                    "metrics": m,
+                    "config": cfg.to_dict(),
+                },
+            )
+            plot_closed_loop(
+                {args.solver: (res.z, res.u)},
+                res.reference,
+                args.out / f"{name}_states.png",
+                args.out / f"{name}_inputs.png",
+                f"Case {case}, plant: {plant}, solver: {args.solver}",
+                u_min=cfg.u_min,
+                u_max=cfg.u_max,
+            )
+            print(
+                f"{name:16s} {m['rmse_imep']:9.3f} {m['rmse_ca50']:9.2f} {m['steps_settled']:>3d}/{m['steps']:<4d} "
+                f"{m['rmax_excursions']:8d} {m['rmax_excursions_true']:5d} {m['fallbacks']:9d} {m['step_us_p99']:11.0f}"
+            )
     _print_case2_moves(runs, plants)
     print(f"trajectories, metrics and figures in {args.out}")
     return 0
@@ -300,10 +333,26 @@ def cmd_qp_export(args: argparse.Namespace) -> int:
     model = load_default_model(args.model)
     case = int(args.case)
     cfg = get_case(case).config(mode=args.mode)
-    cases = closed_loop_qps(model, case, args.cycles, session=solvers.get("daqp-direct").session_factory(),
-                            exact=solvers.exact_solve, plant=args.plant, seed=args.seed, config=cfg)
-    meta = {"case": case, "mode": args.mode, "plant": args.plant, "seed": args.seed, "cycles": args.cycles,
-            "n_y": cfg.n_y, "n_u": cfg.n_u, "config": cfg.to_dict()}
+    cases = closed_loop_qps(
+        model,
+        case,
+        args.cycles,
+        session=solvers.get("daqp-direct").session_factory(),
+        exact=solvers.exact_solve,
+        plant=args.plant,
+        seed=args.seed,
+        config=cfg,
+    )
+    meta = {
+        "case": case,
+        "mode": args.mode,
+        "plant": args.plant,
+        "seed": args.seed,
+        "cycles": args.cycles,
+        "n_y": cfg.n_y,
+        "n_u": cfg.n_u,
+        "config": cfg.to_dict(),
+    }
     export_qps(cases, args.out, meta)
     statuses: dict[str, int] = {}
     for c in cases:
@@ -347,8 +396,16 @@ def _bench_settings(args: argparse.Namespace) -> Any:
     quick = args.quick or args.check is not None or args.update_baseline is not None
     plant = args.plant or ("elm" if quick else "all")
     plants = tuple(plant_names(all_only=True)) if plant == "all" else (plant,)
-    return BenchSettings(cases=cases, plants=plants, methods=tuple(parse_methods(args.solvers)), quick=quick,
-                         seed=args.seed, budget_ms=args.budget_ms, n_cycles=args.cycles, ladder=not args.no_ladder)
+    return BenchSettings(
+        cases=cases,
+        plants=plants,
+        methods=tuple(parse_methods(args.solvers)),
+        quick=quick,
+        seed=args.seed,
+        budget_ms=args.budget_ms,
+        n_cycles=args.cycles,
+        ladder=not args.no_ladder,
+    )
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
@@ -367,8 +424,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     summary = run_bench(load_default_model(), out, st, quiet=args.quiet)
     report = write_report(out)
-    print(f"{len(summary['rows'])} summary rows in {out / 'summary.json'}; report {report}; "
-          f"wall time {time.perf_counter() - t0:.1f} s")
+    print(f"{len(summary['rows'])} summary rows in {out / 'summary.json'}; report {report}; wall time {time.perf_counter() - t0:.1f} s")
     return 0
 
 
@@ -402,8 +458,9 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     if not args.quiet:
         print(file=sys.stderr)
     report = write_report(args.out)
-    print(f"{len(summary['rows'])} closed loops in {args.out / 'summary.json'}; report {report}; "
-          f"wall time {time.perf_counter() - t0:.1f} s")
+    print(
+        f"{len(summary['rows'])} closed loops in {args.out / 'summary.json'}; report {report}; wall time {time.perf_counter() - t0:.1f} s"
+    )
     return 0
 
 

@@ -39,8 +39,7 @@ from hcci_mpc.qp import QP, BufferSession, BufferSessionFactory, Solution, WarmS
 COMMON = lambda S: [S.verify(False), S.verify(True), *([S.observer()] if S.offset else [])]  # noqa: E731
 KINDS = {
     "paper": lambda S: [S.paper_qp(False), S.paper_qp(True), *COMMON(S)],
-    "ltv": lambda S: [S.ltv_lin(), S.ltv_mat(False), S.ltv_vec(False), S.ltv_mat(True), S.ltv_vec(True), S.elm_f(),
-                      *COMMON(S)],
+    "ltv": lambda S: [S.ltv_lin(), S.ltv_mat(False), S.ltv_vec(False), S.ltv_mat(True), S.ltv_vec(True), S.elm_f(), *COMMON(S)],
     "sqp": lambda S: [S.sqp_qp(False), S.sqp_qp(True), *COMMON(S)],
 }
 _LIBRARIES: dict[str, Library] = {}
@@ -103,8 +102,7 @@ class _BufferQP:
     def qp(self) -> QP:
         """A validated copy of the current data (for ``keep_qp`` and reports; not on the fast path)."""
         b = self.builder
-        return QP(self.P2.copy(), self.q.copy(), self.G.copy(), self.h.copy(), b.blocks, b.n_du, float(self.const[0]),
-                  b.config.n_u)
+        return QP(self.P2.copy(), self.q.copy(), self.G.copy(), self.h.copy(), b.blocks, b.n_du, float(self.const[0]), b.config.n_u)
 
     def next_warm(self, sol: Solution) -> WarmStart:
         assert sol.x is not None
@@ -140,8 +138,9 @@ class OnBuffers(Controller):
     def _bind(self) -> None:
         """Bind the generated functions to this loop's buffers (subclasses bind their QP functions too)."""
         lib = self.lib
-        self._verify = {soft: lib.function(f"verify_{'soft' if soft else 'hard'}", inputs=self.sessions[soft].outputs())
-                        for soft in (False, True)}
+        self._verify = {
+            soft: lib.function(f"verify_{'soft' if soft else 'hard'}", inputs=self.sessions[soft].outputs()) for soft in (False, True)
+        }
         c = self.config
         self._shapes = ((self.model.n_outputs_,), (len(c.u_min),), (c.n_y, len(c.tracked)))
         self._obs = lib.function("observer") if self.observer is not None else None
@@ -166,9 +165,15 @@ class OnBuffers(Controller):
         """Arrays of the right shapes (and an observer that has started): the input check, the observer, the QP data
         and the verification in C. None: the shared path of the base (it estimates again from the committed state)."""
         zs, us, rs = self._shapes
-        if not ((self.observer is None or self.observer.x is not None) and type(z) is np.ndarray
-                and type(u_prev) is np.ndarray and type(reference) is np.ndarray and z.shape == zs
-                and u_prev.shape == us and reference.shape == rs):
+        if not (
+            (self.observer is None or self.observer.x is not None)
+            and type(z) is np.ndarray
+            and type(u_prev) is np.ndarray
+            and type(reference) is np.ndarray
+            and z.shape == zs
+            and u_prev.shape == us
+            and reference.shape == rs
+        ):
             return None
         out = self._fast_cycle(self._fast_estimate(z, u_prev), u_prev, reference, t0)
         if out is None:
@@ -230,8 +235,13 @@ class OnBuffers(Controller):
         sol.primal_residual, sol.objective, sol.duality_gap = float(o[0][0]), float(o[2][0]), float(o[3][0])
         u, clip = o[4].copy(), float(o[5][0])
         self._warm[False] = self._fast_warm(sol)
-        primary = Attempt(sol, buf.qp() if self.keep_qp else None,
-                          {"t_linearize_us": 0.0, "t_build_us": t_build, "t_solve_us": t_solve}, float(violation), True)
+        primary = Attempt(
+            sol,
+            buf.qp() if self.keep_qp else None,
+            {"t_linearize_us": 0.0, "t_build_us": t_build, "t_solve_us": t_solve},
+            float(violation),
+            True,
+        )
         return u, self._finish(primary, primary, None, u - u_prev, u_prev + sol.x[: u.shape[0]], clip, t0)
 
 
@@ -244,8 +254,7 @@ class OneQPOnBuffers(OnBuffers):
         t0 = time.perf_counter_ns()
         sol = buf.solve(warm)
         t_solve = (time.perf_counter_ns() - t0) / 1e3
-        return Attempt(sol, buf.qp() if self.keep_qp else None,
-                       {"t_linearize_us": 0.0, "t_build_us": t_build_us, "t_solve_us": t_solve})
+        return Attempt(sol, buf.qp() if self.keep_qp else None, {"t_linearize_us": 0.0, "t_build_us": t_build_us, "t_solve_us": t_solve})
 
     def _problem_violation(self, attempt: Attempt, z: np.ndarray, u_prev: np.ndarray, r: np.ndarray) -> float:
         return attempt.solution.primal_residual  # computed from x on this cycle's buffers by _BufferQP.solve
@@ -258,8 +267,10 @@ class CompiledLinearMPC(OneQPOnBuffers, LinearMPC):
 
     def _bind(self) -> None:
         super()._bind()
-        self._fn = {soft: self.lib.function(f"paper_qp_{'soft' if soft else 'hard'}", outputs=self.sessions[soft].outputs())
-                    for soft in (False, True)}
+        self._fn = {
+            soft: self.lib.function(f"paper_qp_{'soft' if soft else 'hard'}", outputs=self.sessions[soft].outputs())
+            for soft in (False, True)
+        }
         self._ok_flag = self._fn[False].output["ok"]
 
     def _write(self, soft: bool, z: np.ndarray, u_prev: np.ndarray, r: np.ndarray) -> float:
@@ -283,14 +294,22 @@ class CompiledRTI(OneQPOnBuffers, RTIController):
         self._lin_fn = lib.function("ltv_lin")
         out = self._lin_fn.output
         shared = {"free0": out["free0"], "Phi": out["Phi"], "Su": out["Su"]}
-        self._mat = {soft: lib.function(f"ltv_mat_{'soft' if soft else 'hard'}", inputs={"Su": shared["Su"]},
-                                        outputs={"P": self.sessions[soft].P, "Gt": self.sessions[soft].Gt})
-                     for soft in (False, True)}
-        self._vec = {soft: lib.function(f"ltv_vec_{'soft' if soft else 'hard'}",
-                                        inputs={**shared, "x_bar0": self._lin_fn.input["x_bar0"]},
-                                        outputs={"q": self.sessions[soft].q, "h": self.sessions[soft].h,
-                                                 "const": self.sessions[soft].const})
-                     for soft in (False, True)}
+        self._mat = {
+            soft: lib.function(
+                f"ltv_mat_{'soft' if soft else 'hard'}",
+                inputs={"Su": shared["Su"]},
+                outputs={"P": self.sessions[soft].P, "Gt": self.sessions[soft].Gt},
+            )
+            for soft in (False, True)
+        }
+        self._vec = {
+            soft: lib.function(
+                f"ltv_vec_{'soft' if soft else 'hard'}",
+                inputs={**shared, "x_bar0": self._lin_fn.input["x_bar0"]},
+                outputs={"q": self.sessions[soft].q, "h": self.sessions[soft].h, "const": self.sessions[soft].const},
+            )
+            for soft in (False, True)
+        }
         self._f = lib.function("elm_f")
         self._ok_flag = self._vec[False].output["ok"]
         self._mat_soft_ready = False
@@ -354,8 +373,9 @@ class CompiledSQP(OnBuffers, SQPController):
 
     def _bind(self) -> None:
         super()._bind()
-        self._qp = {soft: self.lib.function(f"sqp_qp_{'soft' if soft else 'hard'}", outputs=self.sessions[soft].outputs())
-                    for soft in (False, True)}
+        self._qp = {
+            soft: self.lib.function(f"sqp_qp_{'soft' if soft else 'hard'}", outputs=self.sessions[soft].outputs()) for soft in (False, True)
+        }
 
     def _evaluator(self, soft: bool, z: np.ndarray, u_prev: np.ndarray, r: np.ndarray) -> _CompiledSQPEvaluator:
         qp_fn = self._qp[soft]
@@ -381,8 +401,7 @@ class CompiledSQP(OnBuffers, SQPController):
         t1 = time.perf_counter_ns()
         out = fn.output
         start = (float(out["J"][0]), float(out["viol"][0]), float(out["g_max"][0]))  # the trial at x just made
-        sol, _ = sqp(_CompiledSQPEvaluator(fn, self.sessions[False]), x, None if warm is None else warm.y, self.cycle_options,
-                     start)
+        sol, _ = sqp(_CompiledSQPEvaluator(fn, self.sessions[False]), x, None if warm is None else warm.y, self.cycle_options, start)
         return sol, 0.0, (time.perf_counter_ns() - t1) / 1e3
 
     def _fast_warm(self, sol: Solution) -> WarmStart:

@@ -58,6 +58,7 @@ def solve_budget_s(budget_ms: float = CYCLE_BUDGET_MS) -> float:
     """The time limit [s] of one solve, so that a solve and its soft re-solve fit in the cycle budget."""
     return SOLVE_SHARE * budget_ms / 1e3
 
+
 SessionFactory = Callable[[], SolverSession]
 T = TypeVar("T")
 
@@ -126,8 +127,7 @@ class InputCheck:
             raise ShapeError(f"reference must have shape {self.r_row_shape} or {self.r_shape}, got {r.shape}")
         if not ((u_prev >= self._u_lo).all() and (u_prev <= self._u_hi).all()):
             raise InputRangeError(
-                f"u_prev = {u_prev.tolist()} must be finite and inside the actuator box "
-                f"[{list(c.u_min)}, {list(c.u_max)}]"
+                f"u_prev = {u_prev.tolist()} must be finite and inside the actuator box [{list(c.u_min)}, {list(c.u_max)}]"
             )
         raise InputRangeError(
             f"reference must be finite and inside the output bounds {c.tracked_names} in "
@@ -143,9 +143,17 @@ class Controller:
     :meth:`reset`. ``solver`` is the factory of the sessions :meth:`reset` makes: ``self.sessions[soft]``.
     """
 
-    def __init__(self, model: ELM, config: MPCConfig, solver: Callable[..., Any] | None = None, *,
-                 warm_start: bool = True, keep_qp: bool = False, report_active: bool = False,
-                 budget_ms: float = CYCLE_BUDGET_MS) -> None:
+    def __init__(
+        self,
+        model: ELM,
+        config: MPCConfig,
+        solver: Callable[..., Any] | None = None,
+        *,
+        warm_start: bool = True,
+        keep_qp: bool = False,
+        report_active: bool = False,
+        budget_ms: float = CYCLE_BUDGET_MS,
+    ) -> None:
         self.model, self.config, self.session_factory = model, config, solver
         self.check = InputCheck(config, model.n_outputs_)
         self.u_min, self.u_max = self.check.u_min, self.check.u_max
@@ -181,8 +189,7 @@ class Controller:
     def _setup(self) -> None:
         """Build what the controller solves (its problem pair); called once by the constructor."""
 
-    def _solve(self, z: np.ndarray, u_prev: np.ndarray, r: np.ndarray, soft: bool,
-               warm: WarmStart | None) -> Attempt:
+    def _solve(self, z: np.ndarray, u_prev: np.ndarray, r: np.ndarray, soft: bool, warm: WarmStart | None) -> Attempt:
         """Solve the primary (``soft=False``) or soft-constrained problem at this state."""
         raise NotImplementedError
 
@@ -252,8 +259,9 @@ class Controller:
         clip = float(np.max(np.abs(u - u_raw)))
         return u, self._finish(primary, used, fallback, u - u_prev, u_raw, clip, t0)
 
-    def _finish(self, primary: Attempt, used: Attempt | None, fallback: str | None, du: np.ndarray, u_raw: np.ndarray,
-                clip: float, t0: int) -> dict[str, Any]:
+    def _finish(
+        self, primary: Attempt, used: Attempt | None, fallback: str | None, du: np.ndarray, u_raw: np.ndarray, clip: float, t0: int
+    ) -> dict[str, Any]:
         """The end of every cycle, whichever path it took: the step time, the counters and the info dict."""
         t_step_us = (time.perf_counter_ns() - t0) / 1e3
         self._count(primary, used, fallback, clip, t_step_us)
@@ -266,8 +274,9 @@ class Controller:
             attempt = self._solve(z, u_prev, r, soft, self.warm_start(soft))
         except Exception as exc:  # a solver failure is a status, never an exception out of the loop
             dt = (time.perf_counter_ns() - t0) / 1e9
-            attempt = Attempt(Solution(None, ERROR, solve_time=dt, message=f"{type(exc).__name__}: {exc}"),
-                              timings_us={"t_solve_us": dt * 1e6})
+            attempt = Attempt(
+                Solution(None, ERROR, solve_time=dt, message=f"{type(exc).__name__}: {exc}"), timings_us={"t_solve_us": dt * 1e6}
+            )
         attempt.soft = soft
         return attempt
 
@@ -283,8 +292,7 @@ class Controller:
         attempt.verified = bool(attempt.violation <= attempt.solution.primal_tol + self._slack)
         return attempt
 
-    def _apply_policy(self, primary: Attempt, z: np.ndarray, u_prev: np.ndarray,
-                      r: np.ndarray) -> tuple[Attempt | None, str | None]:
+    def _apply_policy(self, primary: Attempt, z: np.ndarray, u_prev: np.ndarray, r: np.ndarray) -> tuple[Attempt | None, str | None]:
         """(the attempt applied or None for a hold, fallback name); updates the warm starts."""
         if primary.verified:
             self._warm[False] = self._next_warm(primary)
@@ -298,8 +306,7 @@ class Controller:
         self._warm[True] = None
         return None, "hold"
 
-    def _count(self, primary: Attempt, used: Attempt | None, fallback: str | None, clip: float,
-               t_step_us: float) -> None:
+    def _count(self, primary: Attempt, used: Attempt | None, fallback: str | None, clip: float, t_step_us: float) -> None:
         c = self.counters
         c["cycles"] += 1
         if clip > 0:
@@ -313,19 +320,31 @@ class Controller:
         if t_step_us > self.budget_us:
             c["overruns"] += 1
 
-    def _info(self, primary: Attempt, used: Attempt | None, fallback: str | None, du: np.ndarray,
-              u_raw: np.ndarray, clip: float, t_step_us: float) -> dict[str, Any]:
+    def _info(
+        self, primary: Attempt, used: Attempt | None, fallback: str | None, du: np.ndarray, u_raw: np.ndarray, clip: float, t_step_us: float
+    ) -> dict[str, Any]:
         sol = primary.solution
         x = None if used is None else used.solution.x
         n_du = self.config.n_u * len(du)
         info: dict[str, Any] = {
-            "status": sol.status, "message": sol.message, "fallback": fallback, "iterations": sol.iterations,
-            "primal_residual": sol.primal_residual, "duality_gap": sol.duality_gap, "objective": sol.objective,
-            "du": du, "du_full": None if x is None else x[:n_du], "u_raw": u_raw, "bound_clip": clip,
-            "verified": primary.verified, "violation": primary.violation, "primal_tol": sol.primal_tol,
+            "status": sol.status,
+            "message": sol.message,
+            "fallback": fallback,
+            "iterations": sol.iterations,
+            "primal_residual": sol.primal_residual,
+            "duality_gap": sol.duality_gap,
+            "objective": sol.objective,
+            "du": du,
+            "du_full": None if x is None else x[:n_du],
+            "u_raw": u_raw,
+            "bound_clip": clip,
+            "verified": primary.verified,
+            "violation": primary.violation,
+            "primal_tol": sol.primal_tol,
             "t_linearize_us": primary.timings_us.get("t_linearize_us", 0.0),
             "t_build_us": primary.timings_us.get("t_build_us", 0.0),
-            "t_solve_us": primary.timings_us.get("t_solve_us", sol.solve_time * 1e6), "t_step_us": t_step_us,
+            "t_solve_us": primary.timings_us.get("t_solve_us", sol.solve_time * 1e6),
+            "t_step_us": t_step_us,
             "overrun": t_step_us > self.budget_us,
         }
         if self.report_active:  # outside the timed region

@@ -31,16 +31,23 @@ class LinearMPC(Controller):
     session for its primary QP and one for the soft re-solve, anew at every ``reset``.
     """
 
-    def __init__(self, model: ELM, config: MPCConfig, solver: SessionFactory, *, keep_qp: bool = False,
-                 warm_start: bool = True, report_active: bool = False, budget_ms: float = CYCLE_BUDGET_MS) -> None:
-        super().__init__(model, config, solver, warm_start=warm_start, keep_qp=keep_qp, report_active=report_active,
-                         budget_ms=budget_ms)
+    def __init__(
+        self,
+        model: ELM,
+        config: MPCConfig,
+        solver: SessionFactory,
+        *,
+        keep_qp: bool = False,
+        warm_start: bool = True,
+        report_active: bool = False,
+        budget_ms: float = CYCLE_BUDGET_MS,
+    ) -> None:
+        super().__init__(model, config, solver, warm_start=warm_start, keep_qp=keep_qp, report_active=report_active, budget_ms=budget_ms)
 
     def _setup(self) -> None:
         self.qp_at = self.pair(lambda cfg: LinearizedQP(self.model, cfg))
 
-    def _solve(self, z: np.ndarray, u_prev: np.ndarray, r: np.ndarray, soft: bool,
-               warm: WarmStart | None) -> Attempt:
+    def _solve(self, z: np.ndarray, u_prev: np.ndarray, r: np.ndarray, soft: bool, warm: WarmStart | None) -> Attempt:
         qp, timings = self.qp_at[soft].build_timed(z, u_prev, r, self._d2, self._margin)
         t0 = time.perf_counter_ns()
         sol = self.sessions[soft].solve(qp, warm)

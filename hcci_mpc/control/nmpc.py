@@ -41,8 +41,9 @@ DEFAULT_TOL = 1e-10
 class NMPCProblem:
     """The NLP of one configuration, built once; ``solve(z, u_prev, R, warm_start)`` per cycle."""
 
-    def __init__(self, model: ELM, config: MPCConfig, tol: float = DEFAULT_TOL, max_iter: int = 500,
-                 extra_options: dict[str, Any] | None = None) -> None:
+    def __init__(
+        self, model: ELM, config: MPCConfig, tol: float = DEFAULT_TOL, max_iter: int = 500, extra_options: dict[str, Any] | None = None
+    ) -> None:
         import casadi as ca
 
         self.model, self.config, self.tol = model, config, tol
@@ -99,8 +100,7 @@ class NMPCProblem:
             J += c.soft_l1 * ca.sum1(eps) + 0.5 * c.soft_l2 * ca.sum1(eps**2)
         return J, g, g_lo, g_hi
 
-    def _signal_rows(self, ca: Any, dU: Any, z: Any, j: int, g: list, g_lo: list, g_hi: list,
-                     margin: Any = None) -> None:
+    def _signal_rows(self, ca: Any, dU: Any, z: Any, j: int, g: list, g_lo: list, g_hi: list, margin: Any = None) -> None:
         """Rows of stage j for the bounded tracked outputs and states (with slacks in soft mode; with a
         back-off ``margin``, upper and lower bound rows tightened by it)."""
         lo, hi, nb = self._lo, self._hi, len(self._bounded)
@@ -147,8 +147,16 @@ class NMPCProblem:
         gv = np.array(self.constraints(x, self.params(z, u_prev, R, d, margin))).ravel()
         return float(max(0.0, np.max(self.lbg - gv), np.max(gv - self.ubg), np.max(self.lbx - x), np.max(x - self.ubx)))
 
-    def solve(self, z, u_prev, R, warm_start: WarmStart | None = None, x0: np.ndarray | None = None,
-              d: np.ndarray | None = None, margin: np.ndarray | None = None) -> Solution:
+    def solve(
+        self,
+        z,
+        u_prev,
+        R,
+        warm_start: WarmStart | None = None,
+        x0: np.ndarray | None = None,
+        d: np.ndarray | None = None,
+        margin: np.ndarray | None = None,
+    ) -> Solution:
         """One IPOPT solve; ``x0`` overrides the starting point (multistart)."""
         args = {"p": self.params(z, u_prev, R, d, margin), "lbx": self.lbx, "ubx": self.ubx, "lbg": self.lbg, "ubg": self.ubg}
         if x0 is not None:
@@ -231,16 +239,14 @@ def _ipopt_options(tol: float, max_iter: int, extra: dict[str, Any] | None) -> d
 class NonlinearMPC(Controller):
     """NMPC with IPOPT behind the shared controller contract (:class:`~hcci_mpc.control.contract.Controller`)."""
 
-    def __init__(self, model: ELM, config: MPCConfig, tol: float = DEFAULT_TOL, warm_start: bool = True,
-                 **options: Any) -> None:
+    def __init__(self, model: ELM, config: MPCConfig, tol: float = DEFAULT_TOL, warm_start: bool = True, **options: Any) -> None:
         self.tol, self.options = tol, options
         super().__init__(model, config, warm_start=warm_start)
 
     def _setup(self) -> None:
         self.problems = self.pair(lambda cfg: NMPCProblem(self.model, cfg, tol=self.tol, **self.options))
 
-    def _solve(self, z: np.ndarray, u_prev: np.ndarray, r: np.ndarray, soft: bool,
-               warm: WarmStart | None) -> Attempt:
+    def _solve(self, z: np.ndarray, u_prev: np.ndarray, r: np.ndarray, soft: bool, warm: WarmStart | None) -> Attempt:
         t0 = time.perf_counter_ns()
         sol = self.problems[soft].solve(z, u_prev, r, warm, d=self._d2, margin=self._margin)
         return Attempt(sol, None, {"t_solve_us": (time.perf_counter_ns() - t0) / 1e3})

@@ -41,8 +41,13 @@ class RTIPlan:
     ``"prediction"``: after the step, from the predicted state (the classic split). Times [us]: ``prepared_us``
     the preparation done after the previous step, ``inside_us`` the one the feedback had to do itself."""
 
-    def __init__(self, traj: TrajectoryQP, embedding: str, linearize: Callable[[np.ndarray, np.ndarray, np.ndarray], None],
-                 predict: Callable[[np.ndarray, np.ndarray], np.ndarray]) -> None:
+    def __init__(
+        self,
+        traj: TrajectoryQP,
+        embedding: str,
+        linearize: Callable[[np.ndarray, np.ndarray, np.ndarray], None],
+        predict: Callable[[np.ndarray, np.ndarray], np.ndarray],
+    ) -> None:
         self.traj, self.embedding = traj, check_embedding(embedding)
         self.linearize, self.predict = linearize, predict
         self._zero_du = np.zeros(traj.n_du)
@@ -107,8 +112,17 @@ class RTIController(Controller):
     with the paper's noise: measurement 2.3e-6 median J_NL suboptimality, prediction 4.6e-4 (the noise
     makes z(k) - x_bar0 large enough for the linear embedding to cost accuracy)."""
 
-    def __init__(self, model: ELM, config: MPCConfig, solver: Any, *, embedding: str = "measurement",
-                 keep_qp: bool = False, warm_start: bool = True, budget_ms: float = CYCLE_BUDGET_MS) -> None:
+    def __init__(
+        self,
+        model: ELM,
+        config: MPCConfig,
+        solver: Any,
+        *,
+        embedding: str = "measurement",
+        keep_qp: bool = False,
+        warm_start: bool = True,
+        budget_ms: float = CYCLE_BUDGET_MS,
+    ) -> None:
         self.embedding = check_embedding(embedding)
         super().__init__(model, config, solver, warm_start=warm_start, keep_qp=keep_qp, budget_ms=budget_ms)
 
@@ -126,8 +140,7 @@ class RTIController(Controller):
     def _predict(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         return self.model.linearize(x, u)[0]
 
-    def _solve(self, z: np.ndarray, u_prev: np.ndarray, r: np.ndarray, soft: bool,
-               warm: WarmStart | None) -> Attempt:
+    def _solve(self, z: np.ndarray, u_prev: np.ndarray, r: np.ndarray, soft: bool, warm: WarmStart | None) -> Attempt:
         self._x0 = z
         self.plan.ensure(z, u_prev)
         t0 = time.perf_counter_ns()

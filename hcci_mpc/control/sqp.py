@@ -37,7 +37,7 @@ class NonlinearRows:
         c = traj.config
         self.q1, self.q2 = np.tile(np.asarray(c.q1, float), c.n_y), np.tile(np.asarray(c.q2, float), c.n_u)
         b = self.builder
-        self.plan = [(b.G0[rows, b.n_du:], idx, sign, bound, z_of_row) for rows, idx, sign, bound, z_of_row in b.bound_rows]
+        self.plan = [(b.G0[rows, b.n_du :], idx, sign, bound, z_of_row) for rows, idx, sign, bound, z_of_row in b.bound_rows]
 
     def signals(self, x0: np.ndarray, u_prev: np.ndarray, x: np.ndarray) -> np.ndarray:
         """The predicted signals (Ny ns,) of the moves in ``x``, simulated with the nonlinear model."""
@@ -48,8 +48,9 @@ class NonlinearRows:
             out.append(z[sig])
         return np.concatenate(out)
 
-    def evaluate(self, x0: np.ndarray, u_prev: np.ndarray, R: np.ndarray, x: np.ndarray, d2: np.ndarray | None,
-                 margin: np.ndarray | None) -> tuple[float, np.ndarray]:
+    def evaluate(
+        self, x0: np.ndarray, u_prev: np.ndarray, R: np.ndarray, x: np.ndarray, d2: np.ndarray | None, margin: np.ndarray | None
+    ) -> tuple[float, np.ndarray]:
         """(J_NL, the row values g(x) that must be <= 0)."""
         b = self.builder
         Y = self.signals(x0, u_prev, x)
@@ -61,8 +62,7 @@ class NonlinearRows:
         if eps.size:
             c = self.traj.config
             J += float(c.soft_l1 * eps.sum() + 0.5 * c.soft_l2 * eps @ eps)
-        g = [G_eps @ eps + sign * (Y[idx] - bound) + (0.0 if margin is None else margin[zr])
-             for G_eps, idx, sign, bound, zr in self.plan]
+        g = [G_eps @ eps + sign * (Y[idx] - bound) + (0.0 if margin is None else margin[zr]) for G_eps, idx, sign, bound, zr in self.plan]
         return J, (np.concatenate(g) if g else np.zeros(0))
 
 
@@ -72,8 +72,17 @@ class SQPController(Controller):
     The loop (:func:`sqp`) runs on an evaluator (:class:`SQPEvaluator`) made by :meth:`_evaluator`: numpy here,
     generated C in :class:`hcci_mpc.control.compiled.CompiledSQP`."""
 
-    def __init__(self, model: ELM, config: MPCConfig, solver: Any, *, warm_start: bool = True,
-                 keep_qp: bool = False, budget_ms: float = CYCLE_BUDGET_MS, **options: Any) -> None:
+    def __init__(
+        self,
+        model: ELM,
+        config: MPCConfig,
+        solver: Any,
+        *,
+        warm_start: bool = True,
+        keep_qp: bool = False,
+        budget_ms: float = CYCLE_BUDGET_MS,
+        **options: Any,
+    ) -> None:
         self.options = sqp_options(**options)
         self.watch = ReferenceWatch(self.options)
         self.cycle_options = self.options
@@ -99,8 +108,7 @@ class SQPController(Controller):
         """The SQP's first point: the warm start's moves, or zero."""
         return np.zeros(n) if warm is None or warm.x is None or warm.x.shape != (n,) else warm.x
 
-    def _solve(self, z: np.ndarray, u_prev: np.ndarray, r: np.ndarray, soft: bool,
-               warm: WarmStart | None) -> Attempt:
+    def _solve(self, z: np.ndarray, u_prev: np.ndarray, r: np.ndarray, soft: bool, warm: WarmStart | None) -> Attempt:
         t0 = time.perf_counter_ns()
         x = self._start(self.traj.builders[soft].n_vars, warm)
         ev = self._evaluator(soft, z, u_prev, r)
@@ -138,8 +146,18 @@ class SQPEvaluator(Protocol):
 class NumpySQPEvaluator:
     """The SQP's QPs and nonlinear evaluations in numpy, solved by a QP session."""
 
-    def __init__(self, traj: TrajectoryQP, rows: NonlinearRows, session: Any, x0: np.ndarray, u_prev: np.ndarray,
-                 R: np.ndarray, d2: np.ndarray | None, margin: np.ndarray | None, soft: bool) -> None:
+    def __init__(
+        self,
+        traj: TrajectoryQP,
+        rows: NonlinearRows,
+        session: Any,
+        x0: np.ndarray,
+        u_prev: np.ndarray,
+        R: np.ndarray,
+        d2: np.ndarray | None,
+        margin: np.ndarray | None,
+        soft: bool,
+    ) -> None:
         self.traj, self.rows, self.session, self.soft = traj, rows, session, soft
         self.x0, self.u_prev, self.R, self.d2, self.margin = x0, u_prev, R, d2, margin
 
@@ -177,8 +195,9 @@ class SQPOptions:
         return bool(p @ p <= self.step_tol**2 * (1.0 + float(x @ x)))  # |p|_2 <= step_tol (1 + |x|_2), about
 
 
-def sqp(ev: SQPEvaluator, x: np.ndarray, warm_y: np.ndarray | None, opt: SQPOptions,
-        start: tuple[float, float, float] | None = None) -> tuple[Solution, QP | None]:
+def sqp(
+    ev: SQPEvaluator, x: np.ndarray, warm_y: np.ndarray | None, opt: SQPOptions, start: tuple[float, float, float] | None = None
+) -> tuple[Solution, QP | None]:
     """Gauss-Newton SQP from ``x``; returns (solution with J_NL as objective, the last QP if built). ``start``:
     ``ev.trial(x)`` if the caller has just made it (its QP is the one the first iteration solves)."""
     mu, qp, qp_sol = 0.0, None, None
@@ -187,8 +206,12 @@ def sqp(ev: SQPEvaluator, x: np.ndarray, warm_y: np.ndarray | None, opt: SQPOpti
     for it in range(1, max_iter + 1):
         qp_sol, grad, qp = ev.solve(warm_y)
         if qp_sol.status != SOLVED or qp_sol.x is None:
-            return Solution(None, qp_sol.status if qp_sol.status != SOLVED else ERROR, iterations=it,
-                            message=f"SQP iteration {it}: QP {qp_sol.status} {qp_sol.message}".strip()), qp
+            return Solution(
+                None,
+                qp_sol.status if qp_sol.status != SOLVED else ERROR,
+                iterations=it,
+                message=f"SQP iteration {it}: QP {qp_sol.status} {qp_sol.message}".strip(),
+            ), qp
         p = qp_sol.x - x
         if qp_sol.y is not None:
             mu = max(mu, 1.1 * float(qp_sol.y.max(initial=0.0)) + 1e-6)
@@ -227,8 +250,9 @@ def sqp_options(**options: Any) -> SQPOptions:
     try:
         opt = SQPOptions(**options)
     except TypeError as exc:
-        raise InputRangeError(f"unknown SQP option in {sorted(options)}; known: max_iter, step_tol, decrease_tol, "
-                              "violation_tol, change_max_iter") from exc
+        raise InputRangeError(
+            f"unknown SQP option in {sorted(options)}; known: max_iter, step_tol, decrease_tol, violation_tol, change_max_iter"
+        ) from exc
     for name in ("max_iter", "change_max_iter"):
         v = getattr(opt, name)
         if not (v is None and name == "change_max_iter") and not (isinstance(v, int) and v >= 1):
@@ -239,8 +263,9 @@ def sqp_options(**options: Any) -> SQPOptions:
     return opt
 
 
-def _line_search(ev: SQPEvaluator, x: np.ndarray, p: np.ndarray, J: float, viol: float, slope_J: float,
-                 mu: float) -> tuple[float, float, float, float, np.ndarray]:
+def _line_search(
+    ev: SQPEvaluator, x: np.ndarray, p: np.ndarray, J: float, viol: float, slope_J: float, mu: float
+) -> tuple[float, float, float, float, np.ndarray]:
     """Armijo backtracking on phi = J + mu |g+|_1 along p; returns (t, J, viol, max g, x) at the accepted point."""
     phi, slope = J + mu * viol, slope_J - mu * viol  # directional derivative of phi (the linearized rows hold)
     t = 1.0
@@ -253,10 +278,18 @@ def _line_search(ev: SQPEvaluator, x: np.ndarray, p: np.ndarray, J: float, viol:
         t *= 0.5
 
 
-def _sqp_solution(x: np.ndarray, status: str, it: int, J: float, qp_sol: Solution, violation_tol: float,
-                  message: str = "") -> Solution:
-    return Solution(x, status, iterations=it, y=qp_sol.y, objective=J, primal_tol=max(violation_tol, qp_sol.primal_tol),
-                    message=message, solver="sqp", extras={"qp_iterations": qp_sol.iterations})
+def _sqp_solution(x: np.ndarray, status: str, it: int, J: float, qp_sol: Solution, violation_tol: float, message: str = "") -> Solution:
+    return Solution(
+        x,
+        status,
+        iterations=it,
+        y=qp_sol.y,
+        objective=J,
+        primal_tol=max(violation_tol, qp_sol.primal_tol),
+        message=message,
+        solver="sqp",
+        extras={"qp_iterations": qp_sol.iterations},
+    )
 
 
 __all__ = ["NonlinearRows", "NumpySQPEvaluator", "SQPController", "SQPEvaluator", "SQPOptions", "sqp"]

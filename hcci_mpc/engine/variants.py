@@ -60,6 +60,13 @@ def _nominal(variant: str) -> Callable[[ELM], np.ndarray]:
 
 def register(reg: Registry[PlantSpec]) -> None:
     for name, (description, _) in VARIANTS.items():
-        reg.register(f"engine-{name}", PlantSpec(
-            f"engine-{name}", f"the virtual engine, {description} (the controller keeps the nominal ELM)",
-            _maker(params(name)), in_all=False, nominal=_nominal(name)))
+        reg.register(
+            f"engine-{name}",
+            PlantSpec(
+                f"engine-{name}",
+                f"the virtual engine, {description} (the controller keeps the nominal ELM)",
+                _maker(params(name)),
+                in_all=False,
+                nominal=_nominal(name),
+            ),
+        )

@@ -261,9 +261,7 @@ class VirtualEngine:
             bad = ~np.isfinite(col) | (col < lo) | (col > hi)
             if bad.any():
                 k = int(np.argwhere(bad)[0][0])
-                raise InputRangeError(
-                    f"input {name} at cycle {k} is {col.reshape(len(col), -1)[k][0]!r}; allowed [{lo:g}, {hi:g}]"
-                )
+                raise InputRangeError(f"input {name} at cycle {k} is {col.reshape(len(col), -1)[k][0]!r}; allowed [{lo:g}, {hi:g}]")
         return np.stack([self.step(u) for u in u_seq])
 
     # ------------------------------------------------------------ internals
@@ -281,10 +279,7 @@ class VirtualEngine:
             col = u_arr[:, j]
             bad = ~np.isfinite(col) | (col < U_MIN[j]) | (col > U_MAX[j])
             if bad.any():
-                raise InputRangeError(
-                    f"input {name} = {col[bad][0]!r} {unit} is outside the actuator box "
-                    f"[{U_MIN[j]:g}, {U_MAX[j]:g}]"
-                )
+                raise InputRangeError(f"input {name} = {col[bad][0]!r} {unit} is outside the actuator box [{U_MIN[j]:g}, {U_MAX[j]:g}]")
         return u_arr, single and self.batch == 1
 
 
@@ -349,12 +344,7 @@ def _mixing(p: EngineParams, c: _Cycle, at_noise: np.ndarray | None) -> None:
 def _ignition(p: EngineParams, g: _Geometry, c: _Cycle, atau_noise: np.ndarray | None) -> None:
     """3) Compression and ignition: the Livengood-Wu integral of dI/dtheta [1/deg], CA10 and the burn duration."""
     A_tau = p.A_tau if atau_noise is None else p.A_tau * np.exp(atau_noise)
-    scale = (
-        (p.p_ivc * c.V_ivc**p.k_c / ATM) ** p.p_exp
-        * c.phi**p.phi_exp
-        * c.chi_O2**p.chi_exp
-        / (A_tau * p.tau_ref * 6.0 * p.rpm)
-    )
+    scale = (p.p_ivc * c.V_ivc**p.k_c / ATM) ** p.p_exp * c.phi**p.phi_exp * c.chi_O2**p.chi_exp / (A_tau * p.tau_ref * 6.0 * p.rpm)
     inv_T0 = 1.0 / (c.T_ivc * c.V_ivc ** (p.k_c - 1))  # T_j = T0 / V_j^(k_c-1)
     rate = scale[:, None] * g.V_pig * np.exp(-p.T_A * inv_T0[:, None] * g.V_Tig)
     integral = np.cumsum(rate, axis=1) * p.dtheta  # Livengood-Wu integral I(theta)
@@ -400,9 +390,7 @@ def _pressure(p: EngineParams, g: _Geometry, c: _Cycle) -> None:
     p_ad = (K0[:, None] + gm1 * np.cumsum(g.V_gam1 * c.dQ_c, axis=1)) / g.V_gam
     w = p.woschni_C1 * g.S_p + p.woschni_C2 * (g.V_d * c.T_ivc / (p.p_ivc * c.V_ivc))[:, None] * (p_ad - p_mot)
     T_gas = p_ad * g.V / (c.m_c * p.R)[:, None]
-    h = p.woschni_C * p.bore**-0.2 * np.exp(
-        0.8 * np.log(p_ad * 1e-3) - 0.55 * np.log(T_gas) + 0.8 * np.log(w)
-    )
+    h = p.woschni_C * p.bore**-0.2 * np.exp(0.8 * np.log(p_ad * 1e-3) - 0.55 * np.log(T_gas) + 0.8 * np.log(w))
     c.dQ_ht = h * g.A_wall * (T_gas - c.T_w[:, None]) * g.dt
     c.pr = (K0[:, None] + gm1 * np.cumsum(g.V_gam1 * (c.dQ_c - c.dQ_ht), axis=1)) / g.V_gam
 
@@ -457,8 +445,18 @@ def cycle(
     _work(p, g, c)
     new_state = _next_state(p, c)
     z = np.stack([c.imep_pa * 1e-5, -c.th50, Pmax, Rmax, c.torque, c.lam], axis=1)
-    info = {"T_ivc": c.T_ivc, "x_r": c.m_r / c.m_c, "eta_c": c.eta, "burn_10_90": c.burn, "ca10": c.ca10,
-            "partial": c.partial, "guard": c.guard, "Q_nvo": c.Q_nvo, "T_w": c.T_w_new, "Q_loss_W": c.Q_loss_w}
+    info = {
+        "T_ivc": c.T_ivc,
+        "x_r": c.m_r / c.m_c,
+        "eta_c": c.eta,
+        "burn_10_90": c.burn,
+        "ca10": c.ca10,
+        "partial": c.partial,
+        "guard": c.guard,
+        "Q_nvo": c.Q_nvo,
+        "T_w": c.T_w_new,
+        "Q_loss_W": c.Q_loss_w,
+    }
     return z, new_state, info
 
 

@@ -235,9 +235,7 @@ class ELM(_SequenceModel):
         x = np.concatenate([np.asarray(u, dtype=float), np.asarray(z, dtype=float)])
         phi = activation(self._scale_x(x) @ self.Wr_ + self.br_, self.activation)
         dpsi = activation_derivative(phi, self.activation)
-        J = (0.5 * (self.z_max_ - self.z_min_))[:, None] * ((self.W_.T * dpsi) @ self.Wr_.T) * (
-            2.0 / (self.x_max_ - self.x_min_)
-        )
+        J = (0.5 * (self.z_max_ - self.z_min_))[:, None] * ((self.W_.T * dpsi) @ self.Wr_.T) * (2.0 / (self.x_max_ - self.x_min_))
         m = self.n_inputs_
         return J[:, m:], J[:, :m]
 
@@ -293,9 +291,7 @@ class ELM(_SequenceModel):
         phi = activation(a, self.activation, ca.exp, ca.tanh)
         zn = ca.DM(self.z_min_) + 0.5 * ca.DM(self.z_max_ - self.z_min_) * (1.0 + ca.mtimes(ca.DM(self.W_.T), phi))
         f = ca.Function(name, [z, u], [zn], ["z", "u"], ["z_next"])
-        jac = ca.Function(
-            name + "_jacobian", [z, u], [ca.jacobian(zn, z), ca.jacobian(zn, u)], ["z", "u"], ["A", "B"]
-        )
+        jac = ca.Function(name + "_jacobian", [z, u], [ca.jacobian(zn, z), ca.jacobian(zn, u)], ["z", "u"], ["A", "B"])
         return f, jac
 
     # ------------------------------------------------------------ save / load
@@ -342,8 +338,13 @@ class ELM(_SequenceModel):
             raise ModelFormatError(f"ELM model file is incomplete or malformed: {exc!r}") from exc
         nh, o = model.n_hidden, model.order
         expected = {
-            "u_min": (m,), "u_max": (m,), "z_min": (n,), "z_max": (n,),
-            "Wr": ((n + m) * o, nh), "br": (nh,), "W": (nh, n),
+            "u_min": (m,),
+            "u_max": (m,),
+            "z_min": (n,),
+            "z_max": (n,),
+            "Wr": ((n + m) * o, nh),
+            "br": (nh,),
+            "W": (nh, n),
         }
         got = {**{k: v.shape for k, v in arrays.items()}, "Wr": Wr.shape, "br": br.shape, "W": W.shape}
         for k, shape in expected.items():

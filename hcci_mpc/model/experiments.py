@@ -164,8 +164,9 @@ def run_experiment(
     return Dataset(U, Z, meta, ref)
 
 
-def _open_loop(eng: VirtualEngine, z: np.ndarray, n_cycles: int, st: ProtocolSettings,
-               rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, None]:
+def _open_loop(
+    eng: VirtualEngine, z: np.ndarray, n_cycles: int, st: ProtocolSettings, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray, None]:
     """A-PRBS on all three actuators over the box."""
     U = aprbs(n_cycles, U_MIN, U_MAX, st.hold_min, st.hold_max, rng)
     Z = np.empty((n_cycles, N_OUTPUTS))
@@ -175,11 +176,11 @@ def _open_loop(eng: VirtualEngine, z: np.ndarray, n_cycles: int, st: ProtocolSet
     return U, Z, None
 
 
-def _closed_loop(eng: VirtualEngine, z: np.ndarray, n_cycles: int, st: ProtocolSettings,
-                 rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _closed_loop(
+    eng: VirtualEngine, z: np.ndarray, n_cycles: int, st: ProtocolSettings, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """A-PRBS references of IMEP and CA50 to PI loops (FM, EVC; anti-windup), SOI an A-PRBS dither."""
-    ref = aprbs(n_cycles, [st.imep_ref[0], st.ca50_ref[0]], [st.imep_ref[1], st.ca50_ref[1]],
-                st.ref_hold[0], st.ref_hold[1], rng)
+    ref = aprbs(n_cycles, [st.imep_ref[0], st.ca50_ref[0]], [st.imep_ref[1], st.ca50_ref[1]], st.ref_hold[0], st.ref_hold[1], rng)
     soi = aprbs(n_cycles, st.soi_dither[0], st.soi_dither[1], st.hold_min, st.hold_max, rng)[:, 0]
     U = np.empty((n_cycles, N_INPUTS))
     Z = np.empty((n_cycles, N_OUTPUTS))
@@ -212,10 +213,7 @@ def make_datasets(
 ) -> dict[str, Dataset]:
     """Training, test and MSAP sets from separate seeded runs (seeds seed, seed+1, seed+2)."""
     sizes = dict(PAPER_SIZES if sizes is None else sizes)
-    return {
-        name: run_experiment(protocol, int(n), seed + i, **kwargs)
-        for i, (name, n) in enumerate(sizes.items())
-    }
+    return {name: run_experiment(protocol, int(n), seed + i, **kwargs) for i, (name, n) in enumerate(sizes.items())}
 
 
 # ---------------------------------------------------------------- file I/O

@@ -124,8 +124,9 @@ def _log(msg: str, t0: float) -> None:
     print(f"[identify {time.perf_counter() - t0:6.1f} s] {msg}", file=sys.stderr, flush=True)
 
 
-def _experiments(st: IdentifySettings, params: EngineParams, out: Path, write_data: bool,
-                 log: Callable[[str], None]) -> dict[str, dict[str, Dataset]]:
+def _experiments(
+    st: IdentifySettings, params: EngineParams, out: Path, write_data: bool, log: Callable[[str], None]
+) -> dict[str, dict[str, Dataset]]:
     """The data sets of the chosen protocol (and of the other one, for the comparison), written if asked."""
     protocols = [st.protocol] + ([p for p in PROTOCOLS if p != st.protocol] if st.compare_protocols else [])
     data: dict[str, dict[str, Dataset]] = {}
@@ -157,21 +158,21 @@ def _validate(model: ELM, arx: ARX, d: dict[str, Dataset], horizon: int, sigma: 
     }
 
 
-def _protocol_comparison(model: ELM, hp: dict[str, Any], data: dict[str, dict[str, Dataset]],
-                         st: IdentifySettings) -> list[dict[str, Any]]:
+def _protocol_comparison(model: ELM, hp: dict[str, Any], data: dict[str, dict[str, Dataset]], st: IdentifySettings) -> list[dict[str, Any]]:
     """Each protocol's model on each protocol's test and MSAP sets (scaled like the chosen model)."""
     out = []
     for prot in data:
-        m = model if prot == st.protocol else ELM(**hp, random_state=st.elm_seed).fit(data[prot]["train"].u,
-                                                                                         data[prot]["train"].z)
+        m = model if prot == st.protocol else ELM(**hp, random_state=st.elm_seed).fit(data[prot]["train"].u, data[prot]["train"].z)
         for tp in data:
             te, ms = data[tp]["test"], data[tp]["msap"]
-            out.append({
-                "trained_on": prot,
-                "tested_on": tp,
-                "rmse_one_step": rmse_scaled(te.z[m.order :], m.predict(te.u, te.z), model.z_min_, model.z_max_),
-                "rmse_600_step": multistep_rmse(m, ms, st.horizon, model.z_min_, model.z_max_)[0],
-            })
+            out.append(
+                {
+                    "trained_on": prot,
+                    "tested_on": tp,
+                    "rmse_one_step": rmse_scaled(te.z[m.order :], m.predict(te.u, te.z), model.z_min_, model.z_max_),
+                    "rmse_600_step": multistep_rmse(m, ms, st.horizon, model.z_min_, model.z_max_)[0],
+                }
+            )
     return out
 
 
@@ -216,8 +217,7 @@ def identify(
     log("cross-validation")
     cv = cross_validate(train, st, log)
     best = next(r for r in cv if r["best"])
-    hp: dict[str, Any] = (dict(PAPER_HYPERPARAMETERS) if st.select == "paper"
-                          else {k: best[k] for k in ("n_hidden", "ridge", "order")})
+    hp: dict[str, Any] = dict(PAPER_HYPERPARAMETERS) if st.select == "paper" else {k: best[k] for k in ("n_hidden", "ridge", "order")}
     log(f"final fit {hp}")
     model = ELM(**hp, random_state=st.elm_seed).fit(train.u, train.z)
     arx = ARX(order=hp["order"]).fit(train.u, train.z)
@@ -245,9 +245,18 @@ def identify(
     return summary
 
 
-def _summary(st: IdentifySettings, params: EngineParams, model: ELM, hp: dict[str, Any], cv: list[dict[str, Any]],
-             best: dict[str, Any], v: dict[str, Any], comparison: list[dict[str, Any]], seeds: dict[str, Any],
-             data_hash: str) -> dict[str, Any]:
+def _summary(
+    st: IdentifySettings,
+    params: EngineParams,
+    model: ELM,
+    hp: dict[str, Any],
+    cv: list[dict[str, Any]],
+    best: dict[str, Any],
+    v: dict[str, Any],
+    comparison: list[dict[str, Any]],
+    seeds: dict[str, Any],
+    data_hash: str,
+) -> dict[str, Any]:
     """identification.json: figures, CV table, seeds, scaling bounds, files (key order is the file's)."""
     return {
         "package_version": __version__,

@@ -75,8 +75,15 @@ CASE_MODULES: tuple[str, ...] = ()
 
 CASES: Registry[Case] = Registry("case", modules=CASE_MODULES)
 CASES.register(1, Case(1, "random IMEP/CA50 steps", random_steps))
-CASES.register(2, Case(2, "random steps with Rmax <= 3.5 bar/deg", random_steps,
-                       {"constrained_states": (RMAX,), "x_min": (-math.inf,), "x_max": (RMAX_LIMIT,)}))
+CASES.register(
+    2,
+    Case(
+        2,
+        "random steps with Rmax <= 3.5 bar/deg",
+        random_steps,
+        {"constrained_states": (RMAX,), "x_min": (-math.inf,), "x_max": (RMAX_LIMIT,)},
+    ),
+)
 CASES.register(3, Case(3, "sinusoidal references", sinusoids, stepwise=False))
 
 

@@ -170,8 +170,7 @@ class QPBuilder:
             self.P_slack[nd:, nd:] = c.soft_l2 * np.eye(self.n_slack)
             self.q_slack = np.full(self.n_slack, c.soft_l1)
 
-    def _responses(self, A: np.ndarray, B: np.ndarray, d1: np.ndarray, z: np.ndarray,
-                   u_prev: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def _responses(self, A: np.ndarray, B: np.ndarray, d1: np.ndarray, z: np.ndarray, u_prev: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Free response (dU = 0) and step-response blocks Gamma_j of the signals over the horizon."""
         c = self.config
         Ny, Nu, m = c.n_y, c.n_u, self.m
@@ -210,8 +209,15 @@ class QPBuilder:
         free, Su = self._responses(A, B, d1, z, u_prev)
         return self.assemble(free, Su, u_prev, reference, d2, margin)
 
-    def assemble(self, free: np.ndarray, Su: np.ndarray, u_prev: np.ndarray, reference: np.ndarray,
-                 d2: np.ndarray | None = None, margin: np.ndarray | None = None) -> QP:
+    def assemble(
+        self,
+        free: np.ndarray,
+        Su: np.ndarray,
+        u_prev: np.ndarray,
+        reference: np.ndarray,
+        d2: np.ndarray | None = None,
+        margin: np.ndarray | None = None,
+    ) -> QP:
         """The QP from the predicted signals: ``free`` (Ny ns,) at dU = 0 and their sensitivity ``Su``
         (Ny ns, Nu m) to dU (rows stage by stage, signals = tracked then constrained states)."""
         c = self.config
@@ -259,13 +265,15 @@ class LinearizedQP:
         self.model = model
         self.builder = QPBuilder(config, n_states=model.n_outputs_)
 
-    def build(self, z: np.ndarray, u_prev: np.ndarray, reference: np.ndarray, d2: np.ndarray | None = None,
-              margin: np.ndarray | None = None) -> QP:
+    def build(
+        self, z: np.ndarray, u_prev: np.ndarray, reference: np.ndarray, d2: np.ndarray | None = None, margin: np.ndarray | None = None
+    ) -> QP:
         """The QP of one cycle (reference: (Ny, p) in physical units; ``d2``, ``margin`` as in QPBuilder)."""
         return self.build_timed(z, u_prev, reference, d2, margin)[0]
 
-    def build_timed(self, z: np.ndarray, u_prev: np.ndarray, reference: np.ndarray, d2: np.ndarray | None = None,
-                    margin: np.ndarray | None = None) -> tuple[QP, dict[str, float]]:
+    def build_timed(
+        self, z: np.ndarray, u_prev: np.ndarray, reference: np.ndarray, d2: np.ndarray | None = None, margin: np.ndarray | None = None
+    ) -> tuple[QP, dict[str, float]]:
         """The QP and how long linearizing and building took [us]."""
         t0 = time.perf_counter_ns()
         f0, A, B = self.model.linearize(z, u_prev)

@@ -60,15 +60,25 @@ class MPCConfig:
 
     # ---------------------------------------------------------------- checks
     def _validate(self) -> None:
-        def bad(name: str, why: str):
-            raise InputRangeError(f"MPCConfig.{name}: {why} (got {getattr(self, name)!r})")
+        """Every field against its allowed range, in this order (the first violation is the error)."""
+        self._validate_horizons()
+        self._validate_sizes()
+        self._validate_weights_and_bounds()
+        self._validate_modes()
 
+    def _bad(self, name: str, why: str) -> None:
+        raise InputRangeError(f"MPCConfig.{name}: {why} (got {getattr(self, name)!r})")
+
+    def _validate_horizons(self) -> None:
         for name in ("n_y", "n_u"):
             v = getattr(self, name)
             if not isinstance(v, int) or isinstance(v, bool) or not (1 <= v <= 50):
-                bad(name, "must be an integer in [1, 50]")
+                self._bad(name, "must be an integer in [1, 50]")
         if self.n_u > self.n_y:
-            bad("n_u", f"must satisfy 1 <= n_u <= n_y = {self.n_y}")
+            self._bad("n_u", f"must satisfy 1 <= n_u <= n_y = {self.n_y}")
+
+    def _validate_sizes(self) -> None:
+        bad = self._bad
         p, m = len(self.tracked), N_INPUTS
         for name, size in (("q2", m), ("u_min", m), ("u_max", m), ("du_min", m), ("du_max", m)):
             if len(getattr(self, name)) != size:
@@ -84,6 +94,9 @@ class MPCConfig:
         for name in ("x_min", "x_max"):
             if len(getattr(self, name)) != s:
                 bad(name, f"must have {s} entries, one per constrained state")
+
+    def _validate_weights_and_bounds(self) -> None:
+        bad = self._bad
         for name in ("q1", "q2"):
             if not all(math.isfinite(w) and w > 0 for w in getattr(self, name)):
                 bad(name, "weights must be finite and > 0 (the QP Hessian must be positive definite)")
@@ -99,12 +112,14 @@ class MPCConfig:
                 bad(lo_name, f"must be <= {hi_name} entry by entry")
         if not all(a <= 0 <= b for a, b in zip(self.du_min, self.du_max)):
             bad("du_min", "increment bounds must contain 0 (du_min <= 0 <= du_max)")
+
+    def _validate_modes(self) -> None:
+        bad = self._bad
         if self.mode not in CONSTRAINT_MODES:
             bad("mode", f"must be one of {list(CONSTRAINT_MODES)}")
-        if not (math.isfinite(self.soft_l1) and self.soft_l1 > 0):
-            bad("soft_l1", "must be finite and > 0")
-        if not (math.isfinite(self.soft_l2) and self.soft_l2 > 0):
-            bad("soft_l2", "must be finite and > 0")
+        for name in ("soft_l1", "soft_l2"):
+            if not (math.isfinite(getattr(self, name)) and getattr(self, name) > 0):
+                bad(name, "must be finite and > 0")
         if not all(math.isfinite(v) and v >= 0 for v in self.noise_var):
             bad("noise_var", "variances must be finite and >= 0")
         if self.disturbance not in DISTURBANCE_MODELS:

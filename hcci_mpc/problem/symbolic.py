@@ -139,8 +139,13 @@ class SymbolicQP:
     def _sym(self) -> dict[str, Any]:
         ca, c = _ca(), self.config
         n, m = self.n, self.m
-        return {"z": ca.SX.sym("z", n), "u_prev": ca.SX.sym("u_prev", m), "R": ca.SX.sym("R", c.n_y * self.p),
-                "d2": ca.SX.sym("d2", n), "margin": ca.SX.sym("margin", n)}
+        return {
+            "z": ca.SX.sym("z", n),
+            "u_prev": ca.SX.sym("u_prev", m),
+            "R": ca.SX.sym("R", c.n_y * self.p),
+            "d2": ca.SX.sym("d2", n),
+            "margin": ca.SX.sym("margin", n),
+        }
 
     def _dense(self, name: str, ins: list[Any], outs: list[Any], in_names: list[str], out_names: list[str]) -> Any:
         ca = _ca()
@@ -152,23 +157,30 @@ class SymbolicQP:
         P, G = self.assemble_mat(b, Su)
         q, h, const = self.assemble_vec(b, free, Su, s["u_prev"], s["R"], s["d2"], s["margin"])
         names = ["z", "u_prev", "R", "d2", "margin"]
-        return self._dense(f"paper_qp_{'soft' if soft else 'hard'}", [s[k] for k in names],
-                           [P, G.T, q, h, const, self._ok(s["z"], s["u_prev"], s["R"])], names,
-                           ["P", "Gt", "q", "h", "const", "ok"])
+        return self._dense(
+            f"paper_qp_{'soft' if soft else 'hard'}",
+            [s[k] for k in names],
+            [P, G.T, q, h, const, self._ok(s["z"], s["u_prev"], s["R"])],
+            names,
+            ["P", "Gt", "q", "h", "const", "ok"],
+        )
 
     def ltv_lin(self) -> Any:
         ca, c = _ca(), self.config
         x_bar0, U_bar, u_prev = ca.SX.sym("x_bar0", self.n), ca.SX.sym("U_bar", c.n_y * self.m), ca.SX.sym("u_prev", self.m)
         free0, Phi, Su = self.ltv_responses(x_bar0, U_bar, u_prev)
-        return self._dense("ltv_lin", [x_bar0, U_bar, u_prev], [free0, Phi, Su], ["x_bar0", "U_bar", "u_prev"],
-                           ["free0", "Phi", "Su"])
+        return self._dense("ltv_lin", [x_bar0, U_bar, u_prev], [free0, Phi, Su], ["x_bar0", "U_bar", "u_prev"], ["free0", "Phi", "Su"])
 
     def _ltv_shapes(self) -> dict[str, Any]:
         ca, c = _ca(), self.config
         ns = len(self.traj.builder.signal_index)
-        return {"x0": ca.SX.sym("x0", self.n), "x_bar0": ca.SX.sym("x_bar0", self.n),
-                "free0": ca.SX.sym("free0", c.n_y * ns), "Phi": ca.SX.sym("Phi", c.n_y * ns, self.n),
-                "Su": ca.SX.sym("Su", c.n_y * ns, self.traj.n_du)}
+        return {
+            "x0": ca.SX.sym("x0", self.n),
+            "x_bar0": ca.SX.sym("x_bar0", self.n),
+            "free0": ca.SX.sym("free0", c.n_y * ns),
+            "Phi": ca.SX.sym("Phi", c.n_y * ns, self.n),
+            "Su": ca.SX.sym("Su", c.n_y * ns, self.traj.n_du),
+        }
 
     def ltv_mat(self, soft: bool) -> Any:
         Su = self._ltv_shapes()["Su"]
@@ -182,8 +194,13 @@ class SymbolicQP:
         q, h, const = self.assemble_vec(self.builder(soft), free, t["Su"], s["u_prev"], s["R"], s["d2"], s["margin"])
         names = ["x0", "x_bar0", "free0", "Phi", "Su"]
         ins = [t[k] for k in names] + [s[k] for k in ("u_prev", "R", "d2", "margin")]
-        return self._dense(f"ltv_vec_{'soft' if soft else 'hard'}", ins, [q, h, const, self._ok(t["x0"], s["u_prev"], s["R"])],
-                           names + ["u_prev", "R", "d2", "margin"], ["q", "h", "const", "ok"])
+        return self._dense(
+            f"ltv_vec_{'soft' if soft else 'hard'}",
+            ins,
+            [q, h, const, self._ok(t["x0"], s["u_prev"], s["R"])],
+            names + ["u_prev", "R", "d2", "margin"],
+            ["q", "h", "const", "ok"],
+        )
 
     def sqp_qp(self, soft: bool) -> Any:
         """The QP along the rollout of the moves ``x``, its gradient P x + q there (= J_NL's) and J_NL, g at ``x``
@@ -199,10 +216,13 @@ class SymbolicQP:
         ins = [s["z"], s["u_prev"], x, s["R"], s["d2"], s["margin"]]
         viol = ca.sum1(ca.fmax(g, 0)) if g.numel() else ca.SX(0)
         g_max = ca.fmax(0, ca.mmax(g)) if g.numel() else ca.SX(0)
-        return self._dense(f"sqp_qp_{'soft' if soft else 'hard'}", ins,
-                           [P, G.T, q, h, const, J, g, ca.mtimes(P, x) + q, viol, g_max,
-                            self._ok(s["z"], s["u_prev"], s["R"])], names,
-                           ["P", "Gt", "q", "h", "const", "J", "g", "grad", "viol", "g_max", "ok"])
+        return self._dense(
+            f"sqp_qp_{'soft' if soft else 'hard'}",
+            ins,
+            [P, G.T, q, h, const, J, g, ca.mtimes(P, x) + q, viol, g_max, self._ok(s["z"], s["u_prev"], s["R"])],
+            names,
+            ["P", "Gt", "q", "h", "const", "J", "g", "grad", "viol", "g_max", "ok"],
+        )
 
     def _nl_expr(self, s: dict[str, Any], b: QPBuilder, x: Any) -> tuple[Any, Any]:
         """J_NL and the nonlinear rows g(x) <= 0 (mirrors hcci_mpc.control.sqp.NonlinearRows.evaluate)."""
@@ -256,9 +276,13 @@ class SymbolicQP:
         u = ca.fmin(ca.fmax(u_prev + ca.fmin(ca.fmax(du0, ca.DM(c.du_min)), ca.DM(c.du_max)), ca.DM(c.u_min)), ca.DM(c.u_max))
         clip = ca.mmax(ca.fabs(u - (u_prev + du0)))
         names = ["x", "y", "P", "Gt", "q", "h", "const", "u_prev"]
-        return self._dense(f"verify_{'soft' if soft else 'hard'}", [x, y, P, Gt, q, h, const, u_prev],
-                           [res, hard, 0.5 * xPx + qx + const, ca.fabs(xPx + qx + ca.dot(h, y)), u, clip], names,
-                           ["residual", "hard", "objective", "gap", "u", "clip"])
+        return self._dense(
+            f"verify_{'soft' if soft else 'hard'}",
+            [x, y, P, Gt, q, h, const, u_prev],
+            [res, hard, 0.5 * xPx + qx + const, ca.fabs(xPx + qx + ca.dot(h, y)), u, clip],
+            names,
+            ["residual", "hard", "objective", "gap", "u", "clip"],
+        )
 
     def _ok(self, z: Any, u_prev: Any, R: Any) -> Any:
         ca, c = _ca(), self.config
@@ -287,7 +311,10 @@ class SymbolicQP:
         x_pred = self.f(x_prev, u_prev)
         e = z - x_pred - d_prev
         var = (1.0 - VAR_WEIGHT) * var_prev + VAR_WEIGHT * e * e
-        return self._dense("observer", [z, u_prev, x_prev, d_prev, var_prev],
-                           [x_pred + c.observer_state_gain * e, d_prev + c.observer_disturbance_gain * e, var,
-                            c.backoff_kappa * ca.sqrt(var)],
-                           ["z", "u_prev", "x_prev", "d_prev", "var_prev"], ["x", "d", "var", "margin"])
+        return self._dense(
+            "observer",
+            [z, u_prev, x_prev, d_prev, var_prev],
+            [x_pred + c.observer_state_gain * e, d_prev + c.observer_disturbance_gain * e, var, c.backoff_kappa * ca.sqrt(var)],
+            ["z", "u_prev", "x_prev", "d_prev", "var_prev"],
+            ["x", "d", "var", "margin"],
+        )

@@ -85,8 +85,16 @@ class TrajectoryQP:
             Phi_s[rows], Su[rows] = Phi[sig], M[sig]
         return Linearization(np.array(x_bar0, dtype=float), U_bar, X, free0, Phi_s, Su)
 
-    def qp(self, lin: Linearization, x0: np.ndarray, u_prev: np.ndarray, reference: np.ndarray,
-           d2: np.ndarray | None = None, margin: np.ndarray | None = None, soft: bool = False) -> QP:
+    def qp(
+        self,
+        lin: Linearization,
+        x0: np.ndarray,
+        u_prev: np.ndarray,
+        reference: np.ndarray,
+        d2: np.ndarray | None = None,
+        margin: np.ndarray | None = None,
+        soft: bool = False,
+    ) -> QP:
         """The feedback phase: the QP at the measured (or estimated) state ``x0``."""
         free = lin.free0 + lin.Phi @ (x0 - lin.x_bar0)
         return self.builders[soft].assemble(free, lin.Su, u_prev, reference, d2, margin)

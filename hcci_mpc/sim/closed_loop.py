@@ -45,8 +45,7 @@ def horizon_windows(reference: np.ndarray, n_y: int) -> np.ndarray:
     return np.stack([padded[k + 1 : k + 1 + n_y] for k in range(K)])
 
 
-def run_closed_loop(plant: Plant, controller: Controller, reference: np.ndarray,
-                    u0: np.ndarray = U_NOMINAL) -> ClosedLoopResult:
+def run_closed_loop(plant: Plant, controller: Controller, reference: np.ndarray, u0: np.ndarray = U_NOMINAL) -> ClosedLoopResult:
     """Run ``len(reference) - 1`` cycles; at cycle k the controller sees z(k), u(k-1), r(k+1..k+Ny)."""
     reference = np.asarray(reference, dtype=float)
     if reference.ndim != 2 or reference.shape[0] < 2:

@@ -30,8 +30,11 @@ TAIL = 30  # cycles at the end of each reference step over which the steady trac
 def tail_errors(z: np.ndarray, reference: np.ndarray, starts: list[int]) -> tuple[float | None, float | None]:
     """Mean |IMEP error| [bar] and |CA50 error| [deg] over the last TAIL cycles of each step (offset-free?)."""
     edges = [int(s) for s in starts] + [z.shape[0] - 1]
-    errs = [np.abs(z[max(a + 1, b - TAIL + 1) : b + 1, [IMEP, CA50]].mean(axis=0) - reference[a])
-            for a, b in zip([0] + edges[:-1], edges) if b > a]
+    errs = [
+        np.abs(z[max(a + 1, b - TAIL + 1) : b + 1, [IMEP, CA50]].mean(axis=0) - reference[a])
+        for a, b in zip([0] + edges[:-1], edges)
+        if b > a
+    ]
     if not errs:
         return None, None
     e = np.mean(errs, axis=0)
@@ -48,8 +51,7 @@ def settle_cycles(z: np.ndarray, reference: np.ndarray, s: int) -> int | None:
     return None
 
 
-def closed_loop_cost(z: np.ndarray, u: np.ndarray, reference: np.ndarray, config: MPCConfig,
-                     u0: np.ndarray = U_NOMINAL) -> float:
+def closed_loop_cost(z: np.ndarray, u: np.ndarray, reference: np.ndarray, config: MPCConfig, u0: np.ndarray = U_NOMINAL) -> float:
     """Sum over the run of ||y(k+1) - r(k+1)||^2_Q1 + ||du(k)||^2_Q2 (measured outputs; u(-1) = u0)."""
     q1, q2 = np.asarray(config.q1), np.asarray(config.q2)
     e = z[1:, list(config.tracked)] - reference[1:]
@@ -109,9 +111,12 @@ def _starts(d: LoopData) -> np.ndarray:
 def _settling(d: LoopData) -> dict[str, Any]:
     starts = _starts(d)
     settled = [t for t in (settle_cycles(d.z, d.reference, int(s)) for s in starts) if t is not None]
-    return {"steps": len(starts), "steps_settled": len(settled),
-            "settle_cycles_median": float(np.median(settled)) if settled else None,
-            "settle_cycles_max": int(max(settled)) if settled else None}
+    return {
+        "steps": len(starts),
+        "steps_settled": len(settled),
+        "settle_cycles_median": float(np.median(settled)) if settled else None,
+        "settle_cycles_max": int(max(settled)) if settled else None,
+    }
 
 
 def _tail(d: LoopData) -> dict[str, Any]:
@@ -124,18 +129,29 @@ METRIC_MODULES: tuple[str, ...] = ()
 METRICS: Registry[Metric] = Registry("closed-loop metric", modules=METRIC_MODULES)
 METRICS.register("tracking", Metric(_tracking, bench=("rmse_imep", "rmse_ca50"), sweep=("rmse_imep", "rmse_ca50")))
 METRICS.register("settling", Metric(_settling, bench=("steps", "steps_settled")))
-METRICS.register("rmax", Metric(lambda d: rmax_figures(d.z), bench=("rmax_excursions", "rmax_window_share"),
-                                sweep=("rmax_share",)))
-METRICS.register("rmax_true", Metric(lambda d: rmax_figures(d.z_true, "_true") if d.z_true is not None else {},
-                                     bench=("rmax_excursions_true", "rmax_window_share_true"),
-                                     sweep=("rmax_share_true", "rmax_window_share_true")))
+METRICS.register("rmax", Metric(lambda d: rmax_figures(d.z), bench=("rmax_excursions", "rmax_window_share"), sweep=("rmax_share",)))
+METRICS.register(
+    "rmax_true",
+    Metric(
+        lambda d: rmax_figures(d.z_true, "_true") if d.z_true is not None else {},
+        bench=("rmax_excursions_true", "rmax_window_share_true"),
+        sweep=("rmax_share_true", "rmax_window_share_true"),
+    ),
+)
 METRICS.register("tail", Metric(_tail, sweep=("tail_err_imep", "tail_err_ca50")))
-METRICS.register("cost", Metric(lambda d: {"closed_loop_cost": closed_loop_cost(d.z, d.u, d.reference, d.config)},
-                                bench=("closed_loop_cost",), sweep=("closed_loop_cost",)))
+METRICS.register(
+    "cost",
+    Metric(
+        lambda d: {"closed_loop_cost": closed_loop_cost(d.z, d.u, d.reference, d.config)},
+        bench=("closed_loop_cost",),
+        sweep=("closed_loop_cost",),
+    ),
+)
 
 
-def closed_loop_metrics(z: np.ndarray, u: np.ndarray, reference: np.ndarray, config: MPCConfig,
-                        stepwise: bool = True, z_true: np.ndarray | None = None) -> dict[str, Any]:
+def closed_loop_metrics(
+    z: np.ndarray, u: np.ndarray, reference: np.ndarray, config: MPCConfig, stepwise: bool = True, z_true: np.ndarray | None = None
+) -> dict[str, Any]:
     """Every registered metric of one run: tracking, settling (step references only), Rmax excursions (measured,
     and true when the plant's truth ``z_true`` is given), steady tracking error, cost, and any extension."""
     d = LoopData(z, u, reference, config, stepwise, z_true)

@@ -47,9 +47,15 @@ class Plant(Protocol):
 class ELMPlant:
     """The ELM as the plant, with measurement noise on the tracked outputs."""
 
-    def __init__(self, model: ELM, noise_var: tuple[float, ...] = MPCConfig().noise_var,
-                 tracked: tuple[int, ...] = MPCConfig().tracked, noise_in_state: bool = False,
-                 noise: bool = True, seed: int = 0) -> None:
+    def __init__(
+        self,
+        model: ELM,
+        noise_var: tuple[float, ...] = MPCConfig().noise_var,
+        tracked: tuple[int, ...] = MPCConfig().tracked,
+        noise_in_state: bool = False,
+        noise: bool = True,
+        seed: int = 0,
+    ) -> None:
         self.model = model
         self.noise_std = np.zeros(model.n_outputs_)
         if noise:
@@ -113,18 +119,32 @@ class PlantSpec:
 PLANT_MODULES: tuple[str, ...] = ("hcci_mpc.engine.variants",)
 
 PLANTS: Registry[PlantSpec] = Registry("plant", modules=PLANT_MODULES)
+
+
 def _elm_nominal(model: ELM) -> np.ndarray:
     plant = ELMPlant(model, noise=False)
     plant.reset(U_NOMINAL)
     return plant.z_true
 
 
-PLANTS.register("elm", PlantSpec("elm", "the identified ELM with the paper's measurement noise (the paper's set-up)",
-                                 lambda model, cfg, seed: ELMPlant(model, cfg.noise_var, cfg.tracked, seed=seed),
-                                 nominal=_elm_nominal))
-PLANTS.register("engine", PlantSpec("engine", "the virtual engine (the controller keeps the ELM: model mismatch)",
-                                    lambda model, cfg, seed: EnginePlant(seed=seed),
-                                    nominal=lambda model: steady_state(U_NOMINAL)))
+PLANTS.register(
+    "elm",
+    PlantSpec(
+        "elm",
+        "the identified ELM with the paper's measurement noise (the paper's set-up)",
+        lambda model, cfg, seed: ELMPlant(model, cfg.noise_var, cfg.tracked, seed=seed),
+        nominal=_elm_nominal,
+    ),
+)
+PLANTS.register(
+    "engine",
+    PlantSpec(
+        "engine",
+        "the virtual engine (the controller keeps the ELM: model mismatch)",
+        lambda model, cfg, seed: EnginePlant(seed=seed),
+        nominal=lambda model: steady_state(U_NOMINAL),
+    ),
+)
 
 
 def make_plant(name: str, model: ELM, config: MPCConfig, seed: int) -> Plant:

@@ -83,12 +83,21 @@ Series = dict[str, tuple[np.ndarray, np.ndarray]]
 COLORS = ("k", "tab:orange", "tab:blue", "tab:green", "tab:purple")
 
 
-def plot_closed_loop(series: Series, reference: np.ndarray, states_path: Path | str, inputs_path: Path | str,
-                     title: str, rmax_limit: float | None = RMAX_LIMIT, u_min: Any = U_MIN,
-                     u_max: Any = U_MAX) -> tuple[Path, Path]:
+def plot_closed_loop(
+    series: Series,
+    reference: np.ndarray,
+    states_path: Path | str,
+    inputs_path: Path | str,
+    title: str,
+    rmax_limit: float | None = RMAX_LIMIT,
+    u_min: Any = U_MIN,
+    u_max: Any = U_MAX,
+) -> tuple[Path, Path]:
     """The paper's closed-loop figures (Fig. 8a states with references, Fig. 8b inputs with limits)."""
-    return (_plot_states(series, reference, Path(states_path), title, rmax_limit),
-            _plot_inputs(series, Path(inputs_path), title, u_min, u_max))
+    return (
+        _plot_states(series, reference, Path(states_path), title, rmax_limit),
+        _plot_inputs(series, Path(inputs_path), title, u_min, u_max),
+    )
 
 
 def _plot_states(series: Series, reference: np.ndarray, path: Path, title: str, rmax_limit: float | None) -> Path:

@@ -54,8 +54,17 @@ class QPCase:
     status_star: str
 
 
-def closed_loop_qps(model: ELM, case: int, n_cycles: int, *, session: SessionFactory, exact: ExactSolver,
-                    plant: str = "elm", seed: int = 0, config: MPCConfig | None = None) -> list[QPCase]:
+def closed_loop_qps(
+    model: ELM,
+    case: int,
+    n_cycles: int,
+    *,
+    session: SessionFactory,
+    exact: ExactSolver,
+    plant: str = "elm",
+    seed: int = 0,
+    config: MPCConfig | None = None,
+) -> list[QPCase]:
     """Run the case's closed loop with the given solver sessions; every QP met, with its exact solution.
 
     The QP kept for a cycle is the controller's primary QP, so infeasible hard QPs (where the
@@ -96,8 +105,9 @@ def export_qps(cases: list[QPCase], path: Path | str, meta: dict[str, Any]) -> N
         "block_names": np.array([b.name for b in qp0.blocks]),
         "block_starts": np.array([b.start for b in qp0.blocks]),
         "block_stops": np.array([b.stop for b in qp0.blocks]),
-        "meta_json": np.array(json.dumps({**meta, "n": n, "m": m, "z_columns": list(OUTPUT_NAMES),
-                                          "u_columns": list(INPUT_NAMES), "layout": __doc__})),
+        "meta_json": np.array(
+            json.dumps({**meta, "n": n, "m": m, "z_columns": list(OUTPUT_NAMES), "u_columns": list(INPUT_NAMES), "layout": __doc__})
+        ),
     }
     atomic_write_npz(path, arrays, compressed=True)
 

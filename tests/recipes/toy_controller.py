@@ -33,6 +33,12 @@ class FirstMoveMPC(Controller):
 
 
 def register(reg: Registry[Method]) -> None:
-    reg.register("toy-first-move", controller_method(
-        "toy-first-move", lambda model, cfg, settings: FirstMoveMPC(model, cfg), capabilities=Capabilities(timing="step"),
-        description="a toy: the paper's QP with only the first move free, solved exactly"))
+    reg.register(
+        "toy-first-move",
+        controller_method(
+            "toy-first-move",
+            lambda model, cfg, settings: FirstMoveMPC(model, cfg),
+            capabilities=Capabilities(timing="step"),
+            description="a toy: the paper's QP with only the first move free, solved exactly",
+        ),
+    )

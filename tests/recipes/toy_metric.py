@@ -12,5 +12,7 @@ def largest_fm_move(d: LoopData) -> dict[str, float]:
 
 
 def register(reg: Registry[Metric]) -> None:
-    reg.register("fm_move", Metric(largest_fm_move, bench=("fm_move_max",), sweep=("fm_move_max",),
-                                   labels={"fm_move_max": ("largest FM move", 1.0, "mg")}))
+    reg.register(
+        "fm_move",
+        Metric(largest_fm_move, bench=("fm_move_max",), sweep=("fm_move_max",), labels={"fm_move_max": ("largest FM move", 1.0, "mg")}),
+    )

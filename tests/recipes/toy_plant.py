@@ -25,5 +25,7 @@ class NoiselessELM:
 
 
 def register(reg: Registry[PlantSpec]) -> None:
-    reg.register("toy-noiseless", PlantSpec("toy-noiseless", "the ELM without measurement noise",
-                                            lambda model, cfg, seed: NoiselessELM(model, seed), in_all=False))
+    reg.register(
+        "toy-noiseless",
+        PlantSpec("toy-noiseless", "the ELM without measurement noise", lambda model, cfg, seed: NoiselessELM(model, seed), in_all=False),
+    )

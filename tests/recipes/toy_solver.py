@@ -11,5 +11,12 @@ def solve(qp: QP, *, warm_start: WarmStart | None = None, budget: int = 20) -> S
 
 
 def register(reg: Registry[Backend]) -> None:
-    reg.register("toy-fixed-dual", Backend("toy-fixed-dual", solve, description="a toy: 5 or 50 dual iterations",
-                                           ladder=Ladder((("k5", {"budget": 5}), ("k50", {"budget": 50})), ("k50",))))
+    reg.register(
+        "toy-fixed-dual",
+        Backend(
+            "toy-fixed-dual",
+            solve,
+            description="a toy: 5 or 50 dual iterations",
+            ladder=Ladder((("k5", {"budget": 5}), ("k50", {"budget": 50})), ("k50",)),
+        ),
+    )
