@@ -56,3 +56,17 @@ def infeasible_qps(model, hard_qps):
         x, st = exact_solve(qp)
         out.append(QPCase(qp, c.z, c.u_prev, ref, x, st))
     return out
+
+
+def pytest_collection_modifyitems(config, items):
+    """Tests marked ``needs_compiler`` are skipped, with the reason, where no C compiler works."""
+    from hcci_mpc import codegen
+
+    needing = [item for item in items if "needs_compiler" in item.keywords]
+    if not needing:
+        return
+    status = codegen.compiler_status()
+    if not status["available"]:
+        skip = pytest.mark.skip(reason=f"needs a C compiler: {status.get('reason', 'none found')}")
+        for item in needing:
+            item.add_marker(skip)

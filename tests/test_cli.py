@@ -73,6 +73,7 @@ def test_bad_options_give_clear_messages(argv, message, capsys):
     assert message in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_identify_cli_small_run(tmp_path):
     out = tmp_path / "ident"
     cmd = [

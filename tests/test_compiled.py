@@ -19,6 +19,8 @@ from hcci_mpc.qp import ERROR, Solution
 from hcci_mpc.sim.closed_loop import horizon_windows, run_closed_loop
 from hcci_mpc.sim.plants import make_plant
 
+pytestmark = pytest.mark.needs_compiler  # generated C (skipped with the reason where no compiler works)
+
 TWIN = 1e-10
 DAQP = solvers.get("daqp-direct")
 

@@ -151,6 +151,7 @@ def test_cold_misfired_engine_recovers():
     assert abs(Z[-1, CA50] - z_ss[CA50]) < 1.0  # walls warmed up (150-cycle time constant)
 
 
+@pytest.mark.slow
 def test_symmetric_nvo_switch_lowers_lambda_faster():
     p_sym = EngineParams(symmetric_nvo=True)
     lo, hi = np.array([22.0, -116.0, 320.0]), np.array([22.0, -104.0, 320.0])

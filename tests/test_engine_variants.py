@@ -1,6 +1,7 @@
 """Model-mismatch plants: registered, outside '--plant all', each perturbing the engine the stated way."""
 
 import numpy as np
+import pytest
 
 from hcci_mpc.constants import CA50, IMEP, U_NOMINAL
 from hcci_mpc.engine import variants as V
@@ -16,6 +17,7 @@ def test_every_variant_is_a_plant_outside_all():
     assert plant_names(all_only=True) == ["elm", "engine"]
 
 
+@pytest.mark.slow
 def test_variants_move_the_nominal_point_the_physical_way():
     z = {v: V.steady_state_at_nominal(v) for v in V.VARIANTS}
     assert z["lhv+5"][IMEP] > NOMINAL[IMEP] > z["lhv-5"][IMEP]  # more heat per mg of fuel: more work

@@ -52,6 +52,7 @@ def small_run(tmp_path_factory):
     return out, s
 
 
+@pytest.mark.slow
 def test_small_identify_writes_everything(small_run):
     out, s = small_run
     for name in MODEL_FILES + ("report.md", "plots/msap_1.png", "plots/aprbs_data.png", "data/closed-loop_train.npz"):
@@ -66,6 +67,8 @@ def test_small_identify_writes_everything(small_run):
     assert len(list((out / "plots").glob("msap_*.png"))) == 3
 
 
+@pytest.mark.slow
+@pytest.mark.bit_for_bit
 def test_identify_is_deterministic(small_run, tmp_path):
     out, _ = small_run
     identify(tmp_path, SMALL, quiet=True, plots=False, write_data=False)
@@ -104,6 +107,8 @@ def test_bad_settings_name_the_field(change, field, tmp_path):
     assert not any(tmp_path.iterdir())  # nothing written
 
 
+@pytest.mark.slow
+@pytest.mark.bit_for_bit
 def test_shipped_default_model_is_regenerated_bit_for_bit_stage_by_stage(tmp_path):
     """The shipped model files come back exactly from the code and the seeds, stage by stage (about 8 s).
 

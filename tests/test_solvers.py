@@ -61,6 +61,7 @@ def test_solver_agrees_with_exact_on_hard_closed_loop_qps(name, hard_qps):
     assert worst <= tol, (name, worst)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", PAPER_METHODS)
 def test_paper_method_is_truthful_on_hard_closed_loop_qps(hard_qps, name):
     """The baseline is slow (sublinear); where it says solved it must be right, else say max_iterations."""
@@ -142,6 +143,7 @@ def test_fixed_iteration_mode_runs_exactly_k(hard_qps):
     assert errs[2] <= errs[0]
 
 
+@pytest.mark.slow
 def test_fast_method_needs_far_fewer_iterations_than_the_paper_on_active_qps(hard_qps):
     act = [c for c in hard_qps if sum(v for v in c.qp.active(c.x_star).values()) > 0][:40]
     paper = [solvers.solve(c.qp, "dual-gradient-paper").iterations for c in act]

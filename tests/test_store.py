@@ -71,6 +71,8 @@ def _bench_cmd(out):
     ]
 
 
+@pytest.mark.slow
+@pytest.mark.bit_for_bit
 def test_killed_at_random_moments_the_resumed_run_equals_an_uninterrupted_one(model, tmp_path):
     st = BenchSettings(
         cases=(1,), plants=("elm",), methods=("daqp-direct", "dual-gradient-fast", "osqp-direct"), quick=True, ladder=False, n_cycles=40

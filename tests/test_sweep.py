@@ -10,6 +10,8 @@ from hcci_mpc.cli.main import main
 TASKS = dict(seeds=2, cases=(2,), plants=("elm", "engine-lhv+5"), methods=("daqp-direct",), disturbances=("none", "output"), cycles=30)
 
 
+@pytest.mark.slow
+@pytest.mark.bit_for_bit
 def test_a_local_cluster_gives_the_serial_rows_bit_for_bit(tmp_path):
     tasks = S.plan(**TASKS)
     serial = S.run_sweep(tmp_path / "serial", tasks, workers=0)
