@@ -106,89 +106,82 @@ RTI = Capabilities(family="rti", judged_on="trajectory-qp", timing="feedback")
 SQP = Capabilities(family="sqp", judged_on="nlp", timing="step")
 LINEAR_C = Capabilities(timing="step", needs_compiler=True)
 
+
+def _numpy(cls: Any, **fixed: Any) -> ControllerMaker:
+    """A numpy controller on DAQP sessions (``fixed`` settings, the ladder's on top)."""
+    return lambda mo, c, s: cls(mo, c, _daqp_sessions(), **{**fixed, **s})
+
+
+def _daqp(compiled: Any, twin: Any, **fixed: Any) -> ControllerMaker:
+    """A compiled controller on DAQP's buffers; its numpy twin (the class it compiles) where no compiler works."""
+    return _compiled_or_twin(lambda mo, c, s: compiled(mo, c, _daqp_buffers(), **{**fixed, **s}), _numpy(twin, **fixed))
+
+
+def _dual(variant: str) -> ControllerMaker:
+    """The paper's QP data in C with a dual gradient method in C (``variant``: fast or paper); numpy twin without."""
+    return _compiled_or_twin(
+        lambda mo, c, s: CompiledLinearMPC(mo, c, _buffers(f"compiled-dual-gradient-{variant}", s), **_ctrl(s)),
+        lambda mo, c, s: LinearMPC(mo, c, _sessions(f"dual-gradient-{variant}", s), **_ctrl(s)),
+    )
+
+
+SPLIT = {"embedding": "prediction"}
+ON_BUFFERS = "DAQP on preallocated buffers"
 MAKERS: dict[str, Entry] = {
     "rti-daqp": Entry(
-        lambda mo, c, s: RTIController(mo, c, _daqp_sessions(), **s),
-        EXACT,
-        "SQP-RTI along the shifted plan, one DAQP QP per cycle (numpy)",
-        replace(RTI, quick=False),
+        _numpy(RTIController), EXACT, "SQP-RTI along the shifted plan, one DAQP QP per cycle (numpy)", replace(RTI, quick=False)
     ),
     "rti-split-daqp": Entry(
-        lambda mo, c, s: RTIController(mo, c, _daqp_sessions(), embedding="prediction", **s),
+        _numpy(RTIController, **SPLIT),
         EXACT,
         "SQP-RTI, classic split: prepared at the predicted state, z embedded linearly (numpy)",
         replace(RTI, quick=False),
     ),
     "sqp-daqp": Entry(
-        lambda mo, c, s: SQPController(mo, c, _daqp_sessions(), **s),
-        SQP_LADDER,
-        "Gauss-Newton SQP to convergence, merit line search, DAQP (numpy)",
-        replace(SQP, quick=False),
+        _numpy(SQPController), SQP_LADDER, "Gauss-Newton SQP to convergence, merit line search, DAQP (numpy)", replace(SQP, quick=False)
     ),
     "compiled-daqp": Entry(
-        _compiled_or_twin(
-            lambda mo, c, s: CompiledLinearMPC(mo, c, _daqp_buffers(), **s), lambda mo, c, s: LinearMPC(mo, c, _daqp_sessions(), **s)
-        ),
-        EXACT,
-        "the paper's QP data in generated C, DAQP on preallocated buffers",
-        LINEAR_C,
-        _kind("paper"),
+        _daqp(CompiledLinearMPC, LinearMPC), EXACT, f"the paper's QP data in generated C, {ON_BUFFERS}", LINEAR_C, _kind("paper")
     ),
     "compiled-sqp-adaptive-daqp": Entry(
-        _compiled_or_twin(
-            lambda mo, c, s: CompiledSQP(mo, c, _daqp_buffers(), **{**ADAPTIVE, **s}),
-            lambda mo, c, s: SQPController(mo, c, _daqp_sessions(), **{**ADAPTIVE, **s}),
-        ),
+        _daqp(CompiledSQP, SQPController, **ADAPTIVE),
         EXACT,
         "SQP in generated C, one QP per cycle (RTI-like), up to 3 when the reference window changes",
         replace(SQP, needs_compiler=True, budget="1 QP per cycle, up to 3 when the reference window changes"),
         _kind("sqp"),
     ),
     "compiled-dual-fast": Entry(
-        _compiled_or_twin(
-            lambda mo, c, s: CompiledLinearMPC(mo, c, _buffers("compiled-dual-gradient-fast", s), **_ctrl(s)),
-            lambda mo, c, s: LinearMPC(mo, c, _sessions("dual-gradient-fast", s), **_ctrl(s)),
-        ),
+        _dual("fast"),
         DUAL_LADDER,
         "the paper's QP data and the improved dual gradient method, both generated C, on buffers",
         LINEAR_C,
         _paper_and_dual,
     ),
     "compiled-dual-paper": Entry(
-        _compiled_or_twin(
-            lambda mo, c, s: CompiledLinearMPC(mo, c, _buffers("compiled-dual-gradient-paper", s), **_ctrl(s)),
-            lambda mo, c, s: LinearMPC(mo, c, _sessions("dual-gradient-paper", s), **_ctrl(s)),
-        ),
+        _dual("paper"),
         EXACT,
         "the paper's QP data and the paper's dual gradient method, both generated C, on buffers",
         replace(LINEAR_C, quick=False),
         _paper_and_dual,
     ),
     "compiled-rti-daqp": Entry(
-        _compiled_or_twin(
-            lambda mo, c, s: CompiledRTI(mo, c, _daqp_buffers(), **s), lambda mo, c, s: RTIController(mo, c, _daqp_sessions(), **s)
-        ),
+        _daqp(CompiledRTI, RTIController),
         EXACT,
-        "SQP-RTI, preparation and feedback in generated C, DAQP on buffers",
+        f"SQP-RTI, preparation and feedback in generated C, {ON_BUFFERS}",
         replace(RTI, needs_compiler=True),
         _kind("ltv"),
     ),
     "compiled-rti-split-daqp": Entry(
-        _compiled_or_twin(
-            lambda mo, c, s: CompiledRTI(mo, c, _daqp_buffers(), embedding="prediction", **s),
-            lambda mo, c, s: RTIController(mo, c, _daqp_sessions(), embedding="prediction", **s),
-        ),
+        _daqp(CompiledRTI, RTIController, **SPLIT),
         EXACT,
         "SQP-RTI, classic split in generated C: preparation after the step, feedback = q, h and the solve",
         replace(RTI, needs_compiler=True),
         _kind("ltv"),
     ),
     "compiled-sqp-daqp": Entry(
-        _compiled_or_twin(
-            lambda mo, c, s: CompiledSQP(mo, c, _daqp_buffers(), **s), lambda mo, c, s: SQPController(mo, c, _daqp_sessions(), **s)
-        ),
+        _daqp(CompiledSQP, SQPController),
         SQP_LADDER,
-        "Gauss-Newton SQP, every QP and evaluation in generated C, DAQP on buffers",
+        f"Gauss-Newton SQP, every QP and evaluation in generated C, {ON_BUFFERS}",
         replace(SQP, needs_compiler=True),
         _kind("sqp"),
     ),

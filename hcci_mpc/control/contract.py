@@ -60,6 +60,8 @@ def solve_budget_s(budget_ms: float = CYCLE_BUDGET_MS) -> float:
 
 
 SessionFactory = Callable[[], SolverSession]
+#: The keyword settings every controller takes (its constructor passes them to the contract).
+SETTINGS = ("warm_start", "keep_qp", "report_active", "budget_ms")
 T = TypeVar("T")
 
 

@@ -15,11 +15,8 @@ import time
 
 import numpy as np
 
-from hcci_mpc.constants import CYCLE_BUDGET_MS
-from hcci_mpc.control.contract import Attempt, Controller, SessionFactory
-from hcci_mpc.model.elm import ELM
+from hcci_mpc.control.contract import Attempt, Controller
 from hcci_mpc.problem.condense import LinearizedQP
-from hcci_mpc.problem.config import MPCConfig
 from hcci_mpc.qp import WarmStart
 
 
@@ -30,19 +27,6 @@ class LinearMPC(Controller):
     ``hcci_mpc.solvers.get("daqp-direct").session_factory()``; the controller makes one
     session for its primary QP and one for the soft re-solve, anew at every ``reset``.
     """
-
-    def __init__(
-        self,
-        model: ELM,
-        config: MPCConfig,
-        solver: SessionFactory,
-        *,
-        keep_qp: bool = False,
-        warm_start: bool = True,
-        report_active: bool = False,
-        budget_ms: float = CYCLE_BUDGET_MS,
-    ) -> None:
-        super().__init__(model, config, solver, warm_start=warm_start, keep_qp=keep_qp, report_active=report_active, budget_ms=budget_ms)
 
     def _setup(self) -> None:
         self.qp_at = self.pair(lambda cfg: LinearizedQP(self.model, cfg))

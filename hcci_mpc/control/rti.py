@@ -16,7 +16,6 @@ from typing import Any
 
 import numpy as np
 
-from hcci_mpc.constants import CYCLE_BUDGET_MS
 from hcci_mpc.control.contract import Attempt, Controller
 from hcci_mpc.exceptions import InputRangeError
 from hcci_mpc.model.elm import ELM
@@ -112,19 +111,9 @@ class RTIController(Controller):
     with the paper's noise: measurement 2.3e-6 median J_NL suboptimality, prediction 4.6e-4 (the noise
     makes z(k) - x_bar0 large enough for the linear embedding to cost accuracy)."""
 
-    def __init__(
-        self,
-        model: ELM,
-        config: MPCConfig,
-        solver: Any,
-        *,
-        embedding: str = "measurement",
-        keep_qp: bool = False,
-        warm_start: bool = True,
-        budget_ms: float = CYCLE_BUDGET_MS,
-    ) -> None:
+    def __init__(self, model: ELM, config: MPCConfig, solver: Any, *, embedding: str = "measurement", **settings: Any) -> None:
         self.embedding = check_embedding(embedding)
-        super().__init__(model, config, solver, warm_start=warm_start, keep_qp=keep_qp, budget_ms=budget_ms)
+        super().__init__(model, config, solver, **settings)
 
     def _setup(self) -> None:
         self.traj = TrajectoryQP(self.model, self.config)

@@ -17,8 +17,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from hcci_mpc.constants import CYCLE_BUDGET_MS
-from hcci_mpc.control.contract import Attempt, Controller
+from hcci_mpc.control.contract import SETTINGS, Attempt, Controller
 from hcci_mpc.exceptions import InputRangeError
 from hcci_mpc.model.elm import ELM
 from hcci_mpc.problem.config import MPCConfig
@@ -72,21 +71,12 @@ class SQPController(Controller):
     The loop (:func:`sqp`) runs on an evaluator (:class:`SQPEvaluator`) made by :meth:`_evaluator`: numpy here,
     generated C in :class:`hcci_mpc.control.compiled.CompiledSQP`."""
 
-    def __init__(
-        self,
-        model: ELM,
-        config: MPCConfig,
-        solver: Any,
-        *,
-        warm_start: bool = True,
-        keep_qp: bool = False,
-        budget_ms: float = CYCLE_BUDGET_MS,
-        **options: Any,
-    ) -> None:
-        self.options = sqp_options(**options)
+    def __init__(self, model: ELM, config: MPCConfig, solver: Any, **settings: Any) -> None:
+        """``settings``: the contract's (:data:`~hcci_mpc.control.contract.SETTINGS`), the rest :class:`SQPOptions`."""
+        self.options = sqp_options(**{k: v for k, v in settings.items() if k not in SETTINGS})
         self.watch = ReferenceWatch(self.options)
         self.cycle_options = self.options
-        super().__init__(model, config, solver, warm_start=warm_start, keep_qp=keep_qp, budget_ms=budget_ms)
+        super().__init__(model, config, solver, **{k: v for k, v in settings.items() if k in SETTINGS})
 
     def _setup(self) -> None:
         self.traj = TrajectoryQP(self.model, self.config)

@@ -25,6 +25,8 @@ import numpy as np
 from hcci_mpc.problem.config import MPCConfig
 from hcci_mpc.qp import QP, RowBlock
 
+Arr = np.ndarray  # shapes in the docstrings
+
 
 class BoundRows(NamedTuple):
     """One bounded row set of the QP (``sign * (signal - bound) <= 0`` per stage), as data."""
@@ -190,17 +192,7 @@ class QPBuilder:
             S_B = S_B + AB
         return free, Su
 
-    def build(
-        self,
-        A: np.ndarray,
-        B: np.ndarray,
-        d1: np.ndarray,
-        z: np.ndarray,
-        u_prev: np.ndarray,
-        reference: np.ndarray,
-        d2: np.ndarray | None = None,
-        margin: np.ndarray | None = None,
-    ) -> QP:
+    def build(self, A: Arr, B: Arr, d1: Arr, z: Arr, u_prev: Arr, reference: Arr, d2: Arr | None = None, margin: Arr | None = None) -> QP:
         """The QP at this cycle's linearization (reference: (Ny, p) in physical units).
 
         ``d2``: an output offset (n,) added to every predicted stage (the paper's D2 d2; an output-disturbance
@@ -209,15 +201,7 @@ class QPBuilder:
         free, Su = self._responses(A, B, d1, z, u_prev)
         return self.assemble(free, Su, u_prev, reference, d2, margin)
 
-    def assemble(
-        self,
-        free: np.ndarray,
-        Su: np.ndarray,
-        u_prev: np.ndarray,
-        reference: np.ndarray,
-        d2: np.ndarray | None = None,
-        margin: np.ndarray | None = None,
-    ) -> QP:
+    def assemble(self, free: Arr, Su: Arr, u_prev: Arr, reference: Arr, d2: Arr | None = None, margin: Arr | None = None) -> QP:
         """The QP from the predicted signals: ``free`` (Ny ns,) at dU = 0 and their sensitivity ``Su``
         (Ny ns, Nu m) to dU (rows stage by stage, signals = tracked then constrained states)."""
         c = self.config
