@@ -65,7 +65,7 @@ SETTINGS = ("warm_start", "keep_qp", "report_active", "budget_ms")
 T = TypeVar("T")
 
 
-@dataclass
+@dataclass(slots=True)
 class Attempt:
     """One solve of a controller's problem at one state."""
 
@@ -317,7 +317,7 @@ class Controller:
             c[f"fallback_{fallback}"] += 1
         if used is not None and used.solution.status in INEXACT:
             c["inexact"] += 1
-        if primary.candidate and not primary.verified:
+        if not primary.verified and primary.candidate:  # (verified implies a candidate: the cheap test first)
             c["rejected"] += 1
         if t_step_us > self.budget_us:
             c["overruns"] += 1
@@ -327,7 +327,7 @@ class Controller:
     ) -> dict[str, Any]:
         sol = primary.solution
         x = None if used is None else used.solution.x
-        n_du = self.config.n_u * len(du)
+        n_du = self.n_du
         info: dict[str, Any] = {
             "status": sol.status,
             "message": sol.message,
