@@ -1,10 +1,11 @@
 """The methods the bench compares, registered by name, each with its accuracy ladder.
 
 A method knows how to solve the MPC problem at a given state (:class:`StateSolver`, used on
-the common reference states) and how to make a controller for its own closed loop. Every
-registered QP solver is a method (its ladder comes with its registration in
-``hcci_mpc.solvers``); NMPC with IPOPT is registered here. Adding a method that is not a QP
-solver: one module with a ``Method`` and one ``register`` line in :func:`_register_all`.
+the common reference states), how to make a controller for its own closed loop, and what it is
+(:class:`Capabilities`, read by the runner, the check and the report). Every registered QP solver is a
+method (its ladder comes with its registration in ``hcci_mpc.solvers``); NMPC with IPOPT is registered
+here. Adding a controller: one module whose ``register(registry)`` adds a :func:`controller_method`, named
+once in :data:`OTHER_MODULES` (CONTRIBUTING.md).
 """
 
 from __future__ import annotations

@@ -36,7 +36,7 @@ def cycle_row(
     kernel_us: float,
     judged_on_nlp: bool = False,
 ) -> dict[str, Any]:
-    """One long-format row: a method's solution at reference state k, scored (bench_metrics definitions)."""
+    """One long-format row: a method's solution at reference state k, scored (the definitions in bench/results.py)."""
     z, u_prev, R = ref["z"][k], ref["u_prev"][k], ref["R"][k]
     J_qp_star, J_nl_star, J_nl_qp = float(ref["J_qp"][k]), float(ref["J_nl"][k]), float(ref["J_nl_qp"][k])
     du, J_qp, viol, J_nl, nl_viol = _moves(qp, sol, nl, z, u_prev, R)

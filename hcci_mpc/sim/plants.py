@@ -10,9 +10,10 @@ Engine plant (not in the paper): the virtual engine with its own process and mea
 noise, while the controller keeps the ELM: a model-mismatch test.
 
 Every random draw is seeded and independent of the inputs, so every controller sees the
-same noise sequence. Adding a plant: a module with a class that has ``reset(u0) -> z`` and
-``step(u) -> z`` and a ``register(registry)`` function, named once in ``PLANT_MODULES``
-(CONTRIBUTING.md).
+same noise sequence. Adding a plant: a module with a class that has ``reset(u0) -> z``,
+``step(u) -> z`` and ``z_true`` (the output before measurement noise, which the closed loop records) and a
+``register(registry)`` function, named once in ``PLANT_MODULES`` (CONTRIBUTING.md; a tested toy:
+``tests/recipes/toy_plant.py``).
 """
 
 from __future__ import annotations
