@@ -42,7 +42,7 @@ from hcci_mpc.constants import CYCLE_BUDGET_MS
 from hcci_mpc.control.estimation import OutputDisturbanceObserver
 from hcci_mpc.exceptions import InputRangeError, ShapeError
 from hcci_mpc.model.elm import ELM
-from hcci_mpc.problem.config import MPCConfig
+from hcci_mpc.problem.config import HardBounds, MPCConfig
 from hcci_mpc.qp import ERROR, INACCURATE, MAX_ITER, QP, SOLVED, Solution, SolverSession, WarmStart
 
 #: Statuses whose solution is applied.
@@ -91,8 +91,8 @@ class InputCheck:
         self.u_max = np.asarray(config.u_max, dtype=float)
         self.y_min = np.asarray(config.y_min, dtype=float)
         self.y_max = np.asarray(config.y_max, dtype=float)
-        tol = 1e-9 * np.maximum(1.0, np.abs(self.u_max))
-        self._u_lo, self._u_hi = self.u_min - tol, self.u_max + tol
+        bounds = HardBounds.of(config)
+        self._u_lo, self._u_hi = bounds.u_lo, bounds.u_hi
         p = len(config.tracked)
         self.z_shape, self.u_shape = (n_states,), (len(config.u_min),)
         self.r_row_shape, self.r_shape = (p,), (config.n_y, p)
@@ -165,9 +165,9 @@ class Controller:
         self._du_min, self._du_max = np.asarray(config.du_min, float), np.asarray(config.du_max, float)
         self._slack = ROUND_OFF * max(1.0, float(np.max(np.abs(np.concatenate([self.u_min, self.u_max])))))
         # hard bounds over the horizon, as rows of one check: [dU; u_prev + H dU] within [lo, hi]
-        self._hard_map = np.vstack([np.eye(self.n_du), np.kron(np.tril(np.ones((nu, nu))), np.eye(m))])
-        self._hard_lo = np.concatenate([np.tile(self._du_min, nu), np.tile(self.u_min, nu)])
-        self._hard_hi = np.concatenate([np.tile(self._du_max, nu), np.tile(self.u_max, nu)])
+        bounds = HardBounds.of(config)
+        self._hard_map = np.vstack([np.eye(self.n_du), bounds.H])
+        self._hard_lo, self._hard_hi = bounds.lo, bounds.hi
         self._u_rows = np.concatenate([np.zeros(self.n_du, dtype=int), np.tile(np.arange(m), nu)])
         self._u_mask = np.concatenate([np.zeros(self.n_du), np.ones(self.n_du)])
         self.use_warm_start = warm_start

@@ -193,3 +193,34 @@ def _json_safe(v):
     if isinstance(v, float) and not math.isfinite(v):
         return str(v)
     return v
+
+
+@dataclass(frozen=True)
+class HardBounds:
+    """The checks' bounds, written once and read by the numpy contract (:mod:`hcci_mpc.control.contract`) and the
+    generated C (:mod:`hcci_mpc.problem.symbolic`): the hard increment and input bounds over the control horizon as
+    rows ``[dU; u_prev + H dU]`` within ``[lo, hi]``, and the box the input check accepts u(k-1) in (the actuator box
+    widened by ``ROUND_OFF`` of its size, for a previous move clipped to it)."""
+
+    H: Any  # (Nu m, Nu m): u(k+i) - u(k-1) = sum of the moves up to i
+    lo: Any  # (2 Nu m,) lower bounds of [dU; u]
+    hi: Any  # (2 Nu m,)
+    u_lo: Any  # (m,) lowest u(k-1) the input check accepts
+    u_hi: Any  # (m,)
+
+    ROUND_OFF = 1e-9
+
+    @classmethod
+    def of(cls, c: MPCConfig) -> HardBounds:
+        import numpy as np
+
+        nu, m = c.n_u, len(c.u_min)
+        u_min, u_max = np.asarray(c.u_min, dtype=float), np.asarray(c.u_max, dtype=float)
+        tol = cls.ROUND_OFF * np.maximum(1.0, np.abs(u_max))
+        return cls(
+            np.kron(np.tril(np.ones((nu, nu))), np.eye(m)),
+            np.concatenate([np.tile(np.asarray(c.du_min, float), nu), np.tile(u_min, nu)]),
+            np.concatenate([np.tile(np.asarray(c.du_max, float), nu), np.tile(u_max, nu)]),
+            u_min - tol,
+            u_max + tol,
+        )

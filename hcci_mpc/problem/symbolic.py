@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 
 from hcci_mpc.problem.condense import QPBuilder
-from hcci_mpc.problem.config import MPCConfig
+from hcci_mpc.problem.config import HardBounds, MPCConfig
 from hcci_mpc.problem.trajectory import TrajectoryQP
 
 
@@ -268,9 +268,9 @@ class SymbolicQP:
         Px = ca.mtimes(P, x)
         xPx, qx = ca.dot(x, Px), ca.dot(q, x)
         du = x[:nd]
-        v = ca.vertcat(du, ca.repmat(u_prev, c.n_u, 1) + ca.mtimes(ca.DM(b.H), du))
-        lo = ca.DM(np.concatenate([np.tile(c.du_min, c.n_u), np.tile(c.u_min, c.n_u)]))
-        hi = ca.DM(np.concatenate([np.tile(c.du_max, c.n_u), np.tile(c.u_max, c.n_u)]))
+        bounds = HardBounds.of(c)
+        v = ca.vertcat(du, ca.repmat(u_prev, c.n_u, 1) + ca.mtimes(ca.DM(bounds.H), du))
+        lo, hi = ca.DM(bounds.lo), ca.DM(bounds.hi)
         hard = ca.fmax(0, ca.fmax(ca.mmax(v - hi), ca.mmax(lo - v)))
         du0 = x[:mm]
         u = ca.fmin(ca.fmax(u_prev + ca.fmin(ca.fmax(du0, ca.DM(c.du_min)), ca.DM(c.du_max)), ca.DM(c.u_min)), ca.DM(c.u_max))
@@ -287,10 +287,10 @@ class SymbolicQP:
     def _ok(self, z: Any, u_prev: Any, R: Any) -> Any:
         ca, c = _ca(), self.config
         s = {"z": z, "u_prev": u_prev, "R": R}
-        tol = 1e-9 * np.maximum(1.0, np.abs(np.asarray(c.u_max, float)))
+        bounds = HardBounds.of(c)
         conds = [ca.fabs(s["z"][i]) < 1e300 for i in range(self.n)]
-        conds += [s["u_prev"][i] >= c.u_min[i] - tol[i] for i in range(self.m)]
-        conds += [s["u_prev"][i] <= c.u_max[i] + tol[i] for i in range(self.m)]
+        conds += [s["u_prev"][i] >= bounds.u_lo[i] for i in range(self.m)]
+        conds += [s["u_prev"][i] <= bounds.u_hi[i] for i in range(self.m)]
         for j in range(c.n_y):
             for i in range(self.p):
                 r = s["R"][j * self.p + i]
