@@ -235,14 +235,10 @@ class OnBuffers(Controller):
         sol.primal_residual, sol.objective, sol.duality_gap = float(o[0][0]), float(o[2][0]), float(o[3][0])
         u, clip = o[4].copy(), float(o[5][0])
         self._warm[False] = self._fast_warm(sol)
-        primary = Attempt(
-            sol,
-            buf.qp() if self.keep_qp else None,
-            {"t_linearize_us": 0.0, "t_build_us": t_build, "t_solve_us": t_solve},
-            float(violation),
-            True,
-        )
-        return u, self._finish(primary, primary, None, u - u_prev, u_prev + sol.x[: u.shape[0]], clip, t0)
+        t_step_us = (time.perf_counter_ns() - t0) / 1e3  # as the shared path: until the move is decided
+        timings = {"t_linearize_us": 0.0, "t_build_us": t_build, "t_solve_us": t_solve}
+        primary = Attempt(sol, buf.qp() if self.keep_qp else None, timings, float(violation), True)
+        return u, self._finish(primary, primary, None, u, u_prev, None, clip, t_step_us)
 
 
 class OneQPOnBuffers(OnBuffers):

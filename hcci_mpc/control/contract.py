@@ -259,15 +259,27 @@ class Controller:
         u_raw = u_prev + du
         u = np.clip(u_prev + np.clip(du, self._du_min, self._du_max), self.u_min, self.u_max)
         clip = float(np.max(np.abs(u - u_raw)))
-        return u, self._finish(primary, used, fallback, u - u_prev, u_raw, clip, t0)
+        t_step_us = (time.perf_counter_ns() - t0) / 1e3  # the step: until the move is decided (not its reporting)
+        return u, self._finish(primary, used, fallback, u, u_prev, u_raw, clip, t_step_us)
 
     def _finish(
-        self, primary: Attempt, used: Attempt | None, fallback: str | None, du: np.ndarray, u_raw: np.ndarray, clip: float, t0: int
+        self,
+        primary: Attempt,
+        used: Attempt | None,
+        fallback: str | None,
+        u: np.ndarray,
+        u_prev: np.ndarray,
+        u_raw: np.ndarray | None,
+        clip: float,
+        t_step_us: float,
     ) -> dict[str, Any]:
-        """The end of every cycle, whichever path it took: the step time, the counters and the info dict."""
-        t_step_us = (time.perf_counter_ns() - t0) / 1e3
+        """The end of every cycle, whichever path it took (after its timer stopped): the counters and the info dict.
+        ``u_raw`` (u(k-1) plus the unclipped first move): None to compute it here from the applied solution."""
+        if u_raw is None:
+            x = None if used is None else used.solution.x
+            u_raw = u_prev if x is None else u_prev + x[: u.shape[0]]
         self._count(primary, used, fallback, clip, t_step_us)
-        return self._info(primary, used, fallback, du, u_raw, clip, t_step_us)
+        return self._info(primary, used, fallback, u - u_prev, u_raw, clip, t_step_us)
 
     def _guarded_solve(self, z: np.ndarray, u_prev: np.ndarray, r: np.ndarray, soft: bool) -> Attempt:
         """``_solve``, with any exception of the solver turned into an ``error`` status (never raised)."""
