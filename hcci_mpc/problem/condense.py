@@ -22,6 +22,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
+from hcci_mpc.problem.assembly import NUMPY, qp_matrices, qp_vectors, weighted_sensitivity
 from hcci_mpc.problem.config import MPCConfig
 from hcci_mpc.qp import QP, RowBlock
 
@@ -203,38 +204,12 @@ class QPBuilder:
 
     def assemble(self, free: Arr, Su: Arr, u_prev: Arr, reference: Arr, d2: Arr | None = None, margin: Arr | None = None) -> QP:
         """The QP from the predicted signals: ``free`` (Ny ns,) at dU = 0 and their sensitivity ``Su``
-        (Ny ns, Nu m) to dU (rows stage by stage, signals = tracked then constrained states)."""
-        c = self.config
-        Ny, Nu = c.n_y, c.n_u
-        sig = self.signal_index
-        nd = self.n_du
-        if d2 is not None:
-            free = free + np.tile(d2[sig], Ny)
-        Uc = Su[self.track_rows]
-        e = reference.ravel() - free[self.track_rows]
-        UQ = Uc.T * self.q1
-        W1 = 2.0 * (UQ @ Uc) + self.P_moves
-        W2 = -2.0 * (UQ @ e)
-        const = float(e @ (self.q1 * e))
-        U_prev = np.concatenate((u_prev,) * Nu)
-        h = np.empty(self.n_rows)
-        h[: 2 * nd] = self.h_static
-        h[2 * nd : 3 * nd] = self.u_max - U_prev
-        h[3 * nd : 4 * nd] = U_prev - self.u_min
-        G = self.G0.copy()
-        for rows, idx, sign, bound, z_of_row in self.bound_rows:
-            G[rows, :nd] = Su[idx] if sign > 0 else -Su[idx]
-            h[rows] = sign * (bound - free[idx])
-            if margin is not None:
-                h[rows] -= margin[z_of_row]
-        if self.soft:
-            h[self.n_rows - self.n_slack :] = 0.0
-            P = self.P_slack.copy()
-            P[:nd, :nd] = W1
-            q = np.concatenate([W2, self.q_slack])
-        else:
-            P, q = W1, W2
-        return QP(P, q, G, h, self.blocks, nd, const, Nu)
+        (Ny ns, Nu m) to dU (rows stage by stage, signals = tracked then constrained states). The arithmetic is
+        :mod:`hcci_mpc.problem.assembly`'s, the one the generated C is built from."""
+        sens = weighted_sensitivity(NUMPY, self, Su)
+        P, G = qp_matrices(NUMPY, self, Su, sens)
+        q, h, const = qp_vectors(NUMPY, self, free, Su, u_prev, reference, d2, margin, sens)
+        return QP(P, q, G, h, self.blocks, self.n_du, const, self.config.n_u)
 
 
 class LinearizedQP:

@@ -23,6 +23,7 @@ from typing import Any
 
 import numpy as np
 
+from hcci_mpc.problem.assembly import CASADI, qp_matrices, qp_vectors
 from hcci_mpc.problem.condense import QPBuilder
 from hcci_mpc.problem.config import HardBounds, MPCConfig
 from hcci_mpc.problem.trajectory import TrajectoryQP
@@ -53,43 +54,14 @@ class SymbolicQP:
 
     # ------------------------------------------------------------ pieces
     def assemble_mat(self, b: QPBuilder, Su: Any) -> tuple[Any, Any]:
-        """(P, G) from the sensitivities (mirrors QPBuilder.assemble)."""
-        ca = _ca()
-        nd = b.n_du
-        Uc = Su[b.track_rows.tolist(), :]
-        W1 = 2.0 * ca.mtimes(Uc.T, ca.mtimes(ca.diag(ca.DM(b.q1)), Uc)) + ca.DM(b.P_moves)
-        G = ca.SX(ca.DM(b.G0))
-        for rows, idx, sign, _bound, _z in b.bound_rows:
-            G[list(range(rows.start, rows.stop)), list(range(nd))] = sign * Su[idx.tolist(), :]
-        if b.soft:
-            P = ca.SX(ca.DM(b.P_slack))
-            P[list(range(nd)), list(range(nd))] = W1
-        else:
-            P = W1
-        return P, G
+        """(P, G) from the sensitivities: :func:`hcci_mpc.problem.assembly.qp_matrices` on SX."""
+        return qp_matrices(CASADI, b, Su)
 
     def assemble_vec(self, b: QPBuilder, free: Any, Su: Any, u_prev: Any, R: Any, d2: Any, margin: Any) -> tuple[Any, Any, Any]:
-        """(q, h, const) from the free response (mirrors QPBuilder.assemble)."""
-        ca = _ca()
-        c, sig = self.config, b.signal_index
-        if self.offset:
-            free = free + ca.repmat(d2[sig.tolist()], c.n_y, 1)
-        Uc = Su[b.track_rows.tolist(), :]
-        e = R - free[b.track_rows.tolist()]
-        W2 = -2.0 * ca.mtimes(Uc.T, ca.DM(b.q1) * e)
-        const = ca.dot(e, ca.DM(b.q1) * e)
-        U_prev = ca.repmat(u_prev, c.n_u, 1)
-        parts = [ca.DM(b.h_static), ca.DM(b.u_max) - U_prev, U_prev - ca.DM(b.u_min)]
-        for _rows, idx, sign, bound, z_of_row in b.bound_rows:
-            hr = sign * (ca.DM(bound) - free[idx.tolist()])
-            if self.offset:
-                hr = hr - margin[z_of_row.tolist()]
-            parts.append(hr)
-        if b.soft:
-            parts.append(ca.DM.zeros(b.n_slack))
-        h = ca.vertcat(*parts)
-        q = ca.vertcat(W2, ca.DM(b.q_slack)) if b.soft else W2
-        return q, h, const
+        """(q, h, const) from the free response: :func:`hcci_mpc.problem.assembly.qp_vectors` on SX (the output offset
+        and the back-off enter with an output-disturbance model only, as in the numpy twin)."""
+        offset = (d2, margin) if self.offset else (None, None)
+        return qp_vectors(CASADI, b, free, Su, u_prev, R, *offset)
 
     def paper_responses(self, z: Any, u_prev: Any) -> tuple[Any, Any]:
         """Free response and sensitivities of the paper's LTI prediction (mirrors QPBuilder._responses)."""

@@ -1,0 +1,172 @@
+"""The condensed QP of one cycle from its predicted signals, written once for both executions.
+
+The QP's arithmetic (the paper's W1 = 2 (Uc' Q1 Uc + Q2), W2 = -2 Uc' Q1 e, c0 = e' Q1 e, the bound rows of G and
+h, the soft penalty) is written here once over a small set of array operations, ``ops``: :data:`NUMPY` evaluates
+it on arrays (the controllers' numpy path, :meth:`hcci_mpc.problem.condense.QPBuilder.assemble`), :data:`CASADI`
+builds the SX expressions the generated C is made of (:mod:`hcci_mpc.problem.symbolic`). The data it combines
+(rows, bounds, weights) are the builder's (:class:`~hcci_mpc.problem.condense.QPBuilder`). The twin tests
+(``tests/test_compiled.py``) prove that both executions agree to round-off.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+if TYPE_CHECKING:
+    from hcci_mpc.problem.condense import QPBuilder
+
+
+class NumpyOps:
+    """Array operations on numpy arrays (the data are used as they are)."""
+
+    @staticmethod
+    def const(a: np.ndarray) -> Any:
+        return a
+
+    @staticmethod
+    def take(a: Any, idx: np.ndarray) -> Any:
+        return a[idx]
+
+    @staticmethod
+    def weigh_columns(a: Any, w: np.ndarray) -> Any:
+        """a @ diag(w)."""
+        return a * w
+
+    @staticmethod
+    def mm(a: Any, b: Any) -> Any:
+        return a @ b
+
+    @staticmethod
+    def dot(a: Any, b: Any) -> Any:
+        return float(a @ b)
+
+    @staticmethod
+    def repeat(v: Any, n: int) -> Any:
+        return np.concatenate((v,) * n)
+
+    @staticmethod
+    def concat(parts: list[Any]) -> Any:
+        return np.concatenate(parts)
+
+    @staticmethod
+    def flat(a: Any) -> Any:
+        return a.ravel()
+
+    @staticmethod
+    def copy_const(a: np.ndarray) -> Any:
+        """A copy of the data ``a`` that blocks can be written into."""
+        return a.copy()
+
+    @staticmethod
+    def set_block(a: Any, rows: slice, n_cols: int, block: Any) -> Any:
+        """``block`` written into ``a``'s rows ``rows`` and first ``n_cols`` columns."""
+        a[rows, :n_cols] = block
+        return a
+
+
+class CasadiOps:
+    """The same operations building CasADi SX expressions (constants become DM)."""
+
+    @staticmethod
+    def const(a: np.ndarray) -> Any:
+        import casadi as ca
+
+        return ca.DM(a)
+
+    @staticmethod
+    def take(a: Any, idx: np.ndarray) -> Any:
+        return a[idx.tolist(), :]
+
+    @staticmethod
+    def weigh_columns(a: Any, w: np.ndarray) -> Any:
+        import casadi as ca
+
+        return ca.mtimes(a, ca.diag(ca.DM(w)))
+
+    @staticmethod
+    def mm(a: Any, b: Any) -> Any:
+        import casadi as ca
+
+        return ca.mtimes(a, b)
+
+    @staticmethod
+    def dot(a: Any, b: Any) -> Any:
+        import casadi as ca
+
+        return ca.dot(a, b)
+
+    @staticmethod
+    def repeat(v: Any, n: int) -> Any:
+        import casadi as ca
+
+        return ca.repmat(v, n, 1)
+
+    @staticmethod
+    def concat(parts: list[Any]) -> Any:
+        import casadi as ca
+
+        return ca.vertcat(*parts)
+
+    @staticmethod
+    def flat(a: Any) -> Any:
+        return a
+
+    @staticmethod
+    def copy_const(a: np.ndarray) -> Any:
+        import casadi as ca
+
+        return ca.SX(ca.DM(a))
+
+    @staticmethod
+    def set_block(a: Any, rows: slice, n_cols: int, block: Any) -> Any:
+        a[list(range(rows.start, rows.stop)), list(range(n_cols))] = block
+        return a
+
+
+NUMPY, CASADI = NumpyOps(), CasadiOps()
+
+
+def weighted_sensitivity(ops: Any, b: QPBuilder, Su: Any) -> tuple[Any, Any]:
+    """(Uc, Uc' Q1): the tracked outputs' sensitivity to dU and its transpose weighted by Q1 (both products use it)."""
+    Uc = ops.take(Su, b.track_rows)
+    return Uc, ops.weigh_columns(Uc.T, b.q1)
+
+
+def qp_matrices(ops: Any, b: QPBuilder, Su: Any, sens: tuple[Any, Any] | None = None) -> tuple[Any, Any]:
+    """(P, G) from the sensitivities ``Su`` (Ny ns, Nu m): the Gauss-Newton Hessian and the rows."""
+    nd = b.n_du
+    Uc, UQ = weighted_sensitivity(ops, b, Su) if sens is None else sens
+    W1 = 2.0 * ops.mm(UQ, Uc) + ops.const(b.P_moves)
+    G = ops.copy_const(b.G0)
+    for rows, idx, sign, _bound, _z in b.bound_rows:
+        G = ops.set_block(G, rows, nd, ops.take(Su, idx) if sign > 0 else -ops.take(Su, idx))
+    P = ops.set_block(ops.copy_const(b.P_slack), slice(0, nd), nd, W1) if b.soft else W1
+    return P, G
+
+
+def qp_vectors(
+    ops: Any, b: QPBuilder, free: Any, Su: Any, u_prev: Any, R: Any, d2: Any = None, margin: Any = None, sens: tuple[Any, Any] | None = None
+) -> tuple[Any, Any, Any]:
+    """(q, h, const) from the free response ``free`` (Ny ns,) at dU = 0 and the reference window ``R``, with the
+    output offset ``d2`` (n,) in every stage and the bound rows backed off by ``margin`` (n,), both optional."""
+    c = b.config
+    if d2 is not None:
+        free = free + ops.repeat(ops.take(d2, b.signal_index), c.n_y)
+    e = ops.flat(R) - ops.take(free, b.track_rows)
+    UQ = (weighted_sensitivity(ops, b, Su) if sens is None else sens)[1]
+    W2 = -2.0 * ops.mm(UQ, e)
+    const = ops.dot(e, ops.const(b.q1) * e)
+    U_prev = ops.repeat(u_prev, c.n_u)
+    parts = [ops.const(b.h_static), ops.const(b.u_max) - U_prev, U_prev - ops.const(b.u_min)]
+    for _rows, idx, sign, bound, z_of_row in b.bound_rows:
+        hr = sign * (ops.const(bound) - ops.take(free, idx))
+        parts.append(hr if margin is None else hr - ops.take(margin, z_of_row))
+    if b.soft:
+        parts.append(ops.const(np.zeros(b.n_slack)))
+    q = ops.concat([W2, ops.const(b.q_slack)]) if b.soft else W2
+    return q, ops.concat(parts), const
+
+
+__all__ = ["CASADI", "NUMPY", "qp_matrices", "qp_vectors", "weighted_sensitivity"]
