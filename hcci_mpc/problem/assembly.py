@@ -10,12 +10,29 @@ builds the SX expressions the generated C is made of (:mod:`hcci_mpc.problem.sym
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Any
+from typing import Any, Protocol
 
 import numpy as np
 
-if TYPE_CHECKING:
-    from hcci_mpc.problem.condense import QPBuilder
+
+class QPDescription(Protocol):
+    """The data the arithmetic combines (what :class:`hcci_mpc.problem.condense.QPBuilder` holds)."""
+
+    config: Any
+    n_du: int
+    n_slack: int
+    soft: bool
+    q1: np.ndarray
+    P_moves: np.ndarray
+    P_slack: np.ndarray
+    q_slack: np.ndarray
+    G0: np.ndarray
+    h_static: np.ndarray
+    u_max: np.ndarray
+    u_min: np.ndarray
+    signal_index: np.ndarray
+    track_rows: np.ndarray
+    bound_rows: list[Any]
 
 
 class NumpyOps:
@@ -128,13 +145,13 @@ class CasadiOps:
 NUMPY, CASADI = NumpyOps(), CasadiOps()
 
 
-def weighted_sensitivity(ops: Any, b: QPBuilder, Su: Any) -> tuple[Any, Any]:
+def weighted_sensitivity(ops: Any, b: QPDescription, Su: Any) -> tuple[Any, Any]:
     """(Uc, Uc' Q1): the tracked outputs' sensitivity to dU and its transpose weighted by Q1 (both products use it)."""
     Uc = ops.take(Su, b.track_rows)
     return Uc, ops.weigh_columns(Uc.T, b.q1)
 
 
-def qp_matrices(ops: Any, b: QPBuilder, Su: Any, sens: tuple[Any, Any] | None = None) -> tuple[Any, Any]:
+def qp_matrices(ops: Any, b: QPDescription, Su: Any, sens: tuple[Any, Any] | None = None) -> tuple[Any, Any]:
     """(P, G) from the sensitivities ``Su`` (Ny ns, Nu m): the Gauss-Newton Hessian and the rows."""
     nd = b.n_du
     Uc, UQ = weighted_sensitivity(ops, b, Su) if sens is None else sens
@@ -147,7 +164,15 @@ def qp_matrices(ops: Any, b: QPBuilder, Su: Any, sens: tuple[Any, Any] | None = 
 
 
 def qp_vectors(
-    ops: Any, b: QPBuilder, free: Any, Su: Any, u_prev: Any, R: Any, d2: Any = None, margin: Any = None, sens: tuple[Any, Any] | None = None
+    ops: Any,
+    b: QPDescription,
+    free: Any,
+    Su: Any,
+    u_prev: Any,
+    R: Any,
+    d2: Any = None,
+    margin: Any = None,
+    sens: tuple[Any, Any] | None = None,
 ) -> tuple[Any, Any, Any]:
     """(q, h, const) from the free response ``free`` (Ny ns,) at dU = 0 and the reference window ``R``, with the
     output offset ``d2`` (n,) in every stage and the bound rows backed off by ``margin`` (n,), both optional."""
