@@ -20,6 +20,7 @@ import numpy as np
 from hcci_mpc.control.contract import SETTINGS, Attempt, Controller
 from hcci_mpc.exceptions import InputRangeError
 from hcci_mpc.model.elm import ELM
+from hcci_mpc.problem.assembly import NUMPY, nonlinear_cost_rows
 from hcci_mpc.problem.config import MPCConfig
 from hcci_mpc.problem.trajectory import TrajectoryQP
 from hcci_mpc.qp import ERROR, MAX_ITER, QP, SOLVED, Solution, WarmStart
@@ -33,10 +34,6 @@ class NonlinearRows:
     def __init__(self, traj: TrajectoryQP, soft: bool) -> None:
         self.traj = traj
         self.builder = traj.builders[soft]
-        c = traj.config
-        self.q1, self.q2 = np.tile(np.asarray(c.q1, float), c.n_y), np.tile(np.asarray(c.q2, float), c.n_u)
-        b = self.builder
-        self.plan = [(b.G0[rows, b.n_du :], idx, sign, bound, z_of_row) for rows, idx, sign, bound, z_of_row in b.bound_rows]
 
     def signals(self, x0: np.ndarray, u_prev: np.ndarray, x: np.ndarray) -> np.ndarray:
         """The predicted signals (Ny ns,) of the moves in ``x``, simulated with the nonlinear model."""
@@ -50,19 +47,9 @@ class NonlinearRows:
     def evaluate(
         self, x0: np.ndarray, u_prev: np.ndarray, R: np.ndarray, x: np.ndarray, d2: np.ndarray | None, margin: np.ndarray | None
     ) -> tuple[float, np.ndarray]:
-        """(J_NL, the row values g(x) that must be <= 0)."""
-        b = self.builder
-        Y = self.signals(x0, u_prev, x)
-        if d2 is not None:
-            Y = Y + np.tile(d2[b.signal_index], self.traj.config.n_y)
-        e = R.ravel() - Y[b.track_rows]
-        du, eps = x[: b.n_du], x[b.n_du :]
-        J = float(e @ (self.q1 * e) + du @ (self.q2 * du))
-        if eps.size:
-            c = self.traj.config
-            J += float(c.soft_l1 * eps.sum() + 0.5 * c.soft_l2 * eps @ eps)
-        g = [G_eps @ eps + sign * (Y[idx] - bound) + (0.0 if margin is None else margin[zr]) for G_eps, idx, sign, bound, zr in self.plan]
-        return J, (np.concatenate(g) if g else np.zeros(0))
+        """(J_NL, the row values g(x) that must be <= 0): :func:`hcci_mpc.problem.assembly.nonlinear_cost_rows`."""
+        J, g = nonlinear_cost_rows(NUMPY, self.builder, self.signals(x0, u_prev, x), R, x, d2, margin)
+        return float(J), g
 
 
 class SQPController(Controller):

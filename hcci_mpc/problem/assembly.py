@@ -33,6 +33,8 @@ class QPDescription(Protocol):
     signal_index: np.ndarray
     track_rows: np.ndarray
     bound_rows: list[Any]
+    bound_slack_G: list[np.ndarray]
+    q2: np.ndarray
 
 
 class NumpyOps:
@@ -70,6 +72,14 @@ class NumpyOps:
     @staticmethod
     def flat(a: Any) -> Any:
         return a.ravel()
+
+    @staticmethod
+    def total(a: Any) -> Any:
+        return a.sum()
+
+    @staticmethod
+    def stack_rows(parts: list[Any]) -> Any:
+        return np.concatenate(parts) if parts else np.zeros(0)
 
     @staticmethod
     def copy_const(a: np.ndarray) -> Any:
@@ -129,6 +139,18 @@ class CasadiOps:
     @staticmethod
     def flat(a: Any) -> Any:
         return a
+
+    @staticmethod
+    def total(a: Any) -> Any:
+        import casadi as ca
+
+        return ca.sum1(a)
+
+    @staticmethod
+    def stack_rows(parts: list[Any]) -> Any:
+        import casadi as ca
+
+        return ca.vertcat(*parts) if parts else ca.SX.zeros(0)
 
     @staticmethod
     def copy_const(a: np.ndarray) -> Any:
@@ -194,4 +216,22 @@ def qp_vectors(
     return q, ops.concat(parts), const
 
 
-__all__ = ["CASADI", "NUMPY", "qp_matrices", "qp_vectors", "weighted_sensitivity"]
+def nonlinear_cost_rows(ops: Any, b: QPDescription, Y: Any, R: Any, x: Any, d2: Any = None, margin: Any = None) -> tuple[Any, Any]:
+    """(J_NL, g): the NLP's cost and its bound rows g(x) <= 0 at the variables ``x`` (moves, then slacks), from the
+    signals ``Y`` (Ny ns,) the nonlinear model predicts for the moves (each execution simulates its own model)."""
+    c = b.config
+    if d2 is not None:
+        Y = Y + ops.repeat(ops.take(d2, b.signal_index), c.n_y)
+    e = ops.flat(R) - ops.take(Y, b.track_rows)
+    du, eps = x[: b.n_du], x[b.n_du :]
+    J = ops.dot(e, ops.const(b.q1) * e) + ops.dot(du, ops.const(b.q2) * du)
+    if b.soft:
+        J = J + (c.soft_l1 * ops.total(eps) + ops.dot(0.5 * c.soft_l2 * eps, eps))
+    g = []
+    for (_rows, idx, sign, bound, z_of_row), G_eps in zip(b.bound_rows, b.bound_slack_G):
+        r = ops.mm(ops.const(G_eps), eps) + sign * (ops.take(Y, idx) - ops.const(bound))
+        g.append(r + (0.0 if margin is None else ops.take(margin, z_of_row)))
+    return J, ops.stack_rows(g)
+
+
+__all__ = ["CASADI", "NUMPY", "nonlinear_cost_rows", "qp_matrices", "qp_vectors", "weighted_sensitivity"]

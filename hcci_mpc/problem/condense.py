@@ -164,6 +164,7 @@ class QPBuilder:
             for (name, keep, vals, sign), idx, b in zip(self.row_sets, self.signal_rows, blocks[4:])
             if len(keep)
         ]
+        self.bound_slack_G = [G0[r.rows, nd:] for r in self.bound_rows]  # each bound row set's slack columns of G
         p = len(c.tracked)
         self.track_rows = (np.arange(Ny)[:, None] * len(self.signals) + np.arange(p)).ravel()  # tracked outputs in Y
         self.P_moves = 2.0 * np.diag(self.q2)  # the move penalty's Hessian, 2 Q2

@@ -21,9 +21,7 @@ from __future__ import annotations
 
 from typing import Any
 
-import numpy as np
-
-from hcci_mpc.problem.assembly import CASADI, qp_matrices, qp_vectors
+from hcci_mpc.problem.assembly import CASADI, nonlinear_cost_rows, qp_matrices, qp_vectors
 from hcci_mpc.problem.condense import QPBuilder
 from hcci_mpc.problem.config import HardBounds, MPCConfig
 from hcci_mpc.problem.trajectory import TrajectoryQP
@@ -197,29 +195,15 @@ class SymbolicQP:
         )
 
     def _nl_expr(self, s: dict[str, Any], b: QPBuilder, x: Any) -> tuple[Any, Any]:
-        """J_NL and the nonlinear rows g(x) <= 0 (mirrors hcci_mpc.control.sqp.NonlinearRows.evaluate)."""
+        """J_NL and the nonlinear rows g(x) <= 0: :func:`hcci_mpc.problem.assembly.nonlinear_cost_rows` on SX, over the
+        CasADi ELM's rollout of the moves (as :class:`hcci_mpc.control.sqp.NonlinearRows` over the numpy ELM's)."""
         ca, c = _ca(), self.config
         U, sig, zj, Y = self.inputs(s["u_prev"], x), b.signal_index.tolist(), s["z"], []
         for j in range(c.n_y):
             zj = self.f(zj, U[j * self.m : (j + 1) * self.m])
             Y.append(zj[sig])
-        Yv = ca.vertcat(*Y)
-        if self.offset:
-            Yv = Yv + ca.repmat(s["d2"][sig], c.n_y, 1)
-        e = s["R"] - Yv[b.track_rows.tolist()]
-        du, eps = x[: b.n_du], x[b.n_du :]
-        J = ca.dot(e, ca.DM(b.q1) * e) + ca.dot(du, ca.DM(np.tile(np.asarray(c.q2, float), c.n_u)) * du)
-        if b.soft:
-            J = J + c.soft_l1 * ca.sum1(eps) + 0.5 * c.soft_l2 * ca.dot(eps, eps)
-        g = []
-        for rows, idx, sign, bound, zr in b.bound_rows:
-            gr = sign * (Yv[idx.tolist()] - ca.DM(bound))
-            if b.soft:
-                gr = gr + ca.mtimes(ca.DM(b.G0[rows, b.n_du :]), eps)
-            if self.offset:
-                gr = gr + s["margin"][zr.tolist()]
-            g.append(gr)
-        return J, (ca.vertcat(*g) if g else ca.SX.zeros(0))
+        offset = (s["d2"], s["margin"]) if self.offset else (None, None)
+        return nonlinear_cost_rows(CASADI, b, ca.vertcat(*Y), s["R"], x, *offset)
 
     def elm_f(self) -> Any:
         ca = _ca()
