@@ -42,6 +42,7 @@ from hcci_mpc.constants import CYCLE_BUDGET_MS
 from hcci_mpc.control.estimation import OutputDisturbanceObserver
 from hcci_mpc.exceptions import InputRangeError, ShapeError
 from hcci_mpc.model.elm import ELM
+from hcci_mpc.problem.assembly import NUMPY, hard_violation
 from hcci_mpc.problem.config import HardBounds, MPCConfig
 from hcci_mpc.qp import ERROR, INACCURATE, MAX_ITER, QP, SOLVED, Solution, SolverSession, WarmStart
 
@@ -165,11 +166,7 @@ class Controller:
         self._du_min, self._du_max = np.asarray(config.du_min, float), np.asarray(config.du_max, float)
         self._slack = ROUND_OFF * max(1.0, float(np.max(np.abs(np.concatenate([self.u_min, self.u_max])))))
         # hard bounds over the horizon, as rows of one check: [dU; u_prev + H dU] within [lo, hi]
-        bounds = HardBounds.of(config)
-        self._hard_map = np.vstack([np.eye(self.n_du), bounds.H])
-        self._hard_lo, self._hard_hi = bounds.lo, bounds.hi
-        self._u_rows = np.concatenate([np.zeros(self.n_du, dtype=int), np.tile(np.arange(m), nu)])
-        self._u_mask = np.concatenate([np.zeros(self.n_du), np.ones(self.n_du)])
+        self._bounds = HardBounds.of(config)
         self.use_warm_start = warm_start
         self.keep_qp = keep_qp
         self.report_active = report_active
@@ -300,8 +297,7 @@ class Controller:
             return attempt
         x = attempt.solution.x
         assert x is not None
-        v = self._hard_map @ x[: self.n_du] + self._u_mask * u_prev[self._u_rows]  # [dU; u(k..k+Nu-1)]
-        hard = max(0.0, float(np.max(v - self._hard_hi)), float(np.max(self._hard_lo - v)))
+        hard = hard_violation(NUMPY, self._bounds, x[: self.n_du], u_prev)  # the generated verify's arithmetic too
         attempt.violation = max(hard, self._problem_violation(attempt, z, u_prev, r))
         attempt.verified = bool(attempt.violation <= attempt.solution.primal_tol + self._slack)
         return attempt

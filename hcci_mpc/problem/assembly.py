@@ -78,6 +78,14 @@ class NumpyOps:
         return a.sum()
 
     @staticmethod
+    def amax(a: Any) -> Any:
+        return float(np.max(a))
+
+    @staticmethod
+    def max2(a: Any, b: Any) -> Any:
+        return max(a, b)
+
+    @staticmethod
     def stack_rows(parts: list[Any]) -> Any:
         return np.concatenate(parts) if parts else np.zeros(0)
 
@@ -145,6 +153,18 @@ class CasadiOps:
         import casadi as ca
 
         return ca.sum1(a)
+
+    @staticmethod
+    def amax(a: Any) -> Any:
+        import casadi as ca
+
+        return ca.mmax(a)
+
+    @staticmethod
+    def max2(a: Any, b: Any) -> Any:
+        import casadi as ca
+
+        return ca.fmax(a, b)
 
     @staticmethod
     def stack_rows(parts: list[Any]) -> Any:
@@ -234,4 +254,11 @@ def nonlinear_cost_rows(ops: Any, b: QPDescription, Y: Any, R: Any, x: Any, d2: 
     return J, ops.stack_rows(g)
 
 
-__all__ = ["CASADI", "NUMPY", "nonlinear_cost_rows", "qp_matrices", "qp_vectors", "weighted_sensitivity"]
+def hard_violation(ops: Any, bounds: Any, du: Any, u_prev: Any) -> Any:
+    """The largest violation (>= 0) of the hard increment and input bounds over the control horizon by the moves
+    ``du`` (Nu m,) from u(k-1) (``bounds``: :class:`hcci_mpc.problem.config.HardBounds`)."""
+    v = ops.mm(ops.const(bounds.rows_map), du) + ops.const(bounds.u_mask) * ops.take(u_prev, bounds.u_rows)
+    return ops.max2(ops.max2(0.0, ops.amax(v - ops.const(bounds.hi))), ops.amax(ops.const(bounds.lo) - v))
+
+
+__all__ = ["CASADI", "NUMPY", "hard_violation", "nonlinear_cost_rows", "qp_matrices", "qp_vectors", "weighted_sensitivity"]

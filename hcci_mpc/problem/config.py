@@ -207,6 +207,9 @@ class HardBounds:
     hi: Any  # (2 Nu m,)
     u_lo: Any  # (m,) lowest u(k-1) the input check accepts
     u_hi: Any  # (m,)
+    rows_map: Any  # (2 Nu m, Nu m) = [I; H]: [dU; u - u(k-1)] = rows_map dU
+    u_mask: Any  # (2 Nu m,) 1 on the input rows (they add u(k-1)), 0 on the increment rows
+    u_rows: Any  # (2 Nu m,) which input each row adds
 
     ROUND_OFF = 1e-9
 
@@ -217,10 +220,14 @@ class HardBounds:
         nu, m = c.n_u, len(c.u_min)
         u_min, u_max = np.asarray(c.u_min, dtype=float), np.asarray(c.u_max, dtype=float)
         tol = cls.ROUND_OFF * np.maximum(1.0, np.abs(u_max))
+        H = np.kron(np.tril(np.ones((nu, nu))), np.eye(m))
         return cls(
-            np.kron(np.tril(np.ones((nu, nu))), np.eye(m)),
+            H,
             np.concatenate([np.tile(np.asarray(c.du_min, float), nu), np.tile(u_min, nu)]),
             np.concatenate([np.tile(np.asarray(c.du_max, float), nu), np.tile(u_max, nu)]),
             u_min - tol,
             u_max + tol,
+            np.vstack([np.eye(nu * m), H]),
+            np.concatenate([np.zeros(nu * m), np.ones(nu * m)]),
+            np.concatenate([np.zeros(nu * m, dtype=int), np.tile(np.arange(m), nu)]),
         )

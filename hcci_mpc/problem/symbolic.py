@@ -21,7 +21,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from hcci_mpc.problem.assembly import CASADI, nonlinear_cost_rows, qp_matrices, qp_vectors
+from hcci_mpc.problem.assembly import CASADI, hard_violation, nonlinear_cost_rows, qp_matrices, qp_vectors
 from hcci_mpc.problem.condense import QPBuilder
 from hcci_mpc.problem.config import HardBounds, MPCConfig
 from hcci_mpc.problem.trajectory import TrajectoryQP
@@ -224,10 +224,7 @@ class SymbolicQP:
         Px = ca.mtimes(P, x)
         xPx, qx = ca.dot(x, Px), ca.dot(q, x)
         du = x[:nd]
-        bounds = HardBounds.of(c)
-        v = ca.vertcat(du, ca.repmat(u_prev, c.n_u, 1) + ca.mtimes(ca.DM(bounds.H), du))
-        lo, hi = ca.DM(bounds.lo), ca.DM(bounds.hi)
-        hard = ca.fmax(0, ca.fmax(ca.mmax(v - hi), ca.mmax(lo - v)))
+        hard = hard_violation(CASADI, HardBounds.of(c), du, u_prev)
         du0 = x[:mm]
         u = ca.fmin(ca.fmax(u_prev + ca.fmin(ca.fmax(du0, ca.DM(c.du_min)), ca.DM(c.du_max)), ca.DM(c.u_min)), ca.DM(c.u_max))
         clip = ca.mmax(ca.fabs(u - (u_prev + du0)))
