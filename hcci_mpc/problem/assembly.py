@@ -82,6 +82,19 @@ class NumpyOps:
         return float(np.max(a))
 
     @staticmethod
+    def eye(n: int) -> Any:
+        return np.eye(n)
+
+    @staticmethod
+    def zeros(n: int, m: int = 0) -> Any:
+        return np.zeros(n) if m == 0 else np.zeros((n, m))
+
+    @staticmethod
+    def put(a: Any, rows: slice, cols: slice, block: Any) -> Any:
+        a[rows, cols] = block
+        return a
+
+    @staticmethod
     def max2(a: Any, b: Any) -> Any:
         return max(a, b)
 
@@ -161,6 +174,23 @@ class CasadiOps:
         return ca.mmax(a)
 
     @staticmethod
+    def eye(n: int) -> Any:
+        import casadi as ca
+
+        return ca.SX.eye(n)
+
+    @staticmethod
+    def zeros(n: int, m: int = 0) -> Any:
+        import casadi as ca
+
+        return ca.SX.zeros(n) if m == 0 else ca.SX.zeros(n, m)
+
+    @staticmethod
+    def put(a: Any, rows: slice, cols: slice, block: Any) -> Any:
+        a[list(range(rows.start, rows.stop)), list(range(cols.start, cols.stop))] = block
+        return a
+
+    @staticmethod
     def max2(a: Any, b: Any) -> Any:
         import casadi as ca
 
@@ -185,6 +215,43 @@ class CasadiOps:
 
 
 NUMPY, CASADI = NumpyOps(), CasadiOps()
+
+
+def lti_responses(ops: Any, b: QPDescription, A: Any, B: Any, d1: Any, z: Any, u_prev: Any) -> tuple[Any, Any]:
+    """The paper's prediction with one linearization (A, B, d1): the signals' free response (Ny ns,) at dU = 0 and
+    their step-response blocks Su (Ny ns, Nu m): Gamma_(j+1) = (I + A + ... + A^j) B sits in block (j + i, i)."""
+    c, sig = b.config, b.signal_index
+    m = len(c.u_min)
+    ns = len(sig)
+    Su = ops.zeros(c.n_y * ns, b.n_du)
+    free = []
+    Bu = ops.mm(B, u_prev) + d1
+    zj, S_B, AB = z, B, B
+    for j in range(c.n_y):
+        zj = ops.mm(A, zj) + Bu
+        free.append(ops.take(zj, sig))
+        g = ops.take(S_B, sig)
+        for i in range(min(c.n_u, c.n_y - j)):
+            Su = ops.put(Su, slice((j + i) * ns, (j + i + 1) * ns), slice(i * m, (i + 1) * m), g)
+        AB = ops.mm(A, AB)
+        S_B = S_B + AB
+    return ops.concat(free), Su
+
+
+def trajectory_responses(
+    ops: Any, b: QPDescription, cum: np.ndarray, stages: list[tuple[Any, Any, Any, Any]], u_prev: Any, n: int
+) -> tuple[Any, Any, Any]:
+    """The QP along a trajectory: (free0, Phi, Su), the signals at dU = 0 and x(k) = x_bar0, their sensitivity to
+    x(k) - x_bar0 and to dU, from the stages' linearizations ``(f, A, B, u_bar)`` (each execution's own model)."""
+    sig = b.signal_index
+    Phi, ct, M = ops.eye(n), ops.zeros(n), ops.zeros(n, b.n_du)
+    free, Phis, Sus = [], [], []
+    for j, (f, A, B, u_bar) in enumerate(stages):
+        Phi, ct, M = ops.mm(A, Phi), ops.mm(A, ct) + ops.mm(B, u_prev - u_bar), ops.mm(A, M) + ops.mm(B, ops.const(cum[j]))
+        free.append(ops.take(f + ct, sig))
+        Phis.append(ops.take(Phi, sig))
+        Sus.append(ops.take(M, sig))
+    return ops.concat(free), ops.concat(Phis), ops.concat(Sus)
 
 
 def weighted_sensitivity(ops: Any, b: QPDescription, Su: Any) -> tuple[Any, Any]:
@@ -261,4 +328,14 @@ def hard_violation(ops: Any, bounds: Any, du: Any, u_prev: Any) -> Any:
     return ops.max2(ops.max2(0.0, ops.amax(v - ops.const(bounds.hi))), ops.amax(ops.const(bounds.lo) - v))
 
 
-__all__ = ["CASADI", "NUMPY", "hard_violation", "nonlinear_cost_rows", "qp_matrices", "qp_vectors", "weighted_sensitivity"]
+__all__ = [
+    "CASADI",
+    "NUMPY",
+    "hard_violation",
+    "lti_responses",
+    "trajectory_responses",
+    "nonlinear_cost_rows",
+    "qp_matrices",
+    "qp_vectors",
+    "weighted_sensitivity",
+]

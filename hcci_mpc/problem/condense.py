@@ -22,7 +22,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from hcci_mpc.problem.assembly import NUMPY, qp_matrices, qp_vectors, weighted_sensitivity
+from hcci_mpc.problem.assembly import NUMPY, lti_responses, qp_matrices, qp_vectors, weighted_sensitivity
 from hcci_mpc.problem.config import MPCConfig
 from hcci_mpc.qp import QP, RowBlock
 
@@ -176,23 +176,7 @@ class QPBuilder:
 
     def _responses(self, A: np.ndarray, B: np.ndarray, d1: np.ndarray, z: np.ndarray, u_prev: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Free response (dU = 0) and step-response blocks Gamma_j of the signals over the horizon."""
-        c = self.config
-        Ny, Nu, m = c.n_y, c.n_u, self.m
-        sig = self.signal_index
-        ns = len(sig)
-        Su = np.zeros((Ny * ns, self.n_du))
-        free = np.empty(Ny * ns)
-        Bu = B @ u_prev + d1
-        zj, S_B, AB = z, B, B
-        for j in range(Ny):
-            zj = A @ zj + Bu
-            free[j * ns : (j + 1) * ns] = zj[sig]
-            g = S_B[sig]
-            for i in range(min(Nu, Ny - j)):  # Gamma_(j+1) sits in block (j + i, i)
-                Su[(j + i) * ns : (j + i + 1) * ns, i * m : (i + 1) * m] = g
-            AB = A @ AB
-            S_B = S_B + AB
-        return free, Su
+        return lti_responses(NUMPY, self, A, B, d1, z, u_prev)
 
     def build(self, A: Arr, B: Arr, d1: Arr, z: Arr, u_prev: Arr, reference: Arr, d2: Arr | None = None, margin: Arr | None = None) -> QP:
         """The QP at this cycle's linearization (reference: (Ny, p) in physical units).

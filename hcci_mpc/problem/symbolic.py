@@ -21,7 +21,15 @@ from __future__ import annotations
 
 from typing import Any
 
-from hcci_mpc.problem.assembly import CASADI, hard_violation, nonlinear_cost_rows, qp_matrices, qp_vectors
+from hcci_mpc.problem.assembly import (
+    CASADI,
+    hard_violation,
+    lti_responses,
+    nonlinear_cost_rows,
+    qp_matrices,
+    qp_vectors,
+    trajectory_responses,
+)
 from hcci_mpc.problem.condense import QPBuilder
 from hcci_mpc.problem.config import HardBounds, MPCConfig
 from hcci_mpc.problem.trajectory import TrajectoryQP
@@ -62,43 +70,23 @@ class SymbolicQP:
         return qp_vectors(CASADI, b, free, Su, u_prev, R, *offset)
 
     def paper_responses(self, z: Any, u_prev: Any) -> tuple[Any, Any]:
-        """Free response and sensitivities of the paper's LTI prediction (mirrors QPBuilder._responses)."""
+        """Free response and sensitivities of the paper's LTI prediction: :func:`hcci_mpc.problem.assembly.lti_responses`
+        on SX, at the CasADi ELM's linearization."""
         ca = _ca()
-        c, b, m = self.config, self.traj.builder, self.m
         f0, A, B = self.lin(z, u_prev)
         d1 = f0 - ca.mtimes(A, z) - ca.mtimes(B, u_prev)
-        sig = b.signal_index.tolist()
-        ns = len(sig)
-        Su = ca.SX.zeros(c.n_y * ns, b.n_du)
-        free = []
-        Bu = ca.mtimes(B, u_prev) + d1
-        zj, S_B, AB = z, B, B
-        for j in range(c.n_y):
-            zj = ca.mtimes(A, zj) + Bu
-            free.append(zj[sig])
-            for i in range(min(c.n_u, c.n_y - j)):
-                Su[list(range((j + i) * ns, (j + i + 1) * ns)), list(range(i * m, (i + 1) * m))] = S_B[sig, :]
-            AB = ca.mtimes(A, AB)
-            S_B = S_B + AB
-        return ca.vertcat(*free), Su
+        return lti_responses(CASADI, self.traj.builder, A, B, d1, z, u_prev)
 
     def ltv_responses(self, x_bar0: Any, U_bar: Any, u_prev: Any) -> tuple[Any, Any, Any]:
-        """(free0, Phi, Su) along the rollout (mirrors TrajectoryQP.linearize)."""
-        ca = _ca()
-        c, sig = self.config, self.traj.builder.signal_index.tolist()
-        n, m = self.n, self.m
-        Phi, ct, M = ca.SX.eye(n), ca.SX.zeros(n), ca.SX.zeros(n, self.traj.n_du)
-        x, free, Phis, Sus = x_bar0, [], [], []
-        for j in range(c.n_y):
+        """(free0, Phi, Su) along the rollout: :func:`hcci_mpc.problem.assembly.trajectory_responses` on SX, over the
+        CasADi ELM's linearizations."""
+        m, x, stages = self.m, x_bar0, []
+        for j in range(self.config.n_y):
             uj = U_bar[j * m : (j + 1) * m]
             f, A, B = self.lin(x, uj)
-            Phi, ct = ca.mtimes(A, Phi), ca.mtimes(A, ct) + ca.mtimes(B, u_prev - uj)
-            M = ca.mtimes(A, M) + ca.mtimes(B, ca.DM(self.traj.cum[j]))
-            free.append((f + ct)[sig])
-            Phis.append(Phi[sig, :])
-            Sus.append(M[sig, :])
+            stages.append((f, A, B, uj))
             x = f
-        return ca.vertcat(*free), ca.vertcat(*Phis), ca.vertcat(*Sus)
+        return trajectory_responses(CASADI, self.traj.builder, self.traj.cum, stages, u_prev, self.n)
 
     def inputs(self, u_prev: Any, x: Any) -> Any:
         """The inputs over the horizon (stage by stage) of the moves in x."""

@@ -22,6 +22,7 @@ from typing import Any
 
 import numpy as np
 
+from hcci_mpc.problem.assembly import NUMPY, trajectory_responses
 from hcci_mpc.problem.condense import QPBuilder
 from hcci_mpc.problem.config import MPCConfig
 from hcci_mpc.qp import QP
@@ -68,21 +69,15 @@ class TrajectoryQP:
 
     def linearize(self, x_bar0: np.ndarray, U_bar: np.ndarray, u_prev: np.ndarray) -> Linearization:
         """Simulate from ``x_bar0`` with ``U_bar``, linearize at every stage, condense the sensitivities."""
-        c, sig = self.config, self.signal_index
-        n, ns = len(x_bar0), len(sig)
-        X = np.empty((c.n_y + 1, n))
+        c = self.config
+        X = np.empty((c.n_y + 1, len(x_bar0)))
         X[0] = x_bar0
-        free0 = np.empty(c.n_y * ns)
-        Phi_s = np.empty((c.n_y * ns, n))
-        Su = np.empty((c.n_y * ns, self.n_du))
-        Phi, ct, M = np.eye(n), np.zeros(n), np.zeros((n, self.n_du))
+        stages = []
         for j in range(c.n_y):
             f, A, B = self.model.linearize(X[j], U_bar[j])
             X[j + 1] = f
-            Phi, ct, M = A @ Phi, A @ ct + B @ (u_prev - U_bar[j]), A @ M + B @ self.cum[j]
-            rows = slice(j * ns, (j + 1) * ns)
-            free0[rows] = (f + ct)[sig]
-            Phi_s[rows], Su[rows] = Phi[sig], M[sig]
+            stages.append((f, A, B, U_bar[j]))
+        free0, Phi_s, Su = trajectory_responses(NUMPY, self.builder, self.cum, stages, u_prev, len(x_bar0))
         return Linearization(np.array(x_bar0, dtype=float), U_bar, X, free0, Phi_s, Su)
 
     def qp(
