@@ -13,11 +13,20 @@ spread (an exponentially weighted variance, weight ``VAR_WEIGHT``) sizes the con
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 
 from hcci_mpc.model.elm import ELM
 
 VAR_WEIGHT = 0.05  # weight of the newest squared innovation in its running variance (about 20 cycles)
+
+
+def innovation_update(x_pred: Any, z: Any, d: Any, var: Any, state_gain: float, disturbance_gain: float) -> tuple[Any, Any, Any]:
+    """One observer correction, written once for numpy arrays and CasADi SX (the generated ``observer``):
+    (x^, d^, innovation variance) from the prediction f(x^(k-1), u(k-1)) and the measurement z(k)."""
+    e = z - x_pred - d
+    return x_pred + state_gain * e, d + disturbance_gain * e, (1.0 - VAR_WEIGHT) * var + VAR_WEIGHT * e * e
 
 
 class OutputDisturbanceObserver:
@@ -38,11 +47,9 @@ class OutputDisturbanceObserver:
         if self.x is None:
             self.x = z.copy()
             return self.x, self.d
-        x_pred = self.model.f(self.x, u_prev)
-        e = z - x_pred - self.d
-        self.x = x_pred + self.state_gain * e
-        self.d = self.d + self.disturbance_gain * e
-        self.var = (1.0 - VAR_WEIGHT) * self.var + VAR_WEIGHT * e * e
+        self.x, self.d, self.var = innovation_update(
+            self.model.f(self.x, u_prev), z, self.d, self.var, self.state_gain, self.disturbance_gain
+        )
         return self.x, self.d
 
     @property

@@ -242,20 +242,18 @@ class SymbolicQP:
         return ok
 
     def observer(self) -> Any:
-        """One update of the output-disturbance observer (mirrors hcci_mpc.control.estimation.OutputDisturbanceObserver
-        after its first measurement) and the back-off margin kappa * innovation spread."""
-        from hcci_mpc.control.estimation import VAR_WEIGHT
+        """One update of the output-disturbance observer after its first measurement (the arithmetic of
+        :func:`hcci_mpc.control.estimation.innovation_update`, on SX) and the back-off margin kappa * innovation spread."""
+        from hcci_mpc.control.estimation import innovation_update
 
         ca, c = _ca(), self.config
         z, u_prev = ca.SX.sym("z", self.n), ca.SX.sym("u_prev", self.m)
         x_prev, d_prev, var_prev = ca.SX.sym("x_prev", self.n), ca.SX.sym("d_prev", self.n), ca.SX.sym("var_prev", self.n)
-        x_pred = self.f(x_prev, u_prev)
-        e = z - x_pred - d_prev
-        var = (1.0 - VAR_WEIGHT) * var_prev + VAR_WEIGHT * e * e
+        x, d, var = innovation_update(self.f(x_prev, u_prev), z, d_prev, var_prev, c.observer_state_gain, c.observer_disturbance_gain)
         return self._dense(
             "observer",
             [z, u_prev, x_prev, d_prev, var_prev],
-            [x_pred + c.observer_state_gain * e, d_prev + c.observer_disturbance_gain * e, var, c.backoff_kappa * ca.sqrt(var)],
+            [x, d, var, c.backoff_kappa * ca.sqrt(var)],
             ["z", "u_prev", "x_prev", "d_prev", "var_prev"],
             ["x", "d", "var", "margin"],
         )
