@@ -1,6 +1,11 @@
 """The controllers' QP data as CasADi SX functions, for code generation (:mod:`hcci_mpc.codegen`).
 
-Each function mirrors a numpy twin and must match it to round-off (tests/test_compiled.py):
+The arithmetic is not repeated here: the condensing, the QP's rows and cost, the NLP's cost and rows and the
+hard-bound check are the functions of :mod:`hcci_mpc.problem.assembly` run on SX (the numpy path runs the same
+functions on arrays), the observer's correction is :func:`hcci_mpc.control.estimation.innovation_update`, and
+the data they combine are the builder's (:class:`hcci_mpc.problem.condense.QPBuilder`) and
+:class:`hcci_mpc.problem.config.HardBounds`. What is here is each generated function's inputs and outputs;
+``tests/test_compiled.py`` proves the two executions agree to round-off.
 
 * ``paper_qp_{hard,soft}(z, u_prev, R, d2, margin) -> (P, Gt, q, h, const)``: the paper's QP,
   linearized at (z, u_prev) (:class:`hcci_mpc.problem.condense.LinearizedQP`);
@@ -8,13 +13,12 @@ Each function mirrors a numpy twin and must match it to round-off (tests/test_co
 * ``ltv_mat_{hard,soft}(Su) -> (P, Gt)`` and ``ltv_vec_{hard,soft}(x0, x_bar0, free0, Phi, Su, u_prev, R, d2,
   margin) -> (q, h, const)``: the feedback phase;
 * ``sqp_qp_{hard,soft}(z, u_prev, x, R, d2, margin) -> (P, Gt, q, h, const, J, g, grad, viol, g_max, ok)``: the
-  QP along the rollout of the moves ``x`` and J_NL and the nonlinear rows there (one SQP trial point;
-  mirrors :class:`hcci_mpc.control.sqp.NonlinearRows`);
+  QP along the rollout of the moves ``x`` and J_NL and the nonlinear rows there (one SQP trial point);
 * ``verify_{hard,soft}``, ``observer``, ``elm_f``: the solution check, the observer update, one model step.
 
 ``Gt`` is G transposed (n x m): its column-major data are G's rows, the layout DAQP reads. ``R`` is the
 (Ny, p) reference window stage by stage, ``U_bar`` the (Ny, m) inputs stage by stage. Without an
-output-disturbance model, ``d2`` and ``margin`` are ignored by the twin (pass zeros).
+output-disturbance model, ``d2`` and ``margin`` are ignored (pass zeros).
 """
 
 from __future__ import annotations
