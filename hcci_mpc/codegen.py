@@ -15,8 +15,10 @@ of one CI pool, and timings stay comparable). ``HCCI_MPC_CC`` or ``CC`` choose t
 
 from __future__ import annotations
 
+import atexit
 import ctypes
 import hashlib
+import json
 import os
 import shutil
 import subprocess
@@ -98,6 +100,11 @@ class Library:
         return {"library": self.path.name, "compile_s": self.compile_s, "cached": self.cached, **self.footprint()}
 
 
+def _source_key(source: str, cc: str, version: str) -> str:
+    """What a cached library must have been built from: the source, the compiler and its version, the flags."""
+    return hashlib.sha256("\n".join([source, cc, version, *FLAGS]).encode()).hexdigest()
+
+
 def generate(name: str, functions: list[Any], extra_c: str = "") -> tuple[str, Path]:
     """(the C source of ``functions`` plus ``extra_c``, the cached library's path for it on this compiler)."""
     import casadi as ca
@@ -109,19 +116,70 @@ def generate(name: str, functions: list[Any], extra_c: str = "") -> tuple[str, P
             gen.add(f)
         gen.generate(tmp + os.sep)
         source = (Path(tmp) / f"{name}.c").read_text() + extra_c
-    digest = hashlib.sha256("\n".join([source, cc, version, *FLAGS]).encode()).hexdigest()[:16]
-    return source, cache_dir() / f"{name}-{digest}.so"
+    return source, cache_dir() / f"{name}-{_source_key(source, cc, version)[:16]}.so"
+
+
+def _sidecar(lib_path: Path) -> Path:
+    return lib_path.with_name(lib_path.name + ".json")
+
+
+def _file_sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for chunk in iter(lambda: fh.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def trusted(lib_path: Path, source: str) -> bool:
+    """Whether the cached library at ``lib_path`` is the one this source builds: its sidecar (written when it was
+    compiled) names this source, compiler and flags, and the file's bytes are those it recorded. A truncated,
+    replaced or foreign library is not trusted (and is rebuilt; it is never opened)."""
+    try:
+        meta = json.loads(_sidecar(lib_path).read_text())
+        cc, version = compiler()
+        return bool(meta.get("source_sha256") == _source_key(source, cc, version) and meta.get("so_sha256") == _file_sha256(lib_path))
+    except (OSError, ValueError, AttributeError):
+        return False
+
+
+_PRIVATE: list[Path] = []  # this process's private copies of the libraries it opened
+
+
+def _open_private(lib_path: Path) -> Any:
+    """Open a private copy of the library: a cached file replaced or overwritten later cannot touch a loaded one."""
+    if not _PRIVATE:
+        _PRIVATE.append(Path(tempfile.mkdtemp(prefix="hcci_mpc_libs_")))
+        atexit.register(shutil.rmtree, _PRIVATE[0], True)
+    copy = _PRIVATE[0] / lib_path.name
+    if not copy.exists():
+        fd, tmp = tempfile.mkstemp(dir=_PRIVATE[0], suffix=".so.tmp")
+        os.close(fd)
+        shutil.copyfile(lib_path, tmp)
+        os.replace(tmp, copy)
+    return ctypes.CDLL(str(copy))
+
+
+def open_library(lib_path: Path, functions: list[Any]) -> Any:
+    """The opened library, or a clear error when it lacks a generated function (an incomplete build)."""
+    try:
+        handle = _open_private(lib_path)
+    except OSError as exc:
+        raise CompilerUnavailable(f"cannot load the generated library {lib_path.name}: {exc}") from exc
+    missing = [f.name() for f in functions if not hasattr(handle, f.name())]
+    if missing:
+        raise CompilerUnavailable(f"the generated library {lib_path.name} lacks {', '.join(missing)}")
+    return handle
 
 
 def build_library(name: str, functions: list[Any], extra_c: str = "") -> Library:
-    """Generate, compile (or load from the cache) and open the library of ``functions``."""
+    """Generate, compile (or load a trusted cached copy) and open the library of ``functions``."""
     source, lib_path = generate(name, functions, extra_c)
-    t0, cached = time.perf_counter(), lib_path.exists()
+    t0, cached = time.perf_counter(), lib_path.exists() and trusted(lib_path, source)
     if not cached:
         _compile(compiler()[0], source, lib_path)
-    return Library(
-        lib_path, {f.name(): f for f in functions}, 0.0 if cached else time.perf_counter() - t0, cached, ctypes.CDLL(str(lib_path))
-    )
+    handle = open_library(lib_path, functions)
+    return Library(lib_path, {f.name(): f for f in functions}, 0.0 if cached else time.perf_counter() - t0, cached, handle)
 
 
 def compile_ahead(specs: list[tuple[str, list[Any], str]], jobs: int | None = None) -> dict[str, Any]:
@@ -131,7 +189,7 @@ def compile_ahead(specs: list[tuple[str, list[Any], str]], jobs: int | None = No
     todo: dict[Path, str] = {}
     for name, functions, extra_c in specs:
         source, path = generate(name, functions, extra_c)
-        if not path.exists():
+        if not (path.exists() and trusted(path, source)):
             todo[path] = source
     t0 = time.perf_counter()
     with ThreadPoolExecutor(max_workers=jobs or os.cpu_count() or 1) as pool:  # the compilers run as processes
@@ -140,20 +198,27 @@ def compile_ahead(specs: list[tuple[str, list[Any], str]], jobs: int | None = No
 
 
 def _compile(cc: str, source: str, lib_path: Path) -> None:
-    """Compile into a temporary file in the cache folder, then rename (atomic: no half-written library)."""
+    """Compile into a temporary file in the cache folder, then rename (atomic: no half-written library), and record
+    what it was built from and its bytes' hash beside it (what :func:`trusted` checks before any later load)."""
     lib_path.parent.mkdir(parents=True, exist_ok=True)
     src = lib_path.with_suffix(".c")
     src.write_text(source)
-    fd, tmp = tempfile.mkstemp(dir=lib_path.parent, suffix=".so.tmp")
-    os.close(fd)
+    tmps = [tempfile.mkstemp(dir=lib_path.parent, suffix=s) for s in (".so.tmp", ".json.tmp")]
+    for fd, _ in tmps:
+        os.close(fd)
+    (_, tmp), (_, tmp_meta) = tmps
     try:
         out = subprocess.run([cc, *FLAGS, str(src), "-o", tmp, "-lm"], capture_output=True, text=True, timeout=600)
         if out.returncode != 0:
             raise CompilerUnavailable(f"compiling {src.name} failed: {out.stderr.strip()[:500]}")
+        meta = {"source_sha256": _source_key(source, cc, compiler()[1]), "so_sha256": _file_sha256(Path(tmp))}
+        Path(tmp_meta).write_text(json.dumps(meta))
         os.replace(tmp, lib_path)
+        os.replace(tmp_meta, _sidecar(lib_path))
     finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+        for _, path in tmps:
+            if os.path.exists(path):
+                os.unlink(path)
 
 
 def _buffer(given: np.ndarray | None, size: int, what: str) -> np.ndarray:

@@ -1,0 +1,73 @@
+"""The compile cache trusts only what it built: a truncated, replaced or foreign library is rebuilt before it is
+ever opened, an incomplete one is a clear error, and a library replaced while loaded does not touch the loaded one."""
+
+import shutil
+
+import casadi as ca
+import numpy as np
+import pytest
+
+from hcci_mpc import codegen
+
+pytestmark = pytest.mark.needs_compiler
+
+
+def _functions(scale: float) -> list:
+    x = ca.SX.sym("x", 3)
+    return [ca.Function("twice", [x], [scale * x], ["x"], ["y"])]
+
+
+@pytest.fixture
+def cache(tmp_path, monkeypatch):
+    monkeypatch.setenv("HCCI_MPC_CACHE", str(tmp_path / "cache"))
+    return tmp_path / "cache"
+
+
+def _run(lib, value=1.0):
+    fn = lib.function("twice")
+    fn.inputs[0][:] = value
+    fn()
+    return fn.outputs[0].copy()
+
+
+def test_a_second_build_loads_the_trusted_copy(cache):
+    first = codegen.build_library("hcci_cache_test", _functions(2.0))
+    again = codegen.build_library("hcci_cache_test", _functions(2.0))
+    assert not first.cached and again.cached and np.array_equal(_run(again), [2.0, 2.0, 2.0])
+
+
+@pytest.mark.parametrize("damage", ["truncate", "garbage", "no-sidecar", "foreign"])
+def test_a_damaged_or_foreign_library_is_rebuilt_not_opened(cache, damage):
+    lib = codegen.build_library("hcci_cache_test", _functions(2.0))
+    path = lib.path
+    if damage == "truncate":
+        path.write_bytes(path.read_bytes()[:100])
+    elif damage == "garbage":
+        path.write_bytes(b"\0" * path.stat().st_size)
+    elif damage == "no-sidecar":
+        (path.parent / (path.name + ".json")).unlink()
+    else:  # another model's library (with its own sidecar) copied under this one's name
+        other = codegen.build_library("hcci_cache_test", _functions(3.0))
+        shutil.copyfile(other.path, path)
+        shutil.copyfile(other.path.parent / (other.path.name + ".json"), path.parent / (path.name + ".json"))
+    rebuilt = codegen.build_library("hcci_cache_test", _functions(2.0))
+    assert not rebuilt.cached and np.array_equal(_run(rebuilt), [2.0, 2.0, 2.0])  # never the foreign 3x
+
+
+def test_a_library_replaced_while_loaded_leaves_the_loaded_one_working(cache):
+    lib = codegen.build_library("hcci_cache_test", _functions(2.0))
+    fn = lib.function("twice")
+    lib.path.write_bytes(b"\0" * 64)  # overwritten in place (not by rename) while in use
+    fn.inputs[0][:] = 1.5
+    fn()
+    assert np.array_equal(fn.outputs[0], [3.0, 3.0, 3.0])
+
+
+def test_a_library_without_its_functions_is_a_clear_error(cache):
+    lib = codegen.build_library("hcci_cache_test", _functions(2.0))
+    x = ca.SX.sym("x", 3)
+    wanted = [*_functions(2.0), ca.Function("absent", [x], [x])]
+    source, path = codegen.generate("hcci_cache_test", _functions(2.0))
+    assert path == lib.path
+    with pytest.raises(codegen.CompilerUnavailable, match="lacks absent"):
+        codegen.open_library(path, wanted)  # the check build_library runs on every load
