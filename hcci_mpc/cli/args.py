@@ -11,6 +11,7 @@ import argparse
 import math
 import os
 from pathlib import Path
+from typing import Any
 
 from hcci_mpc.constants import CYCLE_BUDGET_MS
 from hcci_mpc.exceptions import HcciMpcError
@@ -143,3 +144,13 @@ def in_dir(value: str) -> Path:
     if not path.is_dir():
         raise argparse.ArgumentTypeError(f"{value}: no such folder")
     return path
+
+
+def distinct(values: tuple[Any, ...] | list[Any], flag: str) -> tuple[Any, ...]:
+    """``values`` when no value is given twice; a repeated value would run (and be counted) twice, so it is refused."""
+    seen: set[Any] = set()
+    for v in values:
+        if v in seen:
+            raise UsageError(f"{flag}: {v} is given more than once (each value runs once; list it once)")
+        seen.add(v)
+    return tuple(values)

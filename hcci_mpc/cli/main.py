@@ -391,6 +391,7 @@ def _bench_settings(args: argparse.Namespace) -> Any:
         cases = ()
     if not cases or any(c not in known for c in cases):
         raise InputRangeError(f"--cases must be a comma-separated list from {','.join(map(str, known))}; got {args.cases!r}")
+    A.distinct(cases, "--cases")
     if not (args.budget_ms > 0):
         raise InputRangeError(f"--budget-ms must be > 0, got {args.budget_ms}")
     quick = args.quick or args.check is not None or args.update_baseline is not None
@@ -399,7 +400,7 @@ def _bench_settings(args: argparse.Namespace) -> Any:
     return BenchSettings(
         cases=cases,
         plants=plants,
-        methods=tuple(parse_methods(args.solvers)),
+        methods=A.distinct(parse_methods(args.solvers), "--solvers"),
         quick=quick,
         seed=args.seed,
         budget_ms=args.budget_ms,
@@ -433,7 +434,7 @@ def _names(text: str, known: list[str], flag: str) -> tuple[str, ...]:
     bad = [n for n in names if n not in known]
     if not names or bad:
         raise A.UsageError(f"{flag} must be a comma-separated list from {', '.join(known)}; got {text!r}")
-    return names
+    return A.distinct(names, flag)
 
 
 def cmd_sweep(args: argparse.Namespace) -> int:
