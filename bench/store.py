@@ -5,12 +5,13 @@ seed, budget, the solver settings, the reference's and the model's SHA-256, the 
 configuration, the package versions and the code's commit. Its files carry the key's hash in their names, so a rerun
 with other settings writes new files beside the old ones (nothing is deleted or overwritten) and
 resume reuses a file only when its key matches. The NMPC reference of a (case, plant) is keyed the
-same way. One writer at a time: ``DIR/.hcci-mpc.lock`` holds the writer's pid.
+same way. One writer at a time: ``DIR/.hcci-mpc.lock``, an OS lock (``flock``) naming the writer's pid.
 """
 
 from __future__ import annotations
 
 import contextlib
+import fcntl
 import hashlib
 import json
 import os
@@ -46,39 +47,45 @@ def _default(o: Any) -> Any:
     raise TypeError(type(o))
 
 
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:  # it exists, under another user
-        return True
-    return True
+def _holder(fd: int) -> str:
+    """The pid the lock file names (its holder writes it once it holds the lock)."""
+    os.lseek(fd, 0, os.SEEK_SET)
+    text = os.read(fd, 32).decode(errors="replace").strip()
+    return f"pid {text}" if text else "its pid not yet written"
+
+
+def _acquire(path: Path, out: Path) -> int:
+    """An open descriptor of ``path`` holding its exclusive lock (an OS lock: a dead holder's is released by the
+    system, so there is no stale lock to judge); a live holder is an error naming its pid."""
+    while True:
+        fd = os.open(path, os.O_CREAT | os.O_RDWR, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            who = _holder(fd)
+            os.close(fd)
+            raise OutputBusyError(
+                f"{out} is being written by another hcci-mpc process ({who}); wait for it, or choose another --out"
+            ) from None
+        try:
+            same = os.fstat(fd).st_ino == os.stat(path).st_ino
+        except FileNotFoundError:
+            same = False
+        if same:
+            return fd
+        os.close(fd)  # its previous holder removed the file after we opened it: take the new one
 
 
 @contextlib.contextmanager
 def locked(out: Path) -> Iterator[None]:
-    """Hold ``out``'s writer lock; a live holder is an error naming its pid, a stale lock is taken over."""
+    """Hold ``out``'s writer lock (``DIR/.hcci-mpc.lock``, naming the holder's pid) for the block."""
     out.mkdir(parents=True, exist_ok=True)
     path = out / LOCK_NAME
-    for _ in range(2):
-        try:
-            fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
-        except FileExistsError:
-            try:
-                pid = int(path.read_text().strip() or "0")
-            except (OSError, ValueError):
-                pid = 0
-            if pid and pid != os.getpid() and _alive(pid):
-                raise OutputBusyError(
-                    f"{out} is being written by another hcci-mpc process (pid {pid}); wait for it, or choose another --out"
-                ) from None
-            path.unlink(missing_ok=True)  # stale: its writer is gone
-            continue
-        with os.fdopen(fd, "w") as fh:
-            fh.write(str(os.getpid()))
-        break
+    fd = _acquire(path, out)
     try:
+        os.ftruncate(fd, 0)
+        os.write(fd, str(os.getpid()).encode())
         yield
     finally:
-        path.unlink(missing_ok=True)
+        path.unlink(missing_ok=True)  # while still holding it: a waiter that opened it retries on the new file
+        os.close(fd)

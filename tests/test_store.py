@@ -37,18 +37,57 @@ def test_a_rerun_with_other_settings_never_mixes_rows(model, tmp_path):
     assert non_timing(third) == non_timing(first) and third["rows"][0]["step_us"] == first["rows"][0]["step_us"]
 
 
-def test_a_second_writer_is_refused_and_a_stale_lock_taken_over(tmp_path):
-    holder = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(30)"])
+HOLD = r"""import sys, time
+from pathlib import Path
+from hcci_mpc.bench.store import locked
+with locked(Path(sys.argv[1])):
+    time.sleep(60)
+"""
+
+
+def test_a_second_writer_is_refused_and_a_killed_writers_lock_taken_over(tmp_path):
+    holder = subprocess.Popen([sys.executable, "-c", HOLD, str(tmp_path)])
     try:
-        (tmp_path / LOCK_NAME).write_text(str(holder.pid))
+        deadline = time.monotonic() + 30
+        while not ((tmp_path / LOCK_NAME).exists() and (tmp_path / LOCK_NAME).read_text()) and time.monotonic() < deadline:
+            time.sleep(0.05)
         with pytest.raises(OutputBusyError, match=f"pid {holder.pid}"), locked(tmp_path):
             pass
     finally:
-        holder.kill()
+        holder.kill()  # SIGKILL: no clean-up; the system releases its lock
         holder.wait()
-    with locked(tmp_path):  # its holder is gone: stale
+    assert (tmp_path / LOCK_NAME).read_text() == str(holder.pid)  # left behind by the killed writer
+    with locked(tmp_path):
         assert (tmp_path / LOCK_NAME).read_text() == str(os.getpid())
     assert not (tmp_path / LOCK_NAME).exists()
+
+
+RACE = r"""import os, sys, time
+from pathlib import Path
+from hcci_mpc.bench.store import OutputBusyError, locked
+out, log, start = Path(sys.argv[1]), sys.argv[2], float(sys.argv[3])
+while time.time() < start:
+    pass
+for _ in range(30):
+    try:
+        with locked(out):
+            fd = os.open(log, os.O_WRONLY | os.O_APPEND | os.O_CREAT)
+            os.write(fd, b"enter\n")
+            time.sleep(0.002)
+            os.write(fd, b"exit\n")
+            os.close(fd)
+    except OutputBusyError:
+        pass
+"""
+
+
+@pytest.mark.slow
+def test_eight_writers_entering_together_never_hold_the_lock_at_once(tmp_path):
+    log, start = tmp_path / "log", time.time() + 3.0
+    procs = [subprocess.Popen([sys.executable, "-c", RACE, str(tmp_path / "out"), str(log), str(start)]) for _ in range(8)]
+    assert all(p.wait(timeout=120) == 0 for p in procs)
+    events = log.read_text().split()
+    assert events and events == ["enter", "exit"] * (len(events) // 2)  # never two holders at once
 
 
 def _bench_cmd(out):
