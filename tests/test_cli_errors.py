@@ -68,6 +68,7 @@ CASES = [
     (["sweep", "--plants", "elm,elm", "--out", "{d}/s"], "--plants: elm is given more than once"),
     (["sweep", "--solvers", "daqp-direct,daqp-direct", "--out", "{d}/s"], "--solvers: daqp-direct is given more than once"),
     (["sweep", "--disturbance", "none,none", "--out", "{d}/s"], "--disturbance: none is given more than once"),
+    (["sweep", "--workers", "1000", "--out", "{d}/s"], "--workers: expected 0 (serial) to"),
     (["bench", "--cycles", "1"], "--cycles: expected an integer >= 10"),
     (["bench", "--plant", "dyno"], "--plant: invalid choice"),
     (["engine", "--input", "{d}/binary.csv", "--out", "{d}/o.csv"], "not a text CSV file"),

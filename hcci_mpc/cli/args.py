@@ -50,6 +50,18 @@ def int_at_least(low: int):  # noqa: ANN201 - an argparse type factory
 
 positive_int = int_at_least(1)
 
+#: LocalCluster processes a sweep may start: each loads the model and CasADi (about 150 MB); past 4x the cores they
+#: only queue for the CPU.
+MAX_WORKERS = 4 * (os.cpu_count() or 1)
+
+
+def workers(value: str) -> int:
+    """0 (serial) up to MAX_WORKERS processes."""
+    n = int_at_least(0)(value)
+    if n > MAX_WORKERS:
+        raise argparse.ArgumentTypeError(f"expected 0 (serial) to {MAX_WORKERS} (4 x the {os.cpu_count()} cores), got {value!r}")
+    return n
+
 
 def budget_ms(value: str) -> float:
     """An embedded deadline [ms]: finite, > 0, and not the 48 ms cycle budget (reported anyway)."""

@@ -129,7 +129,7 @@ def _add_sweep(sub: Any) -> None:
     w.add_argument("--cycles", type=A.int_at_least(10), default=600, help="cycles per loop (default 600)")
     w.add_argument("--out", type=A.out_dir, default=Path("sweep_results"), help="default ./sweep_results")
     g = w.add_mutually_exclusive_group()
-    g.add_argument("--workers", type=A.int_at_least(0), default=2, help="LocalCluster processes, 0: serial (default 2)")
+    g.add_argument("--workers", type=A.workers, default=2, help=f"LocalCluster processes, 0: serial, at most {A.MAX_WORKERS} (default 2)")
     g.add_argument("--scheduler", default=None, metavar="ADDRESS", help="an existing Dask scheduler, e.g. tcp://host:8786")
     w.add_argument("--quiet", action="store_true")
 
