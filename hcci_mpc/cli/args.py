@@ -63,12 +63,17 @@ def workers(value: str) -> int:
     return n
 
 
+def _number(value: str) -> float:
+    """The number written, or NaN for text that is none (every caller then refuses it with its own range)."""
+    try:
+        return float(value)
+    except ValueError:
+        return math.nan
+
+
 def budget_ms(value: str) -> float:
     """An embedded deadline [ms]: finite, > 0, and not the 48 ms cycle budget (reported anyway)."""
-    try:
-        b = float(value)
-    except ValueError:
-        b = math.nan
+    b = _number(value)
     if not (math.isfinite(b) and b > 0):
         raise argparse.ArgumentTypeError(f"expected a finite deadline > 0 ms, got {value!r}")
     if b == CYCLE_BUDGET_MS:
@@ -79,10 +84,7 @@ def budget_ms(value: str) -> float:
 
 
 def non_negative(value: str) -> float:
-    try:
-        v = float(value)
-    except ValueError:
-        v = math.nan
+    v = _number(value)
     if not (math.isfinite(v) and v >= 0):
         raise argparse.ArgumentTypeError(f"expected a finite number >= 0, got {value!r}")
     return v
