@@ -34,12 +34,15 @@ CSV_COLUMNS = (
 )
 
 
-def run_case(model: ELM, case: int, plant: str, method: str, n_cycles: int, seed: int, **config_changes: Any) -> ClosedLoopResult:
-    """One seeded closed loop of a case on a plant with a registered method's controller (``hcci-mpc solvers``)."""
+def run_case(
+    model: ELM, case: int, plant: str, method: str, n_cycles: int, seed: int, **config_changes: Any
+) -> tuple[ClosedLoopResult, str]:
+    """One seeded closed loop of a case on a plant with a registered method's controller (``hcci-mpc solvers``), and
+    what executed it (``Controller.ran_as``: a numpy twin standing in for generated C says so and why)."""
     c = get_case(case)
     cfg = c.config(**config_changes)
     controller = get_method(method).controller(model, cfg)
-    return run_closed_loop(make_plant(plant, model, cfg, seed), controller, c.reference(n_cycles, seed))
+    return run_closed_loop(make_plant(plant, model, cfg, seed), controller, c.reference(n_cycles, seed)), controller.ran_as
 
 
 def write_run(out: Path, name: str, res: ClosedLoopResult, meta: dict[str, Any]) -> None:

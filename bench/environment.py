@@ -129,6 +129,35 @@ def compiled_info(ahead: dict[str, Any] | None) -> dict[str, Any]:
     compiled in parallel before the timed runs, wall time [s]) and the libraries this run loaded: static work
     memory [bytes], instruction counts, library size."""
     status = compiler_status()
-    if not status["available"]:
-        status["note"] = "no C compiler: the methods that need one ran their numpy twins"
+    reason = c_unavailable(ahead)
+    if reason is not None:
+        status.update(
+            available=False,
+            reason=reason,
+            note=f"{reason}: the methods that need generated C ran their numpy twins, or did not run without one",
+        )
     return {**status, "compile_ahead": ahead, "libraries": realtime_methods.built_libraries()}
+
+
+def c_unavailable(ahead: dict[str, Any] | None) -> str | None:
+    """Why generated C cannot run here (no working compiler, or compiling this run's libraries failed), or None."""
+    status = compiler_status()
+    if not status["available"]:
+        return str(status["reason"])
+    if ahead is not None and "error" in ahead:
+        return f"compiling the generated C failed ({ahead['error']})"
+    return None
+
+
+def without_c_only(todo: list[Any], reason: str | None) -> tuple[list[Any], dict[str, str]]:
+    """The planned groups without the methods that need generated C and have no numpy twin, when it cannot run;
+    and those methods with the reason (the header and the report say it: they are not run, never run as something
+    else)."""
+    if reason is None:
+        return todo, {}
+    skipped = {}
+    for key, _ in todo:
+        cap = M.get_method(key.method).capabilities
+        if cap.needs_compiler and not cap.numpy_fallback:
+            skipped[key.method] = reason
+    return [(k, s) for k, s in todo if k.method not in skipped], skipped

@@ -38,6 +38,11 @@ QUICK_IPOPT_TOLS = (1e-6,)
 class StateSolver(Protocol):
     """Solves one method's problem at given states, in order, warm-started from its own last solution."""
 
+    @property
+    def ran_as(self) -> str:
+        """What executed the method's problem (numpy, generated C, a numpy twin and why, ...)."""
+        ...
+
     def reset(self) -> None: ...
 
     def solve_at(self, z: np.ndarray, u_prev: np.ndarray, R: np.ndarray) -> tuple[QP, Solution, float]:
@@ -68,6 +73,7 @@ class Capabilities:
     needs_compiler: bool = False
     quick: bool = True
     budget: str = ""
+    numpy_fallback: bool = True  # with needs_compiler: a numpy twin runs where the generated C cannot (else not run)
 
     def __post_init__(self) -> None:
         for name, allowed in (("family", FAMILIES), ("judged_on", JUDGED_ON), ("timing", TIMINGS)):
@@ -104,9 +110,10 @@ class Method:
 class QPStateSolver:
     """Linearize, build the QP and solve it with one session of a QP backend (the controller's step)."""
 
-    def __init__(self, model: ELM, config: MPCConfig, session: Callable[[], SolverSession]) -> None:
+    def __init__(self, model: ELM, config: MPCConfig, session: Callable[[], SolverSession], ran_as: str = "numpy") -> None:
         self.qp_at = LinearizedQP(model, config)
         self.make_session = session
+        self.ran_as = ran_as  # the QP data in numpy; the solver as it is (a C solver runs only where it compiles)
         self.reset()
 
     def reset(self) -> None:
@@ -128,6 +135,7 @@ class NMPCStateSolver:
     def __init__(self, model: ELM, config: MPCConfig, settings: dict[str, Any]) -> None:
         self.qp_at = LinearizedQP(model, config)  # for the QP metrics of NMPC's moves
         self.problem = NMPCProblem(model, config, **settings)
+        self.ran_as = NonlinearMPC.ran_as
         self.reset()
 
     def reset(self) -> None:
@@ -152,6 +160,10 @@ class ControllerStateSolver:
 
     def reset(self) -> None:
         self.controller = self.make()
+
+    @property
+    def ran_as(self) -> str:
+        return self.controller.ran_as
 
     def solve_at(self, z: np.ndarray, u_prev: np.ndarray, R: np.ndarray) -> tuple[QP, Solution, float]:
         _, info = self.controller.step(z, u_prev, R)
@@ -205,9 +217,11 @@ def qp_method(backend: solvers.Backend) -> Method:
     return Method(
         backend.name,
         backend.ladder,
-        lambda model, cfg, settings: QPStateSolver(model, cfg, backend.session_factory(**settings)),
+        lambda model, cfg, settings: QPStateSolver(
+            model, cfg, backend.session_factory(**settings), "numpy QP data, solver in generated C" if libs else "numpy"
+        ),
         lambda model, cfg: LinearMPC(model, cfg, backend.session_factory(budget_s=solve_budget_s())),
-        Capabilities(needs_compiler=libs is not None, quick=backend.quick),
+        Capabilities(needs_compiler=libs is not None, quick=backend.quick, numpy_fallback=libs is None),
         distributions=backend.distributions,
         libraries=None if libs is None else (lambda model, cfg: libs(qp_sizes(cfg))),
         description=backend.description,

@@ -77,8 +77,10 @@ def _compiled_or_twin(compiled: ControllerMaker, twin: ControllerMaker) -> Contr
     def make(model: ELM, cfg: MPCConfig, settings: dict[str, Any]) -> Controller:
         try:
             return compiled(model, cfg, settings)
-        except CompilerUnavailable:
-            return twin(model, cfg, settings)
+        except CompilerUnavailable as exc:
+            ctrl = twin(model, cfg, settings)
+            ctrl.ran_as = f"numpy twin (generated C unavailable: {exc})"
+            return ctrl
 
     return make
 

@@ -194,6 +194,18 @@ def _plants_table(hdr: dict[str, Any]) -> list[str]:
     return lines + [""]
 
 
+def _how_they_ran(rows: list[dict[str, Any]], hdr: dict[str, Any]) -> list[str]:
+    """Any method that did not run as it is declared: a numpy twin standing in for generated C, or not run at all."""
+    twins = sorted({(r["method"], r["ran_as"]) for r in rows if str(r.get("ran_as", "")).startswith("numpy twin")})
+    not_run = hdr.get("not_run") or {}
+    if not twins and not not_run:
+        return []
+    lines = ["## Methods that did not run as declared", ""]
+    lines += [f"- {m}: ran as its {ran.removeprefix('numpy ')}" for m, ran in twins]
+    lines += [f"- {m}: **not run** ({why}; it has no numpy twin)" for m, why in sorted(not_run.items())]
+    return lines + [""]
+
+
 def _realtime_section(rows: list[dict[str, Any]], hdr: dict[str, Any]) -> list[str]:
     """The real-time controllers (step = feedback phase, preparation apart) and the compiled code's footprint."""
     rt = [r for r in rows if r["setting"] == "default" and capabilities_of(r).controller_timed]
@@ -362,7 +374,7 @@ def write_report(out: Path | str) -> Path:
     s = load_summary(out)
     hdr, rows = s["header"], s["rows"]
     best = best_qp_method(rows)
-    lines = _intro(hdr) + _verdict(rows, hdr) + _summary_table(rows, hdr)
+    lines = _intro(hdr) + _how_they_ran(rows, hdr) + _verdict(rows, hdr) + _summary_table(rows, hdr)
     lines += ["", f"Best QP method (lowest p99 step time among truthful, exact-to-1e-4 defaults): **{best}**.", ""]
     lines += _realtime_section(rows, hdr) + _sqp_cross_check(out, rows) + _multistart_text(hdr) + _plants_table(hdr)
     lines += _defaults_table(rows) + _extension_metrics_table(rows)

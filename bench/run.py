@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import gc
 import json
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -38,7 +39,7 @@ from hcci_mpc.sim.plants import make_plant
 
 from . import methods as M
 from .closed_loop_run import write_run
-from .environment import compile_ahead, compiled_info, header, kernel, kernel_setup, plant_info
+from .environment import c_unavailable, compile_ahead, compiled_info, header, kernel, kernel_setup, plant_info, without_c_only
 from .progress import Progress
 from .reference import multistart_sample, reference, reference_key, reference_path
 from .results import assemble, group_name, summarize, write_rows
@@ -59,8 +60,9 @@ def group_key(ctx: RunContext, key: GroupKey, settings: dict[str, Any], st: Benc
     }
 
 
-def run_group(model: ELM, key: GroupKey, settings: dict[str, Any], ref: dict[str, np.ndarray]) -> list[dict[str, Any]]:
-    """Per-cycle rows of one method x setting on the reference states (a warm-up pass, then the timed pass)."""
+def run_group(model: ELM, key: GroupKey, settings: dict[str, Any], ref: dict[str, np.ndarray]) -> tuple[list[dict[str, Any]], str]:
+    """Per-cycle rows of one method x setting on the reference states (a warm-up pass, then the timed pass), and
+    what executed it (``StateSolver.ran_as``: numpy, generated C, or a numpy twin and why)."""
     cfg = bench_config(key.case)
     method = M.get_method(key.method)
     nl = NMPCProblem(model, cfg)
@@ -79,7 +81,7 @@ def run_group(model: ELM, key: GroupKey, settings: dict[str, Any], ref: dict[str
                     rows.append(cycle_row(key, k, ref, qp, sol, nl, step_us, kern, method.capabilities.judged_on == "nlp"))
         finally:
             gc.enable()
-    return rows
+    return rows, solver.ran_as
 
 
 def own_closed_loop(model: ELM, key: GroupKey, ref: dict[str, np.ndarray], st: BenchSettings, out: Path, name: str) -> dict[str, Any]:
@@ -136,11 +138,13 @@ def _run_group_files(
         refs[rpath] = reference(model, key.case, key.plant, st, rpath)
         bar.show(f"case{key.case}-{key.plant} NMPC multistart check")
         multistart_sample(model, key.case, key.plant, refs[rpath], st, rpath.with_suffix(".multistart.json"))
-    rows = [{**r, "key_hash": digest(gkey)} for r in run_group(model, key, settings, refs[rpath])]
+    group_rows, ran_as = run_group(model, key, settings, refs[rpath])
+    rows = [{**r, "key_hash": digest(gkey)} for r in group_rows]
     write_rows(out / "rows" / f"{name}.csv", rows)
     summary = summarize(rows, st.budget_ms)
     summary["settings"] = settings
     summary["capabilities"] = M.get_method(key.method).capabilities.to_dict()  # what the check and report read
+    summary["ran_as"] = ran_as  # as it executed, never as it was asked
     files = {"rows": f"rows/{name}.csv", "reference": str(rpath.relative_to(out))}
     if key.setting == "default" and st.closed_loop:
         summary.update(own_closed_loop(model, key, refs[rpath], st, out, name))
@@ -163,6 +167,9 @@ def run_bench(model: ELM, out: Path, st: BenchSettings, quiet: bool = False) -> 
         bar = Progress(len(todo), quiet)
         bar.show("generating and compiling C (in parallel, before any timing)")
         ahead = compile_ahead(model, sorted({(k.method, k.case) for k, _ in todo}))
+        todo, hdr["not_run"] = without_c_only(todo, c_unavailable(ahead))
+        for method, why in hdr["not_run"].items():
+            print(f"hcci-mpc bench: {method} not run: {why} (it has no numpy twin)", file=sys.stderr)
         refs: dict[Path, dict[str, np.ndarray]] = {}
         groups = []
         for key, settings in todo:

@@ -289,7 +289,9 @@ def cmd_closed_loop(args: argparse.Namespace) -> int:
     for case in cases:
         cfg = get_case(case).config(**changes)
         for plant in plants:
-            res = run_case(model, case, plant, args.solver, args.cycles, args.seed, **changes)
+            res, ran_as = run_case(model, case, plant, args.solver, args.cycles, args.seed, **changes)
+            if ran_as.startswith("numpy twin"):
+                print(f"{args.solver} ran as its {ran_as.removeprefix('numpy ')}", file=sys.stderr)
             runs[(case, plant)] = res
             m = {**closed_loop_metrics(res.z, res.u, res.reference, cfg, get_case(case).stepwise, res.z_true), **solver_metrics(res)}
             name = f"case{case}_{plant}"
@@ -301,6 +303,7 @@ def cmd_closed_loop(args: argparse.Namespace) -> int:
                     "case": case,
                     "plant": plant,
                     "solver": args.solver,
+                    "ran_as": ran_as,
                     "seed": args.seed,
                     "cycles": args.cycles,
                     "metrics": m,

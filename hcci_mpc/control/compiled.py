@@ -118,6 +118,7 @@ class OnBuffers(Controller):
     solved and verified) through C with the same policy, counters and info as the shared path."""
 
     KIND: str  # the generated library (a key of KINDS)
+    ran_as = "generated C"
     _ok_flag: np.ndarray  # 1.0 when this cycle's inputs passed the check computed in C
     sessions: dict[bool, _BufferQP]
 

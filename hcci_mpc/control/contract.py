@@ -141,10 +141,15 @@ class InputCheck:
 class Controller:
     """Base of every controller: the shared policy around a problem-specific ``_solve``.
 
+    ``ran_as`` says what executes its problem (``numpy``; ``generated C`` for the compiled controllers; a numpy
+    twin standing in for a compiled controller says so and why): the bench and ``closed-loop`` report it.
+
     A subclass sets its own fields, then calls ``super().__init__``, which builds the observer, calls
     :meth:`_setup` (the subclass builds its (primary, soft) problem pair there, with :meth:`pair`) and
     :meth:`reset`. ``solver`` is the factory of the sessions :meth:`reset` makes: ``self.sessions[soft]``.
     """
+
+    ran_as = "numpy"
 
     def __init__(
         self,

@@ -239,6 +239,8 @@ def _ipopt_options(tol: float, max_iter: int, extra: dict[str, Any] | None) -> d
 class NonlinearMPC(Controller):
     """NMPC with IPOPT behind the shared controller contract (:class:`~hcci_mpc.control.contract.Controller`)."""
 
+    ran_as = "CasADi + IPOPT"
+
     def __init__(self, model: ELM, config: MPCConfig, tol: float = DEFAULT_TOL, warm_start: bool = True, **options: Any) -> None:
         self.tol, self.options = tol, options
         super().__init__(model, config, warm_start=warm_start)

@@ -1,0 +1,62 @@
+"""Honest fallbacks: where generated C cannot run (no compiler, or one that fails to compile), a compiled method runs
+as its numpy twin and every output says so; a C-only method is not run and says so; nothing reports success for
+something other than what was asked."""
+
+import json
+import stat
+
+import pytest
+
+from hcci_mpc import codegen
+from hcci_mpc.bench.report import write_report
+from hcci_mpc.bench.run import BenchSettings, run_bench
+from hcci_mpc.cli import main
+
+FAILING_CC = "#!/bin/sh\nif [ \"$1\" = --version ]; then echo 'failcc 1.0'; exit 0; fi\necho 'no space left on device' >&2\nexit 1\n"
+
+
+@pytest.fixture(params=["no compiler", "a compiler that fails"])
+def no_c(request, tmp_path, monkeypatch):
+    if request.param == "no compiler":
+        monkeypatch.setenv("HCCI_MPC_CC", "no-such-compiler-hcci")
+    else:
+        cc = tmp_path / "failcc"
+        cc.write_text(FAILING_CC)
+        cc.chmod(cc.stat().st_mode | stat.S_IEXEC)
+        monkeypatch.setenv("HCCI_MPC_CC", str(cc))
+    monkeypatch.setenv("HCCI_MPC_CACHE", str(tmp_path / "cache"))  # nothing compiled earlier is found
+    monkeypatch.setattr("hcci_mpc.control.compiled._LIBRARIES", {})  # nor loaded earlier in this process
+    codegen.compiler.cache_clear()
+    yield request.param
+    codegen.compiler.cache_clear()
+
+
+@pytest.mark.slow
+def test_the_bench_says_what_ran_as_a_twin_and_what_did_not_run(model, tmp_path, no_c):
+    st = BenchSettings(
+        cases=(1,),
+        plants=("elm",),
+        methods=("compiled-daqp", "compiled-dual-gradient-fast", "daqp-direct"),
+        n_cycles=20,
+        quick=True,
+        ladder=False,
+    )
+    summary = run_bench(model, tmp_path / "b", st, quiet=True)
+    rows = {r["method"]: r for r in summary["rows"]}
+    assert set(rows) == {"compiled-daqp", "daqp-direct"}  # the C-only solver did not run as anything else
+    assert rows["compiled-daqp"]["ran_as"].startswith("numpy twin (generated C unavailable")
+    assert rows["daqp-direct"]["ran_as"] == "numpy"
+    hdr = summary["header"]
+    assert list(hdr["not_run"]) == ["compiled-dual-gradient-fast"] and hdr["compiled"]["available"] is False
+    if no_c == "a compiler that fails":
+        assert "compiling the generated C failed" in hdr["compiled"]["reason"]
+    text = write_report(tmp_path / "b").read_text()
+    assert "## Methods that did not run as declared" in text and "compiled-dual-gradient-fast: **not run**" in text
+    assert "- compiled-daqp: ran as its twin (generated C unavailable" in text
+
+
+def test_closed_loop_with_a_compiled_method_says_it_ran_its_twin(tmp_path, no_c, capsys):
+    out = tmp_path / "cl"
+    assert main(["closed-loop", "--case", "1", "--plant", "elm", "--solver", "compiled-daqp", "--cycles", "20", "--out", str(out)]) == 0
+    assert "compiled-daqp ran as its twin (generated C unavailable" in capsys.readouterr().err
+    assert json.loads((out / "case1_elm.json").read_text())["ran_as"].startswith("numpy twin")
