@@ -112,15 +112,13 @@ def plant_info(model: ELM, names: list[str]) -> dict[str, dict[str, Any]]:
 def compile_ahead(model: ELM, method_cases: list[tuple[str, int]]) -> dict[str, Any] | None:
     """Compile every generated library the planned (method, case) pairs need, in parallel, before any timing."""
     specs: dict[str, M.Spec] = {}
-    for method, case in method_cases:
-        libs = M.get_method(method).libraries
-        for spec in [] if libs is None else libs(model, bench_config(case)):
-            specs.setdefault(spec[0], spec)
-    if not specs:
-        return None
     try:
-        return codegen.compile_ahead(list(specs.values()))
-    except CompilerUnavailable as exc:
+        for method, case in method_cases:
+            libs = M.get_method(method).libraries
+            for spec in [] if libs is None else libs(model, bench_config(case)):
+                specs.setdefault(spec[0], spec)
+        return codegen.compile_ahead(list(specs.values())) if specs else None
+    except CompilerUnavailable as exc:  # no compiler, a failed or overlong compile, a horizon too long for it
         return {"error": str(exc)}
 
 

@@ -25,6 +25,7 @@ from typing import Any
 
 import numpy as np
 
+from hcci_mpc.exceptions import HcciMpcError
 from hcci_mpc.io import write_json
 from hcci_mpc.model.identify import load_default_model
 from hcci_mpc.problem.cases import get_case
@@ -34,6 +35,13 @@ from hcci_mpc.sim.plants import make_plant
 
 from . import methods as M
 from .store import digest, locked
+
+CONNECT_TIMEOUT_S = 10  # for a Dask scheduler to answer at --scheduler ADDRESS
+
+
+class SchedulerUnreachable(HcciMpcError, ConnectionError):
+    """Nothing that speaks Dask answers at the scheduler address."""
+
 
 COUNTERS = ("fallbacks", "rejected")  # the controller's counters each task records beside the registered metrics
 
@@ -94,6 +102,30 @@ def plan(
     return [Task(s, c, p, m, d, cycles) for s in range(seeds) for c in cases for p in plants for m in names for d in disturbances]
 
 
+def _probe(address: str) -> None:
+    """A Dask scheduler answers at ``address`` within CONNECT_TIMEOUT_S (its identity call), or a clear error: a
+    port where something else listens would otherwise hang the client's handshake."""
+    import asyncio
+
+    from distributed.core import rpc
+
+    async def identity() -> Any:
+        r = rpc(address)
+        try:
+            return await r.identity()
+        finally:
+            await r.close_rpc()
+
+    try:
+        who = asyncio.run(asyncio.wait_for(identity(), CONNECT_TIMEOUT_S))
+    except (OSError, TimeoutError, ValueError) as exc:
+        raise SchedulerUnreachable(
+            f"--scheduler {address}: no Dask scheduler answered within {CONNECT_TIMEOUT_S} s ({type(exc).__name__})"
+        ) from exc
+    if not isinstance(who, dict) or who.get("type") != "Scheduler":
+        raise SchedulerUnreachable(f"--scheduler {address}: what answers there is not a Dask scheduler")
+
+
 def _execute(todo: list[Task], workers: int, scheduler: str | None) -> Iterator[tuple[Task, dict[str, Any]]]:
     """Run tasks serially, on a LocalCluster of ``workers`` processes, or on the scheduler at an address."""
     if not todo:
@@ -105,7 +137,9 @@ def _execute(todo: list[Task], workers: int, scheduler: str | None) -> Iterator[
     from distributed import Client, LocalCluster, as_completed
 
     cluster = None if scheduler else LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None)
-    with Client(scheduler or cluster) as client:
+    if scheduler:
+        _probe(scheduler)
+    with Client(scheduler or cluster, timeout=f"{CONNECT_TIMEOUT_S}s") as client:
         futures = {client.submit(run_task, t, pure=False): t for t in todo}
         for fut in as_completed(futures):
             yield futures[fut], fut.result()

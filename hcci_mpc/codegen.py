@@ -21,6 +21,7 @@ import hashlib
 import json
 import os
 import shutil
+import signal
 import subprocess
 import tempfile
 import time
@@ -35,6 +36,7 @@ import numpy as np
 from hcci_mpc.exceptions import HcciMpcError
 
 FLAGS = ("-O3", "-fPIC", "-shared")
+COMPILE_TIMEOUT_S = float(os.environ.get("HCCI_MPC_COMPILE_TIMEOUT", "600"))  # one library; then the numpy twin
 
 
 class CompilerUnavailable(HcciMpcError):
@@ -197,6 +199,23 @@ def compile_ahead(specs: list[tuple[str, list[Any], str]], jobs: int | None = No
     return {"libraries": len(specs), "compiled": len(todo), "wall_s": time.perf_counter() - t0}
 
 
+def _run_compiler(cmd: list[str], what: str) -> tuple[int, str]:
+    """(exit code, stderr) of one compile, in its own process group: past ``COMPILE_TIMEOUT_S`` the whole group
+    (the driver and the compiler passes it started) is killed and the compile is a clear error."""
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    try:
+        _, err = proc.communicate(timeout=COMPILE_TIMEOUT_S)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.communicate()
+        raise CompilerUnavailable(f"compiling {what} took over {COMPILE_TIMEOUT_S:g} s (stopped)") from None
+    except BaseException:  # an interrupted run takes its compilers with it
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait()
+        raise
+    return proc.returncode, err
+
+
 def _compile(cc: str, source: str, lib_path: Path) -> None:
     """Compile into a temporary file in the cache folder, then rename (atomic: no half-written library), and record
     what it was built from and its bytes' hash beside it (what :func:`trusted` checks before any later load)."""
@@ -208,9 +227,9 @@ def _compile(cc: str, source: str, lib_path: Path) -> None:
         os.close(fd)
     (_, tmp), (_, tmp_meta) = tmps
     try:
-        out = subprocess.run([cc, *FLAGS, str(src), "-o", tmp, "-lm"], capture_output=True, text=True, timeout=600)
-        if out.returncode != 0:
-            raise CompilerUnavailable(f"compiling {src.name} failed: {out.stderr.strip()[:500]}")
+        returncode, stderr = _run_compiler([cc, *FLAGS, str(src), "-o", tmp, "-lm"], src.name)
+        if returncode != 0:
+            raise CompilerUnavailable(f"compiling {src.name} failed: {stderr.strip()[:500]}")
         meta = {"source_sha256": _source_key(source, cc, compiler()[1]), "so_sha256": _file_sha256(Path(tmp))}
         Path(tmp_meta).write_text(json.dumps(meta))
         os.replace(tmp, lib_path)

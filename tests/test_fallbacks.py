@@ -60,3 +60,35 @@ def test_closed_loop_with_a_compiled_method_says_it_ran_its_twin(tmp_path, no_c,
     assert main(["closed-loop", "--case", "1", "--plant", "elm", "--solver", "compiled-daqp", "--cycles", "20", "--out", str(out)]) == 0
     assert "compiled-daqp ran as its twin (generated C unavailable" in capsys.readouterr().err
     assert json.loads((out / "case1_elm.json").read_text())["ran_as"].startswith("numpy twin")
+
+
+def test_a_horizon_too_long_for_generated_c_runs_the_twin_and_says_why(model):
+    from hcci_mpc.bench.realtime_methods import MAKERS
+    from hcci_mpc.problem.cases import get_case
+
+    cfg = get_case(2).config(n_y=20, n_u=2, disturbance="none")
+    ctrl = MAKERS["compiled-rti-daqp"].make(model, cfg, {})
+    assert ctrl.ran_as.startswith("numpy twin") and "n_y = 20 is over the 12 stages" in ctrl.ran_as
+    u, info = ctrl.step(
+        model.f(model.z_min_ + 0.5 * (model.z_max_ - model.z_min_), [22.0, -110.0, 320.0]), [22.0, -110.0, 320.0], [2.9, -7.0]
+    )
+    assert info["verified"] and u.shape == (3,)
+
+
+def test_a_compile_that_never_ends_is_stopped_and_the_twin_runs(model, tmp_path, monkeypatch):
+    cc = tmp_path / "slowcc"
+    cc.write_text("#!/bin/sh\nif [ \"$1\" = --version ]; then echo 'slowcc 1.0'; exit 0; fi\nsleep 60\n")
+    cc.chmod(cc.stat().st_mode | stat.S_IEXEC)
+    monkeypatch.setenv("HCCI_MPC_CC", str(cc))
+    monkeypatch.setenv("HCCI_MPC_CACHE", str(tmp_path / "cache"))
+    monkeypatch.setattr("hcci_mpc.codegen.COMPILE_TIMEOUT_S", 1.0)
+    monkeypatch.setattr("hcci_mpc.control.compiled._LIBRARIES", {})
+    codegen.compiler.cache_clear()
+    try:
+        from hcci_mpc.bench.methods import get_method
+        from hcci_mpc.problem.cases import get_case
+
+        ctrl = get_method("compiled-daqp").controller(model, get_case(1).config(disturbance="none"))
+        assert "took over 1 s (stopped)" in ctrl.ran_as
+    finally:
+        codegen.compiler.cache_clear()

@@ -68,3 +68,38 @@ def test_the_sweep_command_writes_a_report(tmp_path, capsys):
     assert main(["report", str(out)]) == 0  # report renders a sweep too
     assert main(["sweep", "--plants", "dyno", "--out", str(tmp_path / "x")]) == 2
     assert "--plants must be a comma-separated list from elm" in capsys.readouterr().err
+
+
+def test_a_scheduler_address_where_something_else_listens_is_a_clear_error(tmp_path, capsys, monkeypatch):
+    import socket
+    import threading
+
+    server = socket.socket()
+    server.bind(("127.0.0.1", 0))
+    server.listen(4)
+    accepted = []
+    threading.Thread(target=lambda: accepted.append(server.accept()), daemon=True).start()  # accepts, never answers
+    monkeypatch.setattr(S, "CONNECT_TIMEOUT_S", 2)
+    port = server.getsockname()[1]
+    try:
+        rc = main(
+            [
+                "sweep",
+                "--seeds",
+                "2",
+                "--cases",
+                "1",
+                "--plants",
+                "elm",
+                "--cycles",
+                "20",
+                "--scheduler",
+                f"tcp://127.0.0.1:{port}",
+                "--out",
+                str(tmp_path / "s"),
+                "--quiet",
+            ]
+        )
+    finally:
+        server.close()
+    assert rc == 2 and "no Dask scheduler answered within 2 s" in capsys.readouterr().err

@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from hcci_mpc.codegen import CFunction, Library, build_library
+from hcci_mpc.codegen import CFunction, CompilerUnavailable, Library, build_library
 from hcci_mpc.control.contract import ACCEPTED, Attempt, Controller
 from hcci_mpc.control.linear_mpc import LinearMPC
 from hcci_mpc.control.rti import RTIController
@@ -49,8 +49,18 @@ def _key(model: ELM, config: MPCConfig, kind: str) -> str:
     return hashlib.sha256(json.dumps([model.to_dict(), config.to_dict(), kind], sort_keys=True).encode()).hexdigest()[:16]
 
 
+#: The longest prediction horizon generated as straight-line C: the generated code grows with the horizon (the RTI
+#: library took 202 s to build at N = 12, a few seconds at N = 3; at N = 50, 12 MB of C that did not compile in 10
+#: minutes). Longer horizons run the numpy twins, and say so, until the generated code loops over stages.
+MAX_GENERATED_HORIZON = 12
+
+
 def library_spec(model: ELM, config: MPCConfig, kind: str) -> tuple[str, list[Any], str]:
     """(name, functions, extra C) of one kind's library, for :func:`hcci_mpc.codegen.compile_ahead`."""
+    if config.n_y > MAX_GENERATED_HORIZON:
+        raise CompilerUnavailable(
+            f"n_y = {config.n_y} is over the {MAX_GENERATED_HORIZON} stages generated as straight-line C (its size grows with the horizon)"
+        )
     return f"hcci_{kind}_{_key(model, config, kind)}", KINDS[kind](SymbolicQP(model, config)), ""
 
 
