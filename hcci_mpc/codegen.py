@@ -174,9 +174,27 @@ def open_library(lib_path: Path, functions: list[Any]) -> Any:
     return handle
 
 
+@lru_cache(maxsize=8)
+def clean_stale_temporaries(folder: Path) -> int:
+    """Remove the temporary files (``*.so.tmp``, ``*.json.tmp``) that runs killed while compiling left in the cache
+    folder: those older than a compile may take, so a live compile's are kept. Once per folder and process;
+    returns how many it removed."""
+    removed, cutoff = 0, time.time() - COMPILE_TIMEOUT_S - 60.0
+    for pattern in ("*.so.tmp", "*.json.tmp"):
+        for path in folder.glob(pattern):
+            try:
+                if path.stat().st_mtime < cutoff:
+                    path.unlink()
+                    removed += 1
+            except OSError:
+                pass  # gone already, or not ours to remove
+    return removed
+
+
 def build_library(name: str, functions: list[Any], extra_c: str = "") -> Library:
     """Generate, compile (or load a trusted cached copy) and open the library of ``functions``."""
     source, lib_path = generate(name, functions, extra_c)
+    clean_stale_temporaries(lib_path.parent)
     t0, cached = time.perf_counter(), lib_path.exists() and trusted(lib_path, source)
     if not cached:
         _compile(compiler()[0], source, lib_path)
@@ -188,6 +206,7 @@ def compile_ahead(specs: list[tuple[str, list[Any], str]], jobs: int | None = No
     """Compile the libraries of ``specs`` (name, functions, extra C) that are not cached yet, ``jobs`` at a time
     (default: one per core), so that the first use only loads them. Returns what it did and the wall time [s]."""
     cc = compiler()[0]
+    clean_stale_temporaries(cache_dir())
     todo: dict[Path, str] = {}
     for name, functions, extra_c in specs:
         source, path = generate(name, functions, extra_c)

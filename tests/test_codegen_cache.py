@@ -71,3 +71,18 @@ def test_a_library_without_its_functions_is_a_clear_error(cache):
     assert path == lib.path
     with pytest.raises(codegen.CompilerUnavailable, match="lacks absent"):
         codegen.open_library(path, wanted)  # the check build_library runs on every load
+
+
+def test_temporaries_of_killed_compiles_are_cleaned_and_a_live_ones_kept(cache):
+    import os
+    import time
+
+    cache.mkdir(parents=True)
+    stale, live = cache / "a.so.tmp", cache / "b.so.tmp"
+    stale.write_bytes(b"half a library")
+    live.write_bytes(b"being written")
+    old = time.time() - codegen.COMPILE_TIMEOUT_S - 120
+    os.utime(stale, (old, old))
+    codegen.clean_stale_temporaries.cache_clear()
+    codegen.build_library("hcci_cache_test", _functions(2.0))
+    assert not stale.exists() and live.exists()
