@@ -38,31 +38,12 @@ def test_intervals_and_loss_against_nmpc_of_the_same_seed():
     assert loss["ci95_high"] - loss["mean"] == pytest.approx(half)
 
 
+SMALL_SWEEP = ["sweep", "--seeds", "2", "--cases", "1", "--plants", "elm", "--cycles", "20", "--quiet"]
+
+
 def test_the_sweep_command_writes_a_report(tmp_path, capsys):
     out = tmp_path / "sw"
-    assert (
-        main(
-            [
-                "sweep",
-                "--seeds",
-                "2",
-                "--cases",
-                "1",
-                "--plants",
-                "elm",
-                "--cycles",
-                "20",
-                "--workers",
-                "0",
-                "--disturbance",
-                "none",
-                "--out",
-                str(out),
-                "--quiet",
-            ]
-        )
-        == 0
-    )
+    assert main([*SMALL_SWEEP, "--workers", "0", "--disturbance", "none", "--out", str(out)]) == 0
     text = (out / "report.md").read_text()
     assert "| 1 | elm | daqp-direct | none | 2 | - |" in text and (out / "plots" / "sweep_rmax_share_true.png").exists()
     assert main(["report", str(out)]) == 0  # report renders a sweep too
@@ -82,24 +63,7 @@ def test_a_scheduler_address_where_something_else_listens_is_a_clear_error(tmp_p
     monkeypatch.setattr(S, "CONNECT_TIMEOUT_S", 2)
     port = server.getsockname()[1]
     try:
-        rc = main(
-            [
-                "sweep",
-                "--seeds",
-                "2",
-                "--cases",
-                "1",
-                "--plants",
-                "elm",
-                "--cycles",
-                "20",
-                "--scheduler",
-                f"tcp://127.0.0.1:{port}",
-                "--out",
-                str(tmp_path / "s"),
-                "--quiet",
-            ]
-        )
+        rc = main([*SMALL_SWEEP, "--scheduler", f"tcp://127.0.0.1:{port}", "--out", str(tmp_path / "s")])
     finally:
         server.close()
     assert rc == 2 and "no Dask scheduler answered within 2 s" in capsys.readouterr().err

@@ -92,8 +92,8 @@ class InputCheck:
         self.u_max = np.asarray(config.u_max, dtype=float)
         self.y_min = np.asarray(config.y_min, dtype=float)
         self.y_max = np.asarray(config.y_max, dtype=float)
-        bounds = HardBounds.of(config)
-        self._u_lo, self._u_hi = bounds.u_lo, bounds.u_hi
+        self.bounds = HardBounds.of(config)  # the input box here, the hard rows for the controller's verification
+        self._u_lo, self._u_hi = self.bounds.u_lo, self.bounds.u_hi
         p = len(config.tracked)
         self.z_shape, self.u_shape = (n_states,), (len(config.u_min),)
         self.r_row_shape, self.r_shape = (p,), (config.n_y, p)
@@ -171,7 +171,6 @@ class Controller:
         self._du_min, self._du_max = np.asarray(config.du_min, float), np.asarray(config.du_max, float)
         self._slack = ROUND_OFF * max(1.0, float(np.max(np.abs(np.concatenate([self.u_min, self.u_max])))))
         # hard bounds over the horizon, as rows of one check: [dU; u_prev + H dU] within [lo, hi]
-        self._bounds = HardBounds.of(config)
         self.use_warm_start = warm_start
         self.keep_qp = keep_qp
         self.report_active = report_active
@@ -302,7 +301,7 @@ class Controller:
             return attempt
         x = attempt.solution.x
         assert x is not None
-        hard = hard_violation(NUMPY, self._bounds, x[: self.n_du], u_prev)  # the generated verify's arithmetic too
+        hard = hard_violation(NUMPY, self.check.bounds, x[: self.n_du], u_prev)  # the generated verify's arithmetic too
         attempt.violation = max(hard, self._problem_violation(attempt, z, u_prev, r))
         attempt.verified = bool(attempt.violation <= attempt.solution.primal_tol + self._slack)
         return attempt

@@ -26,6 +26,7 @@ class QPDescription(Protocol):
     P_moves: np.ndarray
     P_slack: np.ndarray
     q_slack: np.ndarray
+    h_slack: np.ndarray
     G0: np.ndarray
     h_static: np.ndarray
     u_max: np.ndarray
@@ -298,7 +299,7 @@ def qp_vectors(
         hr = sign * (ops.const(bound) - ops.take(free, idx))
         parts.append(hr if margin is None else hr - ops.take(margin, z_of_row))
     if b.soft:
-        parts.append(ops.const(np.zeros(b.n_slack)))
+        parts.append(ops.const(b.h_slack))
     q = ops.concat([W2, ops.const(b.q_slack)]) if b.soft else W2
     return q, ops.concat(parts), const
 

@@ -170,6 +170,7 @@ class QPBuilder:
         self.P_moves = 2.0 * np.diag(self.q2)  # the move penalty's Hessian, 2 Q2
         self.P_slack = np.zeros((nv, nv))  # soft mode: the slacks' quadratic penalty (the moves' block is W1)
         self.q_slack = np.zeros(0)  # soft mode: the slacks' linear penalty
+        self.h_slack = np.zeros(self.n_slack)  # soft mode: the slacks' own rows, -eps <= 0
         if self.soft:
             self.P_slack[nd:, nd:] = c.soft_l2 * np.eye(self.n_slack)
             self.q_slack = np.full(self.n_slack, c.soft_l1)
