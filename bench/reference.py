@@ -3,7 +3,6 @@ optima there, and the multistart check of NMPC's local minima (each cached under
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Any
 
@@ -21,7 +20,7 @@ from hcci_mpc.sim.plants import make_plant
 from hcci_mpc.solvers import exact_solve
 
 from .settings import BenchSettings, RunContext, bench_config
-from .store import array_digest, digest
+from .store import array_digest, digest, load_json, load_npz, reuse
 
 MULTISTART_STARTS = 8  # random starts per sampled cycle of the NMPC local-minimum check
 
@@ -70,11 +69,15 @@ def _truth(res: ClosedLoopResult) -> np.ndarray:
     return res.z_true
 
 
+#: What a reference file holds (a file without them is damaged, computed again).
+REFERENCE_KEYS = ("z", "u_prev", "R", "du_nl", "J_nl", "z_cl", "u_cl", "ref", "z_true_cl", "cl_cost", "cl_step_us")
+
+
 def reference(model: ELM, case: int, plant: str, st: BenchSettings, path: Path) -> dict[str, np.ndarray]:
     """The NMPC reference closed loop, its states and optima (cached at ``path``, keyed, for resume)."""
-    if path.exists():
-        with np.load(path, allow_pickle=False) as f:
-            return {k: f[k] for k in f.files}
+    done = reuse(path, load_npz, lambda d: all(k in d for k in REFERENCE_KEYS))
+    if done is not None:
+        return done
     cfg = bench_config(case)
     ref = get_case(case).reference(st.cycles, st.seed)
     ctrl = NonlinearMPC(model, cfg)
@@ -106,9 +109,9 @@ def reference(model: ELM, case: int, plant: str, st: BenchSettings, path: Path) 
 
 def multistart_sample(model: ELM, case: int, plant: str, ref: dict[str, np.ndarray], st: BenchSettings, path: Path) -> dict[str, Any]:
     """On a sample of the reference states, multistart IPOPT: did any start beat the reference optimum?"""
-    if path.exists():
-        doc: dict[str, Any] = json.loads(path.read_text())
-        return doc
+    done: dict[str, Any] | None = reuse(path, load_json, lambda d: isinstance(d, dict) and "cycles_with_a_better_start" in d)
+    if done is not None:
+        return done
     prob = NMPCProblem(model, bench_config(case))
     K = ref["z"].shape[0]
     idx = np.unique(np.linspace(0, K - 1, 4 if st.quick else 12).astype(int))

@@ -17,6 +17,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from hcci_mpc.constants import INPUT_NAMES, OUTPUT_NAMES, OUTPUT_UNITS, RMAX, RMAX_LIMIT  # noqa: E402
+from hcci_mpc.exceptions import DataFileError  # noqa: E402
 from hcci_mpc.io import atomic_write_text  # noqa: E402
 from hcci_mpc.sim.metrics import bench_keys  # noqa: E402
 from hcci_mpc.sim.metrics import labels as metric_labels  # noqa: E402
@@ -24,6 +25,7 @@ from hcci_mpc.sim.plots import Series, method_style, plot_closed_loop  # noqa: E
 
 from .methods import NMPC, all_methods, capabilities_of, get_method  # noqa: E402
 from .results import CYCLE_BUDGET_MS, load_summary, shifted_geomean  # noqa: E402
+from .store import DAMAGE  # noqa: E402
 
 PAPER, FAST = "dual-gradient-paper", "dual-gradient-fast"
 
@@ -364,8 +366,20 @@ def _first(rows: list[dict[str, Any]], case: int, plant: str) -> dict[str, Any]:
 
 
 def write_report(out: Path | str) -> Path:
-    """Build DIR/report.md and DIR/plots from the saved results of a bench run."""
+    """Build DIR/report.md and DIR/plots from the saved results of a bench or sweep run; a damaged file among
+    them is a :class:`~hcci_mpc.exceptions.DataFileError` naming the folder (the report is not written)."""
     out = Path(out)
+    try:
+        return _write_report(out)
+    except DataFileError:
+        raise
+    except DAMAGE as exc:  # a file the summary names is truncated, garbage or of another layout
+        raise DataFileError(
+            f"a results file under {out} is damaged ({type(exc).__name__}: {exc}); rerun the command that wrote the folder"
+        ) from exc
+
+
+def _write_report(out: Path) -> Path:
     sweep = _sweep_summary(out)
     if sweep is not None:
         from .sweep_report import write_sweep_report

@@ -22,7 +22,6 @@ failure is never untruthful.
 from __future__ import annotations
 
 import gc
-import json
 import sys
 from pathlib import Path
 from typing import Any
@@ -41,11 +40,11 @@ from . import methods as M
 from .closed_loop_run import write_run
 from .environment import c_unavailable, compile_ahead, compiled_info, header, kernel, kernel_setup, plant_info, without_c_only
 from .progress import Progress
-from .reference import multistart_sample, reference, reference_key, reference_path
-from .results import assemble, group_name, summarize, write_rows
+from .reference import REFERENCE_KEYS, multistart_sample, reference, reference_key, reference_path
+from .results import SUMMARY_ROW_KEYS, assemble, group_name, summarize, write_rows
 from .scoring import cycle_row
 from .settings import BenchSettings, GroupKey, RunContext, bench_config
-from .store import digest, locked
+from .store import claim, digest, load_csv, load_json, load_npz, locked, reuse
 
 
 def group_key(ctx: RunContext, key: GroupKey, settings: dict[str, Any], st: BenchSettings) -> dict[str, Any]:
@@ -116,6 +115,17 @@ def plan(st: BenchSettings) -> list[tuple[GroupKey, dict[str, Any]]]:
     return out
 
 
+def _is_group_of(doc: Any, gkey: dict[str, Any], out: Path) -> bool:
+    """A saved group is reused only if it was written for exactly this key and the files it names are whole."""
+    if not (isinstance(doc, dict) and doc.get("key") == gkey and all(k in doc for k in SUMMARY_ROW_KEYS)):
+        return False
+    files = doc["files"]
+    ok = reuse(out / files["reference"], load_npz, lambda d: all(k in d for k in REFERENCE_KEYS)) is not None
+    if not (ok and all(reuse(out / files[k], load_csv, bool) is not None for k in ("rows", "closed_loop") if k in files)):
+        raise ValueError("a file it names is damaged or missing")
+    return True
+
+
 def _run_group_files(
     model: ELM,
     ctx: RunContext,
@@ -130,8 +140,8 @@ def _run_group_files(
     gkey = group_key(ctx, key, settings, st)
     name = f"{group_name(key.case, key.plant, key.method, key.setting)}-{digest(gkey)}"
     gpath = out / "groups" / f"{name}.json"
-    if gpath.exists():  # finished in an earlier run with exactly these settings
-        return gpath
+    if reuse(gpath, load_json, lambda d: _is_group_of(d, gkey, out)):
+        return gpath  # finished in an earlier run with exactly these settings, its files whole
     rpath = reference_path(out, ctx, key.case, key.plant, st)
     if rpath not in refs:
         bar.show(f"case{key.case}-{key.plant} NMPC reference closed loop")
@@ -159,6 +169,7 @@ def run_bench(model: ELM, out: Path, st: BenchSettings, quiet: bool = False) -> 
     """Run (or resume) the bench into ``out``; returns the assembled summary of exactly these settings."""
     out = Path(out)
     with locked(out):
+        claim(out, "bench")
         (out / "rows").mkdir(parents=True, exist_ok=True)
         (out / "groups").mkdir(parents=True, exist_ok=True)
         hdr = header(st)
@@ -179,7 +190,7 @@ def run_bench(model: ELM, out: Path, st: BenchSettings, quiet: bool = False) -> 
         bar.show("done")
         bar.close()
         multistarts = sorted({reference_path(out, ctx, k.case, k.plant, st).with_suffix(".multistart.json") for k, _ in todo})
-        hdr["multistart"] = [json.loads(p.read_text()) for p in multistarts if p.exists()]
+        hdr["multistart"] = [doc for p in multistarts if (doc := reuse(p, load_json, lambda d: isinstance(d, dict))) is not None]
         hdr["plant_info"] = plant_info(model, sorted({k.plant for k, _ in todo}))
         hdr["compiled"] = compiled_info(ahead)
         return assemble(out, hdr, groups)

@@ -15,7 +15,6 @@ processes, on an existing scheduler, or serially (``workers=0``; the same rows, 
 
 from __future__ import annotations
 
-import json
 import math
 from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass
@@ -34,7 +33,7 @@ from hcci_mpc.sim.metrics import closed_loop_metrics, sweep_keys
 from hcci_mpc.sim.plants import make_plant
 
 from . import methods as M
-from .store import digest, locked
+from .store import claim, digest, load_json, locked, reuse
 
 CONNECT_TIMEOUT_S = 10  # for a Dask scheduler to answer at --scheduler ADDRESS
 
@@ -147,6 +146,11 @@ def _execute(todo: list[Task], workers: int, scheduler: str | None) -> Iterator[
         cluster.close()
 
 
+def _is_row_of(key: dict[str, Any]) -> Callable[[Any], bool]:
+    """A loop's saved row is reused only if it is a dict written for exactly this key."""
+    return lambda doc: isinstance(doc, dict) and doc.get("key") == key
+
+
 def run_sweep(
     out: Path, tasks: list[Task], workers: int = 2, scheduler: str | None = None, progress: Callable[[int, int], None] | None = None
 ) -> dict[str, Any]:
@@ -155,14 +159,17 @@ def run_sweep(
 
     out = Path(out)
     with locked(out):
+        claim(out, "sweep")
         code, model_sha = commit(), digest(_model().to_dict())
         path = {t: out / "sweep" / f"{digest(t.key(code, model_sha))}.json" for t in tasks}
-        todo = [t for t in tasks if not path[t].exists()]
+        done: dict[Task, dict[str, Any] | None] = {t: reuse(path[t], load_json, _is_row_of(t.key(code, model_sha))) for t in tasks}
+        todo = [t for t in tasks if done[t] is None]
         for i, (t, row) in enumerate(_execute(todo, workers, scheduler), start=1):
-            write_json(path[t], {**row, "key": t.key(code, model_sha)})
+            done[t] = {**row, "key": t.key(code, model_sha)}
+            write_json(path[t], done[t])
             if progress:
                 progress(i, len(todo))
-        rows = [json.loads(path[t].read_text()) for t in tasks]
+        rows = [r for t in tasks if (r := done[t]) is not None]
         summary = {
             "header": {
                 "kind": "sweep",
@@ -198,8 +205,10 @@ def ci95(values: list[Any]) -> dict[str, float | int | None]:
     if v.size == 0:
         return {"n": 0, "mean": None, "std": None, "ci95_low": None, "ci95_high": None}
     mean = float(v.mean())
-    std = float(v.std(ddof=1)) if v.size > 1 else 0.0
-    half = float(student.ppf(0.975, v.size - 1) * std / math.sqrt(v.size)) if v.size > 1 else math.inf
+    if v.size == 1:  # one loop: a mean, no spread and no interval (said so in the report)
+        return {"n": 1, "mean": mean, "std": None, "ci95_low": None, "ci95_high": None}
+    std = float(v.std(ddof=1))
+    half = float(student.ppf(0.975, v.size - 1) * std / math.sqrt(v.size))
     return {"n": int(v.size), "mean": mean, "std": std, "ci95_low": mean - half, "ci95_high": mean + half}
 
 

@@ -35,8 +35,11 @@ def shown() -> tuple[tuple[str, str, float, str], ...]:
 def _cell(stats: dict[str, Any], scale: float) -> str:
     if not stats or stats.get("mean") is None:
         return "-"
-    m, lo, hi = (scale * stats[k] for k in ("mean", "ci95_low", "ci95_high"))
-    return f"{m:.3g} [{lo:.3g}, {hi:.3g}]"
+    m, lo, hi = (stats.get(k) for k in ("mean", "ci95_low", "ci95_high"))
+    assert m is not None
+    if lo is None or hi is None:
+        return f"{scale * m:.3g} (n = 1, no interval)"
+    return f"{scale * m:.3g} [{scale * lo:.3g}, {scale * hi:.3g}]"
 
 
 HOLDS = (0.05, 0.02)  # a method holds the Rmax limit: true Rmax above it on <= 5 % of cycles, <= 2 % of windows

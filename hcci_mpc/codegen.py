@@ -176,11 +176,11 @@ def open_library(lib_path: Path, functions: list[Any]) -> Any:
 
 @lru_cache(maxsize=8)
 def clean_stale_temporaries(folder: Path) -> int:
-    """Remove the temporary files (``*.so.tmp``, ``*.json.tmp``) that runs killed while compiling left in the cache
+    """Remove the temporary files (``*.so.tmp``, ``*.json.tmp``, ``*.tmp.c``) that runs killed while compiling left in the cache
     folder: those older than a compile may take, so a live compile's are kept. Once per folder and process;
     returns how many it removed."""
     removed, cutoff = 0, time.time() - COMPILE_TIMEOUT_S - 60.0
-    for pattern in ("*.so.tmp", "*.json.tmp"):
+    for pattern in ("*.so.tmp", "*.json.tmp", "*.tmp.c"):
         for path in folder.glob(pattern):
             try:
                 if path.stat().st_mtime < cutoff:
@@ -240,19 +240,22 @@ def _compile(cc: str, source: str, lib_path: Path) -> None:
     what it was built from and its bytes' hash beside it (what :func:`trusted` checks before any later load)."""
     lib_path.parent.mkdir(parents=True, exist_ok=True)
     src = lib_path.with_suffix(".c")
-    src.write_text(source)
-    tmps = [tempfile.mkstemp(dir=lib_path.parent, suffix=s) for s in (".so.tmp", ".json.tmp")]
+    # every file of this compile is its own (a concurrent writer of the same library never truncates the source
+    # this compiler reads); the source is renamed beside the library afterwards, for reading
+    tmps = [tempfile.mkstemp(dir=lib_path.parent, suffix=s) for s in (".tmp.c", ".so.tmp", ".json.tmp")]
     for fd, _ in tmps:
         os.close(fd)
-    (_, tmp), (_, tmp_meta) = tmps
+    (_, tmp_src), (_, tmp), (_, tmp_meta) = tmps
     try:
-        returncode, stderr = _run_compiler([cc, *FLAGS, str(src), "-o", tmp, "-lm"], src.name)
+        Path(tmp_src).write_text(source)
+        returncode, stderr = _run_compiler([cc, *FLAGS, tmp_src, "-o", tmp, "-lm"], src.name)
         if returncode != 0:
             raise CompilerUnavailable(f"compiling {src.name} failed: {stderr.strip()[:500]}")
         meta = {"source_sha256": _source_key(source, cc, compiler()[1]), "so_sha256": _file_sha256(Path(tmp))}
         Path(tmp_meta).write_text(json.dumps(meta))
         os.replace(tmp, lib_path)
         os.replace(tmp_meta, _sidecar(lib_path))
+        os.replace(tmp_src, src)
     finally:
         for _, path in tmps:
             if os.path.exists(path):

@@ -65,7 +65,7 @@ def test_engine_bad_file_names_line_and_column_and_keeps_output(tmp_path, capsys
         (["identify", "--sizes", "100,200"], "TRAIN,TEST,MSAP"),
         (["identify", "--protocol", "wild"], "invalid choice"),
         (["engine", "--out", "x.csv", "--process-noise", "maybe"], "on or off"),
-        (["engine", "--out", "x.csv", "--cycles", "0"], "integer >= 1"),
+        (["engine", "--out", "x.csv", "--cycles", "0"], "integer in [1, 200,000]"),
     ],
 )
 def test_bad_options_give_clear_messages(argv, message, capsys):

@@ -86,3 +86,54 @@ def test_temporaries_of_killed_compiles_are_cleaned_and_a_live_ones_kept(cache):
     codegen.clean_stale_temporaries.cache_clear()
     codegen.build_library("hcci_cache_test", _functions(2.0))
     assert not stale.exists() and live.exists()
+
+
+_WRITER = """
+import sys, casadi as ca, numpy as np
+from hcci_mpc import codegen
+x = ca.SX.sym("x", 3)
+scale = float(sys.argv[1])
+lib = codegen.build_library("hcci_cache_race", [ca.Function("twice", [x], [scale * x], ["x"], ["y"])])
+fn = lib.function("twice")
+fn.inputs[0][:] = 1.0
+fn()
+print(float(fn.outputs[0][0]))
+"""
+
+
+def test_concurrent_writers_of_two_models_each_load_their_own(cache):
+    """Eight processes at once, two models under one library name: every one runs, each gets its own model's moves."""
+    import subprocess
+    import sys
+
+    procs = [
+        subprocess.Popen([sys.executable, "-c", _WRITER, str(2.0 + (i % 2))], stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+        for i in range(8)
+    ]
+    outs = [(p.communicate(timeout=600), p.returncode) for p in procs]
+    for i, ((out, err), code) in enumerate(outs):
+        assert code == 0, err.decode()[-2000:]  # no crash (SIGBUS, traceback) in any writer
+        assert float(out.decode().split()[-1]) == 2.0 + (i % 2)  # never the other model's library
+    assert not list(cache.glob("*.tmp")) and not list(cache.glob("*.tmp.c"))  # every temporary renamed or removed
+
+
+def test_a_writer_killed_while_compiling_leaves_a_cache_the_next_run_trusts(cache):
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    p = subprocess.Popen([sys.executable, "-c", _WRITER, "2.0"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True)
+    deadline = time.time() + 120
+    while time.time() < deadline and not list(cache.glob("*.tmp.c")) and p.poll() is None:
+        time.sleep(0.005)
+    os.killpg(p.pid, signal.SIGKILL)  # the run and its compiler, mid-build
+    p.wait()
+    lib = codegen.build_library("hcci_cache_race", _functions_named(2.0))
+    assert np.array_equal(_run(lib), [2.0, 2.0, 2.0])
+
+
+def _functions_named(scale: float) -> list:
+    x = ca.SX.sym("x", 3)
+    return [ca.Function("twice", [x], [scale * x], ["x"], ["y"])]

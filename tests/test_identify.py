@@ -17,6 +17,7 @@ from hcci_mpc.model.identify import (
     export_model,
     identify,
     load_default_model,
+    model_difference,
 )
 
 SMALL = IdentifySettings(
@@ -123,7 +124,12 @@ def test_shipped_default_model_is_regenerated_bit_for_bit_stage_by_stage(tmp_pat
     assert shipped["sizes"] == st.sizes and shipped["protocol"] == st.protocol  # made with the defaults
     seeds = shipped["seeds"]["datasets"][st.protocol]
     train = run_experiment(st.protocol, st.sizes["train"], seeds["train"])
-    assert train.content_hash() == shipped["train_data_sha256"]
+    if train.content_hash() != shipped["train_data_sha256"]:
+        pytest.skip(
+            "this CPU's float64 exp/log/pow round differently in the last bit from the machine that wrote the shipped "
+            "model (numpy SIMD: " + _simd() + "), so its data cannot be the same bytes; "
+            "test_shipped_default_model_is_regenerated_to_round_off checks the numbers instead"
+        )
     hp = {k: shipped["hyperparameters"][k] for k in ("n_hidden", "ridge", "order")}
     model = ELM(**hp, random_state=shipped["seeds"]["elm_random_state"]).fit(train.u, train.z)
     export_model(model, tmp_path, shipped["seeds"], train.content_hash(), st.protocol)
@@ -142,3 +148,27 @@ def test_shipped_default_model_is_regenerated_bit_for_bit_stage_by_stage(tmp_pat
     assert shipped["rmse_one_step"] > shipped["noise_floor"]
     m = load_default_model()
     assert m.n_params_ == 320 and m.get_params()["n_hidden"] == 20
+
+
+def _simd() -> str:
+    from numpy._core._multiarray_umath import __cpu_features__ as features
+
+    return ", ".join(k for k in ("AVX512F", "AVX2", "FMA3", "ASIMD") if features.get(k)) or "none of AVX512F, AVX2, FMA3, ASIMD"
+
+
+@pytest.mark.slow
+def test_shipped_default_model_is_regenerated_to_round_off(tmp_path):
+    """On any CPU: the ELM fitted on the regenerated training set equals the shipped one to round-off (measured
+    4.4e-14 relative on an AVX2-only AMD EPYC, where the bytes differ; 0 where they are the same)."""
+    shipped = json.loads((DEFAULT_MODEL_DIR / "identification.json").read_text())
+    st = IdentifySettings()
+    seeds = shipped["seeds"]["datasets"][st.protocol]
+    train = run_experiment(st.protocol, st.sizes["train"], seeds["train"])
+    hp = {k: shipped["hyperparameters"][k] for k in ("n_hidden", "ridge", "order")}
+    model = ELM(**hp, random_state=shipped["seeds"]["elm_random_state"]).fit(train.u, train.z)
+    export_model(model, tmp_path, shipped["seeds"], train.content_hash(), st.protocol)
+    assert model_difference(tmp_path, DEFAULT_MODEL_DIR) <= 1e-10
+    broken = json.loads((tmp_path / "elm.json").read_text())
+    broken["weights"]["W"][0][0] *= 1 + 1e-6
+    (tmp_path / "elm.json").write_text(json.dumps(broken))
+    assert model_difference(tmp_path, DEFAULT_MODEL_DIR) > 1e-10  # the comparison sees a real change

@@ -5,7 +5,7 @@ import pytest
 
 from hcci_mpc import solvers
 from hcci_mpc.constants import IMEP, RMAX, U_NOMINAL
-from hcci_mpc.control.estimation import OutputDisturbanceObserver
+from hcci_mpc.control.estimation import GateRule, OutputDisturbanceObserver
 from hcci_mpc.control.linear_mpc import LinearMPC
 from hcci_mpc.control.nmpc import NonlinearMPC
 from hcci_mpc.exceptions import InputRangeError
@@ -41,12 +41,13 @@ class BiasedELMPlant:
 
 
 def test_the_observer_learns_a_constant_output_bias(model):
-    plant, obs = BiasedELMPlant(model), OutputDisturbanceObserver(model, 0.5, 0.1)
+    plant, obs = BiasedELMPlant(model), OutputDisturbanceObserver(model, 0.5, 0.1, GateRule.of(model, MPCConfig()))
     z, u = plant.reset(), U_NOMINAL
     obs.update(z - BIAS, u)  # it starts from an unbiased guess
     for _ in range(200):
         z = plant.step(u)
-        x, d = obs.update(z, u)
+        obs.update(z, u)
+        x, d = obs.x, obs.d
     np.testing.assert_allclose(x + d, z, atol=1e-9)  # the estimate explains the measurement
     np.testing.assert_allclose(d, BIAS, atol=1e-6)
     assert np.all(obs.innovation_std < 0.01)  # the start-up transient has faded from the running spread

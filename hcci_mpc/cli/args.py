@@ -34,18 +34,29 @@ def seed(value: str) -> int:
     return n
 
 
-def int_at_least(low: int):  # noqa: ANN201 - an argparse type factory
+def int_at_least(low: int, high: int | None = None):  # noqa: ANN201 - an argparse type factory
     def parse(value: str) -> int:
         try:
             n = int(value)
         except ValueError:
             n = low - 1
-        if n < low:
-            raise argparse.ArgumentTypeError(f"expected an integer >= {low}, got {value!r}")
+        if n < low or (high is not None and n > high):
+            allowed = f">= {low}" if high is None else f"in [{low}, {high:,}]"
+            raise argparse.ArgumentTypeError(f"expected an integer {allowed}, got {value!r}")
         return n
 
-    parse.__name__ = f"integer >= {low}"
+    parse.__name__ = f"integer >= {low}" if high is None else f"integer in [{low}, {high}]"
     return parse
+
+
+#: The most cycles one command keeps in memory (each cycle's record is about 1 kB: 200,000 cycles ~ 200 MB);
+#: longer loops are the soak benchmark's, which keeps windows, not cycles.
+MAX_CYCLES = 200_000
+
+
+def cycles(low: int):  # noqa: ANN201 - an argparse type factory
+    """A cycle count in [low, MAX_CYCLES]."""
+    return int_at_least(low, MAX_CYCLES)
 
 
 positive_int = int_at_least(1)

@@ -54,7 +54,7 @@ def _add_engine(sub: Any) -> None:
     e.add_argument("--input", type=A.in_file, help="CSV with columns FM, EVC, SOI (default: a built-in A-PRBS)")
     e.add_argument("--out", type=A.out_file, required=True, help="output CSV")
     e.add_argument("--seed", type=A.seed, default=0, help="noise seed (default 0)")
-    e.add_argument("--cycles", type=A.positive_int, default=None, help="length of the built-in A-PRBS (default 2000; not with --input)")
+    e.add_argument("--cycles", type=A.cycles(1), default=None, help="length of the built-in A-PRBS (default 2000; not with --input)")
     e.add_argument("--process-noise", type=A.on_off, default=True, metavar="on|off", help="default on")
     e.add_argument("--measurement-noise", type=A.on_off, default=True, metavar="on|off", help="default on")
 
@@ -69,7 +69,7 @@ def _add_closed_loop(sub: Any) -> None:
         default="daqp-direct",
         help="any registered method: a QP solver or a controller (see 'hcci-mpc solvers'; default daqp-direct)",
     )
-    c.add_argument("--cycles", type=A.int_at_least(2), default=1200, help="default 1200")
+    c.add_argument("--cycles", type=A.cycles(2), default=1200, help="default 1200")
     c.add_argument("--seed", type=A.seed, default=0, help="default 0")
     c.add_argument("--out", type=A.out_dir, default=Path("closed_loop"), help="default ./closed_loop")
     c.add_argument("--model", type=A.in_dir, default=None, help="model folder (default: the shipped model)")
@@ -91,7 +91,7 @@ def _add_closed_loop(sub: Any) -> None:
 def _add_qp_export(sub: Any) -> None:
     x = sub.add_parser("qp-export", help="write the QPs met along a closed-loop run (NPZ test set)")
     x.add_argument("--case", choices=[str(c) for c in case_numbers()], required=True)
-    x.add_argument("--cycles", type=A.int_at_least(2), required=True)
+    x.add_argument("--cycles", type=A.cycles(2), required=True)
     x.add_argument("--out", type=A.out_file, required=True, help="the NPZ file to write")
     x.add_argument("--mode", choices=CONSTRAINT_MODES, default="hard", help="default hard")
     x.add_argument("--plant", choices=plant_names(), default="elm", help="default elm")
@@ -110,7 +110,7 @@ def _add_bench(sub: Any) -> None:
     b.add_argument("--seed", type=A.seed, default=0, help="reference and noise seed (default 0)")
     b.add_argument("--out", type=A.out_dir, default=None, help="results folder (default: bench_results or bench_quick)")
     b.add_argument("--budget-ms", type=A.budget_ms, default=1.0, help="embedded deadline [ms], besides the 48 ms cycle (default 1)")
-    b.add_argument("--cycles", type=A.int_at_least(10), default=None, help="cycles per case (default 180 quick, 600 full)")
+    b.add_argument("--cycles", type=A.cycles(10), default=None, help="cycles per case (default 180 quick, 600 full)")
     b.add_argument("--no-ladder", action="store_true", help="default settings only")
     b.add_argument("--check", type=A.in_file, default=None, metavar="BASELINE", help="rerun the quick bench and compare")
     b.add_argument("--update-baseline", type=A.out_file, default=None, metavar="BASELINE", help="write a new baseline")
@@ -126,7 +126,7 @@ def _add_sweep(sub: Any) -> None:
     w.add_argument(
         "--disturbance", default=MPCConfig().disturbance, help=f"comma-separated from none,output (default {MPCConfig().disturbance})"
     )
-    w.add_argument("--cycles", type=A.int_at_least(10), default=600, help="cycles per loop (default 600)")
+    w.add_argument("--cycles", type=A.cycles(10), default=600, help="cycles per loop (default 600)")
     w.add_argument("--out", type=A.out_dir, default=Path("sweep_results"), help="default ./sweep_results")
     g = w.add_mutually_exclusive_group()
     g.add_argument("--workers", type=A.workers, default=2, help=f"LocalCluster processes, 0: serial, at most {A.MAX_WORKERS} (default 2)")
@@ -268,16 +268,26 @@ def _print_case2_moves(runs: dict[tuple[int, str], Any], plants: tuple[str, ...]
             )
 
 
-def cmd_closed_loop(args: argparse.Namespace) -> int:
-    from hcci_mpc.bench.closed_loop_run import run_case, write_run
+def _closed_loop_changes(args: argparse.Namespace) -> dict[str, Any]:
+    """The configuration changes of a closed-loop run, checked, and its --out claimed (before anything runs)."""
     from hcci_mpc.bench.methods import get_method
-    from hcci_mpc.model.identify import load_default_model
-    from hcci_mpc.sim.metrics import closed_loop_metrics, solver_metrics
-    from hcci_mpc.sim.plots import plot_closed_loop
+    from hcci_mpc.bench.store import claim
 
     get_method(args.solver)  # unknown names fail first
     changes = {"disturbance": args.disturbance, "backoff_kappa": args.backoff}
     MPCConfig(**changes)  # a bad combination fails before anything runs
+    settings = {"solver": args.solver, "cycles": args.cycles, "seed": args.seed, "model": str(args.model), **changes}
+    claim(args.out, "closed-loop", settings)  # never replaces another command's files or another run's
+    return changes
+
+
+def cmd_closed_loop(args: argparse.Namespace) -> int:
+    from hcci_mpc.bench.closed_loop_run import run_case, write_run
+    from hcci_mpc.model.identify import load_default_model
+    from hcci_mpc.sim.metrics import closed_loop_metrics, solver_metrics
+    from hcci_mpc.sim.plots import plot_closed_loop
+
+    changes = _closed_loop_changes(args)
     model = load_default_model(args.model)
     cases = tuple(case_numbers()) if args.case == "all" else (int(args.case),)
     plants = tuple(plant_names(all_only=True)) if args.plant == "all" else (args.plant,)

@@ -27,10 +27,12 @@ import numpy as np
 
 from hcci_mpc.codegen import CFunction, CompilerUnavailable, Library, build_library
 from hcci_mpc.control.contract import ACCEPTED, Attempt, Controller
+from hcci_mpc.control.estimation import ACCEPTED as MEASURED
 from hcci_mpc.control.linear_mpc import LinearMPC
 from hcci_mpc.control.rti import RTIController
 from hcci_mpc.control.sqp import SQPController, sqp
 from hcci_mpc.model.elm import ELM
+from hcci_mpc.problem.assembly import NUMPY, hard_violation
 from hcci_mpc.problem.condense import QPBuilder
 from hcci_mpc.problem.config import MPCConfig
 from hcci_mpc.problem.symbolic import SymbolicQP
@@ -49,6 +51,10 @@ def _key(model: ELM, config: MPCConfig, kind: str) -> str:
     return hashlib.sha256(json.dumps([model.to_dict(), config.to_dict(), kind], sort_keys=True).encode()).hexdigest()[:16]
 
 
+#: One fast-path cycle in this many has its move checked without the library (numpy: the hard bounds and the QP
+#: rows), from the first; a failed audit is counted (``audit_failed``) and the cycle takes the shared path.
+AUDIT_EVERY = 64
+
 #: The longest prediction horizon generated as straight-line C: the generated code grows with the horizon (the RTI
 #: library took 202 s to build at N = 12, a few seconds at N = 3; at N = 50, 12 MB of C that did not compile in 10
 #: minutes). Longer horizons run the numpy twins, and say so, until the generated code loops over stages.
@@ -61,14 +67,33 @@ def library_spec(model: ELM, config: MPCConfig, kind: str) -> tuple[str, list[An
         raise CompilerUnavailable(
             f"n_y = {config.n_y} is over the {MAX_GENERATED_HORIZON} stages generated as straight-line C (its size grows with the horizon)"
         )
-    return f"hcci_{kind}_{_key(model, config, kind)}", KINDS[kind](SymbolicQP(model, config)), ""
+    key = _key(model, config, kind)
+    return f"hcci_{kind}_{key}", [*KINDS[kind](SymbolicQP(model, config)), _built_for(key)], ""
+
+
+def _built_for(key: str) -> Any:
+    """A generated function returning the (model, configuration, kind) key the library was generated for, as 8
+    numbers (two hex digits each): the library says what it is, checked at load (:func:`library`)."""
+    import casadi as ca
+
+    return ca.Function("built_for", [], [ca.DM(_key_numbers(key))], [], ["key"])
+
+
+def _key_numbers(key: str) -> list[float]:
+    return [float(int(key[i : i + 2], 16)) for i in range(0, 16, 2)]
 
 
 def library(model: ELM, config: MPCConfig, kind: str) -> Library:
-    """The compiled library of one kind for (model, configuration): built once per process, cached on disk."""
+    """The compiled library of one kind for (model, configuration): built once per process, cached on disk, and
+    refused (:class:`CompilerUnavailable`: the numpy twin runs and says why) if it reports another key."""
     key = _key(model, config, kind)
     if key not in _LIBRARIES:
-        _LIBRARIES[key] = build_library(*library_spec(model, config, kind))
+        lib = build_library(*library_spec(model, config, kind))
+        fn = lib.function("built_for")
+        fn()
+        if fn.outputs[0].tolist() != _key_numbers(key):
+            raise CompilerUnavailable(f"{lib.path.name} was generated for another model or configuration (it reports another key)")
+        _LIBRARIES[key] = lib
     return _LIBRARIES[key]
 
 
@@ -129,6 +154,9 @@ class OnBuffers(Controller):
 
     KIND: str  # the generated library (a key of KINDS)
     ran_as = "generated C"
+    audit_every = AUDIT_EVERY  # the fast path's moves checked in numpy: every n-th (1: all, as the tests do; 0: none)
+    _fast_cycles = 0
+    _suspect = False
     _ok_flag: np.ndarray  # 1.0 when this cycle's inputs passed the check computed in C
     sessions: dict[bool, _BufferQP]
 
@@ -141,6 +169,8 @@ class OnBuffers(Controller):
     def _new_sessions(self) -> dict[bool, _BufferQP]:
         factory = self.session_factory  # a buffer session factory (``Backend.buffer_session_factory()``)
         assert factory is not None
+        self._fast_cycles = 0
+        self._suspect = False  # a failed audit: every later move is checked against rows built in numpy
         self.sessions = {False: _BufferQP(self._builders[False], factory)}
         self.sessions[True] = self.sessions[False] if self.config.mode == "soft" else _BufferQP(self._builders[True], factory)
         self._bind()
@@ -190,26 +220,50 @@ class OnBuffers(Controller):
         if out is None:
             self._d2 = self._margin = None
             return None
-        self._commit_estimate()
         return out
 
     def _fast_estimate(self, z: np.ndarray, u_prev: np.ndarray) -> np.ndarray:
-        """The state the fast path builds at: z, or the observer's update in C (committed only on success)."""
+        """The state the fast path builds at: z (its range is checked in C with the inputs; an implausible z takes the
+        shared path), or the observer's gated update in C (committed only on success)."""
         obs = self._obs
         if obs is None:
+            self.verdict = MEASURED
             return z
         o, inp = self.observer, obs.inputs
         assert o is not None and o.x is not None
         inp[0][:], inp[1][:], inp[2][:], inp[3][:], inp[4][:] = z, u_prev, o.x, o.d, o.var
+        inp[5][0] = 1.0 if o.forced else 0.0
         obs()
         self._d2 = obs.outputs[1]
         self._margin = obs.outputs[3] if self.config.backoff_kappa > 0 else None
         return obs.outputs[0]
 
-    def _commit_estimate(self) -> None:
-        if self._obs is not None and self.observer is not None:
-            out = self._obs.outputs
-            self.observer.x, self.observer.d, self.observer.var = out[0].copy(), out[1].copy(), out[2].copy()
+    def _commit_estimate(self, z: np.ndarray) -> None:
+        o = self.observer
+        if self._obs is None or o is None:
+            self._remember(z)  # the gate's fallback state without an observer
+            return
+        out = self._obs.outputs
+        o.x, o.d, o.var = out[0].copy(), out[1].copy(), out[2].copy()
+        self.verdict = o.commit(out[4][0] == 1.0, out[5][0] == 1.0)
+
+    def _audit_due(self) -> bool:
+        """Every ``AUDIT_EVERY``-th fast cycle (``audit_every``), from the first: the move is checked without the library."""
+        self._fast_cycles += 1
+        return self._suspect or (self.audit_every > 0 and self._fast_cycles % self.audit_every == 1 % self.audit_every)
+
+    def _audit(self, x: np.ndarray, tol: float, z: np.ndarray, u_prev: np.ndarray, r: np.ndarray) -> bool:
+        """The fast path's move checked in numpy, not by the library that produced it: the hard increment and input
+        bounds over the horizon, and the rows of the QP built in numpy at the same state (:meth:`_numpy_rows`)."""
+        hard = hard_violation(NUMPY, self.check.bounds, x[: self.n_du], u_prev)
+        rows = self._numpy_rows(x, z, u_prev, r, False)
+        return bool(max(hard, rows) <= tol + self._slack)
+
+    def _numpy_rows(self, x: np.ndarray, z: np.ndarray, u_prev: np.ndarray, r: np.ndarray, soft: bool) -> float:
+        """Violation of the hard (or soft) problem's rows at x, from data built in numpy where the controller has
+        them (the paper's QP); the buffers' rows otherwise."""
+        buf = self.sessions[soft]
+        return max(0.0, float((buf.G @ x - buf.h).max()))
 
     def _fast_solve(self, z: np.ndarray, u_prev: np.ndarray, r: np.ndarray) -> tuple[Solution, float, float] | None:
         """The hard problem built and solved on the buffers: (solution, build [us], solve [us]); None: bad input."""
@@ -243,8 +297,13 @@ class OnBuffers(Controller):
         violation = max(o[0][0], o[1][0])
         if not violation <= sol.primal_tol + self._slack:
             return None  # the shared path re-solves and applies the policy (rejection counted there)
+        if self._audit_due() and not self._audit(sol.x, sol.primal_tol, z, u_prev, r):
+            self.counters["audit_failed"] += 1
+            self._suspect = True  # from now on every move is audited, the shared path's too
+            return None  # the shared path verifies against the rows built in numpy (a rejection, counted)
         sol.primal_residual, sol.objective, sol.duality_gap = float(o[0][0]), float(o[2][0]), float(o[3][0])
         u, clip = o[4].copy(), float(o[5][0])
+        self._commit_estimate(z)
         self._warm[False] = self._fast_warm(sol)
         t_step_us = (time.perf_counter_ns() - t0) / 1e3  # as the shared path: until the move is decided
         timings = {"t_linearize_us": 0.0, "t_build_us": t_build, "t_solve_us": t_solve}
@@ -264,13 +323,20 @@ class OneQPOnBuffers(OnBuffers):
         return Attempt(sol, buf.qp() if self.keep_qp else None, {"t_linearize_us": 0.0, "t_build_us": t_build_us, "t_solve_us": t_solve})
 
     def _problem_violation(self, attempt: Attempt, z: np.ndarray, u_prev: np.ndarray, r: np.ndarray) -> float:
-        return attempt.solution.primal_residual  # computed from x on this cycle's buffers by _BufferQP.solve
+        residual = attempt.solution.primal_residual  # computed from x on this cycle's buffers by _BufferQP.solve
+        x = attempt.solution.x
+        if self._suspect and x is not None:  # the library failed an audit: its rows are not the only judge
+            residual = max(residual, self._numpy_rows(x, z, u_prev, r, attempt.soft))
+        return residual
 
 
 class CompiledLinearMPC(OneQPOnBuffers, LinearMPC):
     """The paper's linearized MPC with the QP data generated in C: :class:`~hcci_mpc.control.linear_mpc.LinearMPC` on buffers."""
 
     KIND = "paper"
+
+    def _numpy_rows(self, x: np.ndarray, z: np.ndarray, u_prev: np.ndarray, r: np.ndarray, soft: bool) -> float:
+        return self.qp_at[soft].build(z, u_prev, r, self._d2, self._margin).primal_residual(x)
 
     def _bind(self) -> None:
         super()._bind()

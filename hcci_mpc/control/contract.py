@@ -39,7 +39,8 @@ from typing import Any, TypeVar
 import numpy as np
 
 from hcci_mpc.constants import CYCLE_BUDGET_MS
-from hcci_mpc.control.estimation import OutputDisturbanceObserver
+from hcci_mpc.control.estimation import ACCEPTED as MEASURED
+from hcci_mpc.control.estimation import IMPLAUSIBLE, GateRule, OutputDisturbanceObserver
 from hcci_mpc.exceptions import InputRangeError, ShapeError
 from hcci_mpc.model.elm import ELM
 from hcci_mpc.problem.assembly import NUMPY, hard_violation
@@ -50,7 +51,17 @@ from hcci_mpc.qp import ERROR, INACCURATE, MAX_ITER, QP, SOLVED, Solution, Solve
 ACCEPTED = (SOLVED, MAX_ITER, INACCURATE)
 #: Statuses applied although the solver did not reach its tolerance (counted as inexact).
 INEXACT = (MAX_ITER, INACCURATE)
-COUNTERS = ("cycles", "fallback_soft", "fallback_hold", "bound_clips", "inexact", "rejected", "overruns")
+COUNTERS = (
+    "cycles",
+    "fallback_soft",
+    "fallback_hold",
+    "bound_clips",
+    "inexact",
+    "rejected",
+    "overruns",
+    "measurement_rejected",
+    "audit_failed",
+)
 ROUND_OFF = 1e-9  # relative slack of the verification beyond the solver's stated tolerance
 SOLVE_SHARE = 0.40  # of the cycle budget, for each of the (at most two) solves of a cycle
 
@@ -176,9 +187,14 @@ class Controller:
         self.report_active = report_active
         self.counters: dict[str, int] = {}
         self._warm: dict[bool, WarmStart | None] = {False: None, True: None}  # keyed by "soft"
+        self.gate = GateRule.of(model, config)  # the measurement gate (hcci_mpc.control.estimation)
         self.observer: OutputDisturbanceObserver | None = None
         if config.disturbance == "output":  # offset-free prediction (hcci_mpc.control.estimation)
-            self.observer = OutputDisturbanceObserver(model, config.observer_state_gain, config.observer_disturbance_gain)
+            gains = (config.observer_state_gain, config.observer_disturbance_gain)
+            self.observer = OutputDisturbanceObserver(model, *gains, self.gate)
+        self._x_last = np.zeros(model.n_outputs_)  # without an observer: the state last built at (the gate's fallback)
+        self._x_known = False
+        self.verdict = MEASURED  # this cycle's verdict of the gate
         self._d2: np.ndarray | None = None  # this cycle's output-disturbance estimate (offset-free prediction)
         self._margin: np.ndarray | None = None  # this cycle's back-off of the bounds
         self._setup()
@@ -221,15 +237,36 @@ class Controller:
         """A controller's own shortcut through a usual cycle, with the same policy and info; None: the shared path."""
         return None
 
-    def _estimate(self, z: np.ndarray, u_prev: np.ndarray) -> np.ndarray:
+    def _estimate(self, z: np.ndarray, u_prev: np.ndarray) -> np.ndarray | None:
         """The state the problem is built at: the measurement, or with an observer its filtered state x^
-        (the problem then predicts x + d^ and backs its state bounds off by kappa innovation spreads)."""
-        if self.observer is None:
-            return z
-        x, self._d2 = self.observer.update(z, u_prev)
+        (the problem then predicts x + d^ and backs its state bounds off by kappa innovation spreads). A sample the
+        gate rejects is replaced by the model's prediction; None: no plausible sample yet (the step holds)."""
+        o = self.observer
+        if o is None:
+            return self._gate_only(z, u_prev)
+        self.verdict = o.update(z, u_prev)
+        if o.x is None:
+            return None
+        self._d2 = o.d
         kappa = self.config.backoff_kappa
-        self._margin = kappa * self.observer.innovation_std if kappa > 0 else None
-        return x
+        self._margin = kappa * o.innovation_std if kappa > 0 else None
+        return o.x
+
+    def _gate_only(self, z: np.ndarray, u_prev: np.ndarray) -> np.ndarray | None:
+        """Without an observer: z if plausible, else f(x_last, u(k-1)) from the state last built at."""
+        if self.gate.plausible(z):
+            self.verdict = MEASURED
+            self._remember(z)
+            return z
+        self.verdict = IMPLAUSIBLE
+        if not self._x_known:
+            return None
+        self._remember(self.model.f(self._x_last, u_prev))
+        return self._x_last
+
+    def _remember(self, x: np.ndarray) -> None:
+        np.copyto(self._x_last, x)
+        self._x_known = True
 
     # ------------------------------------------------------------ policy
     def reset(self) -> None:
@@ -237,6 +274,7 @@ class Controller:
         self._reset_sessions()
         if self.observer is not None:
             self.observer.reset()
+        self._x_known = False
         self._warm = {False: None, True: None}
         self.counters = dict.fromkeys(COUNTERS, 0)
 
@@ -251,7 +289,10 @@ class Controller:
         if fast is not None:
             return fast
         z, u_prev, r = self.check(z, u_prev, reference)
-        z = self._estimate(z, u_prev)
+        x_est = self._estimate(z, u_prev)
+        if x_est is None:
+            return self._hold_unmeasured(u_prev, t0)
+        z = x_est
         primary = self._verified(self._guarded_solve(z, u_prev, r, False), z, u_prev, r)
         used, fallback = self._apply_policy(primary, z, u_prev, r)
         m = len(u_prev)
@@ -262,6 +303,13 @@ class Controller:
         clip = float(np.max(np.abs(u - u_raw)))
         t_step_us = (time.perf_counter_ns() - t0) / 1e3  # the step: until the move is decided (not its reporting)
         return u, self._finish(primary, used, fallback, u, u_prev, u_raw, clip, t_step_us)
+
+    def _hold_unmeasured(self, u_prev: np.ndarray, t0: int) -> tuple[np.ndarray, dict[str, Any]]:
+        """No plausible measurement since the loop started: nothing to build a problem at, the input is held."""
+        why = f"no plausible measurement yet (the gate: {self.gate.describe()})"
+        primary = Attempt(Solution(None, ERROR, message=why))
+        t_step_us = (time.perf_counter_ns() - t0) / 1e3
+        return u_prev.copy(), self._finish(primary, None, "hold", u_prev.copy(), u_prev, u_prev, 0.0, t_step_us)
 
     def _finish(
         self,
@@ -333,6 +381,8 @@ class Controller:
             c["rejected"] += 1
         if t_step_us > self.budget_us:
             c["overruns"] += 1
+        if self.verdict != MEASURED:
+            c["measurement_rejected"] += 1
 
     def _info(
         self, primary: Attempt, used: Attempt | None, fallback: str | None, du: np.ndarray, u_raw: np.ndarray, clip: float, t_step_us: float
@@ -360,6 +410,7 @@ class Controller:
             "t_solve_us": primary.timings_us.get("t_solve_us", sol.solve_time * 1e6),
             "t_step_us": t_step_us,
             "overrun": t_step_us > self.budget_us,
+            "measurement": self.verdict,
         }
         if self.report_active:  # outside the timed region
             info["active"] = used.qp.active(x) if used is not None and used.qp is not None and x is not None else {}

@@ -33,6 +33,9 @@ DEFAULT_MODEL_DIR = Path(__file__).resolve().parents[1] / "data" / "default_mode
 MODEL_FILES = ("elm.json", "elm.casadi", "elm_jacobian.casadi", "identification.json")
 
 
+MAX_EXPERIMENT_CYCLES = 1_000_000  # per data set (the paper's training set is 16,000)
+
+
 @dataclass(frozen=True)
 class IdentifySettings:
     """Everything that determines an identification run."""
@@ -56,8 +59,8 @@ class IdentifySettings:
         if self.select not in ("paper", "cv"):
             raise InputRangeError(f"select must be 'paper' or 'cv', got {self.select!r}")
         for k in ("train", "test", "msap"):
-            if k not in self.sizes or int(self.sizes[k]) < 50:
-                raise InputRangeError(f"sizes[{k!r}] must be >= 50 cycles, got {self.sizes.get(k)!r}")
+            if k not in self.sizes or not (50 <= int(self.sizes[k]) <= MAX_EXPERIMENT_CYCLES):
+                raise InputRangeError(f"sizes[{k!r}] must be in [50, {MAX_EXPERIMENT_CYCLES:,}] cycles, got {self.sizes.get(k)!r}")
         if not (2 <= self.horizon <= int(self.sizes["msap"])):
             raise InputRangeError(f"horizon must be in [2, sizes['msap']={self.sizes['msap']}], got {self.horizon}")
         if self.cv_folds < 2:
@@ -306,3 +309,18 @@ def install_default_model(src_dir: Path | str, dest_dir: Path | str = DEFAULT_MO
 def load_default_model(model_dir: Path | str | None = None) -> ELM:
     """The identified ELM shipped with the package (or the one in ``model_dir``)."""
     return ELM.load(Path(model_dir or DEFAULT_MODEL_DIR) / "elm.json")
+
+
+def model_difference(dir_a: Path | str, dir_b: Path | str) -> float:
+    """The largest difference between two model folders' ELMs (weights and scaling), relative to each array's
+    largest magnitude: 0.0 for the same numbers. Used where regenerated files cannot be the same bytes (a CPU
+    whose float64 exp/log round differently from the machine that wrote them)."""
+    a, b = (json.loads((Path(d) / "elm.json").read_text()) for d in (dir_a, dir_b))
+    worst = 0.0
+    for group in ("weights", "scaling"):
+        for k in b[group]:
+            x, y = np.asarray(a[group][k], float), np.asarray(b[group][k], float)
+            if x.shape != y.shape:
+                return float("inf")
+            worst = max(worst, float(np.max(np.abs(x - y)) / max(float(np.max(np.abs(y))), 1e-300)))
+    return worst

@@ -114,6 +114,35 @@ class NumpyOps:
         a[rows, :n_cols] = block
         return a
 
+    # the measurement gate's operations (:func:`hcci_mpc.control.estimation.gated_update`)
+    @staticmethod
+    def within(a: Any, lo: np.ndarray, hi: np.ndarray) -> Any:
+        return (a >= lo) & (a <= hi)
+
+    @staticmethod
+    def le(a: Any, b: Any) -> Any:
+        return a <= b
+
+    @staticmethod
+    def all_true(a: Any) -> Any:
+        return bool(np.all(a))
+
+    @staticmethod
+    def fmax(a: Any, b: Any) -> Any:
+        return np.maximum(a, b)
+
+    @staticmethod
+    def logic_and(a: Any, b: Any) -> Any:
+        return bool(a) and bool(b)
+
+    @staticmethod
+    def logic_or(a: Any, b: Any) -> Any:
+        return bool(a) or bool(b)
+
+    @staticmethod
+    def where(cond: Any, a: Any, b: Any) -> Any:
+        return a if cond else b
+
 
 class CasadiOps:
     """The same operations building CasADi SX expressions (constants become DM)."""
@@ -213,6 +242,50 @@ class CasadiOps:
     def set_block(a: Any, rows: slice, n_cols: int, block: Any) -> Any:
         a[list(range(rows.start, rows.stop)), list(range(n_cols))] = block
         return a
+
+    # the measurement gate's operations (:func:`hcci_mpc.control.estimation.gated_update`)
+    @staticmethod
+    def within(a: Any, lo: np.ndarray, hi: np.ndarray) -> Any:
+        import casadi as ca
+
+        return [ca.logic_and(a[i] >= float(lo[i]), a[i] <= float(hi[i])) for i in range(a.shape[0])]
+
+    @staticmethod
+    def le(a: Any, b: Any) -> Any:
+        return [a[i] <= b[i] for i in range(a.shape[0])]
+
+    @staticmethod
+    def all_true(conds: Any) -> Any:
+        import casadi as ca
+
+        out = conds[0]
+        for c in conds[1:]:
+            out = ca.logic_and(out, c)
+        return out
+
+    @staticmethod
+    def fmax(a: Any, b: Any) -> Any:
+        import casadi as ca
+
+        return ca.fmax(a, ca.DM(b))
+
+    @staticmethod
+    def logic_and(a: Any, b: Any) -> Any:
+        import casadi as ca
+
+        return ca.logic_and(a, b)
+
+    @staticmethod
+    def logic_or(a: Any, b: Any) -> Any:
+        import casadi as ca
+
+        return ca.logic_or(a, b)
+
+    @staticmethod
+    def where(cond: Any, a: Any, b: Any) -> Any:
+        import casadi as ca
+
+        return ca.if_else(cond, a, b)
 
 
 NUMPY, CASADI = NumpyOps(), CasadiOps()

@@ -54,6 +54,11 @@ class MPCConfig:
     observer_state_gain: float = 0.5  # share of the innovation taken into the state estimate, (0, 1]
     observer_disturbance_gain: float = 0.1  # share taken into the output-disturbance estimate, (0, 1]
     backoff_kappa: float = 1.0  # with "output": state bounds tightened by kappa innovation spreads
+    # the measurement gate (hcci_mpc.control.estimation; inf turns a test off):
+    gate_margin: float = 0.5  # plausible z: the identification envelope widened by this share of its span per side
+    gate_sigmas: float = 6.0  # with "output": |innovation| at most this many spreads
+    gate_floor: float = 0.01  # floor of the spread in the innovation test, as a share of each output's span
+    gate_max_in_row: int = 2  # innovation rejections in a row before a plausible sample is taken in anyway
 
     def __post_init__(self) -> None:
         self._validate()
@@ -129,6 +134,21 @@ class MPCConfig:
                 bad(name, "must be a gain in (0, 1]")
         if not (math.isfinite(self.backoff_kappa) and self.backoff_kappa >= 0):
             bad("backoff_kappa", "must be finite and >= 0")
+        self._validate_gate()
+
+    def _validate_gate(self) -> None:
+        bad = self._bad
+        for name in ("gate_margin", "gate_sigmas", "gate_floor"):
+            v = getattr(self, name)
+            if not isinstance(v, (int, float)) or isinstance(v, bool) or math.isnan(v) or v < 0:
+                bad(name, "must be a number >= 0 (inf turns the test off)")
+        if self.gate_sigmas == 0:
+            bad("gate_sigmas", "must be > 0 (inf turns the innovation test off)")
+        if not math.isfinite(self.gate_floor):
+            bad("gate_floor", "must be finite")
+        v = self.gate_max_in_row
+        if not isinstance(v, int) or isinstance(v, bool) or not (0 <= v <= 1000):
+            bad("gate_max_in_row", "must be an integer in [0, 1000]")
 
     # ----------------------------------------------------------- constructors
     def replace(self, **changes: Any) -> MPCConfig:
@@ -136,7 +156,10 @@ class MPCConfig:
         unknown = set(changes) - {f.name for f in fields(self)}
         if unknown:
             raise InputRangeError(f"unknown MPCConfig field(s): {sorted(unknown)}; known: {[f.name for f in fields(self)]}")
-        return replace(self, **{k: _as_field(v) for k, v in changes.items()})
+        values = {k: _as_field(k, v, getattr(self, k)) for k, v in changes.items()}
+        for k, v in values.items():
+            _check_type(k, v, getattr(self, k))
+        return replace(self, **values)
 
     def pair(self, make: Callable[[MPCConfig], T]) -> dict[bool, T]:
         """The (primary, soft-constrained) problem pair ``{False: make(self), True: make(soft)}``: the one object
@@ -171,19 +194,59 @@ class MPCConfig:
         return [OUTPUT_NAMES[i] for i in self.constrained_states]
 
 
-def _as_field(v):
-    """Lists (from TOML or JSON) become tuples; strings such as 'inf' become floats."""
-    if isinstance(v, list):
-        return tuple(_as_number(x) for x in v)
+def _kind(v: Any) -> str:
+    if isinstance(v, bool):
+        return "a boolean"
+    if isinstance(v, int):
+        return "an integer"
+    if isinstance(v, float):
+        return "a number"
+    if isinstance(v, str):
+        return "a string"
+    if isinstance(v, tuple):
+        return "a list"
+    return type(v).__name__
+
+
+def _check_type(name: str, value: Any, default: Any) -> None:
+    """A changed field has its default's type: a string, an integer, a number (an integer is one too), or a list of
+    integers / numbers; anything else names the field, the type wanted and the one given."""
+    if isinstance(default, tuple):
+        want_int = name in INDEX_FIELDS
+        ok = isinstance(value, tuple) and all(
+            not isinstance(x, bool) and (isinstance(x, int) if want_int else isinstance(x, (int, float))) for x in value
+        )
+        wanted = "a list of integers (indices)" if want_int else "a list of numbers"
+    elif isinstance(default, (bool, str)):
+        ok, wanted = type(value) is type(default), _kind(default)
+    elif isinstance(default, int):
+        ok, wanted = isinstance(value, int) and not isinstance(value, bool), "an integer"
+    else:
+        ok, wanted = isinstance(value, (int, float)) and not isinstance(value, bool), "a number"
+    if not ok:
+        raise InputRangeError(f"MPCConfig.{name}: must be {wanted}, got {_kind(value)} ({value!r})")
+
+
+#: Tuple fields that hold indices (integers), not numbers.
+INDEX_FIELDS = ("tracked", "constrained_states")
+
+
+def _as_field(name: str, v: Any, default: Any) -> Any:
+    """Lists (from TOML or JSON) become tuples of numbers; 'inf' / '-inf' (how :meth:`MPCConfig.to_dict` writes
+    infinities) become floats where a number is expected. Other values are left for the type check."""
+    if isinstance(default, tuple) and isinstance(v, list):
+        return tuple(_as_number(name, x) for x in v)
+    if isinstance(default, float) and isinstance(v, str) and v.strip().lower() in ("inf", "+inf", "-inf"):
+        return float(v)
     return v
 
 
-def _as_number(x):
+def _as_number(name: str, x: Any) -> Any:
     if isinstance(x, str):
         try:
             return float(x)
         except ValueError:
-            raise InputRangeError(f"MPCConfig: {x!r} is not a number") from None
+            raise InputRangeError(f"MPCConfig.{name}: {x!r} is not a number") from None
     return x
 
 

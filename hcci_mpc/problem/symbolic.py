@@ -23,6 +23,7 @@ output-disturbance model, ``d2`` and ``margin`` are ignored (pass zeros).
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 from hcci_mpc.problem.assembly import (
@@ -233,7 +234,12 @@ class SymbolicQP:
         ca, c = _ca(), self.config
         s = {"z": z, "u_prev": u_prev, "R": R}
         bounds = HardBounds.of(c)
+        from hcci_mpc.control.estimation import GateRule
+
+        rule = GateRule.of(self.model, c)  # z finite and plausible (the measurement gate's range)
         conds = [ca.fabs(s["z"][i]) < 1e300 for i in range(self.n)]
+        conds += [s["z"][i] >= float(rule.lo[i]) for i in range(self.n) if math.isfinite(rule.lo[i])]
+        conds += [s["z"][i] <= float(rule.hi[i]) for i in range(self.n) if math.isfinite(rule.hi[i])]
         conds += [s["u_prev"][i] >= bounds.u_lo[i] for i in range(self.m)]
         conds += [s["u_prev"][i] <= bounds.u_hi[i] for i in range(self.m)]
         for j in range(c.n_y):
@@ -246,18 +252,22 @@ class SymbolicQP:
         return ok
 
     def observer(self) -> Any:
-        """One update of the output-disturbance observer after its first measurement (the arithmetic of
-        :func:`hcci_mpc.control.estimation.innovation_update`, on SX) and the back-off margin kappa * innovation spread."""
-        from hcci_mpc.control.estimation import innovation_update
+        """One update of the output-disturbance observer behind the measurement gate after its first measurement
+        (the arithmetic of :func:`hcci_mpc.control.estimation.gated_update`, on SX) and the back-off margin kappa *
+        innovation spread; ``forced`` = 1 when the innovation rejections in a row reached the rule's limit."""
+        from hcci_mpc.control.estimation import GateRule, gated_update
 
         ca, c = _ca(), self.config
         z, u_prev = ca.SX.sym("z", self.n), ca.SX.sym("u_prev", self.m)
         x_prev, d_prev, var_prev = ca.SX.sym("x_prev", self.n), ca.SX.sym("d_prev", self.n), ca.SX.sym("var_prev", self.n)
-        x, d, var = innovation_update(self.f(x_prev, u_prev), z, d_prev, var_prev, c.observer_state_gain, c.observer_disturbance_gain)
+        forced = ca.SX.sym("forced")
+        gains = (c.observer_state_gain, c.observer_disturbance_gain)
+        rule = GateRule.of(self.model, c)
+        x, d, var, plausible, accepted = gated_update(CASADI, rule, self.f(x_prev, u_prev), z, d_prev, var_prev, gains, forced > 0.5)
         return self._dense(
             "observer",
-            [z, u_prev, x_prev, d_prev, var_prev],
-            [x, d, var, c.backoff_kappa * ca.sqrt(var)],
-            ["z", "u_prev", "x_prev", "d_prev", "var_prev"],
-            ["x", "d", "var", "margin"],
+            [z, u_prev, x_prev, d_prev, var_prev, forced],
+            [x, d, var, c.backoff_kappa * ca.sqrt(var), plausible, accepted],
+            ["z", "u_prev", "x_prev", "d_prev", "var_prev", "forced"],
+            ["x", "d", "var", "margin", "plausible", "accepted"],
         )
