@@ -191,13 +191,15 @@ def clean_stale_temporaries(folder: Path) -> int:
     return removed
 
 
-def build_library(name: str, functions: list[Any], extra_c: str = "") -> Library:
-    """Generate, compile (or load a trusted cached copy) and open the library of ``functions``."""
+def build_library(name: str, functions: list[Any], extra_c: str = "", extra_args: tuple[str, ...] = ()) -> Library:
+    """Generate, compile (or load a trusted cached copy) and open the library of ``functions``. ``extra_args``: more
+    compiler arguments (include folders, defines, further source files); ``extra_c`` must name them, so that the
+    source key covers them."""
     source, lib_path = generate(name, functions, extra_c)
     clean_stale_temporaries(lib_path.parent)
     t0, cached = time.perf_counter(), lib_path.exists() and trusted(lib_path, source)
     if not cached:
-        _compile(compiler()[0], source, lib_path)
+        _compile(compiler()[0], source, lib_path, extra_args)
     handle = open_library(lib_path, functions)
     return Library(lib_path, {f.name(): f for f in functions}, 0.0 if cached else time.perf_counter() - t0, cached, handle)
 
@@ -235,7 +237,7 @@ def _run_compiler(cmd: list[str], what: str) -> tuple[int, str]:
     return proc.returncode, err
 
 
-def _compile(cc: str, source: str, lib_path: Path) -> None:
+def _compile(cc: str, source: str, lib_path: Path, extra_args: tuple[str, ...] = ()) -> None:
     """Compile into a temporary file in the cache folder, then rename (atomic: no half-written library), and record
     what it was built from and its bytes' hash beside it (what :func:`trusted` checks before any later load)."""
     lib_path.parent.mkdir(parents=True, exist_ok=True)
@@ -248,7 +250,7 @@ def _compile(cc: str, source: str, lib_path: Path) -> None:
     (_, tmp_src), (_, tmp), (_, tmp_meta) = tmps
     try:
         Path(tmp_src).write_text(source)
-        returncode, stderr = _run_compiler([cc, *FLAGS, tmp_src, "-o", tmp, "-lm"], src.name)
+        returncode, stderr = _run_compiler([cc, *FLAGS, tmp_src, *extra_args, "-o", tmp, "-lm"], src.name)
         if returncode != 0:
             raise CompilerUnavailable(f"compiling {src.name} failed: {stderr.strip()[:500]}")
         meta = {"source_sha256": _source_key(source, cc, compiler()[1]), "so_sha256": _file_sha256(Path(tmp))}

@@ -1,0 +1,343 @@
+/* hcci_step.c: the linear MPC of the HCCI engine as one C99 function (the controller contract of
+ * hcci_mpc.control.contract, written once here for firmware and for the bench's one-call step).
+ *
+ *   hcci_init(ws)                         once: zero the workspace (counters, warm starts, estimator);
+ *   hcci_step(ws, z, u_prev, R, u, info)  once per engine cycle: u(k) from z(k), u(k-1), r(k+1..k+Ny).
+ *
+ * Inside one step: the input check; the measurement gate and the output-disturbance observer (generated
+ * `observer`, or the gate's model prediction `elm_f` without it); the condensed QP of the cycle (generated
+ * `paper_qp_hard` / `paper_qp_soft`); DAQP on it, warm-started from the previous cycle's shifted multipliers;
+ * the verification of the candidate against the QP's rows and the hard increment and input bounds (generated
+ * `verify_*`); the soft re-solve of a failed hard cycle; the hold; the clipped move. Nothing is allocated by the
+ * step (DAQP's setup draws from an arena inside the workspace, reset every solve), no file I/O, no printf; one
+ * workspace per controller (the arena pointer is process-wide while a solve runs: one step at a time).
+ *
+ * Sizes and constants come from hcci_step_config.h, written for one model and configuration by
+ * hcci_mpc.embedded.build. Units: bar, deg, mg/cycle, bar/deg (as in the Python package).
+ */
+#include <math.h>
+#include <stddef.h>
+#include <string.h>
+
+#include "hcci_step_config.h"
+#include "api.h"
+
+/* ------------------------------------------------------------------ the arena DAQP allocates from */
+static unsigned char* hcci_arena_base;
+static size_t hcci_arena_size, hcci_arena_used, hcci_arena_peak;
+static int hcci_arena_failed;
+
+void* hcci_daqp_malloc(size_t n) {
+  size_t at = (hcci_arena_used + 15u) & ~(size_t)15u;
+  if (hcci_arena_base == NULL || at + n > hcci_arena_size) {
+    hcci_arena_failed = 1;
+    return NULL;
+  }
+  hcci_arena_used = at + n;
+  if (hcci_arena_used > hcci_arena_peak) hcci_arena_peak = hcci_arena_used;
+  return hcci_arena_base + at;
+}
+void* hcci_daqp_calloc(size_t count, size_t n) {
+  void* p = hcci_daqp_malloc(count * n);
+  if (p != NULL) memset(p, 0, count * n);
+  return p;
+}
+void hcci_daqp_free(void* p) { (void)p; } /* the arena is reset as a whole after each solve */
+void* hcci_daqp_realloc(void* p, size_t n) {
+  (void)p;
+  (void)n;
+  hcci_arena_failed = 1;
+  return NULL;
+}
+
+/* ------------------------------------------------------------------ generated functions (CasADi) */
+typedef long long int casadi_int;
+typedef double casadi_real;
+#define HCCI_GEN(f) int f(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem)
+HCCI_GEN(paper_qp_hard);
+HCCI_GEN(paper_qp_soft);
+HCCI_GEN(verify_hard);
+HCCI_GEN(verify_soft);
+HCCI_GEN(elm_f);
+#if HCCI_OFFSET
+HCCI_GEN(observer);
+#endif
+
+/* ------------------------------------------------------------------ statuses (as the Python contract) */
+enum { HCCI_SOLVED = 0, HCCI_MAX_ITER = 1, HCCI_INFEASIBLE = 2, HCCI_ERROR = 3, HCCI_BAD_INPUT = 4 };
+enum { HCCI_APPLIED = 0, HCCI_FALLBACK_SOFT = 1, HCCI_FALLBACK_HOLD = 2 };
+enum { HCCI_MEASURED = 0, HCCI_IMPLAUSIBLE = 1, HCCI_INNOVATION = 2 };
+
+typedef struct {
+  double P[HCCI_NV * HCCI_NV], Gt[HCCI_NV * HCCI_NC], q[HCCI_NV], h[HCCI_NC], cst;
+  double x[HCCI_NV], y[HCCI_NC], lower[HCCI_NC];
+  int sense[HCCI_NC];
+  double warm[HCCI_NC];
+  int has_warm;
+} hcci_qp;
+
+typedef struct {
+  unsigned long checksum; /* HCCI_CHECKSUM: a workspace of another configuration is refused */
+  hcci_qp qp[2];          /* [0] hard (or the soft problem in soft mode), [1] soft */
+  double x_hat[HCCI_NZ], d_hat[HCCI_NZ], var[HCCI_NZ], margin[HCCI_NZ], x_last[HCCI_NZ];
+  int started, in_row, n_taken;
+  long counters[HCCI_N_COUNTERS];
+  double w[HCCI_SZ_W];
+  casadi_int iw[HCCI_SZ_IW];
+  unsigned char arena[HCCI_ARENA_BYTES];
+  size_t arena_peak;
+} hcci_workspace;
+
+typedef struct {
+  int status, fallback, verified, measurement, iterations;
+  double violation, objective, primal_residual, duality_gap, clip;
+  double du[HCCI_NU * HCCI_N_U]; /* the applied solution's moves over the control horizon (0 on a hold) */
+} hcci_info;
+
+size_t hcci_workspace_size(void) { return sizeof(hcci_workspace); }
+size_t hcci_info_size(void) { return sizeof(hcci_info); }
+unsigned long hcci_checksum(void) { return HCCI_CHECKSUM; }
+
+static const double U_MIN[HCCI_NU] = HCCI_U_MIN, U_MAX[HCCI_NU] = HCCI_U_MAX;
+static const double U_LO[HCCI_NU] = HCCI_U_LO, U_HI[HCCI_NU] = HCCI_U_HI;
+static const double Y_MIN[HCCI_P] = HCCI_Y_MIN, Y_MAX[HCCI_P] = HCCI_Y_MAX;
+static const double Z_LO[HCCI_NZ] = HCCI_Z_LO, Z_HI[HCCI_NZ] = HCCI_Z_HI;
+static const int DUAL_SHIFT[2][HCCI_NC] = {HCCI_DUAL_SHIFT_0, HCCI_DUAL_SHIFT_1};
+static const int N_ROWS[2] = {HCCI_NC_0, HCCI_NC_1}, N_VARS[2] = {HCCI_NV_0, HCCI_NV_1};
+
+void hcci_init(hcci_workspace* ws) {
+  memset(ws, 0, sizeof *ws);
+  ws->checksum = HCCI_CHECKSUM;
+}
+
+long hcci_counter(const hcci_workspace* ws, int i) { return (i >= 0 && i < HCCI_N_COUNTERS) ? ws->counters[i] : -1; }
+size_t hcci_arena_peak_bytes(const hcci_workspace* ws) { return ws->arena_peak; }
+
+/* ------------------------------------------------------------------ the cycle */
+static int inputs_ok(const double* z, const double* u_prev, const double* R) {
+  int i;
+  for (i = 0; i < HCCI_NZ; ++i)
+    if (!(fabs(z[i]) < 1e300)) return 0;
+  for (i = 0; i < HCCI_NU; ++i)
+    if (!(u_prev[i] >= U_LO[i] && u_prev[i] <= U_HI[i])) return 0;
+  for (i = 0; i < HCCI_N_Y * HCCI_P; ++i)
+    if (!(R[i] >= Y_MIN[i % HCCI_P] && R[i] <= Y_MAX[i % HCCI_P])) return 0;
+  return 1;
+}
+
+static int plausible(const double* z) {
+  int i;
+  for (i = 0; i < HCCI_NZ; ++i)
+    if (!(z[i] >= Z_LO[i] && z[i] <= Z_HI[i])) return 0;
+  return 1;
+}
+
+static void model_step(hcci_workspace* ws, const double* x, const double* u, double* out) {
+  const casadi_real* arg[2] = {x, u};
+  casadi_real* res[1] = {out};
+  elm_f(arg, res, ws->iw, ws->w, 0);
+}
+
+/* The state the QP is built at (the gate and the observer); returns 0 when there is none yet (hold). */
+static int estimate(hcci_workspace* ws, const double* z, const double* u_prev, int* verdict) {
+  double x_new[HCCI_NZ], d_new[HCCI_NZ], v_new[HCCI_NZ], m_new[HCCI_NZ], pl = 0, acc = 0;
+  int ok = plausible(z);
+  *verdict = ok ? HCCI_MEASURED : HCCI_IMPLAUSIBLE;
+#if HCCI_OFFSET
+  if (!ws->started) {
+    if (!ok) return 0;
+    memcpy(ws->x_hat, z, sizeof ws->x_hat);
+    ws->started = 1;
+    ws->n_taken = 1;
+    return 1;
+  }
+  {
+    double forced = (ws->n_taken < HCCI_WARMUP || ws->in_row >= HCCI_MAX_IN_ROW) ? 1.0 : 0.0;
+    const casadi_real* arg[6] = {z, u_prev, ws->x_hat, ws->d_hat, ws->var, &forced};
+    casadi_real* res[6] = {x_new, d_new, v_new, m_new, &pl, &acc};
+    observer(arg, res, ws->iw, ws->w, 0);
+  }
+  memcpy(ws->x_hat, x_new, sizeof x_new);
+  memcpy(ws->d_hat, d_new, sizeof d_new);
+  memcpy(ws->var, v_new, sizeof v_new);
+  memcpy(ws->margin, m_new, sizeof m_new);
+  if (acc == 1.0) {
+    ws->in_row = 0;
+    ws->n_taken += 1;
+    *verdict = HCCI_MEASURED;
+  } else if (pl == 1.0) {
+    ws->in_row += 1;
+    *verdict = HCCI_INNOVATION;
+  } else {
+    *verdict = HCCI_IMPLAUSIBLE;
+  }
+  return 1;
+#else
+  (void)x_new, (void)d_new, (void)v_new, (void)m_new, (void)pl, (void)acc;
+  if (ok) {
+    memcpy(ws->x_last, z, sizeof ws->x_last);
+    ws->started = 1;
+    return 1;
+  }
+  if (!ws->started) return 0;
+  model_step(ws, ws->x_last, u_prev, x_new);
+  memcpy(ws->x_last, x_new, sizeof x_new);
+  return 1;
+#endif
+}
+
+static const double* build_state(const hcci_workspace* ws) {
+#if HCCI_OFFSET
+  return ws->x_hat;
+#else
+  return ws->x_last;
+#endif
+}
+
+static void build_qp(hcci_workspace* ws, int soft, const double* x, const double* u_prev, const double* R) {
+  static const double zeros[HCCI_NZ] = {0};
+  hcci_qp* qp = &ws->qp[soft];
+  double ok = 0;
+#if HCCI_OFFSET
+  const double* d2 = ws->d_hat;
+  const double* margin = HCCI_BACKOFF ? ws->margin : zeros;
+#else
+  const double* d2 = zeros;
+  const double* margin = zeros;
+#endif
+  const casadi_real* arg[5] = {x, u_prev, R, d2, margin};
+  casadi_real* res[6] = {qp->P, qp->Gt, qp->q, qp->h, &qp->cst, &ok};
+  if (soft)
+    paper_qp_soft(arg, res, ws->iw, ws->w, 0);
+  else
+    paper_qp_hard(arg, res, ws->iw, ws->w, 0);
+}
+
+/* DAQP on the QP (G row-major = Gt column-major), warm-started from the shifted multipliers. */
+static int solve_qp(hcci_workspace* ws, int soft, int* iterations) {
+  hcci_qp* qp = &ws->qp[soft];
+  int n = N_VARS[soft], m = N_ROWS[soft], i, status;
+  DAQPProblem prob;
+  DAQPSettings settings;
+  DAQPResult res;
+  for (i = 0; i < m; ++i) {
+    qp->lower[i] = -1e30;
+    qp->sense[i] = (qp->has_warm && qp->warm[i] > 0.0) ? 1 : 0;
+  }
+  prob.n = n, prob.m = m, prob.ms = 0, prob.H = qp->P, prob.f = qp->q, prob.A = qp->Gt, prob.bupper = qp->h;
+  prob.blower = qp->lower, prob.sense = qp->sense, prob.break_points = NULL, prob.nh = 0, prob.problem_type = 0;
+  daqp_default_settings(&settings);
+  settings.primal_tol = HCCI_PRIMAL_TOL;
+  memset(&res, 0, sizeof res);
+  res.x = qp->x, res.lam = qp->y;
+  hcci_arena_base = ws->arena, hcci_arena_size = sizeof ws->arena, hcci_arena_used = 0, hcci_arena_failed = 0;
+  hcci_arena_peak = ws->arena_peak;
+  daqp_quadprog(&res, &prob, &settings);
+  ws->arena_peak = hcci_arena_peak;
+  hcci_arena_base = NULL;
+  *iterations = res.iter;
+  if (hcci_arena_failed) return HCCI_ERROR;
+  status = (res.exitflag == 1 || res.exitflag == 2) ? HCCI_SOLVED
+           : (res.exitflag == -1)                    ? HCCI_INFEASIBLE
+           : (res.exitflag == -4 || res.exitflag == -7) ? HCCI_MAX_ITER
+                                                    : HCCI_ERROR;
+  if (status == HCCI_SOLVED)
+    for (i = 0; i < m; ++i) qp->y[i] = qp->y[i] > 0.0 ? qp->y[i] : 0.0;
+  return status;
+}
+
+typedef struct {
+  double residual, hard, objective, gap, u[HCCI_NU], clip;
+  int verified;
+} hcci_check;
+
+static void verify(hcci_workspace* ws, int soft, const double* u_prev, hcci_check* c) {
+  hcci_qp* qp = &ws->qp[soft];
+  const casadi_real* arg[8] = {qp->x, qp->y, qp->P, qp->Gt, qp->q, qp->h, &qp->cst, u_prev};
+  casadi_real* res[6] = {&c->residual, &c->hard, &c->objective, &c->gap, c->u, &c->clip};
+  int i, finite = 1;
+  if (soft)
+    verify_soft(arg, res, ws->iw, ws->w, 0);
+  else
+    verify_hard(arg, res, ws->iw, ws->w, 0);
+  for (i = 0; i < N_VARS[soft]; ++i) finite &= fabs(qp->x[i]) < 1e300;
+  c->verified = finite && (c->residual > c->hard ? c->residual : c->hard) <= HCCI_PRIMAL_TOL + HCCI_SLACK;
+}
+
+static void shift_warm(hcci_qp* qp, int soft) {
+  int i;
+  for (i = 0; i < N_ROWS[soft]; ++i) qp->warm[i] = qp->y[DUAL_SHIFT[soft][i]];
+  qp->has_warm = 1;
+}
+
+static int attempt(hcci_workspace* ws, int soft, const double* x, const double* u_prev, const double* R, hcci_check* c,
+                   int* iterations) {
+  int status;
+  build_qp(ws, soft, x, u_prev, R);
+  status = solve_qp(ws, soft, iterations);
+  memset(c, 0, sizeof *c);
+  c->residual = NAN;
+  if (status == HCCI_SOLVED) verify(ws, soft, u_prev, c);
+  return status;
+}
+
+static void hold(hcci_workspace* ws, const double* u_prev, double* u, hcci_info* info) {
+  memcpy(u, u_prev, HCCI_NU * sizeof(double));
+  info->fallback = HCCI_FALLBACK_HOLD;
+  ws->qp[0].has_warm = ws->qp[1].has_warm = 0;
+  ws->counters[HCCI_C_FALLBACK_HOLD] += 1;
+}
+
+static void applied(hcci_workspace* ws, int soft, const hcci_check* c, double* u, hcci_info* info) {
+  memcpy(u, c->u, HCCI_NU * sizeof(double));
+  memcpy(info->du, ws->qp[soft].x, sizeof info->du);
+  info->clip = c->clip;
+  if (c->clip > 0) ws->counters[HCCI_C_BOUND_CLIPS] += 1;
+  shift_warm(&ws->qp[soft], soft);
+}
+
+int hcci_step(hcci_workspace* ws, const double* z, const double* u_prev, const double* R, double* u, hcci_info* info) {
+  hcci_check primary, fallback;
+  const double* x;
+  int status, soft_status, iters = 0, soft_iters = 0, verdict = HCCI_MEASURED;
+  memset(info, 0, sizeof *info);
+  if (ws == NULL || ws->checksum != HCCI_CHECKSUM) return -1; /* not a workspace of this configuration */
+  if (!inputs_ok(z, u_prev, R)) { /* as the Python contract's refusal: nothing counted, nothing changed */
+    int i, finite = 1;
+    for (i = 0; i < HCCI_NU; ++i) finite &= u_prev[i] >= U_MIN[i] && u_prev[i] <= U_MAX[i];
+    memcpy(u, finite ? u_prev : U_MIN, HCCI_NU * sizeof(double)); /* the previous move, if it is one */
+    info->status = HCCI_BAD_INPUT, info->fallback = HCCI_FALLBACK_HOLD;
+    return info->status;
+  }
+  ws->counters[HCCI_C_CYCLES] += 1;
+  if (!estimate(ws, z, u_prev, &verdict)) {
+    info->measurement = verdict, info->status = HCCI_ERROR;
+    ws->counters[HCCI_C_MEASUREMENT_REJECTED] += 1;
+    hold(ws, u_prev, u, info);
+    return info->status;
+  }
+  info->measurement = verdict;
+  if (verdict != HCCI_MEASURED) ws->counters[HCCI_C_MEASUREMENT_REJECTED] += 1;
+  x = build_state(ws);
+  status = attempt(ws, 0, x, u_prev, R, &primary, &iters); /* the configuration's own problem (soft in soft mode) */
+  info->status = status, info->iterations = iters, info->verified = primary.verified;
+  info->violation = primary.verified || status == HCCI_SOLVED ? (primary.residual > primary.hard ? primary.residual : primary.hard) : NAN;
+  info->objective = primary.objective, info->primal_residual = primary.residual, info->duality_gap = primary.gap;
+  if (status == HCCI_SOLVED && !primary.verified) ws->counters[HCCI_C_REJECTED] += 1;
+  if (primary.verified) {
+    applied(ws, 0, &primary, u, info);
+    return status;
+  }
+  ws->qp[0].has_warm = 0;
+  if (!HCCI_SOFT_MODE) {
+    soft_status = attempt(ws, 1, x, u_prev, R, &fallback, &soft_iters);
+    if (soft_status == HCCI_SOLVED && fallback.verified) {
+      applied(ws, 1, &fallback, u, info);
+      info->fallback = HCCI_FALLBACK_SOFT;
+      ws->counters[HCCI_C_FALLBACK_SOFT] += 1;
+      return status;
+    }
+  }
+  hold(ws, u_prev, u, info);
+  return status;
+}

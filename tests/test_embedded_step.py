@@ -1,0 +1,104 @@
+"""The one-call C step (issue 16, item 1): the whole controller policy in one C function, the twin of the compiled
+linear MPC with DAQP; nothing allocated, nothing from libc beyond libm and the memory builtins."""
+
+import ctypes
+import shutil
+import subprocess
+
+import numpy as np
+import pytest
+
+from hcci_mpc.bench.glitch import GlitchedPlant
+from hcci_mpc.bench.methods import get_method
+from hcci_mpc.constants import IMEP, U_NOMINAL
+from hcci_mpc.embedded.controller import EmbeddedLinearMPC
+from hcci_mpc.exceptions import InputRangeError
+from hcci_mpc.problem.cases import get_case
+from hcci_mpc.sim.closed_loop import run_closed_loop
+from hcci_mpc.sim.plants import make_plant
+
+pytestmark = pytest.mark.needs_compiler
+
+CONFIGS = {
+    "paper": (2, {"disturbance": "none", "backoff_kappa": 0.0}),
+    "offset-free": (2, {}),
+    "soft mode": (1, {"mode": "soft"}),
+    "infeasible hard rows": (2, {"x_max": (0.3,)}),  # the soft re-solve on every cycle
+    "sinusoids": (3, {}),
+}
+
+
+def _pair(model, case, changes, plant=None, n=120):
+    cfg = get_case(case).config(**changes)
+    ref = get_case(case).reference(n, 0)
+    twin = run_closed_loop(plant() if plant else make_plant("elm", model, cfg, 0), get_method("compiled-daqp").controller(model, cfg), ref)
+    one = run_closed_loop(plant() if plant else make_plant("elm", model, cfg, 0), EmbeddedLinearMPC(model, cfg), ref)
+    return twin, one
+
+
+@pytest.mark.parametrize("name", list(CONFIGS))
+def test_the_c_step_is_the_twin_of_the_compiled_linear_mpc(model, name):
+    twin, one = _pair(model, *CONFIGS[name])
+    np.testing.assert_allclose(one.u, twin.u, rtol=0, atol=1e-10)
+    for key in ("status", "fallback", "measurement", "verified"):
+        assert [i[key] for i in one.infos] == [i[key] for i in twin.infos], key
+    # a move exactly at its bound is clipped by round-off in one build of DAQP and not in the other: the clip
+    # counter may differ there, by clips of round-off size only
+    differ = [k for k, (a, b) in enumerate(zip(one.infos, twin.infos)) if (a["bound_clip"] > 0) != (b["bound_clip"] > 0)]
+    assert all(max(one.infos[k]["bound_clip"], twin.infos[k]["bound_clip"]) < 1e-9 for k in differ)
+    assert {k: v for k, v in one.counters.items() if k != "bound_clips"} == {k: v for k, v in twin.counters.items() if k != "bound_clips"}
+    if name == "infeasible hard rows":
+        assert one.counters["fallback_soft"] + one.counters["fallback_hold"] == one.counters["cycles"]
+
+
+def test_a_glitched_sample_is_gated_inside_the_c_step(model):
+    cfg = get_case(2).config()
+
+    def plant():
+        return GlitchedPlant(make_plant("elm", model, cfg, 0), 60, value=1e6)
+
+    twin, one = _pair(model, 2, {}, plant=plant)
+    assert one.infos[60]["measurement"] == "implausible" and one.counters["measurement_rejected"] == 1
+    np.testing.assert_allclose(one.u, twin.u, rtol=0, atol=1e-10)
+
+
+def test_a_bad_input_is_refused_and_changes_nothing(model):
+    cfg = get_case(2).config()
+    c = EmbeddedLinearMPC(model, cfg)
+    z = model.f(np.asarray((model.z_min_ + model.z_max_) / 2), U_NOMINAL)
+    r = np.tile([2.9, -7.0], (cfg.n_y, 1))
+    c.step(z, U_NOMINAL, r)
+    before = c.counters
+    bad = z.copy()
+    bad[IMEP] = np.nan
+    with pytest.raises(InputRangeError, match="z"):
+        c.step(bad, U_NOMINAL, r)
+    with pytest.raises(InputRangeError, match="u_prev"):
+        c.step(z, U_NOMINAL + 100.0, r)
+    assert c.counters == before
+    other = EmbeddedLinearMPC(model, cfg)
+    other.step(z, U_NOMINAL, r)
+    u1, _ = c.step(z, U_NOMINAL, r)
+    u2, _ = other.step(z, U_NOMINAL, r)
+    np.testing.assert_array_equal(u1, u2)  # the refused calls left the workspace as it was
+
+
+def test_a_workspace_not_initialized_for_this_configuration_is_refused(model):
+    c = EmbeddedLinearMPC(model, get_case(2).config())
+    ws = ctypes.create_string_buffer(len(c._ws))  # noqa: SLF001 - a foreign (zeroed) workspace of the right size
+    z, u = np.asarray((model.z_min_ + model.z_max_) / 2), np.array(U_NOMINAL, float)
+    r, out = np.tile([2.9, -7.0], 3), np.zeros(3)
+    info = ctypes.create_string_buffer(512)
+    rc = c.lib.handle.hcci_step(ws, z.ctypes.data, u.ctypes.data, r.ctypes.data, out.ctypes.data, info)
+    assert rc == -1 and not out.any()
+
+
+@pytest.mark.skipif(shutil.which("nm") is None, reason="needs nm (binutils) to list the library's imports")
+def test_the_step_library_imports_nothing_beyond_libm_and_the_memory_builtins(model):
+    lib = EmbeddedLinearMPC(model, get_case(2).config()).lib
+    out = subprocess.run(["nm", "-D", "--undefined-only", str(lib.path)], capture_output=True, text=True, check=True).stdout
+    imported = {line.split()[-1].split("@")[0] for line in out.splitlines() if line.strip()}
+    loader = {"_ITM_deregisterTMCloneTable", "_ITM_registerTMCloneTable", "__cxa_finalize", "__gmon_start__"}
+    allowed = {"exp", "log", "sqrt", "fmax", "fmin", "fabs", "pow", "tanh", "memcpy", "memmove", "memset"} | loader
+    assert imported <= allowed, imported - allowed
+    assert not imported & {"malloc", "calloc", "realloc", "free", "printf", "fopen"}
