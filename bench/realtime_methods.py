@@ -22,6 +22,7 @@ from hcci_mpc.control.contract import Controller, solve_budget_s
 from hcci_mpc.control.linear_mpc import LinearMPC
 from hcci_mpc.control.rti import RTIController
 from hcci_mpc.control.sqp import SQPController
+from hcci_mpc.embedded.controller import EmbeddedLinearMPC, EmbeddedRTI
 from hcci_mpc.model.elm import ELM
 from hcci_mpc.problem.config import MPCConfig
 from hcci_mpc.registry import Registry
@@ -144,6 +145,20 @@ MAKERS: dict[str, Entry] = {
     ),
     "compiled-daqp": Entry(
         _daqp(CompiledLinearMPC, LinearMPC), EXACT, f"the paper's QP data in generated C, {ON_BUFFERS}", LINEAR_C, _kind("paper")
+    ),
+    "c-step-daqp": Entry(
+        _compiled_or_twin(lambda mo, c, s: EmbeddedLinearMPC(mo, c, **s), _numpy(LinearMPC)),
+        EXACT,
+        "the paper's linear MPC as one C function per step (hcci_step.c: gate, observer, QP, DAQP from its sources, "
+        "verification, fallbacks), one call from Python",
+        LINEAR_C,
+    ),
+    "c-step-rti-daqp": Entry(
+        _compiled_or_twin(lambda mo, c, s: EmbeddedRTI(mo, c, **s), _numpy(RTIController)),
+        EXACT,
+        "SQP-RTI (measurement embedding) as one C function per step (hcci_step.c: the plan, the linearization, QP, "
+        "DAQP from its sources, verification, fallbacks), one call from Python",
+        replace(RTI, needs_compiler=True),
     ),
     "compiled-sqp-adaptive-daqp": Entry(
         _daqp(CompiledSQP, SQPController, **ADAPTIVE),

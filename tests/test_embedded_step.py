@@ -11,7 +11,7 @@ import pytest
 from hcci_mpc.bench.glitch import GlitchedPlant
 from hcci_mpc.bench.methods import get_method
 from hcci_mpc.constants import IMEP, U_NOMINAL
-from hcci_mpc.embedded.controller import EmbeddedLinearMPC
+from hcci_mpc.embedded.controller import EmbeddedLinearMPC, EmbeddedRTI
 from hcci_mpc.exceptions import InputRangeError
 from hcci_mpc.problem.cases import get_case
 from hcci_mpc.sim.closed_loop import run_closed_loop
@@ -28,17 +28,23 @@ CONFIGS = {
 }
 
 
-def _pair(model, case, changes, plant=None, n=120):
+#: The one-call C step of each kind and the multi-call compiled controller it is the twin of.
+TWINS = {"linear": (EmbeddedLinearMPC, "compiled-daqp"), "rti": (EmbeddedRTI, "compiled-rti-daqp")}
+
+
+def _pair(model, case, changes, plant=None, n=120, kind="linear"):
+    cls, twin_name = TWINS[kind]
     cfg = get_case(case).config(**changes)
     ref = get_case(case).reference(n, 0)
-    twin = run_closed_loop(plant() if plant else make_plant("elm", model, cfg, 0), get_method("compiled-daqp").controller(model, cfg), ref)
-    one = run_closed_loop(plant() if plant else make_plant("elm", model, cfg, 0), EmbeddedLinearMPC(model, cfg), ref)
+    twin = run_closed_loop(plant() if plant else make_plant("elm", model, cfg, 0), get_method(twin_name).controller(model, cfg), ref)
+    one = run_closed_loop(plant() if plant else make_plant("elm", model, cfg, 0), cls(model, cfg), ref)
     return twin, one
 
 
+@pytest.mark.parametrize("kind", list(TWINS))
 @pytest.mark.parametrize("name", list(CONFIGS))
-def test_the_c_step_is_the_twin_of_the_compiled_linear_mpc(model, name):
-    twin, one = _pair(model, *CONFIGS[name])
+def test_the_c_step_is_the_twin_of_the_compiled_controller(model, name, kind):
+    twin, one = _pair(model, *CONFIGS[name], kind=kind)
     np.testing.assert_allclose(one.u, twin.u, rtol=0, atol=1e-10)
     for key in ("status", "fallback", "measurement", "verified"):
         assert [i[key] for i in one.infos] == [i[key] for i in twin.infos], key
@@ -51,20 +57,22 @@ def test_the_c_step_is_the_twin_of_the_compiled_linear_mpc(model, name):
         assert one.counters["fallback_soft"] + one.counters["fallback_hold"] == one.counters["cycles"]
 
 
-def test_a_glitched_sample_is_gated_inside_the_c_step(model):
+@pytest.mark.parametrize("kind", list(TWINS))
+def test_a_glitched_sample_is_gated_inside_the_c_step(model, kind):
     cfg = get_case(2).config()
 
     def plant():
         return GlitchedPlant(make_plant("elm", model, cfg, 0), 60, value=1e6)
 
-    twin, one = _pair(model, 2, {}, plant=plant)
+    twin, one = _pair(model, 2, {}, plant=plant, kind=kind)
     assert one.infos[60]["measurement"] == "implausible" and one.counters["measurement_rejected"] == 1
     np.testing.assert_allclose(one.u, twin.u, rtol=0, atol=1e-10)
 
 
-def test_a_bad_input_is_refused_and_changes_nothing(model):
+@pytest.mark.parametrize("kind", list(TWINS))
+def test_a_bad_input_is_refused_and_changes_nothing(model, kind):
     cfg = get_case(2).config()
-    c = EmbeddedLinearMPC(model, cfg)
+    c = TWINS[kind][0](model, cfg)
     z = model.f(np.asarray((model.z_min_ + model.z_max_) / 2), U_NOMINAL)
     r = np.tile([2.9, -7.0], (cfg.n_y, 1))
     c.step(z, U_NOMINAL, r)
@@ -76,7 +84,7 @@ def test_a_bad_input_is_refused_and_changes_nothing(model):
     with pytest.raises(InputRangeError, match="u_prev"):
         c.step(z, U_NOMINAL + 100.0, r)
     assert c.counters == before
-    other = EmbeddedLinearMPC(model, cfg)
+    other = TWINS[kind][0](model, cfg)
     other.step(z, U_NOMINAL, r)
     u1, _ = c.step(z, U_NOMINAL, r)
     u2, _ = other.step(z, U_NOMINAL, r)
@@ -94,11 +102,13 @@ def test_a_workspace_not_initialized_for_this_configuration_is_refused(model):
 
 
 @pytest.mark.skipif(shutil.which("nm") is None, reason="needs nm (binutils) to list the library's imports")
-def test_the_step_library_imports_nothing_beyond_libm_and_the_memory_builtins(model):
-    lib = EmbeddedLinearMPC(model, get_case(2).config()).lib
+@pytest.mark.parametrize("kind", list(TWINS))
+def test_the_step_library_imports_nothing_beyond_libm_and_the_memory_builtins(model, kind):
+    lib = TWINS[kind][0](model, get_case(2).config()).lib
     out = subprocess.run(["nm", "-D", "--undefined-only", str(lib.path)], capture_output=True, text=True, check=True).stdout
     imported = {line.split()[-1].split("@")[0] for line in out.splitlines() if line.strip()}
     loader = {"_ITM_deregisterTMCloneTable", "_ITM_registerTMCloneTable", "__cxa_finalize", "__gmon_start__"}
+    loader |= {"clock_gettime"}  # the host library's timing loop around the step (hcci_time_steps; not in firmware)
     allowed = {"exp", "log", "sqrt", "fmax", "fmin", "fabs", "pow", "tanh", "memcpy", "memmove", "memset"} | loader
     assert imported <= allowed, imported - allowed
     assert not imported & {"malloc", "calloc", "realloc", "free", "printf", "fopen"}

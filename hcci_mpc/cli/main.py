@@ -88,6 +88,31 @@ def _add_closed_loop(sub: Any) -> None:
     )
 
 
+EXPORTABLE = {"c-step-daqp": "linear", "c-step-rti-daqp": "rti"}  # controllers with a one-call C step, and its kind
+
+
+def _add_export_c(sub: Any) -> None:
+    e = sub.add_parser("export-c", help="write the one-call C step of a controller for firmware (sources, Makefile, replay test)")
+    e.add_argument("--controller", choices=list(EXPORTABLE), default="c-step-daqp", help="default c-step-daqp")
+    e.add_argument("--case", choices=[str(c) for c in case_numbers()], default="2", help="its configuration and trace (default 2)")
+    e.add_argument("--precision", choices=("double", "single"), default="double", help="default double")
+    e.add_argument("--disturbance", choices=DISTURBANCE_MODELS, default=MPCConfig().disturbance, help="default output")
+    e.add_argument("--cycles", type=A.int_at_least(2, 5000), default=120, help="cycles of the recorded trace (default 120)")
+    e.add_argument("--model", type=A.in_dir, default=None, help="model folder (default: the shipped model)")
+    e.add_argument("--out", type=Path, required=True, help="a new or empty folder (never overwritten)")
+
+
+def cmd_export_c(args: argparse.Namespace) -> int:
+    from hcci_mpc.embedded.export import export_c
+    from hcci_mpc.model.identify import load_default_model
+
+    cfg = get_case(int(args.case)).config(disturbance=args.disturbance)
+    kind = EXPORTABLE[args.controller]
+    done = export_c(load_default_model(args.model), cfg, args.out, args.precision, case=int(args.case), cycles=args.cycles, kind=kind)
+    print(f"{args.controller}, case {args.case}, {args.precision}: {done['out']} (make host && ./replay; make m7; make m4)")
+    return 0
+
+
 def _add_qp_export(sub: Any) -> None:
     x = sub.add_parser("qp-export", help="write the QPs met along a closed-loop run (NPZ test set)")
     x.add_argument("--case", choices=[str(c) for c in case_numbers()], required=True)
@@ -142,6 +167,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_engine(sub)
     _add_closed_loop(sub)
     _add_qp_export(sub)
+    _add_export_c(sub)
     sub.add_parser("solvers", help="list the QP solvers available here")
     _add_bench(sub)
     _add_sweep(sub)
@@ -493,6 +519,7 @@ COMMANDS = {
     "engine": cmd_engine,
     "closed-loop": cmd_closed_loop,
     "qp-export": cmd_qp_export,
+    "export-c": cmd_export_c,
     "solvers": cmd_solvers,
 }
 

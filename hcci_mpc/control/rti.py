@@ -118,6 +118,7 @@ class RTIController(Controller):
     def _setup(self) -> None:
         self.traj = TrajectoryQP(self.model, self.config)
         self.plan = RTIPlan(self.traj, self.embedding, self._linearize, self._predict)
+        self._x0 = np.zeros(self.model.n_outputs_)  # the state the last QP was built at (none yet: a hold keeps the plan)
 
     def _reset_sessions(self) -> None:
         super()._reset_sessions()

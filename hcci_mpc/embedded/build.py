@@ -38,6 +38,10 @@ DAQP_FLAGS = ("-fassociative-math", "-fno-signed-zeros", "-fno-trapping-math")
 ARENA_DEFINES = tuple(f"-D{f}=hcci_daqp_{f}" for f in ("malloc", "calloc", "free", "realloc"))
 DAQP_SOURCES = ("api", "auxiliary", "avi", "bnb", "daqp", "daqp_prox", "eq_elim", "factorization", "hierarchical", "presolve", "utils")
 PRIMAL_TOL = 1e-6  # DAQP's default, what the Python DAQP sessions verify against
+PRIMAL_TOL_SINGLE = 1e-4  # the float build's (about 1e-7 relative on bounds of size 100-400, with margin)
+#: DAQP's allocations, in reals (measured peak: 7,096 bytes offset-free, 11,624 soft mode, 15,088 with every hard
+#: cycle re-solved soft, in double, case 2): 2,560 reals = 20 KB in double; an overflow is an error status (a hold)
+ARENA_REALS = 2560
 HERE = Path(__file__).parent
 
 
@@ -45,7 +49,7 @@ def daqp_sources() -> Path:
     """DAQP's ``csrc`` folder of the pinned release, from the compile cache or downloaded once (SHA-256 checked)."""
     root = cache_dir() / f"daqp-{DAQP_VERSION}-src"
     done = root / "csrc" / ".complete"
-    if done.exists():
+    if done.exists() and (root / "csrc" / "LICENSE").exists():
         return root / "csrc"
     with tempfile.TemporaryDirectory() as tmp:
         cmd = [sys.executable, "-m", "pip", "download", f"daqp=={DAQP_VERSION}", "--no-binary", ":all:", "--no-deps", "-q", "-d", tmp]
@@ -63,6 +67,8 @@ def daqp_sources() -> Path:
             for m in members:
                 m.name = m.name.split("/csrc/", 1)[1]
             tar.extractall(root / "csrc", members=members, filter="data")
+            lic = tar.extractfile(f"daqp-{DAQP_VERSION}/LICENSE")
+            (root / "csrc" / "LICENSE").write_bytes(lic.read() if lic else b"MIT (see https://github.com/darnstrom/daqp)\n")
     done.write_text(DAQP_SDIST_SHA256)
     return root / "csrc"
 
@@ -73,11 +79,12 @@ def _c_array(values: Any, fmt: str = "{:.17g}") -> str:
 
 
 def _c_bound(v: float) -> str:
-    return "1e308" if v == np.inf else "-1e308" if v == -np.inf else f"{v:.17g}"
+    return "INFINITY" if v == np.inf else "-INFINITY" if v == -np.inf else f"{v:.17g}"
 
 
-def config_header(model: ELM, config: MPCConfig, functions: list[Any]) -> str:
-    """``hcci_step_config.h`` for one model and configuration: sizes, bounds, constants, the checksum."""
+def config_header(model: ELM, config: MPCConfig, functions: list[Any], single: bool = False, kind: str = "linear") -> str:
+    """``hcci_step_config.h`` for one model and configuration: sizes, bounds, constants, the checksum; ``single``:
+    the float build (its DAQP tolerance ``PRIMAL_TOL_SINGLE``)."""
     builders = config.pair(lambda cfg: QPBuilder(cfg, n_states=model.n_outputs_))
     b0, b1 = builders[False], builders[True]
     nv, nc = max(b0.n_vars, b1.n_vars), max(b0.n_rows, b1.n_rows)
@@ -101,11 +108,14 @@ def config_header(model: ELM, config: MPCConfig, functions: list[Any]) -> str:
         "HCCI_SOFT_MODE": int(config.mode == "soft"),
         "HCCI_WARMUP": WARMUP,
         "HCCI_MAX_IN_ROW": config.gate_max_in_row,
-        "HCCI_PRIMAL_TOL": f"{PRIMAL_TOL:.17g}",
+        "HCCI_SINGLE": int(single),
+        "HCCI_RTI": int(kind == "rti"),
+        "HCCI_NFREE": config.n_y * len(b0.signal_index),
+        "HCCI_PRIMAL_TOL": f"{PRIMAL_TOL_SINGLE if single else PRIMAL_TOL:.17g}",
         "HCCI_SLACK": f"{slack:.17g}",
         "HCCI_SZ_W": max(int(f.sz_w()) for f in functions) + 1,
         "HCCI_SZ_IW": max(int(f.sz_iw()) for f in functions) + 1,
-        "HCCI_ARENA_BYTES": 64 * 1024,
+        "HCCI_ARENA_BYTES": ARENA_REALS * (4 if single else 8),
         "HCCI_N_COUNTERS": len(COUNTERS),
         "HCCI_U_MIN": _c_array(config.u_min),
         "HCCI_U_MAX": _c_array(config.u_max),
@@ -126,22 +136,35 @@ def config_header(model: ELM, config: MPCConfig, functions: list[Any]) -> str:
     )
 
 
-def step_functions(model: ELM, config: MPCConfig) -> list[Any]:
-    """The generated functions the C step calls (CasADi, one model and configuration)."""
+#: The controllers written as one C step: the paper's linear MPC, and the SQP-RTI (measurement embedding).
+KINDS = ("linear", "rti")
+
+
+def step_functions(model: ELM, config: MPCConfig, kind: str = "linear") -> list[Any]:
+    """The generated functions the C step of ``kind`` calls (CasADi, one model and configuration)."""
     S = SymbolicQP(model, config)
-    fns = [S.paper_qp(False), S.paper_qp(True), S.verify(False), S.verify(True), S.elm_f()]
+    if kind == "rti":
+        qp = [S.ltv_lin(), S.ltv_mat(False), S.ltv_mat(True), S.ltv_vec(False), S.ltv_vec(True)]
+    else:
+        qp = [S.paper_qp(False), S.paper_qp(True)]
+    fns = [*qp, S.verify(False), S.verify(True), S.elm_f()]
     return fns + ([S.observer()] if config.disturbance == "output" else [])
 
 
-def step_library(model: ELM, config: MPCConfig) -> Library:
-    """The compiled C step (one shared library: generated functions, ``hcci_step.c``, DAQP), cached."""
+def step_library(model: ELM, config: MPCConfig, kind: str = "linear") -> Library:
+    """The compiled C step of ``kind`` (one shared library: generated functions, ``hcci_step.c``, DAQP), cached."""
     csrc = daqp_sources()
-    functions = step_functions(model, config)
-    step = (HERE / "hcci_step.c").read_text().replace('#include "hcci_step_config.h"', config_header(model, config, functions))
-    step = "#ifndef casadi_real\n#define casadi_real double\n#endif\n" + step.replace(
-        "typedef long long int casadi_int;\ntypedef double casadi_real;\n", ""
+    functions = step_functions(model, config, kind)
+    config_h = config_header(model, config, functions, kind=kind)
+    header = (HERE / "hcci_step.h").read_text().replace('#include "hcci_step_config.h"', config_h)
+    step = (HERE / "hcci_step.c").read_text().replace('#include "hcci_step.h"', header)
+    args = (
+        f"-I{csrc / 'include'}",
+        "-DHCCI_HOST_TIMER",
+        *DAQP_FLAGS,
+        *ARENA_DEFINES,
+        *(str(csrc / "src" / f"{s}.c") for s in DAQP_SOURCES),
     )
-    args = (f"-I{csrc / 'include'}", *DAQP_FLAGS, *ARENA_DEFINES, *(str(csrc / "src" / f"{s}.c") for s in DAQP_SOURCES))
     stamp = f"\n/* DAQP {DAQP_VERSION} sdist sha256 {DAQP_SDIST_SHA256}; build args: {' '.join(args)} */\n"
-    key = hashlib.sha256(repr([model.to_dict(), config.to_dict()]).encode()).hexdigest()[:12]
-    return build_library(f"hcci_step_{key}", functions, "\n" + step + stamp, extra_args=args)
+    key = hashlib.sha256(repr([model.to_dict(), config.to_dict(), kind]).encode()).hexdigest()[:12]
+    return build_library(f"hcci_step_{kind}_{key}", functions, "\n" + step + stamp, extra_args=args)

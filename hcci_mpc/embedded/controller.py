@@ -42,12 +42,13 @@ class EmbeddedLinearMPC(Controller):
     """The paper's linear MPC (and the offset-free observer, the gate, back-off) as one C call per step."""
 
     ran_as = "one C step (hcci_step.c, generated model code, DAQP from source)"
+    KIND = "linear"  # which controller hcci_step.c is built as (hcci_mpc.embedded.build.KINDS)
 
     def __init__(self, model: ELM, config: MPCConfig, solver: Any = None, **settings: Any) -> None:
         super().__init__(model, config, None, **settings)
 
     def _setup(self) -> None:
-        self.lib = step_library(self.model, self.config)
+        self.lib = step_library(self.model, self.config, self.KIND)
         h = self.lib.handle
         self._step_fn = h.hcci_step
         self._step_fn.restype = ctypes.c_int
@@ -134,3 +135,10 @@ class EmbeddedLinearMPC(Controller):
             "overrun": t_step_us > self.budget_us,
             "measurement": VERDICTS[ci.measurement],
         }
+
+
+class EmbeddedRTI(EmbeddedLinearMPC):
+    """SQP-RTI (measurement embedding: the previous plan shifted, simulated and linearized from this cycle's state)
+    as one C call per step; the twin of :class:`~hcci_mpc.control.compiled.CompiledRTI`."""
+
+    KIND = "rti"

@@ -19,7 +19,7 @@
 #include <stddef.h>
 #include <string.h>
 
-#include "hcci_step_config.h"
+#include "hcci_step.h"
 #include "api.h"
 
 /* ------------------------------------------------------------------ the arena DAQP allocates from */
@@ -51,11 +51,17 @@ void* hcci_daqp_realloc(void* p, size_t n) {
 }
 
 /* ------------------------------------------------------------------ generated functions (CasADi) */
-typedef long long int casadi_int;
-typedef double casadi_real;
 #define HCCI_GEN(f) int f(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem)
+#if HCCI_RTI
+HCCI_GEN(ltv_lin);
+HCCI_GEN(ltv_mat_hard);
+HCCI_GEN(ltv_mat_soft);
+HCCI_GEN(ltv_vec_hard);
+HCCI_GEN(ltv_vec_soft);
+#else
 HCCI_GEN(paper_qp_hard);
 HCCI_GEN(paper_qp_soft);
+#endif
 HCCI_GEN(verify_hard);
 HCCI_GEN(verify_soft);
 HCCI_GEN(elm_f);
@@ -63,45 +69,14 @@ HCCI_GEN(elm_f);
 HCCI_GEN(observer);
 #endif
 
-/* ------------------------------------------------------------------ statuses (as the Python contract) */
-enum { HCCI_SOLVED = 0, HCCI_MAX_ITER = 1, HCCI_INFEASIBLE = 2, HCCI_ERROR = 3, HCCI_BAD_INPUT = 4 };
-enum { HCCI_APPLIED = 0, HCCI_FALLBACK_SOFT = 1, HCCI_FALLBACK_HOLD = 2 };
-enum { HCCI_MEASURED = 0, HCCI_IMPLAUSIBLE = 1, HCCI_INNOVATION = 2 };
-
-typedef struct {
-  double P[HCCI_NV * HCCI_NV], Gt[HCCI_NV * HCCI_NC], q[HCCI_NV], h[HCCI_NC], cst;
-  double x[HCCI_NV], y[HCCI_NC], lower[HCCI_NC];
-  int sense[HCCI_NC];
-  double warm[HCCI_NC];
-  int has_warm;
-} hcci_qp;
-
-typedef struct {
-  unsigned long checksum; /* HCCI_CHECKSUM: a workspace of another configuration is refused */
-  hcci_qp qp[2];          /* [0] hard (or the soft problem in soft mode), [1] soft */
-  double x_hat[HCCI_NZ], d_hat[HCCI_NZ], var[HCCI_NZ], margin[HCCI_NZ], x_last[HCCI_NZ];
-  int started, in_row, n_taken;
-  long counters[HCCI_N_COUNTERS];
-  double w[HCCI_SZ_W];
-  casadi_int iw[HCCI_SZ_IW];
-  unsigned char arena[HCCI_ARENA_BYTES];
-  size_t arena_peak;
-} hcci_workspace;
-
-typedef struct {
-  int status, fallback, verified, measurement, iterations;
-  double violation, objective, primal_residual, duality_gap, clip;
-  double du[HCCI_NU * HCCI_N_U]; /* the applied solution's moves over the control horizon (0 on a hold) */
-} hcci_info;
-
 size_t hcci_workspace_size(void) { return sizeof(hcci_workspace); }
 size_t hcci_info_size(void) { return sizeof(hcci_info); }
 unsigned long hcci_checksum(void) { return HCCI_CHECKSUM; }
 
-static const double U_MIN[HCCI_NU] = HCCI_U_MIN, U_MAX[HCCI_NU] = HCCI_U_MAX;
-static const double U_LO[HCCI_NU] = HCCI_U_LO, U_HI[HCCI_NU] = HCCI_U_HI;
-static const double Y_MIN[HCCI_P] = HCCI_Y_MIN, Y_MAX[HCCI_P] = HCCI_Y_MAX;
-static const double Z_LO[HCCI_NZ] = HCCI_Z_LO, Z_HI[HCCI_NZ] = HCCI_Z_HI;
+static const hcci_real U_MIN[HCCI_NU] = HCCI_U_MIN, U_MAX[HCCI_NU] = HCCI_U_MAX;
+static const hcci_real U_LO[HCCI_NU] = HCCI_U_LO, U_HI[HCCI_NU] = HCCI_U_HI;
+static const hcci_real Y_MIN[HCCI_P] = HCCI_Y_MIN, Y_MAX[HCCI_P] = HCCI_Y_MAX;
+static const hcci_real Z_LO[HCCI_NZ] = HCCI_Z_LO, Z_HI[HCCI_NZ] = HCCI_Z_HI;
 static const int DUAL_SHIFT[2][HCCI_NC] = {HCCI_DUAL_SHIFT_0, HCCI_DUAL_SHIFT_1};
 static const int N_ROWS[2] = {HCCI_NC_0, HCCI_NC_1}, N_VARS[2] = {HCCI_NV_0, HCCI_NV_1};
 
@@ -114,10 +89,10 @@ long hcci_counter(const hcci_workspace* ws, int i) { return (i >= 0 && i < HCCI_
 size_t hcci_arena_peak_bytes(const hcci_workspace* ws) { return ws->arena_peak; }
 
 /* ------------------------------------------------------------------ the cycle */
-static int inputs_ok(const double* z, const double* u_prev, const double* R) {
+static int inputs_ok(const hcci_real* z, const hcci_real* u_prev, const hcci_real* R) {
   int i;
   for (i = 0; i < HCCI_NZ; ++i)
-    if (!(fabs(z[i]) < 1e300)) return 0;
+    if (!isfinite(z[i])) return 0;
   for (i = 0; i < HCCI_NU; ++i)
     if (!(u_prev[i] >= U_LO[i] && u_prev[i] <= U_HI[i])) return 0;
   for (i = 0; i < HCCI_N_Y * HCCI_P; ++i)
@@ -125,22 +100,24 @@ static int inputs_ok(const double* z, const double* u_prev, const double* R) {
   return 1;
 }
 
-static int plausible(const double* z) {
+static int plausible(const hcci_real* z) {
   int i;
   for (i = 0; i < HCCI_NZ; ++i)
     if (!(z[i] >= Z_LO[i] && z[i] <= Z_HI[i])) return 0;
   return 1;
 }
 
-static void model_step(hcci_workspace* ws, const double* x, const double* u, double* out) {
+#if !HCCI_OFFSET
+static void model_step(hcci_workspace* ws, const hcci_real* x, const hcci_real* u, hcci_real* out) {
   const casadi_real* arg[2] = {x, u};
   casadi_real* res[1] = {out};
   elm_f(arg, res, ws->iw, ws->w, 0);
 }
+#endif
 
 /* The state the QP is built at (the gate and the observer); returns 0 when there is none yet (hold). */
-static int estimate(hcci_workspace* ws, const double* z, const double* u_prev, int* verdict) {
-  double x_new[HCCI_NZ], d_new[HCCI_NZ], v_new[HCCI_NZ], m_new[HCCI_NZ], pl = 0, acc = 0;
+static int estimate(hcci_workspace* ws, const hcci_real* z, const hcci_real* u_prev, int* verdict) {
+  hcci_real x_new[HCCI_NZ], d_new[HCCI_NZ], v_new[HCCI_NZ], m_new[HCCI_NZ], pl = 0, acc = 0;
   int ok = plausible(z);
   *verdict = ok ? HCCI_MEASURED : HCCI_IMPLAUSIBLE;
 #if HCCI_OFFSET
@@ -152,7 +129,7 @@ static int estimate(hcci_workspace* ws, const double* z, const double* u_prev, i
     return 1;
   }
   {
-    double forced = (ws->n_taken < HCCI_WARMUP || ws->in_row >= HCCI_MAX_IN_ROW) ? 1.0 : 0.0;
+    hcci_real forced = (hcci_real)((ws->n_taken < HCCI_WARMUP || ws->in_row >= HCCI_MAX_IN_ROW) ? 1 : 0);
     const casadi_real* arg[6] = {z, u_prev, ws->x_hat, ws->d_hat, ws->var, &forced};
     casadi_real* res[6] = {x_new, d_new, v_new, m_new, &pl, &acc};
     observer(arg, res, ws->iw, ws->w, 0);
@@ -161,11 +138,11 @@ static int estimate(hcci_workspace* ws, const double* z, const double* u_prev, i
   memcpy(ws->d_hat, d_new, sizeof d_new);
   memcpy(ws->var, v_new, sizeof v_new);
   memcpy(ws->margin, m_new, sizeof m_new);
-  if (acc == 1.0) {
+  if (acc == (hcci_real)1) {
     ws->in_row = 0;
     ws->n_taken += 1;
     *verdict = HCCI_MEASURED;
-  } else if (pl == 1.0) {
+  } else if (pl == (hcci_real)1) {
     ws->in_row += 1;
     *verdict = HCCI_INNOVATION;
   } else {
@@ -186,7 +163,7 @@ static int estimate(hcci_workspace* ws, const double* z, const double* u_prev, i
 #endif
 }
 
-static const double* build_state(const hcci_workspace* ws) {
+static const hcci_real* build_state(const hcci_workspace* ws) {
 #if HCCI_OFFSET
   return ws->x_hat;
 #else
@@ -194,23 +171,92 @@ static const double* build_state(const hcci_workspace* ws) {
 #endif
 }
 
-static void build_qp(hcci_workspace* ws, int soft, const double* x, const double* u_prev, const double* R) {
-  static const double zeros[HCCI_NZ] = {0};
-  hcci_qp* qp = &ws->qp[soft];
-  double ok = 0;
-#if HCCI_OFFSET
-  const double* d2 = ws->d_hat;
-  const double* margin = HCCI_BACKOFF ? ws->margin : zeros;
-#else
-  const double* d2 = zeros;
-  const double* margin = zeros;
-#endif
-  const casadi_real* arg[5] = {x, u_prev, R, d2, margin};
-  casadi_real* res[6] = {qp->P, qp->Gt, qp->q, qp->h, &qp->cst, &ok};
-  if (soft)
-    paper_qp_soft(arg, res, ws->iw, ws->w, 0);
+#if HCCI_RTI
+/* The RTI's linearization for this cycle (rti.RTIPlan, measurement embedding): along the previous plan (its
+ * moves from its u(k-1), the input applied since first, shifted one stage) from the state x, or at x with u(k-1)
+ * held on the first cycle; then the hard QP's P and G. */
+static void rti_linearize(hcci_workspace* ws, const hcci_real* x, const hcci_real* u_prev) {
+  int i, j, a, stage;
+  if (ws->plan_valid) {
+    for (i = 0; i < HCCI_N_Y; ++i) {
+      stage = i + 1 < HCCI_N_Y ? i + 1 : HCCI_N_Y - 1; /* shifted: stage i is the plan's stage i + 1, the last held */
+      for (a = 0; a < HCCI_NU; ++a) {
+        hcci_real v = ws->last_u_prev[a];
+        if (stage == 0) {
+          v = u_prev[a];
+        } else {
+          for (j = 0; j <= (stage < HCCI_N_U - 1 ? stage : HCCI_N_U - 1); ++j) v += ws->last_du[j * HCCI_NU + a];
+        }
+        ws->U_bar[i * HCCI_NU + a] = v;
+      }
+    }
+  } else {
+    if (ws->lin_u_valid && memcmp(ws->lin_u, u_prev, sizeof ws->lin_u) == 0) return;
+    for (i = 0; i < HCCI_N_Y; ++i) memcpy(ws->U_bar + i * HCCI_NU, u_prev, HCCI_NU * sizeof(hcci_real));
+    memcpy(ws->lin_u, u_prev, sizeof ws->lin_u);
+    ws->lin_u_valid = 1;
+  }
+  memcpy(ws->x_bar0, x, sizeof ws->x_bar0);
+  {
+    const casadi_real* arg[3] = {ws->x_bar0, ws->U_bar, u_prev};
+    casadi_real* res[3] = {ws->free0, ws->Phi, ws->Su};
+    ltv_lin(arg, res, ws->iw, ws->w, 0);
+  }
+  {
+    const casadi_real* arg[1] = {ws->Su};
+    casadi_real* res[2] = {ws->qp[0].P, ws->qp[0].Gt};
+    ltv_mat_hard(arg, res, ws->iw, ws->w, 0);
+  }
+  ws->mat_soft_ready = 0;
+}
+
+/* After a step: the plan kept (u(k-1) and the applied moves; zero moves after a hold). */
+static void rti_keep_plan(hcci_workspace* ws, const hcci_real* u_prev, const hcci_info* info) {
+  memcpy(ws->last_u_prev, u_prev, sizeof ws->last_u_prev);
+  if (info->fallback == HCCI_FALLBACK_HOLD)
+    memset(ws->last_du, 0, sizeof ws->last_du);
   else
-    paper_qp_hard(arg, res, ws->iw, ws->w, 0);
+    memcpy(ws->last_du, info->du, sizeof ws->last_du);
+  ws->plan_valid = 1;
+}
+#endif
+
+static void build_qp(hcci_workspace* ws, int soft, const hcci_real* x, const hcci_real* u_prev, const hcci_real* R) {
+  static const hcci_real zeros[HCCI_NZ] = {0};
+  hcci_qp* qp = &ws->qp[soft];
+  hcci_real ok = 0;
+#if HCCI_OFFSET
+  const hcci_real* d2 = ws->d_hat;
+  const hcci_real* margin = HCCI_BACKOFF ? ws->margin : zeros;
+#else
+  const hcci_real* d2 = zeros;
+  const hcci_real* margin = zeros;
+#endif
+#if HCCI_RTI
+  if (soft && !ws->mat_soft_ready) {
+    const casadi_real* marg[1] = {ws->Su};
+    casadi_real* mres[2] = {qp->P, qp->Gt};
+    ltv_mat_soft(marg, mres, ws->iw, ws->w, 0);
+    ws->mat_soft_ready = 1;
+  }
+  {
+    const casadi_real* arg[9] = {x, ws->x_bar0, ws->free0, ws->Phi, ws->Su, u_prev, R, d2, margin};
+    casadi_real* res[4] = {qp->q, qp->h, &qp->cst, &ok};
+    if (soft)
+      ltv_vec_soft(arg, res, ws->iw, ws->w, 0);
+    else
+      ltv_vec_hard(arg, res, ws->iw, ws->w, 0);
+  }
+#else
+  {
+    const casadi_real* arg[5] = {x, u_prev, R, d2, margin};
+    casadi_real* res[6] = {qp->P, qp->Gt, qp->q, qp->h, &qp->cst, &ok};
+    if (soft)
+      paper_qp_soft(arg, res, ws->iw, ws->w, 0);
+    else
+      paper_qp_hard(arg, res, ws->iw, ws->w, 0);
+  }
+#endif
 }
 
 /* DAQP on the QP (G row-major = Gt column-major), warm-started from the shifted multipliers. */
@@ -221,13 +267,13 @@ static int solve_qp(hcci_workspace* ws, int soft, int* iterations) {
   DAQPSettings settings;
   DAQPResult res;
   for (i = 0; i < m; ++i) {
-    qp->lower[i] = -1e30;
-    qp->sense[i] = (qp->has_warm && qp->warm[i] > 0.0) ? 1 : 0;
+    qp->lower[i] = (hcci_real)-1e30;
+    qp->sense[i] = (qp->has_warm && qp->warm[i] > 0) ? 1 : 0;
   }
   prob.n = n, prob.m = m, prob.ms = 0, prob.H = qp->P, prob.f = qp->q, prob.A = qp->Gt, prob.bupper = qp->h;
   prob.blower = qp->lower, prob.sense = qp->sense, prob.break_points = NULL, prob.nh = 0, prob.problem_type = 0;
   daqp_default_settings(&settings);
-  settings.primal_tol = HCCI_PRIMAL_TOL;
+  settings.primal_tol = (c_float)HCCI_PRIMAL_TOL;
   memset(&res, 0, sizeof res);
   res.x = qp->x, res.lam = qp->y;
   hcci_arena_base = ws->arena, hcci_arena_size = sizeof ws->arena, hcci_arena_used = 0, hcci_arena_failed = 0;
@@ -242,16 +288,16 @@ static int solve_qp(hcci_workspace* ws, int soft, int* iterations) {
            : (res.exitflag == -4 || res.exitflag == -7) ? HCCI_MAX_ITER
                                                     : HCCI_ERROR;
   if (status == HCCI_SOLVED)
-    for (i = 0; i < m; ++i) qp->y[i] = qp->y[i] > 0.0 ? qp->y[i] : 0.0;
+    for (i = 0; i < m; ++i) qp->y[i] = qp->y[i] > 0 ? qp->y[i] : 0;
   return status;
 }
 
 typedef struct {
-  double residual, hard, objective, gap, u[HCCI_NU], clip;
+  hcci_real residual, hard, objective, gap, u[HCCI_NU], clip;
   int verified;
 } hcci_check;
 
-static void verify(hcci_workspace* ws, int soft, const double* u_prev, hcci_check* c) {
+static void verify(hcci_workspace* ws, int soft, const hcci_real* u_prev, hcci_check* c) {
   hcci_qp* qp = &ws->qp[soft];
   const casadi_real* arg[8] = {qp->x, qp->y, qp->P, qp->Gt, qp->q, qp->h, &qp->cst, u_prev};
   casadi_real* res[6] = {&c->residual, &c->hard, &c->objective, &c->gap, c->u, &c->clip};
@@ -260,8 +306,8 @@ static void verify(hcci_workspace* ws, int soft, const double* u_prev, hcci_chec
     verify_soft(arg, res, ws->iw, ws->w, 0);
   else
     verify_hard(arg, res, ws->iw, ws->w, 0);
-  for (i = 0; i < N_VARS[soft]; ++i) finite &= fabs(qp->x[i]) < 1e300;
-  c->verified = finite && (c->residual > c->hard ? c->residual : c->hard) <= HCCI_PRIMAL_TOL + HCCI_SLACK;
+  for (i = 0; i < N_VARS[soft]; ++i) finite &= isfinite(qp->x[i]) != 0;
+  c->verified = finite && (c->residual > c->hard ? c->residual : c->hard) <= (hcci_real)(HCCI_PRIMAL_TOL + HCCI_SLACK);
 }
 
 static void shift_warm(hcci_qp* qp, int soft) {
@@ -270,7 +316,7 @@ static void shift_warm(hcci_qp* qp, int soft) {
   qp->has_warm = 1;
 }
 
-static int attempt(hcci_workspace* ws, int soft, const double* x, const double* u_prev, const double* R, hcci_check* c,
+static int attempt(hcci_workspace* ws, int soft, const hcci_real* x, const hcci_real* u_prev, const hcci_real* R, hcci_check* c,
                    int* iterations) {
   int status;
   build_qp(ws, soft, x, u_prev, R);
@@ -281,31 +327,43 @@ static int attempt(hcci_workspace* ws, int soft, const double* x, const double* 
   return status;
 }
 
-static void hold(hcci_workspace* ws, const double* u_prev, double* u, hcci_info* info) {
-  memcpy(u, u_prev, HCCI_NU * sizeof(double));
+static void hold(hcci_workspace* ws, const hcci_real* u_prev, hcci_real* u, hcci_info* info) {
+  memcpy(u, u_prev, HCCI_NU * sizeof(hcci_real));
   info->fallback = HCCI_FALLBACK_HOLD;
   ws->qp[0].has_warm = ws->qp[1].has_warm = 0;
   ws->counters[HCCI_C_FALLBACK_HOLD] += 1;
 }
 
-static void applied(hcci_workspace* ws, int soft, const hcci_check* c, double* u, hcci_info* info) {
-  memcpy(u, c->u, HCCI_NU * sizeof(double));
+static void applied(hcci_workspace* ws, int soft, const hcci_check* c, hcci_real* u, hcci_info* info) {
+  memcpy(u, c->u, HCCI_NU * sizeof(hcci_real));
   memcpy(info->du, ws->qp[soft].x, sizeof info->du);
   info->clip = c->clip;
   if (c->clip > 0) ws->counters[HCCI_C_BOUND_CLIPS] += 1;
   shift_warm(&ws->qp[soft], soft);
 }
 
-int hcci_step(hcci_workspace* ws, const double* z, const double* u_prev, const double* R, double* u, hcci_info* info) {
+static int step_policy(hcci_workspace* ws, const hcci_real* z, const hcci_real* u_prev, const hcci_real* R, hcci_real* u,
+                       hcci_info* info);
+
+int hcci_step(hcci_workspace* ws, const hcci_real* z, const hcci_real* u_prev, const hcci_real* R, hcci_real* u, hcci_info* info) {
+  int status = step_policy(ws, z, u_prev, R, u, info);
+#if HCCI_RTI
+  if (status >= 0 && status != HCCI_BAD_INPUT) rti_keep_plan(ws, u_prev, info);
+#endif
+  return status;
+}
+
+static int step_policy(hcci_workspace* ws, const hcci_real* z, const hcci_real* u_prev, const hcci_real* R, hcci_real* u,
+                       hcci_info* info) {
   hcci_check primary, fallback;
-  const double* x;
+  const hcci_real* x;
   int status, soft_status, iters = 0, soft_iters = 0, verdict = HCCI_MEASURED;
   memset(info, 0, sizeof *info);
   if (ws == NULL || ws->checksum != HCCI_CHECKSUM) return -1; /* not a workspace of this configuration */
   if (!inputs_ok(z, u_prev, R)) { /* as the Python contract's refusal: nothing counted, nothing changed */
     int i, finite = 1;
     for (i = 0; i < HCCI_NU; ++i) finite &= u_prev[i] >= U_MIN[i] && u_prev[i] <= U_MAX[i];
-    memcpy(u, finite ? u_prev : U_MIN, HCCI_NU * sizeof(double)); /* the previous move, if it is one */
+    memcpy(u, finite ? u_prev : U_MIN, HCCI_NU * sizeof(hcci_real)); /* the previous move, if it is one */
     info->status = HCCI_BAD_INPUT, info->fallback = HCCI_FALLBACK_HOLD;
     return info->status;
   }
@@ -319,6 +377,9 @@ int hcci_step(hcci_workspace* ws, const double* z, const double* u_prev, const d
   info->measurement = verdict;
   if (verdict != HCCI_MEASURED) ws->counters[HCCI_C_MEASUREMENT_REJECTED] += 1;
   x = build_state(ws);
+#if HCCI_RTI
+  rti_linearize(ws, x, u_prev);
+#endif
   status = attempt(ws, 0, x, u_prev, R, &primary, &iters); /* the configuration's own problem (soft in soft mode) */
   info->status = status, info->iterations = iters, info->verified = primary.verified;
   info->violation = primary.verified || status == HCCI_SOLVED ? (primary.residual > primary.hard ? primary.residual : primary.hard) : NAN;
@@ -341,3 +402,23 @@ int hcci_step(hcci_workspace* ws, const double* z, const double* u_prev, const d
   hold(ws, u_prev, u, info);
   return status;
 }
+
+#if defined(HCCI_HOST_TIMER) && !defined(HCCI_FIRMWARE)
+/* The host's timing loop (the bench's C-only step time; not in firmware builds): n steps on the states given
+ * (z, u_prev, R of step k at k * HCCI_NZ, k * HCCI_NU, k * HCCI_N_Y * HCCI_P), each step's nanoseconds in ns[k]. */
+#include <time.h>
+int hcci_time_steps(hcci_workspace* ws, int n, const hcci_real* Z, const hcci_real* UP, const hcci_real* R, hcci_real* U,
+                    long long* ns) {
+  hcci_info info;
+  struct timespec a, b;
+  int k, bad = 0;
+  for (k = 0; k < n; ++k) {
+    clock_gettime(CLOCK_MONOTONIC, &a);
+    bad += hcci_step(ws, Z + k * HCCI_NZ, UP + k * HCCI_NU, R + k * HCCI_N_Y * HCCI_P, U + k * HCCI_NU, &info) == 4;
+    clock_gettime(CLOCK_MONOTONIC, &b);
+    ns[k] = (long long)(b.tv_sec - a.tv_sec) * 1000000000LL + (b.tv_nsec - a.tv_nsec);
+  }
+  return bad;
+}
+#endif
+

@@ -1,0 +1,229 @@
+"""The C step on an emulated ECU core: instruction counts, flash and RAM (a benchmark, not a unit test).
+
+Run: ``python -m hcci_mpc.bench.ecu [--cycles 120] [--out results/ecu.json]``.
+
+Per precision (double, single) the step is exported (``hcci-mpc export-c``, case 2, the default offset-free
+configuration, a recorded closed loop of ``--cycles`` states on the ELM plant), cross-compiled with
+``arm-none-eabi-gcc`` + newlib for Cortex-M7 (``fpv5-sp-d16``) and Cortex-M4 (``fpv4-sp-d16``) at -O2 and -Os,
+and run state by state in unicorn (its Cortex-M7 / M4 model, FPU enabled): the instructions of each step
+(counted per executed basic block from the Thumb-2 encodings), flash (text + rodata, the trace excluded), RAM
+(data + bss + the stack's high-water mark, found by painting the stack), and the moves against the host's.
+These are emulated instruction counts, not measurements on silicon: the time at 480 MHz assumes 1.0-1.5 cycles
+per instruction (the M7's dual issue at best, its branch and memory stalls at worst: an assumption, stated).
+unicorn 2.1's Cortex-M7 does not execute double-precision FPU instructions, so the double build runs with
+double arithmetic in software on the single-precision FPU (what an M4-class or SP-only M7 part would do).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import subprocess
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from hcci_mpc.io import atomic_write_text
+from hcci_mpc.model.identify import load_default_model
+from hcci_mpc.problem.cases import get_case
+
+FLASH, RAM, RAM_SIZE = 0x00000000, 0x20000000, 512 * 1024
+STOP = 0x00F00000  # a mapped address the calls return to (the emulation stops there)
+PAINT = 0xA5
+MHZ, CPI = 480.0, (1.0, 1.5)
+TARGETS = {"m7": "UC_CPU_ARM_CORTEX_M7", "m4": "UC_CPU_ARM_CORTEX_M4"}
+
+
+def toolchain() -> str | None:
+    """Why the emulated figures cannot be measured here, or None."""
+    if shutil.which("arm-none-eabi-gcc") is None:
+        return "not measured: no arm-none-eabi-gcc (Debian: gcc-arm-none-eabi libnewlib-arm-none-eabi)"
+    try:
+        import elftools  # noqa: F401
+        import unicorn  # noqa: F401
+    except ImportError:
+        return "not measured: unicorn and pyelftools are not installed (pip install unicorn pyelftools)"
+    return None
+
+
+class Emulated:
+    """One ELF in unicorn: its functions callable, instructions counted per call, the stack painted."""
+
+    def __init__(self, elf: Path, target: str) -> None:
+        import unicorn
+        import unicorn.arm_const as A
+        from elftools.elf.elffile import ELFFile
+
+        self.A, self.uc_mod = A, unicorn
+        with open(elf, "rb") as fh:
+            f = ELFFile(fh)
+            symtab = f.get_section_by_name(".symtab")
+            syms = list(symtab.iter_symbols()) if symtab is not None else []  # type: ignore[attr-defined]
+            self.symbols = {s.name: s["st_value"] for s in syms if s.name}
+            self.sizes = {s.name: s["st_size"] for s in syms if s.name}
+            sections = {s.name: (s["sh_addr"], s["sh_size"]) for s in f.iter_sections()}
+            loads = [(seg["p_vaddr"], seg.data()) for seg in f.iter_segments() if seg["p_type"] == "PT_LOAD"]
+        uc = unicorn.Uc(unicorn.UC_ARCH_ARM, unicorn.UC_MODE_THUMB | unicorn.UC_MODE_MCLASS)
+        uc.ctl_set_cpu_model(getattr(A, TARGETS[target]))
+        uc.mem_map(FLASH, 2 * 1024 * 1024)
+        uc.mem_map(RAM, RAM_SIZE)
+        uc.mem_map(STOP, 0x1000)
+        for addr, data in loads:
+            uc.mem_write(addr, data)
+        uc.reg_write(A.UC_ARM_REG_FPEXC, 0x40000000)  # the FPU on
+        self.uc, self.sections = uc, sections
+        bss_addr, bss_size = sections.get(".bss", (RAM, 0))
+        self.stack_floor = (bss_addr + bss_size + 7) & ~7
+        uc.mem_write(self.stack_floor, bytes([PAINT]) * (RAM + RAM_SIZE - self.stack_floor))
+        self.count = 0
+        self._widths: dict[tuple[int, int], int] = {}
+        uc.hook_add(unicorn.UC_HOOK_BLOCK, self._block)
+
+    def _block(self, uc: Any, address: int, size: int, _: Any) -> None:
+        n = self._widths.get((address, size))
+        if n is None:
+            code, i, n = bytes(uc.mem_read(address, size)), 0, 0
+            while i < size:  # Thumb-2: a halfword 0b11101 / 0b11110 / 0b11111 ... starts a 32-bit instruction
+                hw = code[i] | (code[i + 1] << 8)
+                i += 4 if (hw >> 11) in (0b11101, 0b11110, 0b11111) else 2
+                n += 1
+            self._widths[(address, size)] = n
+        self.count += n
+
+    def call(self, name: str, *args: int) -> int:
+        """Call a function (integer arguments), return r0; ``self.count`` = its instructions."""
+        A = self.A
+        for reg, v in zip((A.UC_ARM_REG_R0, A.UC_ARM_REG_R1, A.UC_ARM_REG_R2, A.UC_ARM_REG_R3), args):
+            self.uc.reg_write(reg, v)
+        self.uc.reg_write(A.UC_ARM_REG_SP, RAM + RAM_SIZE - 64)
+        self.uc.reg_write(A.UC_ARM_REG_LR, STOP | 1)
+        self.count = 0
+        self.uc.emu_start(self.symbols[name] | 1, STOP, timeout=0, count=0)
+        return int(self.uc.reg_read(A.UC_ARM_REG_R0))
+
+    def read_reals(self, name: str, n: int, single: bool) -> np.ndarray:
+        raw = bytes(self.uc.mem_read(self.symbols[name], n * (4 if single else 8)))
+        return np.frombuffer(raw, dtype=np.float32 if single else np.float64).astype(float)
+
+    def stack_used(self) -> int:
+        """Bytes of stack ever written (the painted region's untouched part is the rest)."""
+        top = RAM + RAM_SIZE - 64
+        mem = bytes(self.uc.mem_read(self.stack_floor, top - self.stack_floor))
+        untouched = len(mem) - len(mem.lstrip(bytes([PAINT])))
+        return top - (self.stack_floor + untouched)
+
+
+def _build(folder: Path, target: str, opt: str, fpu: str) -> Path:
+    subprocess.run(["make", "-s", target, f"OPT={opt}", f"M7_FPU={fpu}"], cwd=folder, check=True, capture_output=True, text=True)
+    elf = folder / f"hcci_{target}.elf"
+    dest = folder / f"hcci_{target}{opt}.elf"
+    elf.rename(dest)
+    shutil.rmtree(folder / f"build_{target}", ignore_errors=True)
+    return dest
+
+
+def _footprint(em: Emulated, elf: Path) -> dict[str, int]:
+    out = subprocess.run(["arm-none-eabi-size", "-A", str(elf)], capture_output=True, text=True, check=True).stdout
+    sec = {line.split()[0]: int(line.split()[1]) for line in out.splitlines()[2:] if len(line.split()) >= 2 and line.split()[1].isdigit()}
+    trace = sum(em.sizes.get(f"HCCI_TRACE_{k}", 0) for k in ("Z", "U_PREV", "R", "U"))
+    return {
+        "flash_bytes": sec.get(".text", 0) + sec.get(".ARM.exidx", 0) + sec.get(".data", 0) - trace,
+        "trace_bytes_excluded": trace,
+        "ram_static_bytes": sec.get(".data", 0) + sec.get(".bss", 0),
+        "workspace_bytes": em.sizes.get("ws", 0),
+    }
+
+
+def measure(folder: Path, target: str, opt: str, single: bool, expected: np.ndarray, n: int) -> dict[str, Any]:
+    """One build's instruction counts per step, footprint and moves against the host's."""
+    elf = _build(folder, target, opt, "fpv5-sp-d16")
+    em = Emulated(elf, target)
+    em.call("hcci_replay_init")
+    counts, worst, statuses = [], 0.0, []
+    for k in range(n):
+        statuses.append(em.call("hcci_replay_one", k))
+        counts.append(em.count)
+        worst = max(worst, float(np.max(np.abs(em.read_reals("hcci_replay_u", 3, single) - expected[k]))))
+    c = np.asarray(counts)
+    fp = _footprint(em, elf)
+    stack = em.stack_used()
+    med = float(np.median(c))
+    return {
+        "target": target,
+        "opt": opt,
+        "precision": "single" if single else "double (in software on the SP FPU)",
+        "instructions": {"median": med, "p99": float(np.percentile(c, 99)), "max": int(c.max())},
+        "est_time_us_480MHz": [med * cpi / MHZ for cpi in CPI],
+        "stack_bytes": stack,
+        "ram_bytes": fp["ram_static_bytes"] + stack,
+        **fp,
+        "largest_move_difference_vs_host_double": worst,
+        "statuses": {str(s): statuses.count(s) for s in sorted(set(statuses))},
+    }
+
+
+def _print_row(r: dict[str, Any]) -> None:
+    i, t = r["instructions"], r["est_time_us_480MHz"]
+    print(
+        f"{r['controller']:<16} {r['target']} {r['opt']} {r['precision']:<36} instructions median {i['median']:>9,.0f} "
+        f"p99 {i['p99']:>9,.0f} max {i['max']:>9,} flash {r['flash_bytes'] / 1024:6.1f} KB RAM {r['ram_bytes'] / 1024:5.1f} KB "
+        f"(stack {r['stack_bytes']} B) ~{t[0]:.0f}-{t[1]:.0f} us at 480 MHz, "
+        f"moves vs host {r['largest_move_difference_vs_host_double']:.2g}"
+    )
+
+
+def _kind_rows(model: Any, cfg: Any, kind: str, tmp: Path, args: argparse.Namespace) -> list[dict[str, Any]]:
+    """Every (precision, target, optimization) of one C step, on its recorded trace."""
+    from hcci_mpc.embedded.export import export_c, record_trace
+
+    expected = record_trace(model, cfg, 2, args.cycles, kind=kind)["u"]
+    rows = []
+    for prec in args.precisions.split(","):
+        folder = tmp / f"{kind}-{prec}"
+        export_c(model, cfg, folder, prec, case=2, cycles=args.cycles, kind=kind)
+        for target in args.targets.split(","):
+            for opt in args.opts.split(","):
+                r = {"controller": "c-step-rti-daqp" if kind == "rti" else "c-step-daqp"}
+                r |= measure(folder, target, opt, prec == "single", expected, args.cycles)
+                _print_row(r)
+                rows.append(r)
+    return rows
+
+
+def main(argv: list[str] | None = None) -> dict[str, Any]:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--cycles", type=int, default=120)
+    ap.add_argument("--out", default=None)
+    ap.add_argument("--targets", default="m7,m4")
+    ap.add_argument("--opts", default="-O2,-Os")
+    ap.add_argument("--kinds", default="linear,rti", help="the C steps: linear (c-step-daqp), rti (c-step-rti-daqp)")
+    ap.add_argument("--precisions", default="single,double")
+    args = ap.parse_args(argv)
+    why = toolchain()
+    if why:
+        print(why)
+        return {"not_measured": why}
+    model, cfg = load_default_model(), get_case(2).config()
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for kind in args.kinds.split(","):
+            rows += _kind_rows(model, cfg, kind, Path(tmp), args)
+    doc = {
+        "what": "emulated instruction counts (unicorn), not measurements on silicon",
+        "case": 2,
+        "configuration": "default offset-free (disturbance=output, backoff 1)",
+        "cycles": args.cycles,
+        "cpi_assumed": CPI,
+        "mhz": MHZ,
+        "rows": rows,
+    }
+    if args.out:
+        atomic_write_text(args.out, json.dumps(doc, indent=1) + "\n")
+    return doc
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,185 @@
+"""``hcci-mpc export-c``: a folder a firmware engineer drops into a project (the one-call C step of one model and
+configuration, in double or single precision).
+
+Written: ``hcci_step.c`` / ``hcci_step.h`` (the step and its documented API), ``hcci_step_config.h`` (sizes,
+bounds, constants), ``hcci_model_gen.c`` (CasADi's code for the model-dependent functions) and ``hcci_model.c``
+(it, with the math functions following the precision), ``daqp/`` (DAQP's C sources of the pinned release and
+its license), ``hcci_trace.c`` (a recorded closed loop: states and the host's moves), ``replay.c`` (runs the
+trace and compares the moves), ``link.ld`` and a ``Makefile`` (``make host``, ``make m7``, ``make m4``).
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from hcci_mpc.exceptions import InputRangeError
+from hcci_mpc.model.elm import ELM
+from hcci_mpc.problem.cases import get_case
+from hcci_mpc.problem.config import MPCConfig
+from hcci_mpc.sim.closed_loop import horizon_windows, run_closed_loop
+from hcci_mpc.sim.plants import make_plant
+
+from .build import DAQP_FLAGS, DAQP_SOURCES, DAQP_VERSION, KINDS, config_header, daqp_sources, step_functions
+
+HERE = Path(__file__).parent
+PRECISIONS = ("double", "single")
+#: Replay tolerance on the moves against the host's double step: double 1e-9 (round-off of another compiler and
+#: target), single 2e-3 of a move's unit (FM mg/cycle, EVC and SOI deg) - float carries about 7 digits.
+REPLAY_TOL = {"double": 1e-9, "single": 2e-3}
+MATH = ("exp", "log", "sqrt", "fabs", "fmax", "fmin", "tanh", "pow")
+TARGETS = {  # name: (cpu flags, which precision the FPU has in hardware)
+    "m7": "-mcpu=cortex-m7 -mthumb -mfloat-abi=hard -mfpu=$(M7_FPU)",
+    "m4": "-mcpu=cortex-m4 -mthumb -mfloat-abi=hard -mfpu=fpv4-sp-d16",
+}
+
+
+def _model_wrapper(single: bool) -> str:
+    lines = ["/* hcci_model.c: CasADi's generated functions, their math in the build's precision */", "#include <math.h>"]
+    if single:  # CasADi calls exp() etc.: in a float build they must be expf() etc. (6.7x cheaper on an SP FPU)
+        lines += [f"#define {f} {f}f" for f in MATH]
+    lines += ['#include "hcci_step_config.h"', "#if HCCI_SINGLE", "#define casadi_real float", "#endif"]
+    # CasADi's generated entry points keep parameters they do not use (mem, the work arrays of small functions)
+    lines += ['#pragma GCC diagnostic ignored "-Wunused-parameter"', '#include "hcci_model_gen.c"']
+    return "\n".join(lines) + "\n"
+
+
+def _c_rows(a: np.ndarray) -> str:
+    return ",\n".join("  " + ", ".join(f"{v:.17g}" for v in row) for row in np.atleast_2d(a))
+
+
+def record_trace(model: ELM, config: MPCConfig, case: int, cycles: int, seed: int = 0, kind: str = "linear") -> dict[str, np.ndarray]:
+    """A closed loop of the host's double C step of ``kind`` on the ELM plant: states (z, u_prev, R) and moves u."""
+    from .controller import EmbeddedLinearMPC, EmbeddedRTI
+
+    ref = get_case(case).reference(cycles, seed)
+    cls = EmbeddedRTI if kind == "rti" else EmbeddedLinearMPC
+    res = run_closed_loop(make_plant("elm", model, config, seed), cls(model, config), ref)
+    u_prev = np.vstack([_u0(), res.u[:-1]])
+    return {"z": res.z[:cycles], "u_prev": u_prev, "R": horizon_windows(ref, config.n_y).reshape(cycles, -1), "u": res.u}
+
+
+def _u0() -> np.ndarray:
+    from hcci_mpc.constants import U_NOMINAL
+
+    return np.asarray(U_NOMINAL, dtype=float)
+
+
+def trace_source(trace: dict[str, np.ndarray]) -> str:
+    n = trace["z"].shape[0]
+    parts = ["/* hcci_trace.c: a recorded closed loop (states and the host double step's moves) */", '#include "hcci_trace.h"']
+    parts.append(f"const int HCCI_TRACE_N = {n};")
+    for key in ("z", "u_prev", "R", "u"):
+        parts.append(f"const hcci_real HCCI_TRACE_{key.upper()}[{trace[key].size}] = {{\n{_c_rows(trace[key])}\n}};")
+    return "\n".join(parts) + "\n"
+
+
+def _makefile(precision: str) -> str:
+    srcs = " ".join(f"daqp/src/{s}.c" for s in DAQP_SOURCES)
+    single = precision == "single"
+    m7_fpu = "fpv5-sp-d16" if single else "fpv5-d16"
+    return f"""# Makefile of the exported HCCI MPC step ({precision} precision). Targets:
+#   make host   the replay program on this machine (./replay runs the recorded trace, exit 0 when the moves match)
+#   make lib    the step as a shared library on this machine (libhcci_step.so)
+#   make m7     Cortex-M7 ELF ({m7_fpu}), make m4: Cortex-M4 ELF (fpv4-sp-d16; double in software), with newlib
+# OPT=-Os for size. Our sources build with -Wall -Wextra -Werror -std=c99; DAQP's with its own flags.
+OPT ?= -O2
+M7_FPU ?= {m7_fpu}
+DEFS = {"-DDAQP_SINGLE_PRECISION" if single else ""} -Dmalloc=hcci_daqp_malloc -Dcalloc=hcci_daqp_calloc \
+  -Dfree=hcci_daqp_free -Drealloc=hcci_daqp_realloc
+WARN = -std=c99 -Wall -Wextra -Werror
+INC = -I. -Idaqp/include
+OURS = hcci_step.c hcci_model.c hcci_trace.c replay.c
+DAQP = {srcs}
+DAQP_FLAGS = {" ".join(DAQP_FLAGS)} -std=c99 -w
+ARM_FLAGS = -ffunction-sections -fdata-sections -fno-common
+ARM_LINK = --specs=nano.specs -nostartfiles -T link.ld -Wl,--gc-sections -Wl,-e,hcci_replay_entry \
+  -Wl,-u,hcci_replay_init -Wl,-u,hcci_replay_one -lm
+
+host: replay
+replay: $(OURS) $(DAQP) *.h
+\t$(CC) $(OPT) $(WARN) $(DEFS) $(INC) -c $(OURS)
+\t$(CC) $(OPT) $(DAQP_FLAGS) $(DEFS) $(INC) -c $(DAQP)
+\t$(CC) -o $@ *.o -lm
+\trm -f *.o
+
+lib: libhcci_step.so
+libhcci_step.so: $(OURS) $(DAQP) *.h
+\t$(CC) $(OPT) -fPIC -shared $(DAQP_FLAGS) $(DEFS) $(INC) -o $@ hcci_step.c hcci_model.c $(DAQP) -lm
+
+m7: hcci_m7.elf
+m4: hcci_m4.elf
+hcci_%.elf: $(OURS) $(DAQP) *.h link.ld
+\tmkdir -p build_$*
+\tcd build_$* && arm-none-eabi-gcc $(OPT) $(WARN) $(DEFS) $(ARM_FLAGS) $(TARGET_$*) -DHCCI_FIRMWARE -I.. -I../daqp/include \
+\t  -c $(addprefix ../,$(OURS))
+\tcd build_$* && arm-none-eabi-gcc $(OPT) $(DAQP_FLAGS) $(DEFS) $(ARM_FLAGS) $(TARGET_$*) -I.. -I../daqp/include -c $(addprefix ../,$(DAQP))
+\tarm-none-eabi-gcc $(TARGET_$*) $(OPT) -o $@ build_$*/*.o $(ARM_LINK)
+
+TARGET_m7 = {TARGETS["m7"]}
+TARGET_m4 = {TARGETS["m4"]}
+.PHONY: host lib m7 m4
+"""
+
+
+LINK_LD = """/* link.ld: flash at 0x0, RAM at 0x20000000 (what the emulator maps; sizes generous, the footprint is measured) */
+MEMORY { FLASH (rx) : ORIGIN = 0x00000000, LENGTH = 1024K
+         RAM (rwx)  : ORIGIN = 0x20000000, LENGTH = 512K }
+SECTIONS {
+  .text : { KEEP(*(.text.hcci_replay_entry)) *(.text*) *(.rodata*) . = ALIGN(8); } > FLASH
+  .ARM.exidx : { *(.ARM.exidx*) } > FLASH
+  .data : { _sdata = .; *(.data*) . = ALIGN(8); _edata = .; } > RAM AT > FLASH
+  .bss (NOLOAD) : { _sbss = .; *(.bss*) *(COMMON) . = ALIGN(8); _ebss = .; } > RAM
+  _stack_top = ORIGIN(RAM) + LENGTH(RAM);
+}
+"""
+
+
+def _check_out(out: Path) -> None:
+    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+        raise InputRangeError(f"--out {out}: exists and is not an empty folder (export-c never overwrites or deletes)")
+
+
+def export_c(
+    model: ELM, config: MPCConfig, out: Path, precision: str = "double", case: int = 2, cycles: int = 120, kind: str = "linear"
+) -> dict[str, Any]:
+    """Write the folder of the C step of ``kind`` (see the module docstring); ``out`` must be new or empty."""
+    import casadi as ca
+
+    if precision not in PRECISIONS:
+        raise InputRangeError(f"--precision must be one of {list(PRECISIONS)}, got {precision!r}")
+    out = Path(out)
+    _check_out(out)
+    single = precision == "single"
+    if kind not in KINDS:
+        raise InputRangeError(f"the C step's kind must be one of {list(KINDS)}, got {kind!r}")
+    functions = step_functions(model, config, kind)
+    trace = record_trace(model, config, case, cycles, kind=kind)
+    with tempfile.TemporaryDirectory(dir=out.parent if out.parent.exists() else None) as tmp:
+        stage = Path(tmp) / "export"
+        stage.mkdir()
+        gen = ca.CodeGenerator(
+            "hcci_model_gen.c", {"with_header": False, "casadi_real": "float" if single else "double", "casadi_int": "long long int"}
+        )
+        for f in functions:
+            gen.add(f)
+        gen.generate(str(stage) + os.sep)
+        (stage / "hcci_model.c").write_text(_model_wrapper(single))
+        tol = f"#define HCCI_REPLAY_TOL {REPLAY_TOL[precision]:g}\n"
+        (stage / "hcci_step_config.h").write_text(config_header(model, config, functions, single, kind) + "\n" + tol)
+        for name in ("hcci_step.c", "hcci_step.h", "replay.c", "hcci_trace.h"):
+            shutil.copyfile(HERE / name, stage / name)
+        (stage / "hcci_trace.c").write_text(trace_source(trace))
+        (stage / "Makefile").write_text(_makefile(precision))
+        (stage / "link.ld").write_text(LINK_LD)
+        csrc = daqp_sources()
+        shutil.copytree(csrc, stage / "daqp", ignore=shutil.ignore_patterns(".complete", "CMakeLists.txt"))
+        out.mkdir(parents=True, exist_ok=True)
+        for item in stage.iterdir():
+            shutil.move(str(item), out / item.name)
+    return {"out": str(out), "kind": kind, "precision": precision, "case": case, "trace_cycles": cycles, "daqp": DAQP_VERSION}

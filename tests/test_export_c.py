@@ -1,0 +1,55 @@
+"""``hcci-mpc export-c`` (issue 16, items 2-4): a folder that builds with -Wall -Wextra -Werror -std=c99, whose replay
+program reproduces the recorded moves, in double and single precision, and on an emulated Cortex-M7."""
+
+import shutil
+import subprocess
+
+import numpy as np
+import pytest
+
+from hcci_mpc.cli.main import main
+
+pytestmark = pytest.mark.needs_compiler
+NO_MAKE = shutil.which("make") is None
+
+
+def test_export_refuses_a_folder_that_is_not_empty_and_changes_nothing(tmp_path, capsys):
+    (tmp_path / "notes.txt").write_text("mine")
+    assert main(["export-c", "--out", str(tmp_path), "--cycles", "5"]) == 2
+    assert "exists and is not an empty folder" in capsys.readouterr().err
+    assert [p.name for p in tmp_path.iterdir()] == ["notes.txt"]
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(NO_MAKE, reason="needs make to build the exported folder")
+@pytest.mark.parametrize("precision", ["double", "single"])
+def test_the_exported_folder_builds_warning_free_and_replays_the_recorded_moves(tmp_path, precision):
+    out = tmp_path / "step"
+    assert main(["export-c", "--precision", precision, "--cycles", "40", "--out", str(out)]) == 0
+    for name in ("hcci_step.c", "hcci_step.h", "hcci_step_config.h", "hcci_model.c", "Makefile", "replay.c", "daqp/LICENSE"):
+        assert (out / name).exists(), name
+    subprocess.run(["make", "-s", "host"], cwd=out, check=True, capture_output=True, text=True)  # -Werror: no warning
+    run = subprocess.run(["./replay"], cwd=out, capture_output=True, text=True)
+    assert run.returncode == 0, run.stdout + run.stderr
+    worst = float(run.stdout.split("largest move difference ")[1].split()[0])
+    assert worst <= (1e-9 if precision == "double" else 2e-3)
+
+
+@pytest.mark.slow
+def test_the_step_runs_on_an_emulated_cortex_m7_with_the_host_moves(tmp_path):
+    from hcci_mpc.bench import ecu
+    from hcci_mpc.embedded.export import export_c, record_trace
+    from hcci_mpc.model.identify import load_default_model
+    from hcci_mpc.problem.cases import get_case
+
+    why = ecu.toolchain()
+    if why:
+        pytest.skip(why)
+    model, cfg = load_default_model(), get_case(2).config()
+    expected = record_trace(model, cfg, 2, 8)["u"]
+    export_c(model, cfg, tmp_path / "single", "single", case=2, cycles=8)
+    r = ecu.measure(tmp_path / "single", "m7", "-O2", True, expected, 8)
+    assert r["statuses"] == {"0": 8}
+    assert r["largest_move_difference_vs_host_double"] <= 1e-3
+    assert 1_000 < r["instructions"]["median"] < 1_000_000 and r["stack_bytes"] > 0
+    assert np.isfinite(r["est_time_us_480MHz"]).all()
