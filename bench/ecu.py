@@ -168,25 +168,26 @@ def measure(folder: Path, target: str, opt: str, single: bool, expected: np.ndar
 def _print_row(r: dict[str, Any]) -> None:
     i, t = r["instructions"], r["est_time_us_480MHz"]
     print(
-        f"{r['controller']:<16} {r['target']} {r['opt']} {r['precision']:<36} instructions median {i['median']:>9,.0f} "
+        f"{r['controller']:<16} {r.get('symbols', 'SX')} {r['target']} {r['opt']} {r['precision']:<36} "
+        f"instructions median {i['median']:>9,.0f} "
         f"p99 {i['p99']:>9,.0f} max {i['max']:>9,} flash {r['flash_bytes'] / 1024:6.1f} KB RAM {r['ram_bytes'] / 1024:5.1f} KB "
         f"(stack {r['stack_bytes']} B) ~{t[0]:.0f}-{t[1]:.0f} us at 480 MHz, "
         f"moves vs host {r['largest_move_difference_vs_host_double']:.2g}"
     )
 
 
-def _kind_rows(model: Any, cfg: Any, kind: str, tmp: Path, args: argparse.Namespace) -> list[dict[str, Any]]:
+def _kind_rows(model: Any, cfg: Any, kind: str, symbols: str, tmp: Path, args: argparse.Namespace) -> list[dict[str, Any]]:
     """Every (precision, target, optimization) of one C step, on its recorded trace."""
     from hcci_mpc.embedded.export import export_c, record_trace
 
     expected = record_trace(model, cfg, 2, args.cycles, kind=kind)["u"]
     rows = []
     for prec in args.precisions.split(","):
-        folder = tmp / f"{kind}-{prec}"
-        export_c(model, cfg, folder, prec, case=2, cycles=args.cycles, kind=kind)
+        folder = tmp / f"{kind}-{symbols}-{prec}"
+        export_c(model, cfg, folder, prec, case=2, cycles=args.cycles, kind=kind, symbols=symbols)
         for target in args.targets.split(","):
             for opt in args.opts.split(","):
-                r = {"controller": "c-step-rti-daqp" if kind == "rti" else "c-step-daqp"}
+                r = {"controller": "c-step-rti-daqp" if kind == "rti" else "c-step-daqp", "symbols": symbols}
                 r |= measure(folder, target, opt, prec == "single", expected, args.cycles)
                 _print_row(r)
                 rows.append(r)
@@ -201,6 +202,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     ap.add_argument("--opts", default="-O2,-Os")
     ap.add_argument("--kinds", default="linear,rti", help="the C steps: linear (c-step-daqp), rti (c-step-rti-daqp)")
     ap.add_argument("--precisions", default="single,double")
+    ap.add_argument("--symbols", default="SX", help="how the model-dependent code is generated: SX, MX or SX,MX")
     args = ap.parse_args(argv)
     why = toolchain()
     if why:
@@ -210,7 +212,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for kind in args.kinds.split(","):
-            rows += _kind_rows(model, cfg, kind, Path(tmp), args)
+            for symbols in args.symbols.split(","):
+                rows += _kind_rows(model, cfg, kind, symbols, Path(tmp), args)
     doc = {
         "what": "emulated instruction counts (unicorn), not measurements on silicon",
         "case": 2,

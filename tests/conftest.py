@@ -70,3 +70,15 @@ def pytest_collection_modifyitems(config, items):
         skip = pytest.mark.skip(reason=f"needs a C compiler: {status.get('reason', 'none found')}")
         for item in needing:
             item.add_marker(skip)
+
+
+@pytest.fixture(scope="session")
+def daqp_csrc():
+    """DAQP's C sources of the pinned release (the C step's QP solver), or a skip saying why they cannot be had."""
+    from hcci_mpc.codegen import CompilerUnavailable
+    from hcci_mpc.embedded.build import daqp_sources
+
+    try:
+        return daqp_sources()
+    except CompilerUnavailable as exc:
+        pytest.skip(f"the C step needs DAQP's sources: {exc}")

@@ -95,3 +95,19 @@ def test_wrong_types_in_a_toml_configuration_name_the_field(tmp_path, text, mess
     with pytest.raises(InputRangeError) as err:
         MPCConfig.from_toml(p)
     assert message in str(err.value)
+
+
+def test_qp_export_with_non_finite_model_weights_is_a_clear_error(tmp_path, capsys):
+    import shutil
+
+    from hcci_mpc.model.identify import DEFAULT_MODEL_DIR
+
+    bad = tmp_path / "model"
+    shutil.copytree(DEFAULT_MODEL_DIR, bad)
+    doc = json.loads((bad / "elm.json").read_text())
+    doc["weights"]["W"][0][0] = float("nan")
+    (bad / "elm.json").write_text(json.dumps(doc))
+    out = tmp_path / "q.npz"
+    assert main(["qp-export", "--case", "2", "--cycles", "5", "--model", str(bad), "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "non-finite" in err and "Traceback" not in err and not out.exists()

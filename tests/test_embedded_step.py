@@ -17,7 +17,7 @@ from hcci_mpc.problem.cases import get_case
 from hcci_mpc.sim.closed_loop import run_closed_loop
 from hcci_mpc.sim.plants import make_plant
 
-pytestmark = pytest.mark.needs_compiler
+pytestmark = [pytest.mark.needs_compiler, pytest.mark.usefixtures("daqp_csrc")]
 
 CONFIGS = {
     "paper": (2, {"disturbance": "none", "backoff_kappa": 0.0}),
@@ -55,6 +55,33 @@ def test_the_c_step_is_the_twin_of_the_compiled_controller(model, name, kind):
     assert {k: v for k, v in one.counters.items() if k != "bound_clips"} == {k: v for k, v in twin.counters.items() if k != "bound_clips"}
     if name == "infeasible hard rows":
         assert one.counters["fallback_soft"] + one.counters["fallback_hold"] == one.counters["cycles"]
+
+
+def _arena(c):
+    h = c.lib.handle
+    h.hcci_arena_peak_bytes.restype = h.hcci_arena_bytes.restype = ctypes.c_size_t
+    return h.hcci_arena_peak_bytes(c._ws), h.hcci_arena_bytes()  # noqa: SLF001 - the controller's workspace
+
+
+@pytest.mark.parametrize("kind", list(TWINS))
+@pytest.mark.parametrize(("n_y", "changes"), [(3, {}), (3, {"x_max": (0.3,)}), (12, {"x_max": (0.3,)})])
+def test_the_loop_generated_step_equals_the_straight_line_one_and_its_arena_holds(model, kind, n_y, changes):
+    """MX generation (the model's linearization called per stage, matrix loops) against SX (straight-line code), at
+    the paper's horizon and at 12 stages, where the soft re-solve of every cycle takes DAQP's largest allocations."""
+    cfg = get_case(2).config(n_y=n_y, **changes)
+    ref = get_case(2).reference(60, 0)
+    cls = TWINS[kind][0]
+    loop_generated = type("MX" + cls.__name__, (cls,), {"SYMBOLS": "MX"})(model, cfg)
+    one = run_closed_loop(make_plant("elm", model, cfg, 0), loop_generated, ref)
+    if n_y == 3:
+        other = run_closed_loop(make_plant("elm", model, cfg, 0), cls(model, cfg), ref)
+    else:  # no straight-line code at 12 stages (it takes minutes to compile): the numpy controller instead
+        numpy_name = "rti-daqp" if kind == "rti" else "daqp-direct"
+        other = run_closed_loop(make_plant("elm", model, cfg, 0), get_method(numpy_name).controller(model, cfg), ref)
+    np.testing.assert_allclose(one.u, other.u, rtol=0, atol=1e-9)
+    assert [i["fallback"] for i in one.infos] == [i["fallback"] for i in other.infos]
+    peak, size = _arena(loop_generated)
+    assert 0 < peak <= size
 
 
 @pytest.mark.parametrize("kind", list(TWINS))

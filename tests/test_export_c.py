@@ -9,7 +9,7 @@ import pytest
 
 from hcci_mpc.cli.main import main
 
-pytestmark = pytest.mark.needs_compiler
+pytestmark = [pytest.mark.needs_compiler, pytest.mark.usefixtures("daqp_csrc")]
 NO_MAKE = shutil.which("make") is None
 
 

@@ -39,9 +39,16 @@ ARENA_DEFINES = tuple(f"-D{f}=hcci_daqp_{f}" for f in ("malloc", "calloc", "free
 DAQP_SOURCES = ("api", "auxiliary", "avi", "bnb", "daqp", "daqp_prox", "eq_elim", "factorization", "hierarchical", "presolve", "utils")
 PRIMAL_TOL = 1e-6  # DAQP's default, what the Python DAQP sessions verify against
 PRIMAL_TOL_SINGLE = 1e-4  # the float build's (about 1e-7 relative on bounds of size 100-400, with margin)
-#: DAQP's allocations, in reals (measured peak: 7,096 bytes offset-free, 11,624 soft mode, 15,088 with every hard
-#: cycle re-solved soft, in double, case 2): 2,560 reals = 20 KB in double; an overflow is an error status (a hold)
-ARENA_REALS = 2560
+
+
+def arena_reals(n: int, m: int) -> int:
+    """DAQP's allocations for a QP of n variables and m rows, in reals: n (m + 2 n) + 4 (m + n) + 512. Measured peaks
+    (every cycle re-solved soft, the largest): 1,886 reals at N = 3 (n 18, m 60; bound 2,552), 9,067 at N = 12 (n 45,
+    m 132; bound 11,210), 91,255 at N = 48 (n 153, m 420; bound 113,882). DAQP does not check its allocations, so the
+    bound must hold: tests check the peak against it."""
+    return n * (m + 2 * n) + 4 * (m + n) + 512
+
+
 HERE = Path(__file__).parent
 
 
@@ -115,7 +122,9 @@ def config_header(model: ELM, config: MPCConfig, functions: list[Any], single: b
         "HCCI_SLACK": f"{slack:.17g}",
         "HCCI_SZ_W": max(int(f.sz_w()) for f in functions) + 1,
         "HCCI_SZ_IW": max(int(f.sz_iw()) for f in functions) + 1,
-        "HCCI_ARENA_BYTES": ARENA_REALS * (4 if single else 8),
+        "HCCI_SZ_ARG": max(int(f.sz_arg()) for f in functions),
+        "HCCI_SZ_RES": max(int(f.sz_res()) for f in functions),
+        "HCCI_ARENA_BYTES": arena_reals(nv, nc) * (4 if single else 8),
         "HCCI_N_COUNTERS": len(COUNTERS),
         "HCCI_U_MIN": _c_array(config.u_min),
         "HCCI_U_MAX": _c_array(config.u_max),
@@ -140,9 +149,14 @@ def config_header(model: ELM, config: MPCConfig, functions: list[Any], single: b
 KINDS = ("linear", "rti")
 
 
-def step_functions(model: ELM, config: MPCConfig, kind: str = "linear") -> list[Any]:
+#: How the model-dependent functions are generated: SX (straight-line code, its size grows with the horizon) or MX
+#: (the model's linearization as one function called per stage, matrix products as loops).
+SYMBOLS = ("SX", "MX")
+
+
+def step_functions(model: ELM, config: MPCConfig, kind: str = "linear", symbols: str = "SX") -> list[Any]:
     """The generated functions the C step of ``kind`` calls (CasADi, one model and configuration)."""
-    S = SymbolicQP(model, config)
+    S = SymbolicQP(model, config, symbols)
     if kind == "rti":
         qp = [S.ltv_lin(), S.ltv_mat(False), S.ltv_mat(True), S.ltv_vec(False), S.ltv_vec(True)]
     else:
@@ -151,10 +165,10 @@ def step_functions(model: ELM, config: MPCConfig, kind: str = "linear") -> list[
     return fns + ([S.observer()] if config.disturbance == "output" else [])
 
 
-def step_library(model: ELM, config: MPCConfig, kind: str = "linear") -> Library:
+def step_library(model: ELM, config: MPCConfig, kind: str = "linear", symbols: str = "SX") -> Library:
     """The compiled C step of ``kind`` (one shared library: generated functions, ``hcci_step.c``, DAQP), cached."""
     csrc = daqp_sources()
-    functions = step_functions(model, config, kind)
+    functions = step_functions(model, config, kind, symbols)
     config_h = config_header(model, config, functions, kind=kind)
     header = (HERE / "hcci_step.h").read_text().replace('#include "hcci_step_config.h"', config_h)
     step = (HERE / "hcci_step.c").read_text().replace('#include "hcci_step.h"', header)
@@ -166,5 +180,5 @@ def step_library(model: ELM, config: MPCConfig, kind: str = "linear") -> Library
         *(str(csrc / "src" / f"{s}.c") for s in DAQP_SOURCES),
     )
     stamp = f"\n/* DAQP {DAQP_VERSION} sdist sha256 {DAQP_SDIST_SHA256}; build args: {' '.join(args)} */\n"
-    key = hashlib.sha256(repr([model.to_dict(), config.to_dict(), kind]).encode()).hexdigest()[:12]
-    return build_library(f"hcci_step_{kind}_{key}", functions, "\n" + step + stamp, extra_args=args)
+    key = hashlib.sha256(repr([model.to_dict(), config.to_dict(), kind, symbols]).encode()).hexdigest()[:12]
+    return build_library(f"hcci_step_{kind}_{symbols.lower()}_{key}", functions, "\n" + step + stamp, extra_args=args)

@@ -146,7 +146,14 @@ def _check_out(out: Path) -> None:
 
 
 def export_c(
-    model: ELM, config: MPCConfig, out: Path, precision: str = "double", case: int = 2, cycles: int = 120, kind: str = "linear"
+    model: ELM,
+    config: MPCConfig,
+    out: Path,
+    precision: str = "double",
+    case: int = 2,
+    cycles: int = 120,
+    kind: str = "linear",
+    symbols: str = "SX",
 ) -> dict[str, Any]:
     """Write the folder of the C step of ``kind`` (see the module docstring); ``out`` must be new or empty."""
     import casadi as ca
@@ -158,7 +165,7 @@ def export_c(
     single = precision == "single"
     if kind not in KINDS:
         raise InputRangeError(f"the C step's kind must be one of {list(KINDS)}, got {kind!r}")
-    functions = step_functions(model, config, kind)
+    functions = step_functions(model, config, kind, symbols)
     trace = record_trace(model, config, case, cycles, kind=kind)
     with tempfile.TemporaryDirectory(dir=out.parent if out.parent.exists() else None) as tmp:
         stage = Path(tmp) / "export"

@@ -50,7 +50,9 @@ void* hcci_daqp_realloc(void* p, size_t n) {
   return NULL;
 }
 
-/* ------------------------------------------------------------------ generated functions (CasADi) */
+/* ------------------------------------------------------------------ generated functions (CasADi)
+ * Their arg / res arrays have CasADi's sizes (sz_arg, sz_res): MX functions use the entries past their inputs
+ * and outputs as scratch for the functions they call. */
 #define HCCI_GEN(f) int f(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem)
 #if HCCI_RTI
 HCCI_GEN(ltv_lin);
@@ -87,6 +89,7 @@ void hcci_init(hcci_workspace* ws) {
 
 long hcci_counter(const hcci_workspace* ws, int i) { return (i >= 0 && i < HCCI_N_COUNTERS) ? ws->counters[i] : -1; }
 size_t hcci_arena_peak_bytes(const hcci_workspace* ws) { return ws->arena_peak; }
+size_t hcci_arena_bytes(void) { return HCCI_ARENA_BYTES; }
 
 /* ------------------------------------------------------------------ the cycle */
 static int inputs_ok(const hcci_real* z, const hcci_real* u_prev, const hcci_real* R) {
@@ -109,8 +112,8 @@ static int plausible(const hcci_real* z) {
 
 #if !HCCI_OFFSET
 static void model_step(hcci_workspace* ws, const hcci_real* x, const hcci_real* u, hcci_real* out) {
-  const casadi_real* arg[2] = {x, u};
-  casadi_real* res[1] = {out};
+  const casadi_real* arg[HCCI_SZ_ARG] = {x, u};
+  casadi_real* res[HCCI_SZ_RES] = {out};
   elm_f(arg, res, ws->iw, ws->w, 0);
 }
 #endif
@@ -130,8 +133,8 @@ static int estimate(hcci_workspace* ws, const hcci_real* z, const hcci_real* u_p
   }
   {
     hcci_real forced = (hcci_real)((ws->n_taken < HCCI_WARMUP || ws->in_row >= HCCI_MAX_IN_ROW) ? 1 : 0);
-    const casadi_real* arg[6] = {z, u_prev, ws->x_hat, ws->d_hat, ws->var, &forced};
-    casadi_real* res[6] = {x_new, d_new, v_new, m_new, &pl, &acc};
+    const casadi_real* arg[HCCI_SZ_ARG] = {z, u_prev, ws->x_hat, ws->d_hat, ws->var, &forced};
+    casadi_real* res[HCCI_SZ_RES] = {x_new, d_new, v_new, m_new, &pl, &acc};
     observer(arg, res, ws->iw, ws->w, 0);
   }
   memcpy(ws->x_hat, x_new, sizeof x_new);
@@ -198,13 +201,13 @@ static void rti_linearize(hcci_workspace* ws, const hcci_real* x, const hcci_rea
   }
   memcpy(ws->x_bar0, x, sizeof ws->x_bar0);
   {
-    const casadi_real* arg[3] = {ws->x_bar0, ws->U_bar, u_prev};
-    casadi_real* res[3] = {ws->free0, ws->Phi, ws->Su};
+    const casadi_real* arg[HCCI_SZ_ARG] = {ws->x_bar0, ws->U_bar, u_prev};
+    casadi_real* res[HCCI_SZ_RES] = {ws->free0, ws->Phi, ws->Su};
     ltv_lin(arg, res, ws->iw, ws->w, 0);
   }
   {
-    const casadi_real* arg[1] = {ws->Su};
-    casadi_real* res[2] = {ws->qp[0].P, ws->qp[0].Gt};
+    const casadi_real* arg[HCCI_SZ_ARG] = {ws->Su};
+    casadi_real* res[HCCI_SZ_RES] = {ws->qp[0].P, ws->qp[0].Gt};
     ltv_mat_hard(arg, res, ws->iw, ws->w, 0);
   }
   ws->mat_soft_ready = 0;
@@ -234,14 +237,14 @@ static void build_qp(hcci_workspace* ws, int soft, const hcci_real* x, const hcc
 #endif
 #if HCCI_RTI
   if (soft && !ws->mat_soft_ready) {
-    const casadi_real* marg[1] = {ws->Su};
-    casadi_real* mres[2] = {qp->P, qp->Gt};
+    const casadi_real* marg[HCCI_SZ_ARG] = {ws->Su};
+    casadi_real* mres[HCCI_SZ_RES] = {qp->P, qp->Gt};
     ltv_mat_soft(marg, mres, ws->iw, ws->w, 0);
     ws->mat_soft_ready = 1;
   }
   {
-    const casadi_real* arg[9] = {x, ws->x_bar0, ws->free0, ws->Phi, ws->Su, u_prev, R, d2, margin};
-    casadi_real* res[4] = {qp->q, qp->h, &qp->cst, &ok};
+    const casadi_real* arg[HCCI_SZ_ARG] = {x, ws->x_bar0, ws->free0, ws->Phi, ws->Su, u_prev, R, d2, margin};
+    casadi_real* res[HCCI_SZ_RES] = {qp->q, qp->h, &qp->cst, &ok};
     if (soft)
       ltv_vec_soft(arg, res, ws->iw, ws->w, 0);
     else
@@ -249,8 +252,8 @@ static void build_qp(hcci_workspace* ws, int soft, const hcci_real* x, const hcc
   }
 #else
   {
-    const casadi_real* arg[5] = {x, u_prev, R, d2, margin};
-    casadi_real* res[6] = {qp->P, qp->Gt, qp->q, qp->h, &qp->cst, &ok};
+    const casadi_real* arg[HCCI_SZ_ARG] = {x, u_prev, R, d2, margin};
+    casadi_real* res[HCCI_SZ_RES] = {qp->P, qp->Gt, qp->q, qp->h, &qp->cst, &ok};
     if (soft)
       paper_qp_soft(arg, res, ws->iw, ws->w, 0);
     else
@@ -299,8 +302,8 @@ typedef struct {
 
 static void verify(hcci_workspace* ws, int soft, const hcci_real* u_prev, hcci_check* c) {
   hcci_qp* qp = &ws->qp[soft];
-  const casadi_real* arg[8] = {qp->x, qp->y, qp->P, qp->Gt, qp->q, qp->h, &qp->cst, u_prev};
-  casadi_real* res[6] = {&c->residual, &c->hard, &c->objective, &c->gap, c->u, &c->clip};
+  const casadi_real* arg[HCCI_SZ_ARG] = {qp->x, qp->y, qp->P, qp->Gt, qp->q, qp->h, &qp->cst, u_prev};
+  casadi_real* res[HCCI_SZ_RES] = {&c->residual, &c->hard, &c->objective, &c->gap, c->u, &c->clip};
   int i, finite = 1;
   if (soft)
     verify_soft(arg, res, ws->iw, ws->w, 0);

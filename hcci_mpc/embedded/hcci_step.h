@@ -83,4 +83,5 @@ void hcci_init(hcci_workspace* ws);
 int hcci_step(hcci_workspace* ws, const hcci_real* z, const hcci_real* u_prev, const hcci_real* R, hcci_real* u, hcci_info* info);
 long hcci_counter(const hcci_workspace* ws, int i);
 size_t hcci_arena_peak_bytes(const hcci_workspace* ws);
+size_t hcci_arena_bytes(void);
 #endif

@@ -145,7 +145,17 @@ class NumpyOps:
 
 
 class CasadiOps:
-    """The same operations building CasADi SX expressions (constants become DM)."""
+    """The same operations building CasADi expressions (constants become DM): on SX (``CASADI``, straight-line
+    generated code) or on MX (``CASADI_MX``, generated code that calls the model's functions and loops over matrices)."""
+
+    def __init__(self, symbols: str = "SX") -> None:
+        self.symbols = symbols
+
+    def X(self) -> Any:
+        """The symbol class new matrices are made of."""
+        import casadi as ca
+
+        return getattr(ca, self.symbols)
 
     @staticmethod
     def const(a: np.ndarray) -> Any:
@@ -203,17 +213,13 @@ class CasadiOps:
 
         return ca.mmax(a)
 
-    @staticmethod
-    def eye(n: int) -> Any:
-        import casadi as ca
+    def eye(self, n: int) -> Any:
 
-        return ca.SX.eye(n)
+        return self.X().eye(n)
 
-    @staticmethod
-    def zeros(n: int, m: int = 0) -> Any:
-        import casadi as ca
+    def zeros(self, n: int, m: int = 0) -> Any:
 
-        return ca.SX.zeros(n) if m == 0 else ca.SX.zeros(n, m)
+        return self.X().zeros(n) if m == 0 else self.X().zeros(n, m)
 
     @staticmethod
     def put(a: Any, rows: slice, cols: slice, block: Any) -> Any:
@@ -226,17 +232,15 @@ class CasadiOps:
 
         return ca.fmax(a, b)
 
-    @staticmethod
-    def stack_rows(parts: list[Any]) -> Any:
+    def stack_rows(self, parts: list[Any]) -> Any:
         import casadi as ca
 
-        return ca.vertcat(*parts) if parts else ca.SX.zeros(0)
+        return ca.vertcat(*parts) if parts else self.X().zeros(0)
 
-    @staticmethod
-    def copy_const(a: np.ndarray) -> Any:
+    def copy_const(self, a: np.ndarray) -> Any:
         import casadi as ca
 
-        return ca.SX(ca.DM(a))
+        return self.X()(ca.DM(a))
 
     @staticmethod
     def set_block(a: Any, rows: slice, n_cols: int, block: Any) -> Any:
@@ -288,7 +292,7 @@ class CasadiOps:
         return ca.if_else(cond, a, b)
 
 
-NUMPY, CASADI = NumpyOps(), CasadiOps()
+NUMPY, CASADI, CASADI_MX = NumpyOps(), CasadiOps(), CasadiOps("MX")
 
 
 def lti_responses(ops: Any, b: QPDescription, A: Any, B: Any, d1: Any, z: Any, u_prev: Any) -> tuple[Any, Any]:

@@ -28,6 +28,7 @@ from typing import Any
 
 from hcci_mpc.problem.assembly import (
     CASADI,
+    CASADI_MX,
     hard_violation,
     lti_responses,
     nonlinear_cost_rows,
@@ -49,8 +50,10 @@ def _ca() -> Any:
 class SymbolicQP:
     """SX expressions of the QP pieces for one (model, configuration)."""
 
-    def __init__(self, model: Any, config: MPCConfig) -> None:
+    def __init__(self, model: Any, config: MPCConfig, symbols: str = "SX") -> None:
         ca = _ca()
+        self._X = getattr(ca, symbols)  # SX: straight-line code; MX: calls to the model's function and matrix loops
+        self.ops = CASADI_MX if symbols == "MX" else CASADI
         self.model, self.config = model, config
         self.traj = TrajectoryQP(model, config)
         self.n, self.m, self.p = model.n_outputs_, model.n_inputs_, len(config.tracked)
@@ -66,13 +69,13 @@ class SymbolicQP:
     # ------------------------------------------------------------ pieces
     def assemble_mat(self, b: QPBuilder, Su: Any) -> tuple[Any, Any]:
         """(P, G) from the sensitivities: :func:`hcci_mpc.problem.assembly.qp_matrices` on SX."""
-        return qp_matrices(CASADI, b, Su)
+        return qp_matrices(self.ops, b, Su)
 
     def assemble_vec(self, b: QPBuilder, free: Any, Su: Any, u_prev: Any, R: Any, d2: Any, margin: Any) -> tuple[Any, Any, Any]:
         """(q, h, const) from the free response: :func:`hcci_mpc.problem.assembly.qp_vectors` on SX (the output offset
         and the back-off enter with an output-disturbance model only, as in the numpy twin)."""
         offset = (d2, margin) if self.offset else (None, None)
-        return qp_vectors(CASADI, b, free, Su, u_prev, R, *offset)
+        return qp_vectors(self.ops, b, free, Su, u_prev, R, *offset)
 
     def paper_responses(self, z: Any, u_prev: Any) -> tuple[Any, Any]:
         """Free response and sensitivities of the paper's LTI prediction: :func:`hcci_mpc.problem.assembly.lti_responses`
@@ -80,7 +83,7 @@ class SymbolicQP:
         ca = _ca()
         f0, A, B = self.lin(z, u_prev)
         d1 = f0 - ca.mtimes(A, z) - ca.mtimes(B, u_prev)
-        return lti_responses(CASADI, self.traj.builder, A, B, d1, z, u_prev)
+        return lti_responses(self.ops, self.traj.builder, A, B, d1, z, u_prev)
 
     def ltv_responses(self, x_bar0: Any, U_bar: Any, u_prev: Any) -> tuple[Any, Any, Any]:
         """(free0, Phi, Su) along the rollout: :func:`hcci_mpc.problem.assembly.trajectory_responses` on SX, over the
@@ -91,7 +94,7 @@ class SymbolicQP:
             f, A, B = self.lin(x, uj)
             stages.append((f, A, B, uj))
             x = f
-        return trajectory_responses(CASADI, self.traj.builder, self.traj.cum, stages, u_prev, self.n)
+        return trajectory_responses(self.ops, self.traj.builder, self.traj.cum, stages, u_prev, self.n)
 
     def inputs(self, u_prev: Any, x: Any) -> Any:
         """The inputs over the horizon (stage by stage) of the moves in x."""
@@ -100,14 +103,14 @@ class SymbolicQP:
 
     # ------------------------------------------------------------ functions
     def _sym(self) -> dict[str, Any]:
-        ca, c = _ca(), self.config
+        c = self.config
         n, m = self.n, self.m
         return {
-            "z": ca.SX.sym("z", n),
-            "u_prev": ca.SX.sym("u_prev", m),
-            "R": ca.SX.sym("R", c.n_y * self.p),
-            "d2": ca.SX.sym("d2", n),
-            "margin": ca.SX.sym("margin", n),
+            "z": self._X.sym("z", n),
+            "u_prev": self._X.sym("u_prev", m),
+            "R": self._X.sym("R", c.n_y * self.p),
+            "d2": self._X.sym("d2", n),
+            "margin": self._X.sym("margin", n),
         }
 
     def _dense(self, name: str, ins: list[Any], outs: list[Any], in_names: list[str], out_names: list[str]) -> Any:
@@ -129,20 +132,20 @@ class SymbolicQP:
         )
 
     def ltv_lin(self) -> Any:
-        ca, c = _ca(), self.config
-        x_bar0, U_bar, u_prev = ca.SX.sym("x_bar0", self.n), ca.SX.sym("U_bar", c.n_y * self.m), ca.SX.sym("u_prev", self.m)
+        c = self.config
+        x_bar0, U_bar, u_prev = self._X.sym("x_bar0", self.n), self._X.sym("U_bar", c.n_y * self.m), self._X.sym("u_prev", self.m)
         free0, Phi, Su = self.ltv_responses(x_bar0, U_bar, u_prev)
         return self._dense("ltv_lin", [x_bar0, U_bar, u_prev], [free0, Phi, Su], ["x_bar0", "U_bar", "u_prev"], ["free0", "Phi", "Su"])
 
     def _ltv_shapes(self) -> dict[str, Any]:
-        ca, c = _ca(), self.config
+        c = self.config
         ns = len(self.traj.builder.signal_index)
         return {
-            "x0": ca.SX.sym("x0", self.n),
-            "x_bar0": ca.SX.sym("x_bar0", self.n),
-            "free0": ca.SX.sym("free0", c.n_y * ns),
-            "Phi": ca.SX.sym("Phi", c.n_y * ns, self.n),
-            "Su": ca.SX.sym("Su", c.n_y * ns, self.traj.n_du),
+            "x0": self._X.sym("x0", self.n),
+            "x_bar0": self._X.sym("x_bar0", self.n),
+            "free0": self._X.sym("free0", c.n_y * ns),
+            "Phi": self._X.sym("Phi", c.n_y * ns, self.n),
+            "Su": self._X.sym("Su", c.n_y * ns, self.traj.n_du),
         }
 
     def ltv_mat(self, soft: bool) -> Any:
@@ -170,15 +173,15 @@ class SymbolicQP:
         (so a trial point of the line search, once accepted, has its next QP built already)."""
         ca = _ca()
         s, b = self._sym(), self.builder(soft)
-        x = ca.SX.sym("x", b.n_vars)
+        x = self._X.sym("x", b.n_vars)
         free, _Phi, Su = self.ltv_responses(s["z"], self.inputs(s["u_prev"], x), s["u_prev"])
         P, G = self.assemble_mat(b, Su)
         q, h, const = self.assemble_vec(b, free, Su, s["u_prev"], s["R"], s["d2"], s["margin"])
         J, g = self._nl_expr(s, b, x)
         names = ["z", "u_prev", "x", "R", "d2", "margin"]
         ins = [s["z"], s["u_prev"], x, s["R"], s["d2"], s["margin"]]
-        viol = ca.sum1(ca.fmax(g, 0)) if g.numel() else ca.SX(0)
-        g_max = ca.fmax(0, ca.mmax(g)) if g.numel() else ca.SX(0)
+        viol = ca.sum1(ca.fmax(g, 0)) if g.numel() else self._X(0)
+        g_max = ca.fmax(0, ca.mmax(g)) if g.numel() else self._X(0)
         return self._dense(
             f"sqp_qp_{'soft' if soft else 'hard'}",
             ins,
@@ -196,11 +199,10 @@ class SymbolicQP:
             zj = self.f(zj, U[j * self.m : (j + 1) * self.m])
             Y.append(zj[sig])
         offset = (s["d2"], s["margin"]) if self.offset else (None, None)
-        return nonlinear_cost_rows(CASADI, b, ca.vertcat(*Y), s["R"], x, *offset)
+        return nonlinear_cost_rows(self.ops, b, ca.vertcat(*Y), s["R"], x, *offset)
 
     def elm_f(self) -> Any:
-        ca = _ca()
-        z, u = ca.SX.sym("z", self.n), ca.SX.sym("u", self.m)
+        z, u = self._X.sym("z", self.n), self._X.sym("u", self.m)
         return self._dense("elm_f", [z, u], [self.f(z, u)], ["z", "u"], ["z_next"])
 
     def verify(self, soft: bool) -> Any:
@@ -210,14 +212,14 @@ class SymbolicQP:
         clipping of the first move (``step``)."""
         ca, c, b = _ca(), self.config, self.builder(soft)
         n, m_rows, nd, mm = b.n_vars, b.n_rows, b.n_du, self.m
-        x, y, P, Gt = ca.SX.sym("x", n), ca.SX.sym("y", m_rows), ca.SX.sym("P", n, n), ca.SX.sym("Gt", n, m_rows)
-        q, h, const, u_prev = ca.SX.sym("q", n), ca.SX.sym("h", m_rows), ca.SX.sym("const"), ca.SX.sym("u_prev", mm)
+        x, y, P, Gt = self._X.sym("x", n), self._X.sym("y", m_rows), self._X.sym("P", n, n), self._X.sym("Gt", n, m_rows)
+        q, h, const, u_prev = self._X.sym("q", n), self._X.sym("h", m_rows), self._X.sym("const"), self._X.sym("u_prev", mm)
         finite = ca.fabs(ca.sum1(x)) < 1e300  # NaN or inf anywhere in x makes the residual inf (fmax drops NaN)
         res = ca.if_else(finite, ca.fmax(0, ca.mmax(ca.mtimes(Gt.T, x) - h)), ca.inf)
         Px = ca.mtimes(P, x)
         xPx, qx = ca.dot(x, Px), ca.dot(q, x)
         du = x[:nd]
-        hard = hard_violation(CASADI, HardBounds.of(c), du, u_prev)
+        hard = hard_violation(self.ops, HardBounds.of(c), du, u_prev)
         du0 = x[:mm]
         u = ca.fmin(ca.fmax(u_prev + ca.fmin(ca.fmax(du0, ca.DM(c.du_min)), ca.DM(c.du_max)), ca.DM(c.u_min)), ca.DM(c.u_max))
         clip = ca.mmax(ca.fabs(u - (u_prev + du0)))
@@ -258,12 +260,12 @@ class SymbolicQP:
         from hcci_mpc.control.estimation import GateRule, gated_update
 
         ca, c = _ca(), self.config
-        z, u_prev = ca.SX.sym("z", self.n), ca.SX.sym("u_prev", self.m)
-        x_prev, d_prev, var_prev = ca.SX.sym("x_prev", self.n), ca.SX.sym("d_prev", self.n), ca.SX.sym("var_prev", self.n)
-        forced = ca.SX.sym("forced")
+        z, u_prev = self._X.sym("z", self.n), self._X.sym("u_prev", self.m)
+        x_prev, d_prev, var_prev = self._X.sym("x_prev", self.n), self._X.sym("d_prev", self.n), self._X.sym("var_prev", self.n)
+        forced = self._X.sym("forced")
         gains = (c.observer_state_gain, c.observer_disturbance_gain)
         rule = GateRule.of(self.model, c)
-        x, d, var, plausible, accepted = gated_update(CASADI, rule, self.f(x_prev, u_prev), z, d_prev, var_prev, gains, forced > 0.5)
+        x, d, var, plausible, accepted = gated_update(self.ops, rule, self.f(x_prev, u_prev), z, d_prev, var_prev, gains, forced > 0.5)
         return self._dense(
             "observer",
             [z, u_prev, x_prev, d_prev, var_prev, forced],
