@@ -96,7 +96,7 @@ WARN = -std=c99 -Wall -Wextra -Werror
 INC = -I. -Idaqp/include
 OURS = hcci_step.c hcci_model.c hcci_trace.c replay.c
 DAQP = {srcs}
-DAQP_FLAGS = {" ".join(DAQP_FLAGS)} -std=c99 -w
+DAQP_FLAGS = {" ".join(DAQP_FLAGS)}{" -fsingle-precision-constant -include daqp_single_math.h" if single else ""} -std=c99 -w
 ARM_FLAGS = -ffunction-sections -fdata-sections -fno-common
 ARM_LINK = --specs=nano.specs -nostartfiles -T link.ld -Wl,--gc-sections -Wl,-e,hcci_replay_entry \
   -Wl,-u,hcci_replay_init -Wl,-u,hcci_replay_one -lm
@@ -183,6 +183,9 @@ def export_c(
             shutil.copyfile(HERE / name, stage / name)
         (stage / "hcci_trace.c").write_text(trace_source(trace))
         (stage / "Makefile").write_text(_makefile(precision))
+        if single:  # DAQP's sqrt, fabs ... in float (on a single-precision FPU a double call is done in software)
+            lines = ["/* daqp_single_math.h: DAQP's math in single precision (included first by the Makefile) */", "#include <math.h>"]
+            (stage / "daqp_single_math.h").write_text("\n".join([*lines, *(f"#define {f} {f}f" for f in MATH)]) + "\n")
         (stage / "link.ld").write_text(LINK_LD)
         csrc = daqp_sources()
         shutil.copytree(csrc, stage / "daqp", ignore=shutil.ignore_patterns(".complete", "CMakeLists.txt"))
