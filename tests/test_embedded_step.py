@@ -52,7 +52,9 @@ def test_the_c_step_is_the_twin_of_the_compiled_controller(model, name, kind):
     # counter may differ there, by clips of round-off size only
     differ = [k for k, (a, b) in enumerate(zip(one.infos, twin.infos)) if (a["bound_clip"] > 0) != (b["bound_clip"] > 0)]
     assert all(max(one.infos[k]["bound_clip"], twin.infos[k]["bound_clip"]) < 1e-9 for k in differ)
-    assert {k: v for k, v in one.counters.items() if k != "bound_clips"} == {k: v for k, v in twin.counters.items() if k != "bound_clips"}
+    # overruns count steps over the 48 ms budget: wall-clock time, not behaviour (a loaded machine makes them)
+    untimed = ("bound_clips", "overruns")
+    assert {k: v for k, v in one.counters.items() if k not in untimed} == {k: v for k, v in twin.counters.items() if k not in untimed}
     if name == "infeasible hard rows":
         assert one.counters["fallback_soft"] + one.counters["fallback_hold"] == one.counters["cycles"]
 
