@@ -124,7 +124,8 @@ def test_compiled_controllers_match_their_numpy_twins_in_closed_loop(model, nump
     a = run_closed_loop(make_plant("engine", model, cfg, 3), numpy_twin(model, cfg), ref)
     b = run_closed_loop(make_plant("engine", model, cfg, 3), compiled(model, cfg), ref)
     assert np.max(np.abs(a.u - b.u)) <= TWIN * 100  # inputs up to 350 deg: 1e-10 relative
-    assert a.counters == b.counters
+    untimed = lambda c: {k: v for k, v in c.items() if k != "overruns"}  # noqa: E731 - overruns are wall-clock time
+    assert untimed(a.counters) == untimed(b.counters)
     assert [i["status"] for i in a.infos] == [i["status"] for i in b.infos]
 
 
