@@ -31,6 +31,8 @@ from hcci_mpc.sim.closed_loop import horizon_windows
 from hcci_mpc.sim.metrics import closed_loop_cost
 from hcci_mpc.sim.plants import make_plant
 
+UNCOUNTED = ("overruns", "audit_failed")  # timed in Python / compiled controllers only: not the C step's counters
+
 
 class SingleStep:
     """The exported single-precision step as a host library: one call per cycle on float32 buffers."""
@@ -51,7 +53,7 @@ class SingleStep:
         return out.astype(float), int(rc)
 
     def counters(self) -> dict[str, int]:
-        return {k: int(self.lib.hcci_counter(self.ws, i)) for i, k in enumerate(COUNTERS) if k not in ("overruns", "audit_failed")}
+        return {k: int(self.lib.hcci_counter(self.ws, i)) for i, k in enumerate(COUNTERS) if k not in UNCOUNTED}
 
 
 def loop(model: Any, case: int, folder: Path, cycles: int) -> dict[str, Any]:
@@ -82,7 +84,7 @@ def loop(model: Any, case: int, folder: Path, cycles: int) -> dict[str, Any]:
         "cost_single": s,
         "cost_change": (s - d) / d,
         "largest_first_move_difference": max(runs["double"]["first_move"], runs["single"]["first_move"]),
-        "counters_double": {k: v for k, v in runs["double"]["counters"].items() if k not in ("overruns", "audit_failed")},
+        "counters_double": {k: v for k, v in runs["double"]["counters"].items() if k not in UNCOUNTED},
         "counters_single": runs["single"]["counters"],
     }
 

@@ -18,6 +18,7 @@ from typing import Any
 
 import numpy as np
 
+from hcci_mpc.constants import U_NOMINAL
 from hcci_mpc.exceptions import InputRangeError
 from hcci_mpc.model.elm import ELM
 from hcci_mpc.problem.cases import get_case
@@ -25,7 +26,7 @@ from hcci_mpc.problem.config import MPCConfig
 from hcci_mpc.sim.closed_loop import horizon_windows, run_closed_loop
 from hcci_mpc.sim.plants import make_plant
 
-from .build import DAQP_FLAGS, DAQP_SOURCES, DAQP_VERSION, KINDS, config_header, daqp_sources, step_functions
+from .build import ARENA_DEFINES, DAQP_FLAGS, DAQP_SOURCES, DAQP_VERSION, KINDS, config_header, daqp_sources, step_functions
 
 HERE = Path(__file__).parent
 PRECISIONS = ("double", "single")
@@ -33,6 +34,13 @@ PRECISIONS = ("double", "single")
 #: target), single 2e-3 of a move's unit (FM mg/cycle, EVC and SOI deg) - float carries about 7 digits.
 REPLAY_TOL = {"double": 1e-9, "single": 2e-3}
 MATH = ("exp", "log", "sqrt", "fabs", "fmax", "fmin", "tanh", "pow")
+
+
+def _float_math() -> list[str]:
+    """The math functions mapped to their float versions (a double call is done in software on an SP FPU)."""
+    return [f"#define {f} {f}f" for f in MATH]
+
+
 TARGETS = {  # name: (cpu flags, which precision the FPU has in hardware)
     "m7": "-mcpu=cortex-m7 -mthumb -mfloat-abi=hard -mfpu=$(M7_FPU)",
     "m4": "-mcpu=cortex-m4 -mthumb -mfloat-abi=hard -mfpu=fpv4-sp-d16",
@@ -42,7 +50,7 @@ TARGETS = {  # name: (cpu flags, which precision the FPU has in hardware)
 def _model_wrapper(single: bool) -> str:
     lines = ["/* hcci_model.c: CasADi's generated functions, their math in the build's precision */", "#include <math.h>"]
     if single:  # CasADi calls exp() etc.: in a float build they must be expf() etc. (6.7x cheaper on an SP FPU)
-        lines += [f"#define {f} {f}f" for f in MATH]
+        lines += _float_math()
     lines += ['#include "hcci_step_config.h"', "#if HCCI_SINGLE", "#define casadi_real float", "#endif"]
     # CasADi's generated entry points keep parameters they do not use (mem, the work arrays of small functions)
     lines += ['#pragma GCC diagnostic ignored "-Wunused-parameter"', '#include "hcci_model_gen.c"']
@@ -60,14 +68,8 @@ def record_trace(model: ELM, config: MPCConfig, case: int, cycles: int, seed: in
     ref = get_case(case).reference(cycles, seed)
     cls = EmbeddedRTI if kind == "rti" else EmbeddedLinearMPC
     res = run_closed_loop(make_plant("elm", model, config, seed), cls(model, config), ref)
-    u_prev = np.vstack([_u0(), res.u[:-1]])
+    u_prev = np.vstack([np.asarray(U_NOMINAL, dtype=float), res.u[:-1]])
     return {"z": res.z[:cycles], "u_prev": u_prev, "R": horizon_windows(ref, config.n_y).reshape(cycles, -1), "u": res.u}
-
-
-def _u0() -> np.ndarray:
-    from hcci_mpc.constants import U_NOMINAL
-
-    return np.asarray(U_NOMINAL, dtype=float)
 
 
 def trace_source(trace: dict[str, np.ndarray]) -> str:
@@ -90,8 +92,8 @@ def _makefile(precision: str) -> str:
 # OPT=-Os for size. Our sources build with -Wall -Wextra -Werror -std=c99; DAQP's with its own flags.
 OPT ?= -O2
 M7_FPU ?= {m7_fpu}
-DEFS = {"-DDAQP_SINGLE_PRECISION" if single else ""} -Dmalloc=hcci_daqp_malloc -Dcalloc=hcci_daqp_calloc \
-  -Dfree=hcci_daqp_free -Drealloc=hcci_daqp_realloc
+DEFS = {"-DDAQP_SINGLE_PRECISION" if single else ""} {" ".join(ARENA_DEFINES[:2])} \
+  {" ".join(ARENA_DEFINES[2:])}
 WARN = -std=c99 -Wall -Wextra -Werror
 INC = -I. -Idaqp/include
 OURS = hcci_step.c hcci_model.c hcci_trace.c replay.c
@@ -185,7 +187,7 @@ def export_c(
         (stage / "Makefile").write_text(_makefile(precision))
         if single:  # DAQP's sqrt, fabs ... in float (on a single-precision FPU a double call is done in software)
             lines = ["/* daqp_single_math.h: DAQP's math in single precision (included first by the Makefile) */", "#include <math.h>"]
-            (stage / "daqp_single_math.h").write_text("\n".join([*lines, *(f"#define {f} {f}f" for f in MATH)]) + "\n")
+            (stage / "daqp_single_math.h").write_text("\n".join([*lines, *_float_math()]) + "\n")
         (stage / "link.ld").write_text(LINK_LD)
         csrc = daqp_sources()
         shutil.copytree(csrc, stage / "daqp", ignore=shutil.ignore_patterns(".complete", "CMakeLists.txt"))
