@@ -126,8 +126,7 @@ def _build(folder: Path, target: str, opt: str, fpu: str) -> Path:
 
 
 def _footprint(em: Emulated, elf: Path) -> dict[str, int]:
-    out = subprocess.run(["arm-none-eabi-size", "-A", str(elf)], capture_output=True, text=True, check=True).stdout
-    sec = {line.split()[0]: int(line.split()[1]) for line in out.splitlines()[2:] if len(line.split()) >= 2 and line.split()[1].isdigit()}
+    sec = _sections(elf)
     trace = sum(em.sizes.get(f"HCCI_TRACE_{k}", 0) for k in ("Z", "U_PREV", "R", "U"))
     return {
         "flash_bytes": sec.get(".text", 0) + sec.get(".ARM.exidx", 0) + sec.get(".data", 0) - trace,
@@ -168,7 +167,7 @@ def measure(folder: Path, target: str, opt: str, single: bool, expected: np.ndar
 def _print_row(r: dict[str, Any]) -> None:
     i, t = r["instructions"], r["est_time_us_480MHz"]
     print(
-        f"{r['controller']:<16} {r.get('symbols', 'SX')} {r['target']} {r['opt']} {r['precision']:<36} "
+        f"{r['controller']:<16} {r['target']} {r['opt']} {r['precision']:<36} "
         f"instructions median {i['median']:>9,.0f} "
         f"p99 {i['p99']:>9,.0f} max {i['max']:>9,} flash {r['flash_bytes'] / 1024:6.1f} KB RAM {r['ram_bytes'] / 1024:5.1f} KB "
         f"(stack {r['stack_bytes']} B) ~{t[0]:.0f}-{t[1]:.0f} us at 480 MHz, "
@@ -176,21 +175,73 @@ def _print_row(r: dict[str, Any]) -> None:
     )
 
 
-def _kind_rows(model: Any, cfg: Any, kind: str, symbols: str, tmp: Path, args: argparse.Namespace) -> list[dict[str, Any]]:
+def _kind_rows(model: Any, cfg: Any, kind: str, tmp: Path, args: argparse.Namespace) -> list[dict[str, Any]]:
     """Every (precision, target, optimization) of one C step, on its recorded trace."""
     from hcci_mpc.embedded.export import export_c, record_trace
 
     expected = record_trace(model, cfg, 2, args.cycles, kind=kind)["u"]
     rows = []
     for prec in args.precisions.split(","):
-        folder = tmp / f"{kind}-{symbols}-{prec}"
-        export_c(model, cfg, folder, prec, case=2, cycles=args.cycles, kind=kind, symbols=symbols)
+        folder = tmp / f"{kind}-{prec}"
+        export_c(model, cfg, folder, prec, case=2, cycles=args.cycles, kind=kind)
         for target in args.targets.split(","):
             for opt in args.opts.split(","):
-                r = {"controller": "c-step-rti-daqp" if kind == "rti" else "c-step-daqp", "symbols": symbols}
+                r = {"controller": "c-step-rti-daqp" if kind == "rti" else "c-step-daqp"}
                 r |= measure(folder, target, opt, prec == "single", expected, args.cycles)
                 _print_row(r)
                 rows.append(r)
+    return rows
+
+
+def _sections(elf: Path) -> dict[str, int]:
+    """Section sizes of an ELF [bytes] (arm-none-eabi-size -A)."""
+    out = subprocess.run(["arm-none-eabi-size", "-A", str(elf)], capture_output=True, text=True, check=True).stdout
+    rows = [line.split() for line in out.splitlines()[2:]]
+    return {r[0]: int(r[1]) for r in rows if len(r) >= 2 and r[1].isdigit()}
+
+
+def _fresh_build_s(model: Any, cfg: Any, kind: str) -> float:
+    """How long the host library of the C step takes to build with nothing cached [s]."""
+    import os
+    import time
+
+    from hcci_mpc.codegen import cache_dir
+    from hcci_mpc.embedded.build import daqp_sources, step_library
+
+    src = daqp_sources().parent  # DAQP's sources downloaded once, not timed
+    with tempfile.TemporaryDirectory(dir=cache_dir()) as fresh:
+        old = os.environ.get("HCCI_MPC_CACHE")
+        os.environ["HCCI_MPC_CACHE"] = fresh
+        try:
+            (Path(fresh) / src.name).symlink_to(src.resolve())
+            t0 = time.perf_counter()
+            step_library(model, cfg, kind)
+            return time.perf_counter() - t0
+        finally:
+            os.environ.pop("HCCI_MPC_CACHE") if old is None else os.environ.__setitem__("HCCI_MPC_CACHE", old)
+
+
+def flash_by_horizon(model: Any, kind: str, horizons: list[int], tmp: Path, opt: str = "-O2") -> list[dict[str, Any]]:
+    """Flash and static RAM of the single-precision M7 build of the C step at Ny = Nu = N for each N (built, not run:
+    past some N its arrays no longer fit the emulator's RAM), and the host library's build time there [s]."""
+    from hcci_mpc.embedded.export import export_c
+
+    rows: list[dict[str, Any]] = []
+    for n in horizons:
+        cfg = get_case(2).config(n_y=n, n_u=n)
+        folder = tmp / f"{kind}-N{n}"
+        export_c(model, cfg, folder, "single", case=2, cycles=3, kind=kind)
+        ld = folder / "link.ld"  # built, not run: a RAM region as large as the horizon's arrays need
+        ld.write_text(ld.read_text().replace("LENGTH = 512K", "LENGTH = 64M"))
+        elf = _build(folder, "m7", opt, "fpv5-sp-d16")
+        sec = _sections(elf)
+        nm = subprocess.run(["arm-none-eabi-nm", "-S", str(elf)], capture_output=True, text=True, check=True).stdout
+        trace = sum(int(f[1], 16) for f in (ln.split() for ln in nm.splitlines()) if len(f) == 4 and f[3].startswith("HCCI_TRACE_"))
+        flash = sec.get(".text", 0) + sec.get(".ARM.exidx", 0) + sec.get(".data", 0) - trace
+        ram = sec.get(".data", 0) + sec.get(".bss", 0)
+        build_s = _fresh_build_s(model, cfg, kind)
+        rows.append({"kind": kind, "N": n, "opt": opt, "flash_bytes": flash, "ram_static_bytes": ram, "host_build_s": build_s})
+        print(f"{kind:<7} N = {n:>2}: flash {flash / 1024:6.1f} KB, static RAM {ram / 1024:8.1f} KB, host library built in {build_s:.1f} s")
     return rows
 
 
@@ -202,7 +253,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     ap.add_argument("--opts", default="-O2,-Os")
     ap.add_argument("--kinds", default="linear,rti", help="the C steps: linear (c-step-daqp), rti (c-step-rti-daqp)")
     ap.add_argument("--precisions", default="single,double")
-    ap.add_argument("--symbols", default="SX", help="how the model-dependent code is generated: SX, MX or SX,MX")
+    ap.add_argument("--horizons", default="3,12,48", help="Ny = Nu = N of the flash-by-horizon builds ('' for none)")
     args = ap.parse_args(argv)
     why = toolchain()
     if why:
@@ -212,8 +263,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for kind in args.kinds.split(","):
-            for symbols in args.symbols.split(","):
-                rows += _kind_rows(model, cfg, kind, symbols, Path(tmp), args)
+            rows += _kind_rows(model, cfg, kind, Path(tmp), args)
+        horizons = [int(v) for v in args.horizons.split(",") if v]
+        by_n = [r for kind in args.kinds.split(",") for r in flash_by_horizon(model, kind, horizons, Path(tmp))]
     doc = {
         "what": "emulated instruction counts (unicorn), not measurements on silicon",
         "case": 2,
@@ -222,6 +274,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         "cpi_assumed": CPI,
         "mhz": MHZ,
         "rows": rows,
+        "flash_by_horizon": by_n,
     }
     if args.out:
         atomic_write_text(args.out, json.dumps(doc, indent=1) + "\n")

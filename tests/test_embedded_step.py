@@ -66,23 +66,19 @@ def _arena(c):
 
 
 @pytest.mark.parametrize("kind", list(TWINS))
-@pytest.mark.parametrize(("n_y", "changes"), [(3, {}), (3, {"x_max": (0.3,)}), (12, {"x_max": (0.3,)})])
-def test_the_loop_generated_step_equals_the_straight_line_one_and_its_arena_holds(model, kind, n_y, changes):
-    """MX generation (the model's linearization called per stage, matrix loops) against SX (straight-line code), at
-    the paper's horizon and at 12 stages, where the soft re-solve of every cycle takes DAQP's largest allocations."""
-    cfg = get_case(2).config(n_y=n_y, **changes)
+@pytest.mark.parametrize(("n", "changes"), [(1, {}), (12, {}), (12, {"x_max": (0.3,)}), (24, {"mode": "soft"})])
+def test_the_step_at_other_horizons_equals_the_numpy_controller_and_its_arena_holds(model, kind, n, changes):
+    """The QP's loops at Ny = Nu = N against the numpy controller (the Python package's own QP and DAQP); with an
+    unreachable Rmax bound every cycle takes the soft re-solve, DAQP's largest allocations (checked in the arena)."""
+    cfg = get_case(2).config(n_y=n, n_u=n, **changes)
     ref = get_case(2).reference(60, 0)
-    cls = TWINS[kind][0]
-    loop_generated = type("MX" + cls.__name__, (cls,), {"SYMBOLS": "MX"})(model, cfg)
-    one = run_closed_loop(make_plant("elm", model, cfg, 0), loop_generated, ref)
-    if n_y == 3:
-        other = run_closed_loop(make_plant("elm", model, cfg, 0), cls(model, cfg), ref)
-    else:  # no straight-line code at 12 stages (it takes minutes to compile): the numpy controller instead
-        numpy_name = "rti-daqp" if kind == "rti" else "daqp-direct"
-        other = run_closed_loop(make_plant("elm", model, cfg, 0), get_method(numpy_name).controller(model, cfg), ref)
+    step = TWINS[kind][0](model, cfg)
+    one = run_closed_loop(make_plant("elm", model, cfg, 0), step, ref)
+    numpy_name = "rti-daqp" if kind == "rti" else "daqp-direct"
+    other = run_closed_loop(make_plant("elm", model, cfg, 0), get_method(numpy_name).controller(model, cfg), ref)
     np.testing.assert_allclose(one.u, other.u, rtol=0, atol=1e-9)
     assert [i["fallback"] for i in one.infos] == [i["fallback"] for i in other.infos]
-    peak, size = _arena(loop_generated)
+    peak, size = _arena(step)
     assert 0 < peak <= size
 
 

@@ -98,12 +98,6 @@ def _add_export_c(sub: Any) -> None:
     e.add_argument("--precision", choices=("double", "single"), default="double", help="default double")
     e.add_argument("--disturbance", choices=DISTURBANCE_MODELS, default=MPCConfig().disturbance, help="default output")
     e.add_argument("--cycles", type=A.int_at_least(2, 5000), default=120, help="cycles of the recorded trace (default 120)")
-    e.add_argument(
-        "--symbols",
-        choices=("SX", "MX"),
-        default="SX",
-        help="SX: straight-line model code (fewer instructions); MX: loops and calls (less flash, any horizon). Default SX",
-    )
     e.add_argument("--model", type=A.in_dir, default=None, help="model folder (default: the shipped model)")
     e.add_argument("--out", type=Path, required=True, help="a new or empty folder (never overwritten)")
 
@@ -115,7 +109,7 @@ def cmd_export_c(args: argparse.Namespace) -> int:
     cfg = get_case(int(args.case)).config(disturbance=args.disturbance)
     kind = EXPORTABLE[args.controller]
     model = load_default_model(args.model)
-    done = export_c(model, cfg, args.out, args.precision, case=int(args.case), cycles=args.cycles, kind=kind, symbols=args.symbols)
+    done = export_c(model, cfg, args.out, args.precision, case=int(args.case), cycles=args.cycles, kind=kind)
     print(f"{args.controller}, case {args.case}, {args.precision}: {done['out']} (make host && ./replay; make m7; make m4)")
     return 0
 

@@ -1,8 +1,11 @@
 """Build the one-call C step (``hcci_step.c``) for one model and configuration, with DAQP from its own sources.
 
-The step is C99 written once (``hcci_step.c``, the controller contract); what depends on the model and the
-configuration is generated: the CasADi functions it calls (the condensed QP, the verification, the observer, one
-model step) and ``hcci_step_config.h`` (sizes, bounds, the gate's numbers, the warm-start shifts, a checksum).
+The step is C99 written once: ``hcci_step.c`` (the controller contract) and ``hcci_qp.c`` (the condensed QP, its
+check and warm start, as loops over the horizon). What depends on the model is generated: the CasADi functions of
+the ELM alone (one step and its Jacobians, one step, the observer update), whose size does not depend on the
+horizon; what depends on the configuration is data, ``hcci_step_config.h`` (sizes, the predicted signals, weights,
+bounds, the bound rows of one stage, the gate's numbers, a checksum), written from the Python package's own
+description of the QP (:class:`hcci_mpc.problem.condense.QPBuilder`).
 DAQP is compiled from the source distribution of the pinned release on the package registry (downloaded once
 into the compile cache by ``pip download``, its SHA-256 checked; never copied into this repository), with DAQP's
 own flags, its allocations drawn from an arena inside the step's workspace.
@@ -28,7 +31,6 @@ from hcci_mpc.model.elm import ELM
 from hcci_mpc.problem.condense import QPBuilder
 from hcci_mpc.problem.config import HardBounds, MPCConfig
 from hcci_mpc.problem.symbolic import SymbolicQP
-from hcci_mpc.qp import dual_shift_index
 
 #: The DAQP release the C step is built with, and the SHA-256 of its source distribution on PyPI.
 DAQP_VERSION = "0.11.0"
@@ -42,11 +44,11 @@ PRIMAL_TOL_SINGLE = 1e-4  # the float build's (about 1e-7 relative on bounds of 
 
 
 def arena_reals(n: int, m: int) -> int:
-    """DAQP's allocations for a QP of n variables and m rows, in reals: n (m + 2 n) + 4 (m + n) + 512. Measured peaks
-    (every cycle re-solved soft, the largest): 1,886 reals at N = 3 (n 18, m 60; bound 2,552), 9,067 at N = 12 (n 45,
-    m 132; bound 11,210), 91,255 at N = 48 (n 153, m 420; bound 113,882). DAQP does not check its allocations, so the
-    bound must hold: tests check the peak against it."""
-    return n * (m + 2 * n) + 4 * (m + n) + 512
+    """DAQP's allocations for a QP of n variables with simple bounds and m rows in all (m - n rows of A), in reals:
+    its matrix M (n (m - n)), the factors ((n + 1)(n + 2)), per-row and per-variable vectors (8 m + 12 n) and the
+    alignment of some 30 allocations (512). DAQP does not check its allocations, so the bound must hold: tests check
+    the measured peak against it (``tests/test_embedded_step.py``)."""
+    return n * (m - n) + (n + 1) * (n + 2) + 8 * m + 12 * n + 512
 
 
 HERE = Path(__file__).parent
@@ -89,13 +91,31 @@ def _c_bound(v: float) -> str:
     return "INFINITY" if v == np.inf else "-INFINITY" if v == -np.inf else f"{v:.17g}"
 
 
+def _qp_tables(b: QPBuilder) -> dict[str, Any]:
+    """The soft builder's description of one stage's bound rows, as the C tables of ``hcci_qp.c``."""
+    sets = [(keep, vals, sign) for _name, keep, vals, sign in b.row_sets if len(keep)]
+    pos = {s: k for k, s in enumerate(b.slack_signals)}
+    rows = [(i, sign, float(v), pos[i]) for keep, vals, sign in sets for i, v in zip(keep, vals)]
+    out: dict[str, Any] = {"HCCI_N_SETS": len(sets), "HCCI_K": len(rows), "HCCI_NSL": len(b.slack_signals)}
+    if rows:
+        out |= {
+            "HCCI_SET_SIZE": _c_array([len(keep) for keep, _, _ in sets], ""),
+            "HCCI_ROW_SIG": _c_array([r[0] for r in rows], ""),
+            "HCCI_ROW_SIGN": _c_array([r[1] for r in rows]),
+            "HCCI_ROW_BOUND": _c_array([r[2] for r in rows]),
+            "HCCI_ROW_SLACK": _c_array([r[3] for r in rows], ""),
+        }
+    return out
+
+
 def config_header(model: ELM, config: MPCConfig, functions: list[Any], single: bool = False, kind: str = "linear") -> str:
-    """``hcci_step_config.h`` for one model and configuration: sizes, bounds, constants, the checksum; ``single``:
-    the float build (its DAQP tolerance ``PRIMAL_TOL_SINGLE``)."""
-    builders = config.pair(lambda cfg: QPBuilder(cfg, n_states=model.n_outputs_))
-    b0, b1 = builders[False], builders[True]
-    nv, nc = max(b0.n_vars, b1.n_vars), max(b0.n_rows, b1.n_rows)
-    shifts = [np.pad(dual_shift_index(b.blocks, b.n_rows), (0, nc - b.n_rows)) for b in (b0, b1)]
+    """``hcci_step_config.h`` for one model and configuration: sizes, the QP's description, bounds, constants, the
+    checksum; ``single``: the float build (its DAQP tolerance ``PRIMAL_TOL_SINGLE``)."""
+    soft = config.pair(lambda cfg: QPBuilder(cfg, n_states=model.n_outputs_))[True]
+    c, nd = config, soft.n_du
+    tables = _qp_tables(soft)
+    nv = nd + c.n_y * tables["HCCI_NSL"]
+    na = nd + c.n_y * tables["HCCI_K"]
     bounds, rule = HardBounds.of(config), GateRule.of(model, config)
     slack = ROUND_OFF * max(1.0, float(np.max(np.abs(np.concatenate([config.u_min, config.u_max])))))
     defines = {
@@ -104,12 +124,11 @@ def config_header(model: ELM, config: MPCConfig, functions: list[Any], single: b
         "HCCI_P": len(config.tracked),
         "HCCI_N_Y": config.n_y,
         "HCCI_N_U": config.n_u,
+        "HCCI_ND": nd,
+        "HCCI_NS": len(soft.signal_index),
         "HCCI_NV": nv,
-        "HCCI_NC": nc,
-        "HCCI_NV_0": b0.n_vars,
-        "HCCI_NC_0": b0.n_rows,
-        "HCCI_NV_1": b1.n_vars,
-        "HCCI_NC_1": b1.n_rows,
+        "HCCI_NA": na,
+        **tables,
         "HCCI_OFFSET": int(config.disturbance == "output"),
         "HCCI_BACKOFF": int(config.backoff_kappa > 0),
         "HCCI_SOFT_MODE": int(config.mode == "soft"),
@@ -117,15 +136,23 @@ def config_header(model: ELM, config: MPCConfig, functions: list[Any], single: b
         "HCCI_MAX_IN_ROW": config.gate_max_in_row,
         "HCCI_SINGLE": int(single),
         "HCCI_RTI": int(kind == "rti"),
-        "HCCI_NFREE": config.n_y * len(b0.signal_index),
+        "HCCI_NFREE": config.n_y * len(soft.signal_index),
         "HCCI_PRIMAL_TOL": f"{PRIMAL_TOL_SINGLE if single else PRIMAL_TOL:.17g}",
         "HCCI_SLACK": f"{slack:.17g}",
+        "HCCI_INF": "1e30",  # DAQP's infinity (a bound at or past it is absent)
+        "HCCI_SOFT_L1": f"{c.soft_l1:.17g}",
+        "HCCI_SOFT_L2": f"{c.soft_l2:.17g}",
         "HCCI_SZ_W": max(int(f.sz_w()) for f in functions) + 1,
         "HCCI_SZ_IW": max(int(f.sz_iw()) for f in functions) + 1,
         "HCCI_SZ_ARG": max(int(f.sz_arg()) for f in functions),
         "HCCI_SZ_RES": max(int(f.sz_res()) for f in functions),
-        "HCCI_ARENA_BYTES": arena_reals(nv, nc) * (4 if single else 8),
+        "HCCI_ARENA_BYTES": arena_reals(nv, nv + na) * (4 if single else 8),
         "HCCI_N_COUNTERS": len(COUNTERS),
+        "HCCI_SIG": _c_array(soft.signal_index, ""),
+        "HCCI_Q1": _c_array(c.q1),
+        "HCCI_Q2": _c_array(c.q2),
+        "HCCI_DU_MIN": _c_array(c.du_min),
+        "HCCI_DU_MAX": _c_array(c.du_max),
         "HCCI_U_MIN": _c_array(config.u_min),
         "HCCI_U_MAX": _c_array(config.u_max),
         "HCCI_U_LO": _c_array(bounds.u_lo),
@@ -134,8 +161,6 @@ def config_header(model: ELM, config: MPCConfig, functions: list[Any], single: b
         "HCCI_Y_MAX": "{" + ", ".join(_c_bound(v) for v in config.y_max) + "}",
         "HCCI_Z_LO": "{" + ", ".join(_c_bound(v) for v in rule.lo) + "}",
         "HCCI_Z_HI": "{" + ", ".join(_c_bound(v) for v in rule.hi) + "}",
-        "HCCI_DUAL_SHIFT_0": _c_array(shifts[0], ""),
-        "HCCI_DUAL_SHIFT_1": _c_array(shifts[1], ""),
     }
     defines |= {f"HCCI_C_{name.upper()}": i for i, name in enumerate(COUNTERS)}
     body = "\n".join(f"#define {k} {v}" for k, v in defines.items())
@@ -149,29 +174,32 @@ def config_header(model: ELM, config: MPCConfig, functions: list[Any], single: b
 KINDS = ("linear", "rti")
 
 
-#: How the model-dependent functions are generated: SX (straight-line code, its size grows with the horizon) or MX
-#: (the model's linearization as one function called per stage, matrix products as loops).
-SYMBOLS = ("SX", "MX")
+def step_functions(model: ELM, config: MPCConfig) -> list[Any]:
+    """The generated functions the C step calls: the model's alone (CasADi; their size does not depend on the
+    horizon): one ELM step and its Jacobians and one ELM step (SX, straight-line), and with an output-disturbance
+    model the observer update (MX, calling the ELM step)."""
+    S = SymbolicQP(model, config)
+    # the observer on MX: its model prediction is a call of the ELM step (its code once, not inlined a second time)
+    observer = [SymbolicQP(model, config, "MX").observer()] if config.disturbance == "output" else []
+    return [S.elm_lin(), S.elm_f(), *observer]
 
 
-def step_functions(model: ELM, config: MPCConfig, kind: str = "linear", symbols: str = "SX") -> list[Any]:
-    """The generated functions the C step of ``kind`` calls (CasADi, one model and configuration)."""
-    S = SymbolicQP(model, config, symbols)
-    if kind == "rti":
-        qp = [S.ltv_lin(), S.ltv_mat(False), S.ltv_mat(True), S.ltv_vec(False), S.ltv_vec(True)]
-    else:
-        qp = [S.paper_qp(False), S.paper_qp(True)]
-    fns = [*qp, S.verify(False), S.verify(True), S.elm_f()]
-    return fns + ([S.observer()] if config.disturbance == "output" else [])
+#: The C sources of the step, written once (concatenated in this order into the host library).
+STEP_SOURCES = ("hcci_qp.c", "hcci_step.c")
 
 
-def step_library(model: ELM, config: MPCConfig, kind: str = "linear", symbols: str = "SX") -> Library:
-    """The compiled C step of ``kind`` (one shared library: generated functions, ``hcci_step.c``, DAQP), cached."""
-    csrc = daqp_sources()
-    functions = step_functions(model, config, kind, symbols)
-    config_h = config_header(model, config, functions, kind=kind)
+def step_source(config_h: str) -> str:
+    """The step's C sources as one translation unit, the configuration's header in place of its include."""
     header = (HERE / "hcci_step.h").read_text().replace('#include "hcci_step_config.h"', config_h)
-    step = (HERE / "hcci_step.c").read_text().replace('#include "hcci_step.h"', header)
+    parts = [(HERE / name).read_text().replace('#include "hcci_step.h"', "") for name in STEP_SOURCES]
+    return header + "\n" + "\n".join(parts)
+
+
+def step_library(model: ELM, config: MPCConfig, kind: str = "linear") -> Library:
+    """The compiled C step of ``kind`` (one shared library: the model's generated functions, the step, DAQP), cached."""
+    csrc = daqp_sources()
+    functions = step_functions(model, config)
+    step = step_source(config_header(model, config, functions, kind=kind))
     args = (
         f"-I{csrc / 'include'}",
         "-DHCCI_HOST_TIMER",
@@ -180,5 +208,5 @@ def step_library(model: ELM, config: MPCConfig, kind: str = "linear", symbols: s
         *(str(csrc / "src" / f"{s}.c") for s in DAQP_SOURCES),
     )
     stamp = f"\n/* DAQP {DAQP_VERSION} sdist sha256 {DAQP_SDIST_SHA256}; build args: {' '.join(args)} */\n"
-    key = hashlib.sha256(repr([model.to_dict(), config.to_dict(), kind, symbols]).encode()).hexdigest()[:12]
-    return build_library(f"hcci_step_{kind}_{symbols.lower()}_{key}", functions, "\n" + step + stamp, extra_args=args)
+    key = hashlib.sha256(repr([model.to_dict(), config.to_dict(), kind]).encode()).hexdigest()[:12]
+    return build_library(f"hcci_step_{kind}_{key}", functions, "\n" + step + stamp, extra_args=args)

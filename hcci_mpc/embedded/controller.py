@@ -43,13 +43,12 @@ class EmbeddedLinearMPC(Controller):
 
     ran_as = "one C step (hcci_step.c, generated model code, DAQP from source)"
     KIND = "linear"  # which controller hcci_step.c is built as (hcci_mpc.embedded.build.KINDS)
-    SYMBOLS = "SX"  # how its model-dependent functions are generated (hcci_mpc.embedded.build.SYMBOLS)
 
     def __init__(self, model: ELM, config: MPCConfig, solver: Any = None, **settings: Any) -> None:
         super().__init__(model, config, None, **settings)
 
     def _setup(self) -> None:
-        self.lib = step_library(self.model, self.config, self.KIND, self.SYMBOLS)
+        self.lib = step_library(self.model, self.config, self.KIND)
         h = self.lib.handle
         self._step_fn = h.hcci_step
         self._step_fn.restype = ctypes.c_int

@@ -1,8 +1,9 @@
 """``hcci-mpc export-c``: a folder a firmware engineer drops into a project (the one-call C step of one model and
 configuration, in double or single precision).
 
-Written: ``hcci_step.c`` / ``hcci_step.h`` (the step and its documented API), ``hcci_step_config.h`` (sizes,
-bounds, constants), ``hcci_model_gen.c`` (CasADi's code for the model-dependent functions) and ``hcci_model.c``
+Written: ``hcci_step.c`` / ``hcci_step.h`` (the step and its documented API), ``hcci_qp.c`` (the QP's loops),
+``hcci_step_config.h`` (sizes, the QP's description, bounds, constants), ``hcci_model_gen.c`` (CasADi's code for the
+model: the ELM step and its Jacobians, the observer) and ``hcci_model.c``
 (it, with the math functions following the precision), ``daqp/`` (DAQP's C sources of the pinned release and
 its license), ``hcci_trace.c`` (a recorded closed loop: states and the host's moves), ``replay.c`` (runs the
 trace and compares the moves), ``link.ld`` and a ``Makefile`` (``make host``, ``make m7``, ``make m4``).
@@ -26,7 +27,7 @@ from hcci_mpc.problem.config import MPCConfig
 from hcci_mpc.sim.closed_loop import horizon_windows, run_closed_loop
 from hcci_mpc.sim.plants import make_plant
 
-from .build import ARENA_DEFINES, DAQP_FLAGS, DAQP_SOURCES, DAQP_VERSION, KINDS, config_header, daqp_sources, step_functions
+from .build import ARENA_DEFINES, DAQP_FLAGS, DAQP_SOURCES, DAQP_VERSION, KINDS, STEP_SOURCES, config_header, daqp_sources, step_functions
 
 HERE = Path(__file__).parent
 PRECISIONS = ("double", "single")
@@ -96,7 +97,7 @@ DEFS = {"-DDAQP_SINGLE_PRECISION" if single else ""} {" ".join(ARENA_DEFINES[:2]
   {" ".join(ARENA_DEFINES[2:])}
 WARN = -std=c99 -Wall -Wextra -Werror
 INC = -I. -Idaqp/include
-OURS = hcci_step.c hcci_model.c hcci_trace.c replay.c
+OURS = hcci_qp.c hcci_step.c hcci_model.c hcci_trace.c replay.c
 DAQP = {srcs}
 DAQP_FLAGS = {" ".join(DAQP_FLAGS)}{" -fsingle-precision-constant -include daqp_single_math.h" if single else ""} -std=c99 -w
 ARM_FLAGS = -ffunction-sections -fdata-sections -fno-common
@@ -112,7 +113,7 @@ replay: $(OURS) $(DAQP) *.h
 
 lib: libhcci_step.so
 libhcci_step.so: $(OURS) $(DAQP) *.h
-\t$(CC) $(OPT) -fPIC -shared $(DAQP_FLAGS) $(DEFS) $(INC) -o $@ hcci_step.c hcci_model.c $(DAQP) -lm
+\t$(CC) $(OPT) -fPIC -shared $(DAQP_FLAGS) $(DEFS) $(INC) -o $@ hcci_qp.c hcci_step.c hcci_model.c $(DAQP) -lm
 
 m7: hcci_m7.elf
 m4: hcci_m4.elf
@@ -155,7 +156,6 @@ def export_c(
     case: int = 2,
     cycles: int = 120,
     kind: str = "linear",
-    symbols: str = "SX",
 ) -> dict[str, Any]:
     """Write the folder of the C step of ``kind`` (see the module docstring); ``out`` must be new or empty."""
     import casadi as ca
@@ -167,7 +167,7 @@ def export_c(
     single = precision == "single"
     if kind not in KINDS:
         raise InputRangeError(f"the C step's kind must be one of {list(KINDS)}, got {kind!r}")
-    functions = step_functions(model, config, kind, symbols)
+    functions = step_functions(model, config)
     trace = record_trace(model, config, case, cycles, kind=kind)
     with tempfile.TemporaryDirectory(dir=out.parent if out.parent.exists() else None) as tmp:
         stage = Path(tmp) / "export"
@@ -181,7 +181,7 @@ def export_c(
         (stage / "hcci_model.c").write_text(_model_wrapper(single))
         tol = f"#define HCCI_REPLAY_TOL {REPLAY_TOL[precision]:g}\n"
         (stage / "hcci_step_config.h").write_text(config_header(model, config, functions, single, kind) + "\n" + tol)
-        for name in ("hcci_step.c", "hcci_step.h", "replay.c", "hcci_trace.h"):
+        for name in (*STEP_SOURCES, "hcci_step.h", "replay.c", "hcci_trace.h"):
             shutil.copyfile(HERE / name, stage / name)
         (stage / "hcci_trace.c").write_text(trace_source(trace))
         (stage / "Makefile").write_text(_makefile(precision))

@@ -5,10 +5,10 @@
  *   hcci_step(ws, z, u_prev, R, u, info)  once per engine cycle: u(k) from z(k), u(k-1), r(k+1..k+Ny).
  *
  * Inside one step: the input check; the measurement gate and the output-disturbance observer (generated
- * `observer`, or the gate's model prediction `elm_f` without it); the condensed QP of the cycle (generated
- * `paper_qp_hard` / `paper_qp_soft`); DAQP on it, warm-started from the previous cycle's shifted multipliers;
- * the verification of the candidate against the QP's rows and the hard increment and input bounds (generated
- * `verify_*`); the soft re-solve of a failed hard cycle; the hold; the clipped move. Nothing is allocated by the
+ * `observer`, or the gate's model prediction `elm_f` without it); the condensed QP of the cycle (hcci_qp.c's
+ * loops over the model's generated linearization `elm_lin`); DAQP on it, warm-started from the previous cycle's
+ * shifted multipliers; the verification of the candidate against the QP's rows and the hard increment and input
+ * bounds (hcci_qp.c); the soft re-solve of a failed hard cycle; the hold; the clipped move. Nothing is allocated by the
  * step (DAQP's setup draws from an arena inside the workspace, reset every solve), no file I/O, no printf; one
  * workspace per controller (the arena pointer is process-wide while a solve runs: one step at a time).
  *
@@ -50,22 +50,9 @@ void* hcci_daqp_realloc(void* p, size_t n) {
   return NULL;
 }
 
-/* ------------------------------------------------------------------ generated functions (CasADi)
- * Their arg / res arrays have CasADi's sizes (sz_arg, sz_res): MX functions use the entries past their inputs
- * and outputs as scratch for the functions they call. */
+/* ------------------------------------------------------------------ generated functions (CasADi: the model only)
+ * Their arg / res arrays have CasADi's sizes (sz_arg, sz_res). */
 #define HCCI_GEN(f) int f(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem)
-#if HCCI_RTI
-HCCI_GEN(ltv_lin);
-HCCI_GEN(ltv_mat_hard);
-HCCI_GEN(ltv_mat_soft);
-HCCI_GEN(ltv_vec_hard);
-HCCI_GEN(ltv_vec_soft);
-#else
-HCCI_GEN(paper_qp_hard);
-HCCI_GEN(paper_qp_soft);
-#endif
-HCCI_GEN(verify_hard);
-HCCI_GEN(verify_soft);
 HCCI_GEN(elm_f);
 #if HCCI_OFFSET
 HCCI_GEN(observer);
@@ -79,8 +66,6 @@ static const hcci_real U_MIN[HCCI_NU] = HCCI_U_MIN, U_MAX[HCCI_NU] = HCCI_U_MAX;
 static const hcci_real U_LO[HCCI_NU] = HCCI_U_LO, U_HI[HCCI_NU] = HCCI_U_HI;
 static const hcci_real Y_MIN[HCCI_P] = HCCI_Y_MIN, Y_MAX[HCCI_P] = HCCI_Y_MAX;
 static const hcci_real Z_LO[HCCI_NZ] = HCCI_Z_LO, Z_HI[HCCI_NZ] = HCCI_Z_HI;
-static const int DUAL_SHIFT[2][HCCI_NC] = {HCCI_DUAL_SHIFT_0, HCCI_DUAL_SHIFT_1};
-static const int N_ROWS[2] = {HCCI_NC_0, HCCI_NC_1}, N_VARS[2] = {HCCI_NV_0, HCCI_NV_1};
 
 void hcci_init(hcci_workspace* ws) {
   memset(ws, 0, sizeof *ws);
@@ -177,7 +162,7 @@ static const hcci_real* build_state(const hcci_workspace* ws) {
 #if HCCI_RTI
 /* The RTI's linearization for this cycle (rti.RTIPlan, measurement embedding): along the previous plan (its
  * moves from its u(k-1), the input applied since first, shifted one stage) from the state x, or at x with u(k-1)
- * held on the first cycle; then the hard QP's P and G. */
+ * held on the first cycle (the free response, its sensitivities to the state and to the moves). */
 static void rti_linearize(hcci_workspace* ws, const hcci_real* x, const hcci_real* u_prev) {
   int i, j, a, stage;
   if (ws->plan_valid) {
@@ -200,17 +185,7 @@ static void rti_linearize(hcci_workspace* ws, const hcci_real* x, const hcci_rea
     ws->lin_u_valid = 1;
   }
   memcpy(ws->x_bar0, x, sizeof ws->x_bar0);
-  {
-    const casadi_real* arg[HCCI_SZ_ARG] = {ws->x_bar0, ws->U_bar, u_prev};
-    casadi_real* res[HCCI_SZ_RES] = {ws->free0, ws->Phi, ws->Su};
-    ltv_lin(arg, res, ws->iw, ws->w, 0);
-  }
-  {
-    const casadi_real* arg[HCCI_SZ_ARG] = {ws->Su};
-    casadi_real* res[HCCI_SZ_RES] = {ws->qp[0].P, ws->qp[0].Gt};
-    ltv_mat_hard(arg, res, ws->iw, ws->w, 0);
-  }
-  ws->mat_soft_ready = 0;
+  hcci_predict_ltv(ws, ws->x_bar0, ws->U_bar, u_prev);
 }
 
 /* After a step: the plan kept (u(k-1) and the applied moves; zero moves after a hold). */
@@ -224,61 +199,48 @@ static void rti_keep_plan(hcci_workspace* ws, const hcci_real* u_prev, const hcc
 }
 #endif
 
-static void build_qp(hcci_workspace* ws, int soft, const hcci_real* x, const hcci_real* u_prev, const hcci_real* R) {
-  static const hcci_real zeros[HCCI_NZ] = {0};
-  hcci_qp* qp = &ws->qp[soft];
-  hcci_real ok = 0;
-#if HCCI_OFFSET
-  const hcci_real* d2 = ws->d_hat;
-  const hcci_real* margin = HCCI_BACKOFF ? ws->margin : zeros;
-#else
-  const hcci_real* d2 = zeros;
-  const hcci_real* margin = zeros;
-#endif
+/* The free response at the state x: the RTI's from its linearization (one matrix-vector product), the paper's
+ * by linearizing at (x, u(k-1)). */
+static void predict(hcci_workspace* ws, const hcci_real* x, const hcci_real* u_prev) {
 #if HCCI_RTI
-  if (soft && !ws->mat_soft_ready) {
-    const casadi_real* marg[HCCI_SZ_ARG] = {ws->Su};
-    casadi_real* mres[HCCI_SZ_RES] = {qp->P, qp->Gt};
-    ltv_mat_soft(marg, mres, ws->iw, ws->w, 0);
-    ws->mat_soft_ready = 1;
-  }
-  {
-    const casadi_real* arg[HCCI_SZ_ARG] = {x, ws->x_bar0, ws->free0, ws->Phi, ws->Su, u_prev, R, d2, margin};
-    casadi_real* res[HCCI_SZ_RES] = {qp->q, qp->h, &qp->cst, &ok};
-    if (soft)
-      ltv_vec_soft(arg, res, ws->iw, ws->w, 0);
-    else
-      ltv_vec_hard(arg, res, ws->iw, ws->w, 0);
+  int r, c;
+  (void)u_prev;
+  for (r = 0; r < HCCI_NFREE; ++r) {
+    hcci_real v = ws->free0[r];
+    for (c = 0; c < HCCI_NZ; ++c) v += ws->PhiS[r * HCCI_NZ + c] * (x[c] - ws->x_bar0[c]);
+    ws->free[r] = v;
   }
 #else
-  {
-    const casadi_real* arg[HCCI_SZ_ARG] = {x, u_prev, R, d2, margin};
-    casadi_real* res[HCCI_SZ_RES] = {qp->P, qp->Gt, qp->q, qp->h, &qp->cst, &ok};
-    if (soft)
-      paper_qp_soft(arg, res, ws->iw, ws->w, 0);
-    else
-      paper_qp_hard(arg, res, ws->iw, ws->w, 0);
-  }
+  hcci_predict_lti(ws, x, u_prev);
 #endif
 }
 
-/* DAQP on the QP (G row-major = Gt column-major), warm-started from the shifted multipliers. */
-static int solve_qp(hcci_workspace* ws, int soft, int* iterations) {
-  hcci_qp* qp = &ws->qp[soft];
-  int n = N_VARS[soft], m = N_ROWS[soft], i, status;
+static void build_qp(hcci_workspace* ws, int soft, const hcci_real* u_prev, const hcci_real* R) {
+#if HCCI_OFFSET
+  hcci_qp_matrices(ws, soft);
+  hcci_qp_vectors(ws, soft, u_prev, R, ws->d_hat, HCCI_BACKOFF ? ws->margin : NULL);
+#else
+  hcci_qp_matrices(ws, soft);
+  hcci_qp_vectors(ws, soft, u_prev, R, NULL, NULL);
+#endif
+}
+
+/* DAQP on the QP (two-sided rows, the variables' bounds simple), warm-started from the shifted multipliers. */
+static int solve_qp(hcci_workspace* ws, int which, int* iterations) {
+  hcci_qp* qp = &ws->qp;
+  const hcci_real* warm = ws->warm[which];
+  int i, status;
   DAQPProblem prob;
   DAQPSettings settings;
   DAQPResult res;
-  for (i = 0; i < m; ++i) {
-    qp->lower[i] = (hcci_real)-1e30;
-    qp->sense[i] = (qp->has_warm && qp->warm[i] > 0) ? 1 : 0;
-  }
-  prob.n = n, prob.m = m, prob.ms = 0, prob.H = qp->P, prob.f = qp->q, prob.A = qp->Gt, prob.bupper = qp->h;
-  prob.blower = qp->lower, prob.sense = qp->sense, prob.break_points = NULL, prob.nh = 0, prob.problem_type = 0;
+  for (i = 0; i < qp->m; ++i)
+    qp->sense[i] = !ws->has_warm[which] ? 0 : warm[i] > 0 ? DAQP_ACTIVE : warm[i] < 0 ? DAQP_ACTIVE | DAQP_LOWER : 0;
+  prob.n = qp->n, prob.m = qp->m, prob.ms = qp->n, prob.H = qp->P, prob.f = qp->q, prob.A = qp->A, prob.bupper = qp->bu;
+  prob.blower = qp->bl, prob.sense = qp->sense, prob.break_points = NULL, prob.nh = 0, prob.problem_type = 0;
   daqp_default_settings(&settings);
   settings.primal_tol = (c_float)HCCI_PRIMAL_TOL;
   memset(&res, 0, sizeof res);
-  res.x = qp->x, res.lam = qp->y;
+  res.x = qp->x, res.lam = qp->lam;
   hcci_arena_base = ws->arena, hcci_arena_size = sizeof ws->arena, hcci_arena_used = 0, hcci_arena_failed = 0;
   hcci_arena_peak = ws->arena_peak;
   daqp_quadprog(&res, &prob, &settings);
@@ -290,59 +252,34 @@ static int solve_qp(hcci_workspace* ws, int soft, int* iterations) {
            : (res.exitflag == -1)                    ? HCCI_INFEASIBLE
            : (res.exitflag == -4 || res.exitflag == -7) ? HCCI_MAX_ITER
                                                     : HCCI_ERROR;
-  if (status == HCCI_SOLVED)
-    for (i = 0; i < m; ++i) qp->y[i] = qp->y[i] > 0 ? qp->y[i] : 0;
   return status;
 }
 
-typedef struct {
-  hcci_real residual, hard, objective, gap, u[HCCI_NU], clip;
-  int verified;
-} hcci_check;
-
-static void verify(hcci_workspace* ws, int soft, const hcci_real* u_prev, hcci_check* c) {
-  hcci_qp* qp = &ws->qp[soft];
-  const casadi_real* arg[HCCI_SZ_ARG] = {qp->x, qp->y, qp->P, qp->Gt, qp->q, qp->h, &qp->cst, u_prev};
-  casadi_real* res[HCCI_SZ_RES] = {&c->residual, &c->hard, &c->objective, &c->gap, c->u, &c->clip};
-  int i, finite = 1;
-  if (soft)
-    verify_soft(arg, res, ws->iw, ws->w, 0);
-  else
-    verify_hard(arg, res, ws->iw, ws->w, 0);
-  for (i = 0; i < N_VARS[soft]; ++i) finite &= isfinite(qp->x[i]) != 0;
-  c->verified = finite && (c->residual > c->hard ? c->residual : c->hard) <= (hcci_real)(HCCI_PRIMAL_TOL + HCCI_SLACK);
-}
-
-static void shift_warm(hcci_qp* qp, int soft) {
-  int i;
-  for (i = 0; i < N_ROWS[soft]; ++i) qp->warm[i] = qp->y[DUAL_SHIFT[soft][i]];
-  qp->has_warm = 1;
-}
-
-static int attempt(hcci_workspace* ws, int soft, const hcci_real* x, const hcci_real* u_prev, const hcci_real* R, hcci_check* c,
-                   int* iterations) {
+/* Attempt `which` (0: the configuration's own problem, soft in soft mode; 1: the soft re-solve). */
+static int attempt(hcci_workspace* ws, int which, const hcci_real* u_prev, const hcci_real* R, hcci_check* c, int* iterations) {
   int status;
-  build_qp(ws, soft, x, u_prev, R);
-  status = solve_qp(ws, soft, iterations);
+  build_qp(ws, which || HCCI_SOFT_MODE, u_prev, R);
+  status = solve_qp(ws, which, iterations);
   memset(c, 0, sizeof *c);
   c->residual = NAN;
-  if (status == HCCI_SOLVED) verify(ws, soft, u_prev, c);
+  if (status == HCCI_SOLVED) hcci_qp_check(ws, u_prev, c);
   return status;
 }
 
 static void hold(hcci_workspace* ws, const hcci_real* u_prev, hcci_real* u, hcci_info* info) {
   memcpy(u, u_prev, HCCI_NU * sizeof(hcci_real));
   info->fallback = HCCI_FALLBACK_HOLD;
-  ws->qp[0].has_warm = ws->qp[1].has_warm = 0;
+  ws->has_warm[0] = ws->has_warm[1] = 0;
   ws->counters[HCCI_C_FALLBACK_HOLD] += 1;
 }
 
-static void applied(hcci_workspace* ws, int soft, const hcci_check* c, hcci_real* u, hcci_info* info) {
+static void applied(hcci_workspace* ws, int which, const hcci_check* c, hcci_real* u, hcci_info* info) {
   memcpy(u, c->u, HCCI_NU * sizeof(hcci_real));
-  memcpy(info->du, ws->qp[soft].x, sizeof info->du);
+  memcpy(info->du, ws->qp.x, sizeof info->du);
   info->clip = c->clip;
   if (c->clip > 0) ws->counters[HCCI_C_BOUND_CLIPS] += 1;
-  shift_warm(&ws->qp[soft], soft);
+  hcci_qp_shift(ws, which || HCCI_SOFT_MODE, ws->warm[which]);
+  ws->has_warm[which] = 1;
 }
 
 static int step_policy(hcci_workspace* ws, const hcci_real* z, const hcci_real* u_prev, const hcci_real* R, hcci_real* u,
@@ -383,7 +320,8 @@ static int step_policy(hcci_workspace* ws, const hcci_real* z, const hcci_real* 
 #if HCCI_RTI
   rti_linearize(ws, x, u_prev);
 #endif
-  status = attempt(ws, 0, x, u_prev, R, &primary, &iters); /* the configuration's own problem (soft in soft mode) */
+  predict(ws, x, u_prev);
+  status = attempt(ws, 0, u_prev, R, &primary, &iters); /* the configuration's own problem (soft in soft mode) */
   info->status = status, info->iterations = iters, info->verified = primary.verified;
   info->violation = primary.verified || status == HCCI_SOLVED ? (primary.residual > primary.hard ? primary.residual : primary.hard) : NAN;
   info->objective = primary.objective, info->primal_residual = primary.residual, info->duality_gap = primary.gap;
@@ -392,9 +330,9 @@ static int step_policy(hcci_workspace* ws, const hcci_real* z, const hcci_real* 
     applied(ws, 0, &primary, u, info);
     return status;
   }
-  ws->qp[0].has_warm = 0;
+  ws->has_warm[0] = 0;
   if (!HCCI_SOFT_MODE) {
-    soft_status = attempt(ws, 1, x, u_prev, R, &fallback, &soft_iters);
+    soft_status = attempt(ws, 1, u_prev, R, &fallback, &soft_iters);
     if (soft_status == HCCI_SOLVED && fallback.verified) {
       applied(ws, 1, &fallback, u, info);
       info->fallback = HCCI_FALLBACK_SOFT;

@@ -38,6 +38,7 @@ typedef double hcci_real;
 #ifndef casadi_int
 #define casadi_int long long int
 #endif
+#define HCCI_NM (HCCI_NV + HCCI_NA) /* DAQP's rows: the simple bounds, then A's */
 
 /* ------------------------------------------------------------------ statuses (as the Python contract) */
 enum { HCCI_SOLVED = 0, HCCI_MAX_ITER = 1, HCCI_INFEASIBLE = 2, HCCI_ERROR = 3, HCCI_BAD_INPUT = 4 };
@@ -45,23 +46,26 @@ enum { HCCI_APPLIED = 0, HCCI_FALLBACK_SOFT = 1, HCCI_FALLBACK_HOLD = 2 };
 enum { HCCI_MEASURED = 0, HCCI_IMPLAUSIBLE = 1, HCCI_INNOVATION = 2 };
 
 typedef struct {
-  hcci_real P[HCCI_NV * HCCI_NV], Gt[HCCI_NV * HCCI_NC], q[HCCI_NV], h[HCCI_NC], cst;
-  hcci_real x[HCCI_NV], y[HCCI_NC], lower[HCCI_NC];
-  int sense[HCCI_NC];
-  hcci_real warm[HCCI_NC];
-  int has_warm;
+  hcci_real P[HCCI_NV * HCCI_NV], A[HCCI_NA * HCCI_NV], q[HCCI_NV], cst; /* P row-major, A (na x nv) row-major */
+  hcci_real bl[HCCI_NM], bu[HCCI_NM];                                    /* [simple bounds of x; A's rows] */
+  hcci_real x[HCCI_NV], lam[HCCI_NM];                                    /* DAQP's solution and multipliers */
+  int sense[HCCI_NM];
+  int n, m; /* this problem's sizes (the hard or the soft QP) */
 } hcci_qp;
 
 typedef struct {
   unsigned long checksum; /* HCCI_CHECKSUM: a workspace of another configuration is refused */
-  hcci_qp qp[2];          /* [0] hard (or the soft problem in soft mode), [1] soft */
+  hcci_qp qp;             /* the QP of this attempt (the hard one, or the soft one after it) */
+  hcci_real warm[2][HCCI_NM];  /* the shifted multipliers of the last applied solution, per problem */
+  int has_warm[2];
+  hcci_real free[HCCI_NFREE], Su[HCCI_NFREE * HCCI_ND]; /* predicted signals at dU = 0, their sensitivity to dU */
   hcci_real x_hat[HCCI_NZ], d_hat[HCCI_NZ], var[HCCI_NZ], margin[HCCI_NZ], x_last[HCCI_NZ];
   int started, in_row, n_taken;
   long counters[HCCI_N_COUNTERS];
 #if HCCI_RTI
-  hcci_real free0[HCCI_NFREE], Phi[HCCI_NFREE * HCCI_NZ], Su[HCCI_NFREE * HCCI_NU * HCCI_N_U], x_bar0[HCCI_NZ];
-  hcci_real U_bar[HCCI_N_Y * HCCI_NU], last_u_prev[HCCI_NU], last_du[HCCI_NU * HCCI_N_U], lin_u[HCCI_NU];
-  int plan_valid, lin_u_valid, mat_soft_ready;
+  hcci_real free0[HCCI_NFREE], PhiS[HCCI_NFREE * HCCI_NZ], M[HCCI_NZ * HCCI_ND], x_bar0[HCCI_NZ];
+  hcci_real U_bar[HCCI_N_Y * HCCI_NU], last_u_prev[HCCI_NU], last_du[HCCI_ND], lin_u[HCCI_NU];
+  int plan_valid, lin_u_valid;
 #endif
   hcci_real w[HCCI_SZ_W];
   casadi_int iw[HCCI_SZ_IW];
@@ -72,9 +76,29 @@ typedef struct {
 typedef struct {
   int status, fallback, verified, measurement, iterations;
   hcci_real violation, objective, primal_residual, duality_gap, clip;
-  hcci_real du[HCCI_NU * HCCI_N_U]; /* the applied solution's moves over the control horizon (0 on a hold) */
+  hcci_real du[HCCI_ND]; /* the applied solution's moves over the control horizon (0 on a hold) */
 } hcci_info;
 
+/* The check of a solution (hcci_qp.c): the largest violation of the QP's rows and of the hard bounds, the
+ * objective, the duality gap, the applied (clipped) input and the size of the clip. */
+typedef struct {
+  hcci_real residual, hard, objective, gap, u[HCCI_NU], clip;
+  int verified;
+} hcci_check;
+
+/* The QP's loops (hcci_qp.c), called by hcci_step.c. */
+int hcci_qp_nv(int soft);
+int hcci_qp_rows(int soft);
+void hcci_elm_lin(hcci_workspace* ws, const hcci_real* x, const hcci_real* u, hcci_real* f, hcci_real* A, hcci_real* B);
+void hcci_predict_lti(hcci_workspace* ws, const hcci_real* x, const hcci_real* u_prev);
+#if HCCI_RTI
+void hcci_predict_ltv(hcci_workspace* ws, const hcci_real* x_bar0, const hcci_real* U_bar, const hcci_real* u_prev);
+#endif
+void hcci_qp_matrices(hcci_workspace* ws, int soft);
+void hcci_qp_vectors(hcci_workspace* ws, int soft, const hcci_real* u_prev, const hcci_real* R, const hcci_real* d2,
+                     const hcci_real* margin);
+void hcci_qp_check(const hcci_workspace* ws, const hcci_real* u_prev, hcci_check* out);
+void hcci_qp_shift(const hcci_workspace* ws, int soft, hcci_real* warm);
 
 size_t hcci_workspace_size(void);
 size_t hcci_info_size(void);

@@ -201,6 +201,12 @@ class SymbolicQP:
         offset = (s["d2"], s["margin"]) if self.offset else (None, None)
         return nonlinear_cost_rows(self.ops, b, ca.vertcat(*Y), s["R"], x, *offset)
 
+    def elm_lin(self) -> Any:
+        """One model step and its Jacobians at (z, u): (f, A, B), A and B dense (the C step's loops call it per stage)."""
+        z, u = self._X.sym("z", self.n), self._X.sym("u", self.m)
+        f, A, B = self.lin(z, u)
+        return self._dense("elm_lin", [z, u], [f, A, B], ["z", "u"], ["f", "A", "B"])
+
     def elm_f(self) -> Any:
         z, u = self._X.sym("z", self.n), self._X.sym("u", self.m)
         return self._dense("elm_f", [z, u], [self.f(z, u)], ["z", "u"], ["z_next"])
