@@ -1,6 +1,6 @@
 """The one-call C step's time: inside C over the states, and from Python, beside compiled-daqp (a benchmark).
 
-Run: ``python -m hcci_mpc.bench.c_step_timing [--cycles 300] [--out results/c_step_timing.json]``.
+Run: ``python -m hcci_mpc.bench.c_step_timing [--cycles 300] [--methods c-step-daqp,...] [--out results/c_step_timing.json]``.
 
 Case 2, the paper's problem (``disturbance="none"``, ``backoff_kappa=0``, as the bench compares methods) and the
 default offset-free configuration, the ELM plant with the paper's noise, seed 0: the closed loop of ``c-step-daqp``
@@ -25,7 +25,7 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
 import numpy as np  # noqa: E402
 
 from hcci_mpc.constants import U_NOMINAL  # noqa: E402
-from hcci_mpc.embedded.controller import EmbeddedLinearMPC, EmbeddedRTI  # noqa: E402
+from hcci_mpc.embedded.controller import EmbeddedLinearMPC, EmbeddedRTI, EmbeddedSQP  # noqa: E402
 from hcci_mpc.io import atomic_write_text  # noqa: E402
 from hcci_mpc.model.identify import load_default_model  # noqa: E402
 from hcci_mpc.problem.cases import get_case  # noqa: E402
@@ -70,7 +70,11 @@ def _best(runs: list[np.ndarray]) -> dict[str, Any]:
 
 
 #: The one-call C steps and the multi-call compiled controllers they are the twins of.
-PAIRS = {"c-step-daqp": (EmbeddedLinearMPC, "compiled-daqp"), "c-step-rti-daqp": (EmbeddedRTI, "compiled-rti-daqp")}
+PAIRS = {
+    "c-step-daqp": (EmbeddedLinearMPC, "compiled-daqp"),
+    "c-step-rti-daqp": (EmbeddedRTI, "compiled-rti-daqp"),
+    "c-step-sqp-daqp": (EmbeddedSQP, "compiled-sqp-daqp"),
+}
 
 
 def measure(model: Any, name: str, changes: dict[str, Any], n: int, repeats: int, method: str = "c-step-daqp") -> dict[str, Any]:
@@ -96,10 +100,12 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--cycles", type=int, default=300)
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--methods", default=",".join(PAIRS), help=f"comma-separated, of {list(PAIRS)}")
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
     model = load_default_model()
-    rows = [measure(model, name, ch, args.cycles, args.repeats, method) for method in PAIRS for name, ch in CONFIGS.items()]
+    methods = args.methods.split(",")
+    rows = [measure(model, name, ch, args.cycles, args.repeats, method) for method in methods for name, ch in CONFIGS.items()]
     for r in rows:
         cells = "  ".join(f"{k}: {v['median_us']:.1f} us (p99 {v['p99_us']:.1f})" for k, v in r.items() if isinstance(v, dict))
         print(f"case 2, {r['configuration']}, {r['states']} states: {cells}")

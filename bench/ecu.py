@@ -35,6 +35,7 @@ STOP = 0x00F00000  # a mapped address the calls return to (the emulation stops t
 PAINT = 0xA5
 MHZ, CPI = 480.0, (1.0, 1.5)
 TARGETS = {"m7": "UC_CPU_ARM_CORTEX_M7", "m4": "UC_CPU_ARM_CORTEX_M4"}
+CONTROLLERS = {"linear": "c-step-daqp", "rti": "c-step-rti-daqp", "sqp": "c-step-sqp-daqp"}  # the C step of each kind
 
 
 def toolchain() -> str | None:
@@ -186,7 +187,7 @@ def _kind_rows(model: Any, cfg: Any, kind: str, tmp: Path, args: argparse.Namesp
         export_c(model, cfg, folder, prec, case=2, cycles=args.cycles, kind=kind)
         for target in args.targets.split(","):
             for opt in args.opts.split(","):
-                r = {"controller": "c-step-rti-daqp" if kind == "rti" else "c-step-daqp"}
+                r = {"controller": CONTROLLERS[kind]}
                 r |= measure(folder, target, opt, prec == "single", expected, args.cycles)
                 _print_row(r)
                 rows.append(r)
@@ -251,7 +252,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     ap.add_argument("--out", default=None)
     ap.add_argument("--targets", default="m7,m4")
     ap.add_argument("--opts", default="-O2,-Os")
-    ap.add_argument("--kinds", default="linear,rti", help="the C steps: linear (c-step-daqp), rti (c-step-rti-daqp)")
+    ap.add_argument("--kinds", default="linear,rti,sqp", help=f"the C steps: {CONTROLLERS}")
     ap.add_argument("--precisions", default="single,double")
     ap.add_argument("--horizons", default="3,12,48", help="Ny = Nu = N of the flash-by-horizon builds ('' for none)")
     args = ap.parse_args(argv)

@@ -22,7 +22,7 @@ from hcci_mpc.control.contract import Controller, solve_budget_s
 from hcci_mpc.control.linear_mpc import LinearMPC
 from hcci_mpc.control.rti import RTIController
 from hcci_mpc.control.sqp import SQPController
-from hcci_mpc.embedded.controller import EmbeddedLinearMPC, EmbeddedRTI
+from hcci_mpc.embedded.controller import EmbeddedLinearMPC, EmbeddedRTI, EmbeddedSQP
 from hcci_mpc.model.elm import ELM
 from hcci_mpc.problem.config import MPCConfig
 from hcci_mpc.registry import Registry
@@ -159,6 +159,19 @@ MAKERS: dict[str, Entry] = {
         "SQP-RTI (measurement embedding) as one C function per step (hcci_step.c: the plan, the linearization, QP, "
         "DAQP from its sources, verification, fallbacks), one call from Python",
         replace(RTI, needs_compiler=True),
+    ),
+    "c-step-sqp-daqp": Entry(
+        _compiled_or_twin(lambda mo, c, s: EmbeddedSQP(mo, c, **s), _numpy(SQPController)),
+        SQP_LADDER,
+        "Gauss-Newton SQP to convergence as one C function per step (hcci_step.c: rollouts, QPs along them, DAQP from "
+        "its sources, merit line search, verification on the NLP's rows, fallbacks), one call from Python",
+        replace(SQP, needs_compiler=True),
+    ),
+    "c-step-sqp-adaptive-daqp": Entry(
+        _compiled_or_twin(lambda mo, c, s: EmbeddedSQP(mo, c, **{**ADAPTIVE, **s}), _numpy(SQPController, **ADAPTIVE)),
+        EXACT,
+        "SQP as one C function per step, one QP per cycle (RTI-like), up to 3 when the reference window changes",
+        replace(SQP, needs_compiler=True, budget="1 QP per cycle, up to 3 when the reference window changes"),
     ),
     "compiled-sqp-adaptive-daqp": Entry(
         _daqp(CompiledSQP, SQPController, **ADAPTIVE),

@@ -11,7 +11,7 @@ import pytest
 from hcci_mpc.bench.glitch import GlitchedPlant
 from hcci_mpc.bench.methods import get_method
 from hcci_mpc.constants import IMEP, U_NOMINAL
-from hcci_mpc.embedded.controller import EmbeddedLinearMPC, EmbeddedRTI
+from hcci_mpc.embedded.controller import EmbeddedLinearMPC, EmbeddedRTI, EmbeddedSQP
 from hcci_mpc.exceptions import InputRangeError
 from hcci_mpc.problem.cases import get_case
 from hcci_mpc.sim.closed_loop import run_closed_loop
@@ -29,7 +29,15 @@ CONFIGS = {
 
 
 #: The one-call C step of each kind and the multi-call compiled controller it is the twin of.
-TWINS = {"linear": (EmbeddedLinearMPC, "compiled-daqp"), "rti": (EmbeddedRTI, "compiled-rti-daqp")}
+TWINS = {
+    "linear": (EmbeddedLinearMPC, "compiled-daqp"),
+    "rti": (EmbeddedRTI, "compiled-rti-daqp"),
+    "sqp": (EmbeddedSQP, "compiled-sqp-daqp"),
+}
+
+
+#: The numpy controller each C step computes (the Python package's own QP and DAQP).
+NUMPY_TWINS = {"linear": "daqp-direct", "rti": "rti-daqp", "sqp": "sqp-daqp"}
 
 
 def _pair(model, case, changes, plant=None, n=120, kind="linear"):
@@ -74,8 +82,7 @@ def test_the_step_at_other_horizons_equals_the_numpy_controller_and_its_arena_ho
     ref = get_case(2).reference(60, 0)
     step = TWINS[kind][0](model, cfg)
     one = run_closed_loop(make_plant("elm", model, cfg, 0), step, ref)
-    numpy_name = "rti-daqp" if kind == "rti" else "daqp-direct"
-    other = run_closed_loop(make_plant("elm", model, cfg, 0), get_method(numpy_name).controller(model, cfg), ref)
+    other = run_closed_loop(make_plant("elm", model, cfg, 0), get_method(NUMPY_TWINS[kind]).controller(model, cfg), ref)
     np.testing.assert_allclose(one.u, other.u, rtol=0, atol=1e-9)
     assert [i["fallback"] for i in one.infos] == [i["fallback"] for i in other.infos]
     peak, size = _arena(step)

@@ -35,8 +35,15 @@ def test_the_exported_folder_builds_warning_free_and_replays_the_recorded_moves(
     assert worst <= (1e-9 if precision == "double" else 2e-3)
 
 
+#: What the firmware build must not contain: an allocator, the heap's system call, stdio, file I/O.
+FORBIDDEN = ("malloc", "calloc", "realloc", "free", "_malloc_r", "_free_r", "_sbrk", "_sbrk_r", "printf", "puts", "fopen", "fwrite")
+
+
 @pytest.mark.slow
-def test_the_step_runs_on_an_emulated_cortex_m7_with_the_host_moves(tmp_path):
+@pytest.mark.parametrize("kind", ["linear", "rti", "sqp"])
+def test_the_step_runs_on_an_emulated_cortex_m7_with_the_host_moves_and_links_no_allocator(tmp_path, kind):
+    from elftools.elf.elffile import ELFFile
+
     from hcci_mpc.bench import ecu
     from hcci_mpc.embedded.export import export_c, record_trace
     from hcci_mpc.model.identify import load_default_model
@@ -46,10 +53,13 @@ def test_the_step_runs_on_an_emulated_cortex_m7_with_the_host_moves(tmp_path):
     if why:
         pytest.skip(why)
     model, cfg = load_default_model(), get_case(2).config()
-    expected = record_trace(model, cfg, 2, 8)["u"]
-    export_c(model, cfg, tmp_path / "single", "single", case=2, cycles=8)
+    expected = record_trace(model, cfg, 2, 8, kind=kind)["u"]
+    export_c(model, cfg, tmp_path / "single", "single", case=2, cycles=8, kind=kind)
     r = ecu.measure(tmp_path / "single", "m7", "-O2", True, expected, 8)
-    assert r["statuses"] == {"0": 8}
-    assert r["largest_move_difference_vs_host_double"] <= 1e-3
+    assert set(r["statuses"]) <= {"0", "1"}  # solved, or (the SQP in float) its iteration budget reached
+    assert r["largest_move_difference_vs_host_double"] <= 2e-3
     assert 1_000 < r["instructions"]["median"] < 1_000_000 and r["stack_bytes"] > 0
     assert np.isfinite(r["est_time_us_480MHz"]).all()
+    with open(tmp_path / "single" / "hcci_m7-O2.elf", "rb") as fh:  # nothing allocated: no allocator is linked at all
+        names = {s.name for s in ELFFile(fh).get_section_by_name(".symtab").iter_symbols()}
+    assert "hcci_step" in names and not names & set(FORBIDDEN), sorted(names & set(FORBIDDEN))

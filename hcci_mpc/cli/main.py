@@ -88,7 +88,8 @@ def _add_closed_loop(sub: Any) -> None:
     )
 
 
-EXPORTABLE = {"c-step-daqp": "linear", "c-step-rti-daqp": "rti"}  # controllers with a one-call C step, and its kind
+#: The controllers with a one-call C step, and its kind.
+EXPORTABLE = {"c-step-daqp": "linear", "c-step-rti-daqp": "rti", "c-step-sqp-daqp": "sqp"}
 
 
 def _add_export_c(sub: Any) -> None:

@@ -108,6 +108,20 @@ def _qp_tables(b: QPBuilder) -> dict[str, Any]:
     return out
 
 
+def _sqp_options(single: bool) -> dict[str, str]:
+    """The SQP's stopping rule (:class:`hcci_mpc.control.sqp.SQPOptions`); the float build's is float-sized (its
+    round-off is about 1e-7: a step or a decrease below that, or the rows met to 1e-8, is not measurable there)."""
+    from hcci_mpc.control.sqp import ROUND_OFF as SQP_ROUND_OFF
+    from hcci_mpc.control.sqp import SQPOptions
+
+    o = SQPOptions()
+    step, decrease, violation = (3e-4, 1e-6, PRIMAL_TOL_SINGLE) if single else (o.step_tol, o.decrease_tol, o.violation_tol)
+    primal = max(violation, PRIMAL_TOL_SINGLE if single else PRIMAL_TOL)  # the solution's tolerance (sqp._sqp_solution)
+    values = {"MAX_ITER": o.max_iter, "STEP_TOL": step, "DECREASE_TOL": decrease, "VIOLATION_TOL": violation}
+    values |= {"ROUND_OFF": 1e-6 if single else SQP_ROUND_OFF, "PRIMAL_TOL": primal}
+    return {f"HCCI_SQP_{k}": f"{v:.17g}" if isinstance(v, float) else str(v) for k, v in values.items()}
+
+
 def config_header(model: ELM, config: MPCConfig, functions: list[Any], single: bool = False, kind: str = "linear") -> str:
     """``hcci_step_config.h`` for one model and configuration: sizes, the QP's description, bounds, constants, the
     checksum; ``single``: the float build (its DAQP tolerance ``PRIMAL_TOL_SINGLE``)."""
@@ -136,6 +150,8 @@ def config_header(model: ELM, config: MPCConfig, functions: list[Any], single: b
         "HCCI_MAX_IN_ROW": config.gate_max_in_row,
         "HCCI_SINGLE": int(single),
         "HCCI_RTI": int(kind == "rti"),
+        "HCCI_SQP": int(kind == "sqp"),
+        **_sqp_options(single),
         "HCCI_NFREE": config.n_y * len(soft.signal_index),
         "HCCI_PRIMAL_TOL": f"{PRIMAL_TOL_SINGLE if single else PRIMAL_TOL:.17g}",
         "HCCI_SLACK": f"{slack:.17g}",
@@ -170,8 +186,8 @@ def config_header(model: ELM, config: MPCConfig, functions: list[Any], single: b
     )
 
 
-#: The controllers written as one C step: the paper's linear MPC, and the SQP-RTI (measurement embedding).
-KINDS = ("linear", "rti")
+#: The controllers written as one C step: the paper's linear MPC, the SQP-RTI (measurement embedding), the SQP.
+KINDS = ("linear", "rti", "sqp")
 
 
 def step_functions(model: ELM, config: MPCConfig) -> list[Any]:

@@ -142,3 +142,29 @@ class EmbeddedRTI(EmbeddedLinearMPC):
     as one C call per step; the twin of :class:`~hcci_mpc.control.compiled.CompiledRTI`."""
 
     KIND = "rti"
+
+
+class EmbeddedSQP(EmbeddedLinearMPC):
+    """Gauss-Newton SQP to convergence (merit line search; :func:`hcci_mpc.control.sqp.sqp`) as one C call per step;
+    the twin of :class:`~hcci_mpc.control.compiled.CompiledSQP`. ``max_iter`` QPs per cycle, ``change_max_iter`` on a
+    cycle whose reference window changed (:class:`hcci_mpc.control.sqp.ReferenceWatch`)."""
+
+    KIND = "sqp"
+
+    def __init__(self, model: ELM, config: MPCConfig, solver: Any = None, **settings: Any) -> None:
+        from hcci_mpc.control.contract import SETTINGS
+        from hcci_mpc.control.sqp import sqp_options
+
+        self.options = sqp_options(**{k: v for k, v in settings.items() if k not in SETTINGS})
+        super().__init__(model, config, None, **{k: v for k, v in settings.items() if k in SETTINGS})
+
+    def reset(self) -> None:
+        super().reset()
+        h = self.lib.handle
+        h.hcci_set_budget.argtypes = [ctypes.c_void_p, ctypes.c_int, ctypes.c_int]
+        if h.hcci_set_budget(self._ws, self.options.max_iter, self.options.change_max_iter or 0) != 0:
+            raise InputRangeError(f"the C step refused the SQP budget {self.options}")
+
+
+#: The C step's controller of each kind (hcci_mpc.embedded.build.KINDS).
+STEPS: dict[str, type[EmbeddedLinearMPC]] = {c.KIND: c for c in (EmbeddedLinearMPC, EmbeddedRTI, EmbeddedSQP)}

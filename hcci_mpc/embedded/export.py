@@ -64,11 +64,10 @@ def _c_rows(a: np.ndarray) -> str:
 
 def record_trace(model: ELM, config: MPCConfig, case: int, cycles: int, seed: int = 0, kind: str = "linear") -> dict[str, np.ndarray]:
     """A closed loop of the host's double C step of ``kind`` on the ELM plant: states (z, u_prev, R) and moves u."""
-    from .controller import EmbeddedLinearMPC, EmbeddedRTI
+    from .controller import STEPS
 
     ref = get_case(case).reference(cycles, seed)
-    cls = EmbeddedRTI if kind == "rti" else EmbeddedLinearMPC
-    res = run_closed_loop(make_plant("elm", model, config, seed), cls(model, config), ref)
+    res = run_closed_loop(make_plant("elm", model, config, seed), STEPS[kind](model, config), ref)
     u_prev = np.vstack([np.asarray(U_NOMINAL, dtype=float), res.u[:-1]])
     return {"z": res.z[:cycles], "u_prev": u_prev, "R": horizon_windows(ref, config.n_y).reshape(cycles, -1), "u": res.u}
 

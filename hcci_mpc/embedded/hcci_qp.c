@@ -21,6 +21,7 @@
 
 #define HCCI_GEN(f) int f(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem)
 HCCI_GEN(elm_lin);
+HCCI_GEN(elm_f);
 
 static const int SIG[HCCI_NS] = HCCI_SIG;                    /* the z index of each predicted signal */
 static const hcci_real Q1[HCCI_P] = HCCI_Q1, Q2[HCCI_NU] = HCCI_Q2;
@@ -81,7 +82,7 @@ void hcci_predict_lti(hcci_workspace* ws, const hcci_real* x, const hcci_real* u
   }
 }
 
-#if HCCI_RTI
+#if HCCI_LTV
 /* The prediction along the trajectory simulated from x_bar0 with the inputs U_bar (Ny x m, stage by stage):
  * x_j = x_bar_j + c_j, c_(j+1) = A_j c_j + B_j (u_j - u_bar_j); fills ws->free0, ws->PhiS, ws->Su. */
 void hcci_predict_ltv(hcci_workspace* ws, const hcci_real* x_bar0, const hcci_real* U_bar, const hcci_real* u_prev) {
@@ -209,11 +210,39 @@ void hcci_qp_vectors(hcci_workspace* ws, int soft, const hcci_real* u_prev, cons
 #endif
 }
 
+/* The hard increment and input bounds' largest violation by the moves x over the control horizon, the input
+ * applied (the first move clipped to its bounds, then to the box) and the size of that clip. */
+void hcci_hard_and_input(const hcci_real* x, const hcci_real* u_prev, hcci_check* out) {
+  hcci_real hard = 0, cum[HCCI_NU];
+  int i;
+  memset(cum, 0, sizeof cum);
+  for (i = 0; i < HCCI_ND; ++i) {
+    int a = i % HCCI_NU;
+    hcci_real du = x[i], u;
+    cum[a] += du;
+    u = u_prev[a] + cum[a];
+    if (du - DU_MAX[a] > hard) hard = du - DU_MAX[a];
+    if (DU_MIN[a] - du > hard) hard = DU_MIN[a] - du;
+    if (u - UB_MAX[a] > hard) hard = u - UB_MAX[a];
+    if (UB_MIN[a] - u > hard) hard = UB_MIN[a] - u;
+  }
+  out->hard = hard;
+  out->clip = 0;
+  for (i = 0; i < HCCI_NU; ++i) {
+    hcci_real du = x[i], u;
+    du = du < DU_MIN[i] ? DU_MIN[i] : du > DU_MAX[i] ? DU_MAX[i] : du;
+    u = u_prev[i] + du;
+    u = u < UB_MIN[i] ? UB_MIN[i] : u > UB_MAX[i] ? UB_MAX[i] : u;
+    out->u[i] = u;
+    if (HCCI_ABS(u - (u_prev[i] + x[i])) > out->clip) out->clip = HCCI_ABS(u - (u_prev[i] + x[i]));
+  }
+}
+
 /* The check of a solution (x, lam) on the QP held in ws->qp and the hard bounds (see hcci_check). */
 void hcci_qp_check(const hcci_workspace* ws, const hcci_real* u_prev, hcci_check* out) {
   const hcci_qp* qp = &ws->qp;
   const int n = qp->n, m = qp->m;
-  hcci_real res = 0, hard = 0, xPx = 0, qx = 0, hy = 0, cum[HCCI_NU];
+  hcci_real res = 0, xPx = 0, qx = 0, hy = 0;
   int i, c, finite = 1;
   for (i = 0; i < n; ++i) finite &= isfinite(qp->x[i]) != 0;
   for (i = 0; i < m; ++i) {
@@ -229,18 +258,8 @@ void hcci_qp_check(const hcci_workspace* ws, const hcci_real* u_prev, hcci_check
     hy += qp->lam[i] * (qp->lam[i] > 0 ? qp->bu[i] : qp->lam[i] < 0 ? qp->bl[i] : 0);
   }
   out->residual = finite ? res : (hcci_real)INFINITY;
-  memset(cum, 0, sizeof cum);
-  for (i = 0; i < HCCI_ND; ++i) { /* the hard increment and input bounds over the control horizon */
-    int a = i % HCCI_NU;
-    hcci_real du = qp->x[i], u;
-    cum[a] += du;
-    u = u_prev[a] + cum[a];
-    if (du - DU_MAX[a] > hard) hard = du - DU_MAX[a];
-    if (DU_MIN[a] - du > hard) hard = DU_MIN[a] - du;
-    if (u - UB_MAX[a] > hard) hard = u - UB_MAX[a];
-    if (UB_MIN[a] - u > hard) hard = UB_MIN[a] - u;
-  }
-  out->hard = finite ? hard : (hcci_real)INFINITY;
+  hcci_hard_and_input(qp->x, u_prev, out);
+  if (!finite) out->hard = (hcci_real)INFINITY;
   for (i = 0; i < n; ++i) {
     hcci_real v = 0;
     for (c = 0; c < n; ++c) v += qp->P[i * n + c] * qp->x[c];
@@ -249,22 +268,12 @@ void hcci_qp_check(const hcci_workspace* ws, const hcci_real* u_prev, hcci_check
   }
   out->objective = (hcci_real)0.5 * xPx + qx + qp->cst;
   out->gap = HCCI_ABS(xPx + qx + hy);
-  out->clip = 0;
-  for (i = 0; i < HCCI_NU; ++i) { /* the applied input: the first move clipped to its bounds, then to the box */
-    hcci_real du = qp->x[i], u;
-    du = du < DU_MIN[i] ? DU_MIN[i] : du > DU_MAX[i] ? DU_MAX[i] : du;
-    u = u_prev[i] + du;
-    u = u < UB_MIN[i] ? UB_MIN[i] : u > UB_MAX[i] ? UB_MAX[i] : u;
-    out->u[i] = u;
-    if (HCCI_ABS(u - (u_prev[i] + qp->x[i])) > out->clip) out->clip = HCCI_ABS(u - (u_prev[i] + qp->x[i]));
-  }
   out->verified = finite && (out->residual > out->hard ? out->residual : out->hard) <= (hcci_real)(HCCI_PRIMAL_TOL + HCCI_SLACK);
 }
 
 /* The warm start of the next cycle: each row's multiplier taken from the same row one stage on (the last stage
  * keeps its own), block by block in the order of the rows (moves, slacks, inputs, each bound row set). */
-void hcci_qp_shift(const hcci_workspace* ws, int soft, hcci_real* warm) {
-  const hcci_real* lam = ws->qp.lam;
+void hcci_qp_shift(const hcci_real* lam, int soft, hcci_real* warm) {
   int blocks[3 + HCCI_N_SETS][3], nb = 0, b, j, r, at = 0, set; /* (stages, rows per stage) */
   blocks[nb][0] = HCCI_N_U, blocks[nb++][1] = HCCI_NU;
   if (soft) blocks[nb][0] = HCCI_N_Y, blocks[nb++][1] = HCCI_NSL;
@@ -281,3 +290,60 @@ void hcci_qp_shift(const hcci_workspace* ws, int soft, hcci_real* warm) {
         warm[at + j * blocks[b][1] + r] = lam[at + from];
       }
 }
+
+#if HCCI_SQP
+/* The inputs over the horizon (Ny x m, stage by stage) of the moves x from u(k-1). */
+void hcci_inputs(const hcci_real* u_prev, const hcci_real* x, hcci_real* U) {
+  int j, a;
+  for (a = 0; a < HCCI_NU; ++a) {
+    hcci_real u = u_prev[a];
+    for (j = 0; j < HCCI_N_Y; ++j) {
+      if (j < HCCI_N_U) u += x[j * HCCI_NU + a];
+      U[j * HCCI_NU + a] = u;
+    }
+  }
+}
+
+/* The NLP at the variables x (moves, then slacks): J_NL, and of its bound rows g(x) <= 0 the sum of the
+ * violations max(g, 0) and max(0, max g), by simulating the ELM from x0 (hcci_mpc.problem.assembly's
+ * nonlinear_cost_rows). */
+void hcci_nl_eval(hcci_workspace* ws, int soft, const hcci_real* x0, const hcci_real* u_prev, const hcci_real* R,
+                  const hcci_real* d2, const hcci_real* margin, const hcci_real* x, hcci_real* J, hcci_real* viol, hcci_real* g_max) {
+  hcci_real z[HCCI_NZ], zn[HCCI_NZ], U[HCCI_N_Y * HCCI_NU], cost = 0, sum = 0, worst = 0;
+  const casadi_real* arg[HCCI_SZ_ARG];
+  casadi_real* res[HCCI_SZ_RES];
+  int i, j, k, r, set, nv = hcci_qp_nv(soft);
+  hcci_inputs(u_prev, x, U);
+  memcpy(z, x0, sizeof z);
+  for (j = 0; j < HCCI_N_Y; ++j) {
+    arg[0] = z, arg[1] = U + j * HCCI_NU, res[0] = zn;
+    elm_f(arg, res, ws->iw, ws->w, 0);
+    memcpy(z, zn, sizeof z);
+    for (k = 0; k < HCCI_NS; ++k) ws->free[j * HCCI_NS + k] = z[SIG[k]] + (d2 ? d2[SIG[k]] : 0); /* the signals Y */
+  }
+  for (j = 0; j < HCCI_N_Y; ++j)
+    for (k = 0; k < HCCI_P; ++k) {
+      hcci_real e = R[j * HCCI_P + k] - ws->free[j * HCCI_NS + k];
+      cost += e * Q1[k] * e;
+    }
+  for (i = 0; i < HCCI_ND; ++i) cost += x[i] * Q2[i % HCCI_NU] * x[i];
+  if (soft) {
+    hcci_real l1 = 0, l2 = 0;
+    for (i = HCCI_ND; i < nv; ++i) l1 += x[i], l2 += (hcci_real)(0.5 * HCCI_SOFT_L2) * x[i] * x[i];
+    cost += (hcci_real)HCCI_SOFT_L1 * l1 + l2;
+  }
+#if HCCI_K > 0
+  for (set = 0, k = 0; set < HCCI_N_SETS; k += SET_SIZE[set], ++set)
+    for (j = 0; j < HCCI_N_Y; ++j)
+      for (r = k; r < k + SET_SIZE[set]; ++r) {
+        hcci_real g = ROW_SIGN[r] * (ws->free[j * HCCI_NS + ROW_SIG[r]] - ROW_BOUND[r]) + (margin ? margin[SIG[ROW_SIG[r]]] : 0);
+        if (soft) g -= x[HCCI_ND + j * HCCI_NSL + ROW_SLACK[r]];
+        if (g > 0) sum += g;
+        if (g > worst) worst = g;
+      }
+#else
+  (void)set, (void)r;
+#endif
+  *J = cost, *viol = sum, *g_max = worst;
+}
+#endif

@@ -70,6 +70,9 @@ static const hcci_real Z_LO[HCCI_NZ] = HCCI_Z_LO, Z_HI[HCCI_NZ] = HCCI_Z_HI;
 void hcci_init(hcci_workspace* ws) {
   memset(ws, 0, sizeof *ws);
   ws->checksum = HCCI_CHECKSUM;
+#if HCCI_SQP
+  ws->max_iter = HCCI_SQP_MAX_ITER;
+#endif
 }
 
 long hcci_counter(const hcci_workspace* ws, int i) { return (i >= 0 && i < HCCI_N_COUNTERS) ? ws->counters[i] : -1; }
@@ -199,6 +202,7 @@ static void rti_keep_plan(hcci_workspace* ws, const hcci_real* u_prev, const hcc
 }
 #endif
 
+#if !HCCI_SQP
 /* The free response at the state x: the RTI's from its linearization (one matrix-vector product), the paper's
  * by linearizing at (x, u(k-1)). */
 static void predict(hcci_workspace* ws, const hcci_real* x, const hcci_real* u_prev) {
@@ -214,6 +218,7 @@ static void predict(hcci_workspace* ws, const hcci_real* x, const hcci_real* u_p
   hcci_predict_lti(ws, x, u_prev);
 #endif
 }
+#endif
 
 static void build_qp(hcci_workspace* ws, int soft, const hcci_real* u_prev, const hcci_real* R) {
 #if HCCI_OFFSET
@@ -225,16 +230,15 @@ static void build_qp(hcci_workspace* ws, int soft, const hcci_real* u_prev, cons
 #endif
 }
 
-/* DAQP on the QP (two-sided rows, the variables' bounds simple), warm-started from the shifted multipliers. */
-static int solve_qp(hcci_workspace* ws, int which, int* iterations) {
+/* DAQP on the QP (two-sided rows, the variables' bounds simple), warm-started from multipliers `warm` (NULL:
+ * cold), each row's sign its active side. */
+static int solve_qp(hcci_workspace* ws, const hcci_real* warm, int* iterations) {
   hcci_qp* qp = &ws->qp;
-  const hcci_real* warm = ws->warm[which];
   int i, status;
   DAQPProblem prob;
   DAQPSettings settings;
   DAQPResult res;
-  for (i = 0; i < qp->m; ++i)
-    qp->sense[i] = !ws->has_warm[which] ? 0 : warm[i] > 0 ? DAQP_ACTIVE : warm[i] < 0 ? DAQP_ACTIVE | DAQP_LOWER : 0;
+  for (i = 0; i < qp->m; ++i) qp->sense[i] = !warm ? 0 : warm[i] > 0 ? DAQP_ACTIVE : warm[i] < 0 ? DAQP_ACTIVE | DAQP_LOWER : 0;
   prob.n = qp->n, prob.m = qp->m, prob.ms = qp->n, prob.H = qp->P, prob.f = qp->q, prob.A = qp->A, prob.bupper = qp->bu;
   prob.blower = qp->bl, prob.sense = qp->sense, prob.break_points = NULL, prob.nh = 0, prob.problem_type = 0;
   daqp_default_settings(&settings);
@@ -255,16 +259,130 @@ static int solve_qp(hcci_workspace* ws, int which, int* iterations) {
   return status;
 }
 
-/* Attempt `which` (0: the configuration's own problem, soft in soft mode; 1: the soft re-solve). */
-static int attempt(hcci_workspace* ws, int which, const hcci_real* u_prev, const hcci_real* R, hcci_check* c, int* iterations) {
+/* A solution the policy may apply (the contract's candidates: a solution, solved or stopped at an iteration limit). */
+static int candidate(int status, const hcci_check* c) { return c->x != NULL && (status == HCCI_SOLVED || status == HCCI_MAX_ITER); }
+
+#if !HCCI_SQP
+/* Attempt `which` (0: the configuration's own problem, soft in soft mode; 1: the soft re-solve): the QP, DAQP,
+ * the check of its solution. */
+static int attempt(hcci_workspace* ws, int which, const hcci_real* x0, const hcci_real* u_prev, const hcci_real* R, hcci_check* c,
+                   int* iterations) {
   int status;
+  (void)x0;
   build_qp(ws, which || HCCI_SOFT_MODE, u_prev, R);
-  status = solve_qp(ws, which, iterations);
+  status = solve_qp(ws, ws->has_warm[which] ? ws->warm[which] : NULL, iterations);
   memset(c, 0, sizeof *c);
-  c->residual = NAN;
-  if (status == HCCI_SOLVED) hcci_qp_check(ws, u_prev, c);
+  c->residual = NAN, c->x = ws->qp.x, c->lam = ws->qp.lam;
+  if (candidate(status, c)) hcci_qp_check(ws, u_prev, c);
   return status;
 }
+#else
+int hcci_set_budget(hcci_workspace* ws, int max_iter, int change_max_iter) {
+  if (ws == NULL || ws->checksum != HCCI_CHECKSUM || max_iter < 1 || change_max_iter < 0) return -1;
+  ws->max_iter = max_iter, ws->change_max_iter = change_max_iter;
+  return 0;
+}
+
+/* The SQP's QPs for this cycle (sqp.ReferenceWatch): change_max_iter when the reference window changed. */
+static void sqp_watch(hcci_workspace* ws, const hcci_real* R) {
+  int changed = !ws->has_last_R || memcmp(ws->last_R, R, sizeof ws->last_R) != 0;
+  ws->cycle_max_iter = (ws->change_max_iter > 0 && changed) ? ws->change_max_iter : ws->max_iter;
+  memcpy(ws->last_R, R, sizeof ws->last_R);
+  ws->has_last_R = 1;
+}
+
+static hcci_real dot(const hcci_real* a, const hcci_real* b, int n) {
+  hcci_real v = 0;
+  int i;
+  for (i = 0; i < n; ++i) v += a[i] * b[i];
+  return v;
+}
+
+/* Armijo backtracking on phi = J + mu |g+|_1 from x along p = x_qp - x (sqp._line_search); x, J, viol, g_max
+ * become the accepted point's. Returns the step length t. */
+static hcci_real line_search(hcci_workspace* ws, int soft, const hcci_real* x0, const hcci_real* u_prev, const hcci_real* R,
+                             const hcci_real* d2, const hcci_real* margin, hcci_real slope_J, hcci_real mu, hcci_real* J,
+                             hcci_real* viol, hcci_real* g_max) {
+  const int nv = hcci_qp_nv(soft);
+  const hcci_real phi = *J + mu * *viol, slope = slope_J - mu * *viol;
+  hcci_real t = 1, J_t, viol_t, g_t, mag = HCCI_ABS(phi) > 1 ? HCCI_ABS(phi) : 1;
+  int i;
+  for (;;) {
+    for (i = 0; i < nv; ++i) ws->sqp_xt[i] = ws->sqp_x[i] + t * (ws->qp.x[i] - ws->sqp_x[i]);
+    hcci_nl_eval(ws, soft, x0, u_prev, R, d2, margin, ws->sqp_xt, &J_t, &viol_t, &g_t);
+    if (J_t + mu * viol_t <= phi + (hcci_real)1e-4 * t * (slope < 0 ? slope : 0) || -slope <= (hcci_real)HCCI_SQP_ROUND_OFF * mag ||
+        t < (hcci_real)1e-6)
+      break;
+    t *= (hcci_real)0.5;
+  }
+  memcpy(ws->sqp_x, ws->sqp_xt, nv * sizeof(hcci_real));
+  *J = J_t, *viol = viol_t, *g_max = g_t;
+  return t;
+}
+
+/* sqp.SQPOptions.converged: the rows met, and a full step with no predicted decrease left or a small step. */
+static int converged(const hcci_real* p, const hcci_real* x, int n, hcci_real t, hcci_real slope, hcci_real J, hcci_real g_max) {
+  hcci_real aJ = HCCI_ABS(J) > (hcci_real)1e-12 ? HCCI_ABS(J) : (hcci_real)1e-12;
+  if (g_max > (hcci_real)HCCI_SQP_VIOLATION_TOL) return 0;
+  if (t == 1 && HCCI_ABS(slope) <= (hcci_real)HCCI_SQP_DECREASE_TOL * aJ) return 1;
+  return dot(p, p, n) <= (hcci_real)(HCCI_SQP_STEP_TOL * HCCI_SQP_STEP_TOL) * (1 + dot(x, x, n));
+}
+
+/* Attempt `which` as Gauss-Newton SQP (sqp.sqp): the QP along the rollout of the iterate, DAQP, the merit line
+ * search, up to the cycle's budget; then the check of the iterate on the NLP's rows and the hard bounds. */
+static int attempt(hcci_workspace* ws, int which, const hcci_real* x0, const hcci_real* u_prev, const hcci_real* R, hcci_check* c,
+                   int* iterations) {
+  const int soft = which || HCCI_SOFT_MODE, nv = hcci_qp_nv(soft), m = hcci_qp_rows(soft);
+  const hcci_real* warm = ws->has_warm[which] ? ws->warm[which] : NULL;
+  hcci_real J, viol, g_max, mu = 0, p[HCCI_NV];
+  int it, i, k, status = HCCI_MAX_ITER, qp_iters, done = 0;
+#if HCCI_OFFSET
+  const hcci_real *d2 = ws->d_hat, *margin = HCCI_BACKOFF ? ws->margin : NULL;
+#else
+  const hcci_real *d2 = NULL, *margin = NULL;
+#endif
+  if (ws->has_warm[which])
+    memcpy(ws->sqp_x, ws->warm_x[which], nv * sizeof(hcci_real));
+  else
+    memset(ws->sqp_x, 0, sizeof ws->sqp_x);
+  hcci_nl_eval(ws, soft, x0, u_prev, R, d2, margin, ws->sqp_x, &J, &viol, &g_max);
+  memset(c, 0, sizeof *c);
+  c->residual = NAN, c->x = ws->sqp_x, c->lam = ws->sqp_lam;
+  for (it = 1; it <= ws->cycle_max_iter && !done; ++it) {
+    hcci_real slope = 0, ymax = 0, t;
+    *iterations = it;
+    hcci_inputs(u_prev, ws->sqp_x, ws->U_bar);
+    hcci_predict_ltv(ws, x0, ws->U_bar, u_prev);
+    memcpy(ws->x_bar0, x0, sizeof ws->x_bar0);
+    memcpy(ws->free, ws->free0, sizeof ws->free);
+    build_qp(ws, soft, u_prev, R);
+    status = solve_qp(ws, warm, &qp_iters);
+    if (status != HCCI_SOLVED) { /* no candidate (sqp.sqp) */
+      c->x = NULL;
+      return status;
+    }
+    for (i = 0; i < nv; ++i) {
+      hcci_real v = ws->qp.q[i];
+      for (k = 0; k < nv; ++k) v += ws->qp.P[i * nv + k] * ws->sqp_x[k];
+      p[i] = ws->qp.x[i] - ws->sqp_x[i];
+      slope += v * p[i];
+    }
+    for (i = 0; i < m; ++i) ymax = HCCI_ABS(ws->qp.lam[i]) > ymax ? HCCI_ABS(ws->qp.lam[i]) : ymax;
+    if ((hcci_real)1.1 * ymax + (hcci_real)1e-6 > mu) mu = (hcci_real)1.1 * ymax + (hcci_real)1e-6;
+    t = line_search(ws, soft, x0, u_prev, R, d2, margin, slope, mu, &J, &viol, &g_max);
+    memcpy(ws->sqp_lam, ws->qp.lam, m * sizeof(hcci_real));
+    warm = ws->sqp_lam;
+    done = converged(p, ws->sqp_x, nv, t, slope, J, g_max);
+  }
+  status = done ? HCCI_SOLVED : HCCI_MAX_ITER;
+  hcci_hard_and_input(ws->sqp_x, u_prev, c);
+  for (i = 0, k = 1; i < nv; ++i) k &= isfinite(ws->sqp_x[i]) != 0;
+  c->residual = k ? g_max : (hcci_real)INFINITY;
+  c->objective = J;
+  c->verified = k && (c->residual > c->hard ? c->residual : c->hard) <= (hcci_real)(HCCI_SQP_PRIMAL_TOL + HCCI_SLACK);
+  return status;
+}
+#endif
 
 static void hold(hcci_workspace* ws, const hcci_real* u_prev, hcci_real* u, hcci_info* info) {
   memcpy(u, u_prev, HCCI_NU * sizeof(hcci_real));
@@ -273,12 +391,22 @@ static void hold(hcci_workspace* ws, const hcci_real* u_prev, hcci_real* u, hcci
   ws->counters[HCCI_C_FALLBACK_HOLD] += 1;
 }
 
-static void applied(hcci_workspace* ws, int which, const hcci_check* c, hcci_real* u, hcci_info* info) {
+static void applied(hcci_workspace* ws, int which, int status, const hcci_check* c, hcci_real* u, hcci_info* info) {
+  const int soft = which || HCCI_SOFT_MODE;
   memcpy(u, c->u, HCCI_NU * sizeof(hcci_real));
-  memcpy(info->du, ws->qp.x, sizeof info->du);
+  memcpy(info->du, c->x, sizeof info->du);
   info->clip = c->clip;
   if (c->clip > 0) ws->counters[HCCI_C_BOUND_CLIPS] += 1;
-  hcci_qp_shift(ws, which || HCCI_SOFT_MODE, ws->warm[which]);
+  if (status == HCCI_MAX_ITER) ws->counters[HCCI_C_INEXACT] += 1;
+  hcci_qp_shift(c->lam, soft, ws->warm[which]);
+#if HCCI_SQP
+  { /* the moves one stage on (the last zero), the slacks as they are */
+    const int nv = hcci_qp_nv(soft);
+    int i;
+    for (i = 0; i < nv; ++i)
+      ws->warm_x[which][i] = i >= HCCI_ND ? c->x[i] : i + HCCI_NU < HCCI_ND ? c->x[i + HCCI_NU] : (hcci_real)0;
+  }
+#endif
   ws->has_warm[which] = 1;
 }
 
@@ -297,7 +425,7 @@ static int step_policy(hcci_workspace* ws, const hcci_real* z, const hcci_real* 
                        hcci_info* info) {
   hcci_check primary, fallback;
   const hcci_real* x;
-  int status, soft_status, iters = 0, soft_iters = 0, verdict = HCCI_MEASURED;
+  int status, iters = 0, soft_iters = 0, verdict = HCCI_MEASURED;
   memset(info, 0, sizeof *info);
   if (ws == NULL || ws->checksum != HCCI_CHECKSUM) return -1; /* not a workspace of this configuration */
   if (!inputs_ok(z, u_prev, R)) { /* as the Python contract's refusal: nothing counted, nothing changed */
@@ -307,6 +435,9 @@ static int step_policy(hcci_workspace* ws, const hcci_real* z, const hcci_real* 
     info->status = HCCI_BAD_INPUT, info->fallback = HCCI_FALLBACK_HOLD;
     return info->status;
   }
+#if HCCI_SQP
+  sqp_watch(ws, R);
+#endif
   ws->counters[HCCI_C_CYCLES] += 1;
   if (!estimate(ws, z, u_prev, &verdict)) {
     info->measurement = verdict, info->status = HCCI_ERROR;
@@ -320,21 +451,23 @@ static int step_policy(hcci_workspace* ws, const hcci_real* z, const hcci_real* 
 #if HCCI_RTI
   rti_linearize(ws, x, u_prev);
 #endif
+#if !HCCI_SQP
   predict(ws, x, u_prev);
-  status = attempt(ws, 0, u_prev, R, &primary, &iters); /* the configuration's own problem (soft in soft mode) */
+#endif
+  status = attempt(ws, 0, x, u_prev, R, &primary, &iters); /* the configuration's own problem (soft in soft mode) */
   info->status = status, info->iterations = iters, info->verified = primary.verified;
-  info->violation = primary.verified || status == HCCI_SOLVED ? (primary.residual > primary.hard ? primary.residual : primary.hard) : NAN;
+  info->violation = candidate(status, &primary) ? (primary.residual > primary.hard ? primary.residual : primary.hard) : NAN;
   info->objective = primary.objective, info->primal_residual = primary.residual, info->duality_gap = primary.gap;
-  if (status == HCCI_SOLVED && !primary.verified) ws->counters[HCCI_C_REJECTED] += 1;
+  if (candidate(status, &primary) && !primary.verified) ws->counters[HCCI_C_REJECTED] += 1;
   if (primary.verified) {
-    applied(ws, 0, &primary, u, info);
+    applied(ws, 0, status, &primary, u, info);
     return status;
   }
   ws->has_warm[0] = 0;
   if (!HCCI_SOFT_MODE) {
-    soft_status = attempt(ws, 1, u_prev, R, &fallback, &soft_iters);
-    if (soft_status == HCCI_SOLVED && fallback.verified) {
-      applied(ws, 1, &fallback, u, info);
+    int soft_status = attempt(ws, 1, x, u_prev, R, &fallback, &soft_iters);
+    if (fallback.verified) {
+      applied(ws, 1, soft_status, &fallback, u, info);
       info->fallback = HCCI_FALLBACK_SOFT;
       ws->counters[HCCI_C_FALLBACK_SOFT] += 1;
       return status;

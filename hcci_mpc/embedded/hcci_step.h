@@ -39,6 +39,7 @@ typedef double hcci_real;
 #define casadi_int long long int
 #endif
 #define HCCI_NM (HCCI_NV + HCCI_NA) /* DAQP's rows: the simple bounds, then A's */
+#define HCCI_LTV (HCCI_RTI || HCCI_SQP) /* linearized along a trajectory (the RTI's and the SQP's QP) */
 
 /* ------------------------------------------------------------------ statuses (as the Python contract) */
 enum { HCCI_SOLVED = 0, HCCI_MAX_ITER = 1, HCCI_INFEASIBLE = 2, HCCI_ERROR = 3, HCCI_BAD_INPUT = 4 };
@@ -62,10 +63,15 @@ typedef struct {
   hcci_real x_hat[HCCI_NZ], d_hat[HCCI_NZ], var[HCCI_NZ], margin[HCCI_NZ], x_last[HCCI_NZ];
   int started, in_row, n_taken;
   long counters[HCCI_N_COUNTERS];
-#if HCCI_RTI
+#if HCCI_LTV
   hcci_real free0[HCCI_NFREE], PhiS[HCCI_NFREE * HCCI_NZ], M[HCCI_NZ * HCCI_ND], x_bar0[HCCI_NZ];
   hcci_real U_bar[HCCI_N_Y * HCCI_NU], last_u_prev[HCCI_NU], last_du[HCCI_ND], lin_u[HCCI_NU];
   int plan_valid, lin_u_valid;
+#endif
+#if HCCI_SQP
+  hcci_real warm_x[2][HCCI_NV];                  /* the shifted moves (and slacks) of the last applied solution */
+  hcci_real sqp_x[HCCI_NV], sqp_xt[HCCI_NV], sqp_lam[HCCI_NM], last_R[HCCI_N_Y * HCCI_P];
+  int max_iter, change_max_iter, cycle_max_iter, has_last_R; /* the SQP's budget (hcci_set_budget) */
 #endif
   hcci_real w[HCCI_SZ_W];
   casadi_int iw[HCCI_SZ_IW];
@@ -84,6 +90,7 @@ typedef struct {
 typedef struct {
   hcci_real residual, hard, objective, gap, u[HCCI_NU], clip;
   int verified;
+  const hcci_real *x, *lam; /* the candidate and its multipliers (DAQP's rows) */
 } hcci_check;
 
 /* The QP's loops (hcci_qp.c), called by hcci_step.c. */
@@ -91,14 +98,23 @@ int hcci_qp_nv(int soft);
 int hcci_qp_rows(int soft);
 void hcci_elm_lin(hcci_workspace* ws, const hcci_real* x, const hcci_real* u, hcci_real* f, hcci_real* A, hcci_real* B);
 void hcci_predict_lti(hcci_workspace* ws, const hcci_real* x, const hcci_real* u_prev);
-#if HCCI_RTI
+#if HCCI_LTV
 void hcci_predict_ltv(hcci_workspace* ws, const hcci_real* x_bar0, const hcci_real* U_bar, const hcci_real* u_prev);
 #endif
 void hcci_qp_matrices(hcci_workspace* ws, int soft);
 void hcci_qp_vectors(hcci_workspace* ws, int soft, const hcci_real* u_prev, const hcci_real* R, const hcci_real* d2,
                      const hcci_real* margin);
 void hcci_qp_check(const hcci_workspace* ws, const hcci_real* u_prev, hcci_check* out);
-void hcci_qp_shift(const hcci_workspace* ws, int soft, hcci_real* warm);
+void hcci_hard_and_input(const hcci_real* x, const hcci_real* u_prev, hcci_check* out);
+#if HCCI_SQP
+void hcci_inputs(const hcci_real* u_prev, const hcci_real* x, hcci_real* U);
+void hcci_nl_eval(hcci_workspace* ws, int soft, const hcci_real* x0, const hcci_real* u_prev, const hcci_real* R,
+                  const hcci_real* d2, const hcci_real* margin, const hcci_real* x, hcci_real* J, hcci_real* viol, hcci_real* g_max);
+/* The SQP's QPs per cycle: max_iter, and change_max_iter on a cycle whose reference window differs from the last
+ * (0: max_iter always); hcci_init sets HCCI_SQP_MAX_ITER and 0. Returns 0, or -1 for a value below 0 or 1. */
+int hcci_set_budget(hcci_workspace* ws, int max_iter, int change_max_iter);
+#endif
+void hcci_qp_shift(const hcci_real* lam, int soft, hcci_real* warm);
 
 size_t hcci_workspace_size(void);
 size_t hcci_info_size(void);
