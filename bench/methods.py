@@ -53,7 +53,7 @@ class StateSolver(Protocol):
 FAMILIES = ("linear-mpc", "rti", "sqp", "nmpc")
 JUDGED_ON = ("paper-qp", "trajectory-qp", "nlp")
 TIMINGS = ("solve", "step", "feedback")
-Spec = tuple[str, list[Any], str]  # a library to generate: (name, CasADi functions, extra C)
+Spec = tuple[Any, ...]  # a library to generate: (name, CasADi functions, extra C[, compiler arguments])
 
 
 @dataclass(frozen=True)
@@ -65,7 +65,8 @@ class Capabilities:
     (``solve``: the solver call alone, the QP solver's or IPOPT's; ``step``: the whole controller step;
     ``feedback``: the step's feedback phase, the preparation for the next cycle timed apart).
     ``needs_compiler``: it runs generated C (its numpy twin where no compiler works). ``quick``: the quick bench
-    runs it. ``budget``: a budgeted method's budget, in words ("" = it runs to its own convergence)."""
+    runs it. ``budget``: a budgeted method's budget, in words ("" = it runs to its own convergence). ``c_step``: the
+    kind of one-call C step it is (the bench measures its C time, footprint and emulated figures)."""
 
     family: str = "linear-mpc"
     judged_on: str = "paper-qp"
@@ -74,6 +75,7 @@ class Capabilities:
     quick: bool = True
     budget: str = ""
     numpy_fallback: bool = True  # with needs_compiler: a numpy twin runs where the generated C cannot (else not run)
+    c_step: str = ""  # the one-call C step it runs (a kind of hcci_mpc.embedded.build.KINDS; "" = none)
 
     def __post_init__(self) -> None:
         for name, allowed in (("family", FAMILIES), ("judged_on", JUDGED_ON), ("timing", TIMINGS)):

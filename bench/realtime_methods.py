@@ -22,6 +22,7 @@ from hcci_mpc.control.contract import Controller, solve_budget_s
 from hcci_mpc.control.linear_mpc import LinearMPC
 from hcci_mpc.control.rti import RTIController
 from hcci_mpc.control.sqp import SQPController
+from hcci_mpc.embedded.build import step_spec
 from hcci_mpc.embedded.controller import EmbeddedLinearMPC, EmbeddedRTI, EmbeddedSQP
 from hcci_mpc.model.elm import ELM
 from hcci_mpc.problem.config import MPCConfig
@@ -101,6 +102,11 @@ def _kind(kind: str) -> Callable[[ELM, MPCConfig], list[Spec]]:
     return lambda mo, c: [library_spec(mo, c, kind)]
 
 
+def _step(kind: str) -> Callable[[ELM, MPCConfig], list[Spec]]:
+    """The one-call C step's library of ``kind`` (compiled ahead with the others)."""
+    return lambda mo, c: [step_spec(mo, c, kind)]
+
+
 def _paper_and_dual(mo: ELM, c: MPCConfig) -> list[Spec]:
     return [library_spec(mo, c, "paper"), *compiled_dual.libraries(qp_sizes(c))]
 
@@ -151,27 +157,31 @@ MAKERS: dict[str, Entry] = {
         EXACT,
         "the paper's linear MPC as one C function per step (hcci_step.c: gate, observer, QP, DAQP from its sources, "
         "verification, fallbacks), one call from Python",
-        LINEAR_C,
+        replace(LINEAR_C, c_step="linear"),
+        _step("linear"),
     ),
     "c-step-rti-daqp": Entry(
         _compiled_or_twin(lambda mo, c, s: EmbeddedRTI(mo, c, **s), _numpy(RTIController)),
         EXACT,
         "SQP-RTI (measurement embedding) as one C function per step (hcci_step.c: the plan, the linearization, QP, "
         "DAQP from its sources, verification, fallbacks), one call from Python",
-        replace(RTI, needs_compiler=True),
+        replace(RTI, needs_compiler=True, c_step="rti"),
+        _step("rti"),
     ),
     "c-step-sqp-daqp": Entry(
         _compiled_or_twin(lambda mo, c, s: EmbeddedSQP(mo, c, **s), _numpy(SQPController)),
         SQP_LADDER,
         "Gauss-Newton SQP to convergence as one C function per step (hcci_step.c: rollouts, QPs along them, DAQP from "
         "its sources, merit line search, verification on the NLP's rows, fallbacks), one call from Python",
-        replace(SQP, needs_compiler=True),
+        replace(SQP, needs_compiler=True, c_step="sqp"),
+        _step("sqp"),
     ),
     "c-step-sqp-adaptive-daqp": Entry(
         _compiled_or_twin(lambda mo, c, s: EmbeddedSQP(mo, c, **{**ADAPTIVE, **s}), _numpy(SQPController, **ADAPTIVE)),
         EXACT,
         "SQP as one C function per step, one QP per cycle (RTI-like), up to 3 when the reference window changes",
-        replace(SQP, needs_compiler=True, budget="1 QP per cycle, up to 3 when the reference window changes"),
+        replace(SQP, needs_compiler=True, budget="1 QP per cycle, up to 3 when the reference window changes", c_step="sqp"),
+        _step("sqp"),
     ),
     "compiled-sqp-adaptive-daqp": Entry(
         _daqp(CompiledSQP, SQPController, **ADAPTIVE),

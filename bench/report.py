@@ -252,6 +252,40 @@ def _realtime_section(rows: list[dict[str, Any]], hdr: dict[str, Any]) -> list[s
     return lines + [""]
 
 
+def _c_step_section(hdr: dict[str, Any]) -> list[str]:
+    """The one-call C steps: time inside C and from Python, footprint, the emulated ECU core's figures."""
+    figs = hdr.get("c_step") or {}
+    if not figs:
+        return []
+    lines = [
+        "## The embedded C step (one C function per step)",
+        "",
+        "Case 2, the bench's problem, each method's own closed loop on the ELM plant: the step timed inside C over the "
+        "states (Python out of it) and called once per state from Python (gc off, the least disturbed of 3 repeats); the "
+        "workspace the caller allocates; the emulated Cortex-M7 (unicorn, -O2, single precision: emulated instruction "
+        "counts, not silicon; the time assumes 1.0-1.5 cycles per instruction at 480 MHz).",
+        "",
+        "| method | in C median / p99 [us] | from Python median / p99 [us] | workspace [B] | M7 instructions median / p99 "
+        "| M7 est. at 480 MHz [us] | flash [KB] | RAM [KB] |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for name, f in figs.items():
+        if "not_measured" in f:
+            lines.append(f"| {name} | not measured: {f['not_measured']} | | | | | | |")
+            continue
+        c, py, e = f["in_c_us"], f["from_python_us"], f["emulated"]
+        times = f"{c['median_us']:.1f} / {c['p99_us']:.1f} | {py['median_us']:.1f} / {py['p99_us']:.1f} | {f['workspace_bytes']:,}"
+        if "not_measured" in e:
+            lines.append(f"| {name} | {times} | {e['not_measured']} | | | |")
+            continue
+        i, t = e["instructions"], e["est_time_us_480MHz"]
+        lines.append(
+            f"| {name} | {times} | {i['median']:,.0f} / {i['p99']:,.0f} | {t[0]:.0f}-{t[1]:.0f} | "
+            f"{e['flash_bytes'] / 1024:.1f} | {e['ram_bytes'] / 1024:.1f} |"
+        )
+    return lines + [""]
+
+
 SQP_CROSS_CHECK = 1e-8  # relative J_NL disagreement between the SQP and IPOPT that the report names
 
 
@@ -390,7 +424,7 @@ def _write_report(out: Path) -> Path:
     best = best_qp_method(rows)
     lines = _intro(hdr) + _how_they_ran(rows, hdr) + _verdict(rows, hdr) + _summary_table(rows, hdr)
     lines += ["", f"Best QP method (lowest p99 step time among truthful, exact-to-1e-4 defaults): **{best}**.", ""]
-    lines += _realtime_section(rows, hdr) + _sqp_cross_check(out, rows) + _multistart_text(hdr) + _plants_table(hdr)
+    lines += _realtime_section(rows, hdr) + _c_step_section(hdr) + _sqp_cross_check(out, rows) + _multistart_text(hdr) + _plants_table(hdr)
     lines += _defaults_table(rows) + _extension_metrics_table(rows)
     lines += _plots_section(out, rows, hdr, best)
     path = out / "report.md"

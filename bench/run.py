@@ -37,6 +37,7 @@ from hcci_mpc.sim.metrics import bench_keys, closed_loop_metrics
 from hcci_mpc.sim.plants import make_plant
 
 from . import methods as M
+from .c_step_figures import c_step_figures
 from .closed_loop_run import write_run
 from .environment import c_unavailable, compile_ahead, compiled_info, header, kernel, kernel_setup, plant_info, without_c_only
 from .progress import Progress
@@ -193,6 +194,7 @@ def run_bench(model: ELM, out: Path, st: BenchSettings, quiet: bool = False) -> 
         hdr["multistart"] = [doc for p in multistarts if (doc := reuse(p, load_json, lambda d: isinstance(d, dict))) is not None]
         hdr["plant_info"] = plant_info(model, sorted({k.plant for k, _ in todo}))
         hdr["compiled"] = compiled_info(ahead)
+        hdr["c_step"] = c_step_figures(model, sorted({k.method for k, _ in todo}), st.cycles, st.seed)
         return assemble(out, hdr, groups)
 
 

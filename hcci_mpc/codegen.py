@@ -204,19 +204,20 @@ def build_library(name: str, functions: list[Any], extra_c: str = "", extra_args
     return Library(lib_path, {f.name(): f for f in functions}, 0.0 if cached else time.perf_counter() - t0, cached, handle)
 
 
-def compile_ahead(specs: list[tuple[str, list[Any], str]], jobs: int | None = None) -> dict[str, Any]:
-    """Compile the libraries of ``specs`` (name, functions, extra C) that are not cached yet, ``jobs`` at a time
-    (default: one per core), so that the first use only loads them. Returns what it did and the wall time [s]."""
+def compile_ahead(specs: list[tuple[Any, ...]], jobs: int | None = None) -> dict[str, Any]:
+    """Compile the libraries of ``specs`` (name, functions, extra C[, extra compiler arguments]) that are not cached
+    yet, ``jobs`` at a time (default: one per core), so that the first use only loads them. Returns what it did
+    and the wall time [s]."""
     cc = compiler()[0]
     clean_stale_temporaries(cache_dir())
-    todo: dict[Path, str] = {}
-    for name, functions, extra_c in specs:
+    todo: dict[Path, tuple[str, tuple[str, ...]]] = {}
+    for name, functions, extra_c, *extra_args in specs:
         source, path = generate(name, functions, extra_c)
         if not (path.exists() and trusted(path, source)):
-            todo[path] = source
+            todo[path] = (source, tuple(extra_args[0]) if extra_args else ())
     t0 = time.perf_counter()
     with ThreadPoolExecutor(max_workers=jobs or os.cpu_count() or 1) as pool:  # the compilers run as processes
-        list(pool.map(lambda item: _compile(cc, item[1], item[0]), todo.items()))
+        list(pool.map(lambda item: _compile(cc, item[1][0], item[0], item[1][1]), todo.items()))
     return {"libraries": len(specs), "compiled": len(todo), "wall_s": time.perf_counter() - t0}
 
 

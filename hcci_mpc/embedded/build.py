@@ -211,8 +211,9 @@ def step_source(config_h: str) -> str:
     return header + "\n" + "\n".join(parts)
 
 
-def step_library(model: ELM, config: MPCConfig, kind: str = "linear") -> Library:
-    """The compiled C step of ``kind`` (one shared library: the model's generated functions, the step, DAQP), cached."""
+def step_spec(model: ELM, config: MPCConfig, kind: str = "linear") -> tuple[str, list[Any], str, tuple[str, ...]]:
+    """(name, functions, extra C, compiler arguments) of the C step's library, for :func:`step_library` and
+    :func:`hcci_mpc.codegen.compile_ahead`."""
     csrc = daqp_sources()
     functions = step_functions(model, config)
     step = step_source(config_header(model, config, functions, kind=kind))
@@ -225,4 +226,10 @@ def step_library(model: ELM, config: MPCConfig, kind: str = "linear") -> Library
     )
     stamp = f"\n/* DAQP {DAQP_VERSION} sdist sha256 {DAQP_SDIST_SHA256}; build args: {' '.join(args)} */\n"
     key = hashlib.sha256(repr([model.to_dict(), config.to_dict(), kind]).encode()).hexdigest()[:12]
-    return build_library(f"hcci_step_{kind}_{key}", functions, "\n" + step + stamp, extra_args=args)
+    return f"hcci_step_{kind}_{key}", functions, "\n" + step + stamp, args
+
+
+def step_library(model: ELM, config: MPCConfig, kind: str = "linear") -> Library:
+    """The compiled C step of ``kind`` (one shared library: the model's generated functions, the step, DAQP), cached."""
+    name, functions, extra_c, args = step_spec(model, config, kind)
+    return build_library(name, functions, extra_c, extra_args=args)

@@ -325,6 +325,10 @@ static int converged(const hcci_real* p, const hcci_real* x, int n, hcci_real t,
   hcci_real aJ = HCCI_ABS(J) > (hcci_real)1e-12 ? HCCI_ABS(J) : (hcci_real)1e-12;
   if (g_max > (hcci_real)HCCI_SQP_VIOLATION_TOL) return 0;
   if (t == 1 && HCCI_ABS(slope) <= (hcci_real)HCCI_SQP_DECREASE_TOL * aJ) return 1;
+#if HCCI_SINGLE
+  /* float: no decrease left above round-off is converged too (the QP's step is then float noise) */
+  if (HCCI_ABS(slope) <= (hcci_real)HCCI_SQP_ROUND_OFF * (aJ > 1 ? aJ : 1)) return 1;
+#endif
   return dot(p, p, n) <= (hcci_real)(HCCI_SQP_STEP_TOL * HCCI_SQP_STEP_TOL) * (1 + dot(x, x, n));
 }
 
@@ -349,7 +353,7 @@ static int attempt(hcci_workspace* ws, int which, const hcci_real* x0, const hcc
   memset(c, 0, sizeof *c);
   c->residual = NAN, c->x = ws->sqp_x, c->lam = ws->sqp_lam;
   for (it = 1; it <= ws->cycle_max_iter && !done; ++it) {
-    hcci_real slope = 0, ymax = 0, t;
+    hcci_real slope = 0, ymax = 0, t, J_before;
     *iterations = it;
     hcci_inputs(u_prev, ws->sqp_x, ws->U_bar);
     hcci_predict_ltv(ws, x0, ws->U_bar, u_prev);
@@ -369,10 +373,15 @@ static int attempt(hcci_workspace* ws, int which, const hcci_real* x0, const hcc
     }
     for (i = 0; i < m; ++i) ymax = HCCI_ABS(ws->qp.lam[i]) > ymax ? HCCI_ABS(ws->qp.lam[i]) : ymax;
     if ((hcci_real)1.1 * ymax + (hcci_real)1e-6 > mu) mu = (hcci_real)1.1 * ymax + (hcci_real)1e-6;
+    J_before = J;
     t = line_search(ws, soft, x0, u_prev, R, d2, margin, slope, mu, &J, &viol, &g_max);
     memcpy(ws->sqp_lam, ws->qp.lam, m * sizeof(hcci_real));
     warm = ws->sqp_lam;
     done = converged(p, ws->sqp_x, nv, t, slope, J, g_max);
+#if HCCI_SINGLE /* float: a step that moved J_NL by no more than its round-off is the end (no progress is measurable) */
+    done |= g_max <= (hcci_real)HCCI_SQP_VIOLATION_TOL &&
+            HCCI_ABS(J - J_before) <= (hcci_real)HCCI_SQP_ROUND_OFF * (HCCI_ABS(J) > 1 ? HCCI_ABS(J) : 1);
+#endif
   }
   status = done ? HCCI_SOLVED : HCCI_MAX_ITER;
   hcci_hard_and_input(ws->sqp_x, u_prev, c);

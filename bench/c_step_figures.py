@@ -1,0 +1,99 @@
+"""The one-call C steps' own figures for the bench header (methods that declare ``Capabilities.c_step``).
+
+Per such method, on the states of its own closed loop (case 2, the bench's problem, the ELM plant with the
+paper's noise, the bench's cycles and seed): the step timed inside C over the states (``hcci_time_steps``:
+Python out of it) and called from Python, each alone with the garbage collector off, the least disturbed of three
+repeats (medians, p99); the footprint (the workspace, the host library); and, when the ECU toolchain is here, the
+emulated Cortex-M7 figures of the kind's single-precision firmware build (``-O2``; its default budget: a run-time
+budget such as the adaptive SQP's is set by ``hcci_set_budget`` and not in the replay) on the first states of
+the trace: instructions per step, flash, RAM. Without the toolchain: a "not measured" line with the reason.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import gc
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from hcci_mpc.model.elm import ELM
+
+from . import methods as M
+from .settings import bench_config
+
+EMULATED_STATES = 40  # states of the emulated replay (instruction counts do not vary with the machine's load)
+REPEATS = 3
+
+
+def _timed(ctrl: Any, Z: np.ndarray, UP: np.ndarray, R: np.ndarray) -> dict[str, Any]:
+    from .c_step_timing import _best, _from_python, _in_c
+
+    runs: dict[str, list[np.ndarray]] = {"in_c_us": [], "from_python_us": []}
+    gc.disable()
+    try:
+        _in_c(ctrl, Z, UP, R)  # warm-up
+        for _ in range(REPEATS):
+            runs["in_c_us"].append(_in_c(ctrl, Z, UP, R))
+            runs["from_python_us"].append(_from_python(ctrl, Z, UP, R))
+    finally:
+        gc.enable()
+    return {k: _best(v) for k, v in runs.items()}
+
+
+def _emulated(model: ELM, kind: str, tmp: Path) -> dict[str, Any]:
+    from hcci_mpc.embedded.export import export_c, record_trace
+
+    from .ecu import measure, toolchain
+
+    why = toolchain()
+    if why:
+        return {"not_measured": why}
+    cfg = bench_config(2)
+    expected = record_trace(model, cfg, 2, EMULATED_STATES, kind=kind)["u"]
+    export_c(model, cfg, tmp / kind, "single", case=2, cycles=EMULATED_STATES, kind=kind)
+    r = measure(tmp / kind, "m7", "-O2", True, expected, EMULATED_STATES)
+    keep = ("instructions", "est_time_us_480MHz", "flash_bytes", "ram_bytes", "stack_bytes", "largest_move_difference_vs_host_double")
+    return {"target": "Cortex-M7 -O2 single (unicorn; emulated, not silicon)", "states": EMULATED_STATES, **{k: r[k] for k in keep}}
+
+
+def c_step_figures(model: ELM, methods: list[str], cycles: int, seed: int) -> dict[str, Any]:
+    """{method: its figures} for the planned methods that are one-call C steps (see the module docstring)."""
+    from hcci_mpc.constants import U_NOMINAL
+    from hcci_mpc.problem.cases import get_case
+    from hcci_mpc.sim.closed_loop import horizon_windows, run_closed_loop
+    from hcci_mpc.sim.plants import make_plant
+
+    out: dict[str, Any] = {}
+    emulated: dict[str, Any] = {}
+    cfg = bench_config(2)
+    with tempfile.TemporaryDirectory() as tmp:
+        for name in methods:
+            kind = M.get_method(name).capabilities.c_step
+            if not kind:
+                continue
+            ctrl = M.get_method(name).controller(model, cfg)
+            if not hasattr(ctrl, "lib"):
+                out[name] = {"not_measured": f"no C step here: ran as {getattr(ctrl, 'ran_as', 'its numpy twin')}"}
+                continue
+            ref = get_case(2).reference(cycles, seed)
+            res = run_closed_loop(make_plant("elm", model, cfg, seed), ctrl, ref)
+            Z, UP, R = res.z[:cycles].copy(), np.vstack([U_NOMINAL, res.u[:-1]]), horizon_windows(ref, cfg.n_y)
+            h = ctrl.lib.handle
+            h.hcci_workspace_size.restype = ctypes.c_size_t
+            if kind not in emulated:
+                emulated[kind] = _emulated(model, kind, Path(tmp))
+            out[name] = {
+                "kind": kind,
+                "states": cycles,
+                **_timed(ctrl, Z, UP, R),
+                "workspace_bytes": int(h.hcci_workspace_size()),
+                "library_bytes": ctrl.lib.path.stat().st_size,
+                "emulated": emulated[kind],
+            }
+    return out
+
+
+__all__ = ["c_step_figures"]
