@@ -185,10 +185,12 @@ def _kind_rows(model: Any, cfg: Any, kind: str, tmp: Path, args: argparse.Namesp
     for prec in args.precisions.split(","):
         folder = tmp / f"{kind}-{prec}"
         export_c(model, cfg, folder, prec, case=2, cycles=args.cycles, kind=kind)
-        for target in args.targets.split(","):
-            for opt in args.opts.split(","):
+        single = prec == "single"  # double runs in software here: one core and flag set, its own trace length
+        n = args.cycles if single else min(args.cycles, args.double_cycles)
+        for target in args.targets.split(",") if single else ["m7"]:
+            for opt in args.opts.split(",") if single else ["-O2"]:
                 r = {"controller": CONTROLLERS[kind]}
-                r |= measure(folder, target, opt, prec == "single", expected, args.cycles)
+                r |= measure(folder, target, opt, single, expected, n)
                 _print_row(r)
                 rows.append(r)
     return rows
@@ -254,6 +256,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     ap.add_argument("--opts", default="-O2,-Os")
     ap.add_argument("--kinds", default="linear,rti,sqp", help=f"the C steps: {CONTROLLERS}")
     ap.add_argument("--precisions", default="single,double")
+    ap.add_argument("--double-cycles", type=int, default=60, help="states of the double build (M7 -O2 only; slow in software)")
     ap.add_argument("--horizons", default="3,12,48", help="Ny = Nu = N of the flash-by-horizon builds ('' for none)")
     args = ap.parse_args(argv)
     why = toolchain()
@@ -272,6 +275,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         "case": 2,
         "configuration": "default offset-free (disturbance=output, backoff 1)",
         "cycles": args.cycles,
+        "double_cycles": min(args.cycles, args.double_cycles),
         "cpi_assumed": CPI,
         "mhz": MHZ,
         "rows": rows,

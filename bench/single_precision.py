@@ -22,7 +22,7 @@ import numpy as np
 
 from hcci_mpc.constants import U_NOMINAL
 from hcci_mpc.control.contract import COUNTERS
-from hcci_mpc.embedded.controller import EmbeddedLinearMPC
+from hcci_mpc.embedded.controller import STEPS
 from hcci_mpc.embedded.export import export_c
 from hcci_mpc.io import atomic_write_text
 from hcci_mpc.model.identify import load_default_model
@@ -56,13 +56,13 @@ class SingleStep:
         return {k: int(self.lib.hcci_counter(self.ws, i)) for i, k in enumerate(COUNTERS) if k not in UNCOUNTED}
 
 
-def loop(model: Any, case: int, folder: Path, cycles: int) -> dict[str, Any]:
+def loop(model: Any, case: int, folder: Path, cycles: int, kind: str = "linear") -> dict[str, Any]:
     cfg = get_case(case).config()
     ref = get_case(case).reference(cycles, 0)
     windows = horizon_windows(ref, cfg.n_y)
     runs: dict[str, dict[str, Any]] = {}
     for name in ("double", "single"):
-        plant, double, single = make_plant("elm", model, cfg, 0), EmbeddedLinearMPC(model, cfg), SingleStep(folder)
+        plant, double, single = make_plant("elm", model, cfg, 0), STEPS[kind](model, cfg), SingleStep(folder)
         z, u_prev = plant.reset(U_NOMINAL), np.asarray(U_NOMINAL, float)
         Z, U, first = [z], [], []
         for k in range(cycles):
@@ -78,6 +78,7 @@ def loop(model: Any, case: int, folder: Path, cycles: int) -> dict[str, Any]:
         runs[name] = {"cost": closed_loop_cost(np.array(Z), np.array(U), ref, cfg), "first_move": max(first), "counters": counters}
     d, s = runs["double"]["cost"], runs["single"]["cost"]
     return {
+        "kind": kind,
         "case": case,
         "cycles": cycles,
         "cost_double": d,
@@ -92,23 +93,28 @@ def loop(model: Any, case: int, folder: Path, cycles: int) -> dict[str, Any]:
 def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--cycles", type=int, default=600)
+    ap.add_argument("--kinds", default=",".join(STEPS), help=f"the C steps, of {list(STEPS)}")
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
     model, rows = load_default_model(), []
     with tempfile.TemporaryDirectory() as tmp:
-        for case in (1, 2, 3):
-            folder = Path(tmp) / f"case{case}"
-            export_c(model, get_case(case).config(), folder, "single", case=case, cycles=2)
-            r = loop(model, case, folder, args.cycles)
-            rows.append(r)
-            print(
-                f"case {case}: closed-loop cost double {r['cost_double']:.6g}, single {r['cost_single']:.6g} "
-                f"({100 * r['cost_change']:+.2e} %), "
-                f"first move <= {r['largest_first_move_difference']:.2g}; single counters {r['counters_single']}"
-            )
+        for kind in args.kinds.split(","):
+            for case in (1, 2, 3):
+                rows.append(_one(model, kind, case, Path(tmp) / f"{kind}-case{case}", args.cycles))
     if args.out:
         atomic_write_text(args.out, json.dumps({"plant": "elm", "seed": 0, "rows": rows}, indent=1) + "\n")
     return rows
+
+
+def _one(model: Any, kind: str, case: int, folder: Path, cycles: int) -> dict[str, Any]:
+    export_c(model, get_case(case).config(), folder, "single", case=case, cycles=2, kind=kind)
+    r = loop(model, case, folder, cycles, kind)
+    print(
+        f"{kind} case {case}: closed-loop cost double {r['cost_double']:.6g}, single {r['cost_single']:.6g} "
+        f"({100 * r['cost_change']:+.2e} %), "
+        f"first move <= {r['largest_first_move_difference']:.2g}; single counters {r['counters_single']}"
+    )
+    return r
 
 
 if __name__ == "__main__":

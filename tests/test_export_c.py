@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from hcci_mpc.cli.main import main
+from hcci_mpc.embedded.export import SQP_SINGLE_REPLAY_TOL
 
 pytestmark = [pytest.mark.needs_compiler, pytest.mark.usefixtures("daqp_csrc")]
 NO_MAKE = shutil.which("make") is None
@@ -23,16 +24,17 @@ def test_export_refuses_a_folder_that_is_not_empty_and_changes_nothing(tmp_path,
 @pytest.mark.slow
 @pytest.mark.skipif(NO_MAKE, reason="needs make to build the exported folder")
 @pytest.mark.parametrize("precision", ["double", "single"])
-def test_the_exported_folder_builds_warning_free_and_replays_the_recorded_moves(tmp_path, precision):
+@pytest.mark.parametrize("controller", ["c-step-daqp", "c-step-rti-daqp", "c-step-sqp-daqp"])
+def test_the_exported_folder_builds_warning_free_and_replays_the_recorded_moves(tmp_path, precision, controller):
     out = tmp_path / "step"
-    assert main(["export-c", "--precision", precision, "--cycles", "40", "--out", str(out)]) == 0
+    assert main(["export-c", "--controller", controller, "--precision", precision, "--cycles", "40", "--out", str(out)]) == 0
     for name in ("hcci_step.c", "hcci_step.h", "hcci_step_config.h", "hcci_model.c", "Makefile", "replay.c", "daqp/LICENSE"):
         assert (out / name).exists(), name
     subprocess.run(["make", "-s", "host"], cwd=out, check=True, capture_output=True, text=True)  # -Werror: no warning
     run = subprocess.run(["./replay"], cwd=out, capture_output=True, text=True)
     assert run.returncode == 0, run.stdout + run.stderr
     worst = float(run.stdout.split("largest move difference ")[1].split()[0])
-    assert worst <= (1e-9 if precision == "double" else 2e-3)
+    assert worst <= (1e-9 if precision == "double" else SQP_SINGLE_REPLAY_TOL if controller == "c-step-sqp-daqp" else 2e-3)
 
 
 #: What the firmware build must not contain: an allocator, the heap's system call, stdio, file I/O.

@@ -381,6 +381,8 @@ static int attempt(hcci_workspace* ws, int which, const hcci_real* x0, const hcc
 #if HCCI_SINGLE /* float: a step that moved J_NL by no more than its round-off is the end (no progress is measurable) */
     done |= g_max <= (hcci_real)HCCI_SQP_VIOLATION_TOL &&
             HCCI_ABS(J - J_before) <= (hcci_real)HCCI_SQP_ROUND_OFF * (HCCI_ABS(J) > 1 ? HCCI_ABS(J) : 1);
+#else
+    (void)J_before;
 #endif
   }
   status = done ? HCCI_SOLVED : HCCI_MAX_ITER;
