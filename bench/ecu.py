@@ -1,6 +1,6 @@
 """The C step on an emulated ECU core: instruction counts, flash and RAM (a benchmark, not a unit test).
 
-Run: ``python -m hcci_mpc.bench.ecu [--cycles 120] [--out results/ecu.json]``.
+Run: ``python -m hcci_mpc.bench.ecu [--cycles 300] [--horizons 3,12,48] [--out results/ecu.json]``.
 
 Per precision (double, single) the step is exported (``hcci-mpc export-c``, case 2, the default offset-free
 configuration, a recorded closed loop of ``--cycles`` states on the ELM plant), cross-compiled with
@@ -11,7 +11,10 @@ and run state by state in unicorn (its Cortex-M7 / M4 model, FPU enabled): the i
 These are emulated instruction counts, not measurements on silicon: the time at 480 MHz assumes 1.0-1.5 cycles
 per instruction (the M7's dual issue at best, its branch and memory stalls at worst: an assumption, stated).
 unicorn 2.1's Cortex-M7 does not execute double-precision FPU instructions, so the double build runs with
-double arithmetic in software on the single-precision FPU (what an M4-class or SP-only M7 part would do).
+double arithmetic in software on the single-precision FPU (what an M4-class or SP-only M7 part would do), on
+the M7 at -O2 only and over the first ``--double-cycles`` states (it is some 20x slower to emulate); a build for
+the M7's double-precision FPU (``fpv5-d16``) is not measured. ``--horizons`` builds (not runs) the
+single-precision M7 step at Ny = Nu = N: flash and static RAM per N, and the host library's build time.
 """
 
 from __future__ import annotations
