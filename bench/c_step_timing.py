@@ -37,10 +37,10 @@ from .methods import get_method  # noqa: E402
 CONFIGS = {"paper": {"disturbance": "none", "backoff_kappa": 0.0}, "offset-free": {}}
 
 
-def _states(model: Any, cfg: Any, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The states of the linear C step's closed loop (the same states for every method timed)."""
+def _states(model: Any, cfg: Any, n: int, cls: Any = EmbeddedLinearMPC) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The states of a C step's closed loop (by default the linear one's: the same states for every method timed)."""
     ref = get_case(2).reference(n, 0)
-    res = run_closed_loop(make_plant("elm", model, cfg, 0), EmbeddedLinearMPC(model, cfg), ref)
+    res = run_closed_loop(make_plant("elm", model, cfg, 0), cls(model, cfg), ref)
     return res.z[:n].copy(), np.vstack([U_NOMINAL, res.u[:-1]]), horizon_windows(ref, cfg.n_y)
 
 
@@ -96,14 +96,46 @@ def measure(model: Any, name: str, changes: dict[str, Any], n: int, repeats: int
     return {"method": method, "configuration": name, "states": n, **{k: _best(v) for k, v in runs.items()}}
 
 
+def by_horizon(model: Any, horizons: list[int], n: int, repeats: int) -> list[dict[str, Any]]:
+    """Each C step timed inside C at Ny = Nu = N (case 2, the paper's problem, its own closed loop's ``n`` states),
+    and per step the log-log slope of its median between the second and the last N (how the step grows)."""
+    rows: list[dict[str, Any]] = []
+    for method, (cls, _twin) in PAIRS.items():
+        for N in horizons:
+            cfg = get_case(2).config(n_y=N, n_u=N, **CONFIGS["paper"])
+            c = cls(model, cfg)
+            Z, UP, R = _states(model, cfg, n, cls)
+            gc.disable()
+            try:
+                _in_c(c, Z, UP, R)
+                best = _best([_in_c(c, Z, UP, R) for _ in range(repeats)])
+            finally:
+                gc.enable()
+            rows.append({"method": method, "N": N, "states": n, "in_c": best})
+            print(f"{method} N = {N:>2}: in C {best['median_us']:.1f} us (p99 {best['p99_us']:.1f})")
+        mine = [r for r in rows if r["method"] == method]
+        if len(mine) >= 3:
+            a, b = mine[1], mine[-1]
+            slope = float(np.log(b["in_c"]["median_us"] / a["in_c"]["median_us"]) / np.log(b["N"] / a["N"]))
+            b["growth_exponent"] = {"from_N": a["N"], "to_N": b["N"], "slope": slope}
+            print(f"{method}: median grows as N^{slope:.2f} from N = {a['N']} to {b['N']}")
+    return rows
+
+
 def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--cycles", type=int, default=300)
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--methods", default=",".join(PAIRS), help=f"comma-separated, of {list(PAIRS)}")
+    ap.add_argument("--horizons", default="", help="instead: each C step in C at Ny = Nu = N for these N (e.g. 3,6,12,24,48)")
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
     model = load_default_model()
+    if args.horizons:
+        rows = by_horizon(model, [int(v) for v in args.horizons.split(",")], min(args.cycles, 60), args.repeats)
+        if args.out:
+            atomic_write_text(args.out, json.dumps({"case": 2, "plant": "elm", "seed": 0, "by_horizon": rows}, indent=1) + "\n")
+        return rows
     methods = args.methods.split(",")
     rows = [measure(model, name, ch, args.cycles, args.repeats, method) for method in methods for name, ch in CONFIGS.items()]
     for r in rows:

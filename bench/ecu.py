@@ -171,7 +171,7 @@ def measure(folder: Path, target: str, opt: str, single: bool, expected: np.ndar
 def _print_row(r: dict[str, Any]) -> None:
     i, t = r["instructions"], r["est_time_us_480MHz"]
     print(
-        f"{r['controller']:<16} {r['target']} {r['opt']} {r['precision']:<36} "
+        f"{r['controller']:<16} case {r['case']} {r['target']} {r['opt']} {r['precision']:<36} "
         f"instructions median {i['median']:>9,.0f} "
         f"p99 {i['p99']:>9,.0f} max {i['max']:>9,} flash {r['flash_bytes'] / 1024:6.1f} KB RAM {r['ram_bytes'] / 1024:5.1f} KB "
         f"(stack {r['stack_bytes']} B) ~{t[0]:.0f}-{t[1]:.0f} us at 480 MHz, "
@@ -179,20 +179,21 @@ def _print_row(r: dict[str, Any]) -> None:
     )
 
 
-def _kind_rows(model: Any, cfg: Any, kind: str, tmp: Path, args: argparse.Namespace) -> list[dict[str, Any]]:
-    """Every (precision, target, optimization) of one C step, on its recorded trace."""
+def _kind_rows(model: Any, case: int, kind: str, tmp: Path, args: argparse.Namespace) -> list[dict[str, Any]]:
+    """Every (precision, target, optimization) of one C step, on the recorded trace of ``case``."""
     from hcci_mpc.embedded.export import export_c, record_trace
 
-    expected = record_trace(model, cfg, 2, args.cycles, kind=kind)["u"]
+    cfg = get_case(case).config()
+    expected = record_trace(model, cfg, case, args.cycles, kind=kind)["u"]
     rows = []
     for prec in args.precisions.split(","):
-        folder = tmp / f"{kind}-{prec}"
-        export_c(model, cfg, folder, prec, case=2, cycles=args.cycles, kind=kind)
+        folder = tmp / f"{kind}-{prec}-case{case}"
+        export_c(model, cfg, folder, prec, case=case, cycles=args.cycles, kind=kind)
         single = prec == "single"  # double runs in software here: one core and flag set, its own trace length
         n = args.cycles if single else min(args.cycles, args.double_cycles)
         for target in args.targets.split(",") if single else ["m7"]:
             for opt in args.opts.split(",") if single else ["-O2"]:
-                r = {"controller": CONTROLLERS[kind]}
+                r = {"controller": CONTROLLERS[kind], "case": case}
                 r |= measure(folder, target, opt, single, expected, n)
                 _print_row(r)
                 rows.append(r)
@@ -260,23 +261,25 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     ap.add_argument("--kinds", default="linear,rti,sqp", help=f"the C steps: {CONTROLLERS}")
     ap.add_argument("--precisions", default="single,double")
     ap.add_argument("--double-cycles", type=int, default=60, help="states of the double build (M7 -O2 only; slow in software)")
+    ap.add_argument("--cases", default="2", help="the cases whose recorded closed loops are replayed (e.g. 1,2,3)")
     ap.add_argument("--horizons", default="3,12,48", help="Ny = Nu = N of the flash-by-horizon builds ('' for none)")
     args = ap.parse_args(argv)
     why = toolchain()
     if why:
         print(why)
         return {"not_measured": why}
-    model, cfg = load_default_model(), get_case(2).config()
+    model, cases = load_default_model(), [int(c) for c in args.cases.split(",")]
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for kind in args.kinds.split(","):
-            rows += _kind_rows(model, cfg, kind, Path(tmp), args)
+            for case in cases:
+                rows += _kind_rows(model, case, kind, Path(tmp), args)
         horizons = [int(v) for v in args.horizons.split(",") if v]
         by_n = [r for kind in args.kinds.split(",") for r in flash_by_horizon(model, kind, horizons, Path(tmp))]
     doc = {
         "what": "emulated instruction counts (unicorn), not measurements on silicon",
-        "case": 2,
-        "configuration": "default offset-free (disturbance=output, backoff 1)",
+        "cases": cases,
+        "configuration": "each case's default offset-free (disturbance=output, backoff 1)",
         "cycles": args.cycles,
         "double_cycles": min(args.cycles, args.double_cycles),
         "cpi_assumed": CPI,

@@ -122,6 +122,19 @@ def _sqp_options(single: bool) -> dict[str, str]:
     return {f"HCCI_SQP_{k}": f"{v:.17g}" if isinstance(v, float) else str(v) for k, v in values.items()}
 
 
+def _bound_arrays(model: ELM, config: MPCConfig) -> dict[str, str]:
+    """The weights, the bounds, the input check's box and the gate's plausible range, as C arrays."""
+    c, bounds, rule = config, HardBounds.of(config), GateRule.of(model, config)
+
+    def inf_ok(values: Any) -> str:
+        return "{" + ", ".join(_c_bound(v) for v in values) + "}"
+
+    out = {f"HCCI_{k.upper()}": _c_array(getattr(c, k)) for k in ("q1", "q2", "du_min", "du_max", "u_min", "u_max")}
+    out |= {"HCCI_U_LO": _c_array(bounds.u_lo), "HCCI_U_HI": _c_array(bounds.u_hi)}
+    out |= {"HCCI_Y_MIN": inf_ok(c.y_min), "HCCI_Y_MAX": inf_ok(c.y_max), "HCCI_Z_LO": inf_ok(rule.lo), "HCCI_Z_HI": inf_ok(rule.hi)}
+    return out
+
+
 def config_header(model: ELM, config: MPCConfig, functions: list[Any], single: bool = False, kind: str = "linear") -> str:
     """``hcci_step_config.h`` for one model and configuration: sizes, the QP's description, bounds, constants, the
     checksum; ``single``: the float build (its DAQP tolerance ``PRIMAL_TOL_SINGLE``)."""
@@ -130,7 +143,6 @@ def config_header(model: ELM, config: MPCConfig, functions: list[Any], single: b
     tables = _qp_tables(soft)
     nv = nd + c.n_y * tables["HCCI_NSL"]
     na = nd + c.n_y * tables["HCCI_K"]
-    bounds, rule = HardBounds.of(config), GateRule.of(model, config)
     slack = ROUND_OFF * max(1.0, float(np.max(np.abs(np.concatenate([config.u_min, config.u_max])))))
     defines = {
         "HCCI_NZ": model.n_outputs_,
@@ -165,18 +177,7 @@ def config_header(model: ELM, config: MPCConfig, functions: list[Any], single: b
         "HCCI_ARENA_BYTES": arena_reals(nv, nv + na) * (4 if single else 8),
         "HCCI_N_COUNTERS": len(COUNTERS),
         "HCCI_SIG": _c_array(soft.signal_index, ""),
-        "HCCI_Q1": _c_array(c.q1),
-        "HCCI_Q2": _c_array(c.q2),
-        "HCCI_DU_MIN": _c_array(c.du_min),
-        "HCCI_DU_MAX": _c_array(c.du_max),
-        "HCCI_U_MIN": _c_array(config.u_min),
-        "HCCI_U_MAX": _c_array(config.u_max),
-        "HCCI_U_LO": _c_array(bounds.u_lo),
-        "HCCI_U_HI": _c_array(bounds.u_hi),
-        "HCCI_Y_MIN": "{" + ", ".join(_c_bound(v) for v in config.y_min) + "}",
-        "HCCI_Y_MAX": "{" + ", ".join(_c_bound(v) for v in config.y_max) + "}",
-        "HCCI_Z_LO": "{" + ", ".join(_c_bound(v) for v in rule.lo) + "}",
-        "HCCI_Z_HI": "{" + ", ".join(_c_bound(v) for v in rule.hi) + "}",
+        **_bound_arrays(model, config),
     }
     defines |= {f"HCCI_C_{name.upper()}": i for i, name in enumerate(COUNTERS)}
     body = "\n".join(f"#define {k} {v}" for k, v in defines.items())
