@@ -38,7 +38,12 @@ STOP = 0x00F00000  # a mapped address the calls return to (the emulation stops t
 PAINT = 0xA5
 MHZ, CPI = 480.0, (1.0, 1.5)
 TARGETS = {"m7": "UC_CPU_ARM_CORTEX_M7", "m4": "UC_CPU_ARM_CORTEX_M4"}
-CONTROLLERS = {"linear": "c-step-daqp", "rti": "c-step-rti-daqp", "sqp": "c-step-sqp-daqp"}  # the C step of each kind
+CONTROLLERS = {
+    "linear": "c-step-daqp",
+    "rti": "c-step-rti-daqp",
+    "sqp": "c-step-sqp-daqp",
+    "linear-dual": "c-step-dual-fast",
+}  # the C step of each kind
 
 
 def toolchain() -> str | None:

@@ -23,7 +23,7 @@ from hcci_mpc.control.linear_mpc import LinearMPC
 from hcci_mpc.control.rti import RTIController
 from hcci_mpc.control.sqp import SQPController
 from hcci_mpc.embedded.build import step_spec
-from hcci_mpc.embedded.controller import EmbeddedLinearMPC, EmbeddedRTI, EmbeddedSQP
+from hcci_mpc.embedded.controller import EmbeddedDualMPC, EmbeddedLinearMPC, EmbeddedRTI, EmbeddedSQP
 from hcci_mpc.model.elm import ELM
 from hcci_mpc.problem.config import MPCConfig
 from hcci_mpc.registry import Registry
@@ -189,6 +189,16 @@ MAKERS: dict[str, Entry] = {
         "SQP in generated C, one QP per cycle (RTI-like), up to 3 when the reference window changes",
         replace(SQP, needs_compiler=True, budget="1 QP per cycle, up to 3 when the reference window changes"),
         _kind("sqp"),
+    ),
+    "c-step-dual-fast": Entry(
+        _compiled_or_twin(
+            lambda mo, c, s: EmbeddedDualMPC(mo, c, **s), lambda mo, c, s: LinearMPC(mo, c, _sessions("dual-gradient-fast", s))
+        ),
+        DUAL_LADDER,
+        "the paper's linear MPC as one C function per step with the improved dual gradient method in C (hcci_dual.c: "
+        "GPAD, restart, Jacobi scaling, the certified step) instead of DAQP, one call from Python",
+        replace(LINEAR_C, c_step="linear-dual"),
+        lambda mo, c: [step_spec(mo, c, "linear", "dual")],
     ),
     "compiled-dual-fast": Entry(
         _dual("fast"),

@@ -11,7 +11,7 @@ import pytest
 from hcci_mpc.bench.glitch import GlitchedPlant
 from hcci_mpc.bench.methods import get_method
 from hcci_mpc.constants import IMEP, U_NOMINAL
-from hcci_mpc.embedded.controller import EmbeddedLinearMPC, EmbeddedRTI, EmbeddedSQP
+from hcci_mpc.embedded.controller import EmbeddedDualMPC, EmbeddedLinearMPC, EmbeddedRTI, EmbeddedSQP
 from hcci_mpc.exceptions import InputRangeError
 from hcci_mpc.problem.cases import get_case
 from hcci_mpc.sim.closed_loop import run_closed_loop
@@ -33,10 +33,12 @@ TWINS = {
     "linear": (EmbeddedLinearMPC, "compiled-daqp"),
     "rti": (EmbeddedRTI, "compiled-rti-daqp"),
     "sqp": (EmbeddedSQP, "compiled-sqp-daqp"),
+    "linear-dual": (EmbeddedDualMPC, "compiled-dual-fast"),
 }
 
 
-#: The numpy controller each C step computes (the Python package's own QP and DAQP).
+#: The numpy controller each DAQP C step computes (the Python package's own QP and DAQP; the dual method's numpy twin
+#: polishes and steps by the exact Lipschitz constant, so it agrees only to the tolerance: its twin is compiled-dual-fast).
 NUMPY_TWINS = {"linear": "daqp-direct", "rti": "rti-daqp", "sqp": "sqp-daqp"}
 
 
@@ -73,7 +75,7 @@ def _arena(c):
     return h.hcci_arena_peak_bytes(c._ws), h.hcci_arena_bytes()  # noqa: SLF001 - the controller's workspace
 
 
-@pytest.mark.parametrize("kind", list(TWINS))
+@pytest.mark.parametrize("kind", list(NUMPY_TWINS))
 @pytest.mark.parametrize(("n", "changes"), [(1, {}), (12, {}), (12, {"x_max": (0.3,)}), (24, {"mode": "soft"})])
 def test_the_step_at_other_horizons_equals_the_numpy_controller_and_its_arena_holds(model, kind, n, changes):
     """The QP's loops at Ny = Nu = N against the numpy controller (the Python package's own QP and DAQP); with an

@@ -24,7 +24,7 @@ def test_export_refuses_a_folder_that_is_not_empty_and_changes_nothing(tmp_path,
 @pytest.mark.slow
 @pytest.mark.skipif(NO_MAKE, reason="needs make to build the exported folder")
 @pytest.mark.parametrize("precision", ["double", "single"])
-@pytest.mark.parametrize("controller", ["c-step-daqp", "c-step-rti-daqp", "c-step-sqp-daqp"])
+@pytest.mark.parametrize("controller", ["c-step-daqp", "c-step-rti-daqp", "c-step-sqp-daqp", "c-step-dual-fast"])
 def test_the_exported_folder_builds_warning_free_and_replays_the_recorded_moves(tmp_path, precision, controller):
     out = tmp_path / "step"
     assert main(["export-c", "--controller", controller, "--precision", precision, "--cycles", "40", "--out", str(out)]) == 0
@@ -42,7 +42,7 @@ FORBIDDEN = ("malloc", "calloc", "realloc", "free", "_malloc_r", "_free_r", "_sb
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("kind", ["linear", "rti", "sqp"])
+@pytest.mark.parametrize("kind", ["linear", "rti", "sqp", "linear-dual"])
 def test_the_step_runs_on_an_emulated_cortex_m7_with_the_host_moves_and_links_no_allocator(tmp_path, kind):
     from elftools.elf.elffile import ELFFile
 

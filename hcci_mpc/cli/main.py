@@ -89,7 +89,7 @@ def _add_closed_loop(sub: Any) -> None:
 
 
 #: The controllers with a one-call C step, and its kind.
-EXPORTABLE = {"c-step-daqp": "linear", "c-step-rti-daqp": "rti", "c-step-sqp-daqp": "sqp"}
+EXPORTABLE = {"c-step-daqp": "linear", "c-step-rti-daqp": "rti", "c-step-sqp-daqp": "sqp", "c-step-dual-fast": "linear-dual"}
 
 
 def _add_export_c(sub: Any) -> None:

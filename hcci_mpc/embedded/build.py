@@ -135,14 +135,31 @@ def _bound_arrays(model: ELM, config: MPCConfig) -> dict[str, str]:
     return out
 
 
-def config_header(model: ELM, config: MPCConfig, functions: list[Any], single: bool = False, kind: str = "linear") -> str:
+def _dual_defines(nv: int, nr: int, single: bool) -> dict[str, Any]:
+    """The dual method's build (:mod:`hcci_mpc.embedded.hcci_dual`): its tolerance, budget and scratch size."""
+    from hcci_mpc.solvers.compiled_dual import CERTIFIED_VIOLATION
+
+    reals = 2 * nv * nv + 2 * nv + nv * nr + 9 * nr
+    return {
+        "HCCI_DUAL_EPS": f"{PRIMAL_TOL_SINGLE if single else PRIMAL_TOL:.17g}",  # eps_primal = eps_gap
+        "HCCI_DUAL_MAX_ITER": 5000,  # dual_gradient_fast's default
+        "HCCI_DUAL_CERTIFIED": f"{CERTIFIED_VIOLATION:.17g}",
+        "HCCI_DUAL_ARENA_BYTES": reals * (4 if single else 8) + 4 * nr + 64,
+    }
+
+
+def config_header(
+    model: ELM, config: MPCConfig, functions: list[Any], single: bool = False, kind: str = "linear", solver: str = "daqp"
+) -> str:
     """``hcci_step_config.h`` for one model and configuration: sizes, the QP's description, bounds, constants, the
-    checksum; ``single``: the float build (its DAQP tolerance ``PRIMAL_TOL_SINGLE``)."""
+    checksum; ``single``: the float build (its DAQP tolerance ``PRIMAL_TOL_SINGLE``); ``solver``: "daqp" or "dual"."""
     soft = config.pair(lambda cfg: QPBuilder(cfg, n_states=model.n_outputs_))[True]
     c, nd = config, soft.n_du
     tables = _qp_tables(soft)
     nv = nd + c.n_y * tables["HCCI_NSL"]
     na = nd + c.n_y * tables["HCCI_K"]
+    nr = 4 * nd + c.n_y * (tables["HCCI_NSL"] + tables["HCCI_K"])  # one-sided rows: both sides of the moves' and inputs'
+    dual = _dual_defines(nv, nr, single) if solver == "dual" else {}
     slack = ROUND_OFF * max(1.0, float(np.max(np.abs(np.concatenate([config.u_min, config.u_max])))))
     defines = {
         "HCCI_NZ": model.n_outputs_,
@@ -163,6 +180,9 @@ def config_header(model: ELM, config: MPCConfig, functions: list[Any], single: b
         "HCCI_SINGLE": int(single),
         "HCCI_RTI": int(kind == "rti"),
         "HCCI_SQP": int(kind == "sqp"),
+        "HCCI_DUAL": int(solver == "dual"),
+        "HCCI_NR": nr,
+        **dual,
         **_sqp_options(single),
         "HCCI_NFREE": config.n_y * len(soft.signal_index),
         "HCCI_PRIMAL_TOL": f"{PRIMAL_TOL_SINGLE if single else PRIMAL_TOL:.17g}",
@@ -174,7 +194,7 @@ def config_header(model: ELM, config: MPCConfig, functions: list[Any], single: b
         "HCCI_SZ_IW": max(int(f.sz_iw()) for f in functions) + 1,
         "HCCI_SZ_ARG": max(int(f.sz_arg()) for f in functions),
         "HCCI_SZ_RES": max(int(f.sz_res()) for f in functions),
-        "HCCI_ARENA_BYTES": arena_reals(nv, nv + na) * (4 if single else 8),
+        "HCCI_ARENA_BYTES": dual["HCCI_DUAL_ARENA_BYTES"] if dual else arena_reals(nv, nv + na) * (4 if single else 8),
         "HCCI_N_COUNTERS": len(COUNTERS),
         "HCCI_SIG": _c_array(soft.signal_index, ""),
         **_bound_arrays(model, config),
@@ -202,7 +222,9 @@ def step_functions(model: ELM, config: MPCConfig) -> list[Any]:
 
 
 #: The C sources of the step, written once (concatenated in this order into the host library).
-STEP_SOURCES = ("hcci_qp.c", "hcci_step.c")
+STEP_SOURCES = ("hcci_qp.c", "hcci_dual.c", "hcci_step.c")
+#: The QP solvers of the C step: DAQP (from its sources) or the project's dual gradient method (hcci_dual.c).
+SOLVERS = ("daqp", "dual")
 
 
 def step_source(config_h: str) -> str:
@@ -212,12 +234,12 @@ def step_source(config_h: str) -> str:
     return header + "\n" + "\n".join(parts)
 
 
-def step_spec(model: ELM, config: MPCConfig, kind: str = "linear") -> tuple[str, list[Any], str, tuple[str, ...]]:
+def step_spec(model: ELM, config: MPCConfig, kind: str = "linear", solver: str = "daqp") -> tuple[str, list[Any], str, tuple[str, ...]]:
     """(name, functions, extra C, compiler arguments) of the C step's library, for :func:`step_library` and
     :func:`hcci_mpc.codegen.compile_ahead`."""
     csrc = daqp_sources()
     functions = step_functions(model, config)
-    step = step_source(config_header(model, config, functions, kind=kind))
+    step = step_source(config_header(model, config, functions, kind=kind, solver=solver))
     args = (
         f"-I{csrc / 'include'}",
         "-DHCCI_HOST_TIMER",
@@ -226,11 +248,12 @@ def step_spec(model: ELM, config: MPCConfig, kind: str = "linear") -> tuple[str,
         *(str(csrc / "src" / f"{s}.c") for s in DAQP_SOURCES),
     )
     stamp = f"\n/* DAQP {DAQP_VERSION} sdist sha256 {DAQP_SDIST_SHA256}; build args: {' '.join(args)} */\n"
-    key = hashlib.sha256(repr([model.to_dict(), config.to_dict(), kind]).encode()).hexdigest()[:12]
-    return f"hcci_step_{kind}_{key}", functions, "\n" + step + stamp, args
+    key = hashlib.sha256(repr([model.to_dict(), config.to_dict(), kind, solver]).encode()).hexdigest()[:12]
+    return f"hcci_step_{kind}_{solver}_{key}", functions, "\n" + step + stamp, args
 
 
-def step_library(model: ELM, config: MPCConfig, kind: str = "linear") -> Library:
-    """The compiled C step of ``kind`` (one shared library: the model's generated functions, the step, DAQP), cached."""
-    name, functions, extra_c, args = step_spec(model, config, kind)
+def step_library(model: ELM, config: MPCConfig, kind: str = "linear", solver: str = "daqp") -> Library:
+    """The compiled C step of ``kind`` with ``solver`` (one shared library: the model's generated functions, the step,
+    DAQP), cached."""
+    name, functions, extra_c, args = step_spec(model, config, kind, solver)
     return build_library(name, functions, extra_c, extra_args=args)

@@ -43,12 +43,13 @@ class EmbeddedLinearMPC(Controller):
 
     ran_as = "one C step (hcci_step.c, generated model code, DAQP from source)"
     KIND = "linear"  # which controller hcci_step.c is built as (hcci_mpc.embedded.build.KINDS)
+    SOLVER = "daqp"  # its QP solver (hcci_mpc.embedded.build.SOLVERS)
 
     def __init__(self, model: ELM, config: MPCConfig, solver: Any = None, **settings: Any) -> None:
         super().__init__(model, config, None, **settings)
 
     def _setup(self) -> None:
-        self.lib = step_library(self.model, self.config, self.KIND)
+        self.lib = step_library(self.model, self.config, self.KIND, self.SOLVER)
         h = self.lib.handle
         self._step_fn = h.hcci_step
         self._step_fn.restype = ctypes.c_int
@@ -166,5 +167,35 @@ class EmbeddedSQP(EmbeddedLinearMPC):
             raise InputRangeError(f"the C step refused the SQP budget {self.options}")
 
 
-#: The C step's controller of each kind (hcci_mpc.embedded.build.KINDS).
-STEPS: dict[str, type[EmbeddedLinearMPC]] = {c.KIND: c for c in (EmbeddedLinearMPC, EmbeddedRTI, EmbeddedSQP)}
+class EmbeddedDualMPC(EmbeddedLinearMPC):
+    """The paper's linear MPC as one C call per step with the project's improved dual gradient method in C
+    (hcci_dual.c) as its QP solver; the twin of ``compiled-dual-fast``. ``max_iter`` iterations to its tolerance, or
+    exactly ``fixed_iterations`` (the real-time mode)."""
+
+    SOLVER = "dual"
+
+    def __init__(self, model: ELM, config: MPCConfig, solver: Any = None, **settings: Any) -> None:
+        from hcci_mpc.control.contract import SETTINGS
+
+        own = {k: v for k, v in settings.items() if k not in SETTINGS}
+        unknown = set(own) - {"max_iter", "fixed_iterations"}
+        if unknown:
+            raise InputRangeError(f"unknown dual-method setting(s) {sorted(unknown)}; known: max_iter, fixed_iterations")
+        self.max_iter, self.fixed_iterations = int(own.get("max_iter", 5000)), int(own.get("fixed_iterations") or 0)
+        super().__init__(model, config, None, **{k: v for k, v in settings.items() if k in SETTINGS})
+
+    def reset(self) -> None:
+        super().reset()
+        h = self.lib.handle
+        h.hcci_set_dual.argtypes = [ctypes.c_void_p, ctypes.c_int, ctypes.c_int]
+        if h.hcci_set_dual(self._ws, self.max_iter, self.fixed_iterations) != 0:
+            raise InputRangeError(f"max_iter must be >= 1 and fixed_iterations >= 0, got {self.max_iter}, {self.fixed_iterations}")
+
+
+def step_name(cls: type[EmbeddedLinearMPC]) -> str:
+    """A C step's name: its kind, and its QP solver when that is not DAQP ("linear-dual")."""
+    return cls.KIND if cls.SOLVER == "daqp" else f"{cls.KIND}-{cls.SOLVER}"
+
+
+#: The C steps by name (what ``export-c`` and the bench's ``Capabilities.c_step`` name).
+STEPS: dict[str, type[EmbeddedLinearMPC]] = {step_name(c): c for c in (EmbeddedLinearMPC, EmbeddedRTI, EmbeddedSQP, EmbeddedDualMPC)}

@@ -27,7 +27,7 @@ from hcci_mpc.problem.config import MPCConfig
 from hcci_mpc.sim.closed_loop import horizon_windows, run_closed_loop
 from hcci_mpc.sim.plants import make_plant
 
-from .build import ARENA_DEFINES, DAQP_FLAGS, DAQP_SOURCES, DAQP_VERSION, KINDS, STEP_SOURCES, config_header, daqp_sources, step_functions
+from .build import ARENA_DEFINES, DAQP_FLAGS, DAQP_SOURCES, DAQP_VERSION, STEP_SOURCES, config_header, daqp_sources, step_functions
 
 HERE = Path(__file__).parent
 PRECISIONS = ("double", "single")
@@ -98,7 +98,7 @@ DEFS = {"-DDAQP_SINGLE_PRECISION" if single else ""} {" ".join(ARENA_DEFINES[:2]
   {" ".join(ARENA_DEFINES[2:])}
 WARN = -std=c99 -Wall -Wextra -Werror
 INC = -I. -Idaqp/include
-OURS = hcci_qp.c hcci_step.c hcci_model.c hcci_trace.c replay.c
+OURS = hcci_qp.c hcci_dual.c hcci_step.c hcci_model.c hcci_trace.c replay.c
 DAQP = {srcs}
 DAQP_FLAGS = {" ".join(DAQP_FLAGS)}{" -fsingle-precision-constant -include daqp_single_math.h" if single else ""} -std=c99 -w
 ARM_FLAGS = -ffunction-sections -fdata-sections -fno-common
@@ -114,7 +114,7 @@ replay: $(OURS) $(DAQP) *.h
 
 lib: libhcci_step.so
 libhcci_step.so: $(OURS) $(DAQP) *.h
-\t$(CC) $(OPT) -fPIC -shared $(DAQP_FLAGS) $(DEFS) $(INC) -o $@ hcci_qp.c hcci_step.c hcci_model.c $(DAQP) -lm
+\t$(CC) $(OPT) -fPIC -shared $(DAQP_FLAGS) $(DEFS) $(INC) -o $@ hcci_qp.c hcci_dual.c hcci_step.c hcci_model.c $(DAQP) -lm
 
 m7: hcci_m7.elf
 m4: hcci_m4.elf
@@ -166,8 +166,11 @@ def export_c(
     out = Path(out)
     _check_out(out)
     single = precision == "single"
-    if kind not in KINDS:
-        raise InputRangeError(f"the C step's kind must be one of {list(KINDS)}, got {kind!r}")
+    from .controller import STEPS
+
+    if kind not in STEPS:
+        raise InputRangeError(f"the C step must be one of {list(STEPS)}, got {kind!r}")
+    step = STEPS[kind]
     functions = step_functions(model, config)
     trace = record_trace(model, config, case, cycles, kind=kind)
     with tempfile.TemporaryDirectory(dir=out.parent if out.parent.exists() else None) as tmp:
@@ -181,7 +184,7 @@ def export_c(
         gen.generate(str(stage) + os.sep)
         (stage / "hcci_model.c").write_text(_model_wrapper(single))
         tol = f"#define HCCI_REPLAY_TOL {SQP_SINGLE_REPLAY_TOL if single and kind == 'sqp' else REPLAY_TOL[precision]:g}\n"
-        (stage / "hcci_step_config.h").write_text(config_header(model, config, functions, single, kind) + "\n" + tol)
+        (stage / "hcci_step_config.h").write_text(config_header(model, config, functions, single, step.KIND, step.SOLVER) + "\n" + tol)
         for name in (*STEP_SOURCES, "hcci_step.h", "replay.c", "hcci_trace.h"):
             shutil.copyfile(HERE / name, stage / name)
         (stage / "hcci_trace.c").write_text(trace_source(trace))

@@ -268,7 +268,7 @@ void hcci_qp_check(const hcci_workspace* ws, const hcci_real* u_prev, hcci_check
   }
   out->objective = (hcci_real)0.5 * xPx + qx + qp->cst;
   out->gap = HCCI_ABS(xPx + qx + hy);
-  out->verified = finite && (out->residual > out->hard ? out->residual : out->hard) <= (hcci_real)(HCCI_PRIMAL_TOL + HCCI_SLACK);
+  out->verified = finite && (out->residual > out->hard ? out->residual : out->hard) <= ws->verify_tol;
 }
 
 /* The warm start of the next cycle: each row's multiplier taken from the same row one stage on (the last stage

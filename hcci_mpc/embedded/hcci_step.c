@@ -70,6 +70,10 @@ static const hcci_real Z_LO[HCCI_NZ] = HCCI_Z_LO, Z_HI[HCCI_NZ] = HCCI_Z_HI;
 void hcci_init(hcci_workspace* ws) {
   memset(ws, 0, sizeof *ws);
   ws->checksum = HCCI_CHECKSUM;
+  ws->verify_tol = (hcci_real)(HCCI_PRIMAL_TOL + HCCI_SLACK);
+#if HCCI_DUAL
+  ws->dual_max_iter = HCCI_DUAL_MAX_ITER;
+#endif
 #if HCCI_SQP
   ws->max_iter = HCCI_SQP_MAX_ITER;
 #endif
@@ -233,6 +237,17 @@ static void build_qp(hcci_workspace* ws, int soft, const hcci_real* u_prev, cons
 /* DAQP on the QP (two-sided rows, the variables' bounds simple), warm-started from multipliers `warm` (NULL:
  * cold), each row's sign its active side. */
 static int solve_qp(hcci_workspace* ws, const hcci_real* warm, int* iterations) {
+#if HCCI_DUAL
+  return hcci_dual_solve(ws, warm, ws->dual_max_iter, ws->dual_fixed, iterations);
+}
+
+int hcci_set_dual(hcci_workspace* ws, int max_iter, int fixed_iterations) {
+  if (ws == NULL || ws->checksum != HCCI_CHECKSUM || max_iter < 1 || fixed_iterations < 0) return -1;
+  ws->dual_max_iter = fixed_iterations > 0 ? fixed_iterations : max_iter, ws->dual_fixed = fixed_iterations > 0;
+  ws->verify_tol = (hcci_real)((fixed_iterations > 0 && HCCI_PRIMAL_TOL < HCCI_DUAL_CERTIFIED ? HCCI_DUAL_CERTIFIED : HCCI_PRIMAL_TOL) + HCCI_SLACK);
+  return 0;
+}
+#else
   hcci_qp* qp = &ws->qp;
   int i, status;
   DAQPProblem prob;
@@ -258,6 +273,7 @@ static int solve_qp(hcci_workspace* ws, const hcci_real* warm, int* iterations) 
                                                     : HCCI_ERROR;
   return status;
 }
+#endif
 
 /* A solution the policy may apply (the contract's candidates: a solution, solved or stopped at an iteration limit). */
 static int candidate(int status, const hcci_check* c) { return c->x != NULL && (status == HCCI_SOLVED || status == HCCI_MAX_ITER); }

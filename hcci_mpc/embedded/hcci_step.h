@@ -73,6 +73,10 @@ typedef struct {
   hcci_real sqp_x[HCCI_NV], sqp_xt[HCCI_NV], sqp_lam[HCCI_NM], last_R[HCCI_N_Y * HCCI_P];
   int max_iter, change_max_iter, cycle_max_iter, has_last_R; /* the SQP's budget (hcci_set_budget) */
 #endif
+#if HCCI_DUAL
+  int dual_max_iter, dual_fixed; /* the dual method's budget (hcci_set_dual) */
+#endif
+  hcci_real verify_tol; /* the tolerance a candidate is verified to (the solver's, with HCCI_SLACK) */
   hcci_real w[HCCI_SZ_W];
   casadi_int iw[HCCI_SZ_IW];
   unsigned char arena[HCCI_ARENA_BYTES];
@@ -115,6 +119,13 @@ void hcci_nl_eval(hcci_workspace* ws, int soft, const hcci_real* x0, const hcci_
 int hcci_set_budget(hcci_workspace* ws, int max_iter, int change_max_iter);
 #endif
 void hcci_qp_shift(const hcci_real* lam, int soft, hcci_real* warm);
+#if HCCI_DUAL
+int hcci_dual_solve(hcci_workspace* ws, const hcci_real* warm, int max_iter, int fixed, int* iterations);
+size_t hcci_dual_bytes(void);
+/* The dual method's iterations per QP: up to max_iter to its tolerance, or exactly fixed_iterations (> 0: the
+ * real-time mode; its candidates are verified to 1e-5, what a certified count guarantees). 0, or -1 if refused. */
+int hcci_set_dual(hcci_workspace* ws, int max_iter, int fixed_iterations);
+#endif
 
 size_t hcci_workspace_size(void);
 size_t hcci_info_size(void);
