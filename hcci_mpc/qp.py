@@ -27,6 +27,9 @@ from hcci_mpc.exceptions import InputRangeError, ShapeError
 #: stopped on its own with a solution it says misses the requested accuracy (OSQP's "solved
 #: inaccurate"); ``max_iterations``: the iteration (or time) budget ran out.
 SOLVED, MAX_ITER, INACCURATE, INFEASIBLE, ERROR = "solved", "max_iterations", "inaccurate", "infeasible", "error"
+#: The violation a certified fixed iteration count of the dual methods guarantees (bench/certify.py): the tolerance
+#: their real-time (fixed-iteration) candidates are verified to, in numpy, generated C and the C step alike.
+CERTIFIED_VIOLATION = 1e-5
 STATUSES = (SOLVED, MAX_ITER, INACCURATE, INFEASIBLE, ERROR)
 
 

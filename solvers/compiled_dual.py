@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 
 from hcci_mpc.codegen import Library, build_library
-from hcci_mpc.qp import MAX_ITER, QP, SOLVED, RowBlock, Solution, WarmStart
+from hcci_mpc.qp import CERTIFIED_VIOLATION, MAX_ITER, QP, SOLVED, RowBlock, Solution, WarmStart
 from hcci_mpc.registry import Registry
 
 from .base import Backend
@@ -33,7 +33,6 @@ from .lipschitz import SQUARINGS
 FAST, PAPER = "compiled-dual-gradient-fast", "compiled-dual-gradient-paper"
 CLOCK_EVERY = 10
 LINSOL = "ldl"  # CasADi's generated LDL' factorization of the (positive definite) Hessian
-CERTIFIED_VIOLATION = 1e-5  # the violation a certified fixed iteration count guarantees (bench/certify.py)
 
 _DRIVER = r"""
 #include <string.h>

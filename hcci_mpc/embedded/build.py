@@ -31,6 +31,7 @@ from hcci_mpc.model.elm import ELM
 from hcci_mpc.problem.condense import QPBuilder
 from hcci_mpc.problem.config import HardBounds, MPCConfig
 from hcci_mpc.problem.symbolic import SymbolicQP
+from hcci_mpc.qp import CERTIFIED_VIOLATION
 
 #: The DAQP release the C step is built with, and the SHA-256 of its source distribution on PyPI.
 DAQP_VERSION = "0.11.0"
@@ -137,8 +138,6 @@ def _bound_arrays(model: ELM, config: MPCConfig) -> dict[str, str]:
 
 def _dual_defines(nv: int, nr: int, single: bool) -> dict[str, Any]:
     """The dual method's build (:mod:`hcci_mpc.embedded.hcci_dual`): its tolerance, budget and scratch size."""
-    from hcci_mpc.solvers.compiled_dual import CERTIFIED_VIOLATION
-
     reals = 2 * nv * nv + 2 * nv + nv * nr + 9 * nr
     return {
         "HCCI_DUAL_EPS": f"{PRIMAL_TOL_SINGLE if single else PRIMAL_TOL:.17g}",  # eps_primal = eps_gap
