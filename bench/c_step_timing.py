@@ -25,7 +25,7 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
 import numpy as np  # noqa: E402
 
 from hcci_mpc.constants import U_NOMINAL  # noqa: E402
-from hcci_mpc.embedded.controller import EmbeddedLinearMPC, EmbeddedRTI, EmbeddedSQP  # noqa: E402
+from hcci_mpc.embedded.controller import EmbeddedDualMPC, EmbeddedLinearMPC, EmbeddedRTI, EmbeddedSQP  # noqa: E402
 from hcci_mpc.io import atomic_write_text  # noqa: E402
 from hcci_mpc.model.identify import load_default_model  # noqa: E402
 from hcci_mpc.problem.cases import get_case  # noqa: E402
@@ -74,6 +74,7 @@ PAIRS = {
     "c-step-daqp": (EmbeddedLinearMPC, "compiled-daqp"),
     "c-step-rti-daqp": (EmbeddedRTI, "compiled-rti-daqp"),
     "c-step-sqp-daqp": (EmbeddedSQP, "compiled-sqp-daqp"),
+    "c-step-dual-fast": (EmbeddedDualMPC, "compiled-dual-fast"),
 }
 
 

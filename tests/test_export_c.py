@@ -34,7 +34,8 @@ def test_the_exported_folder_builds_warning_free_and_replays_the_recorded_moves(
     run = subprocess.run(["./replay"], cwd=out, capture_output=True, text=True)
     assert run.returncode == 0, run.stdout + run.stderr
     worst = float(run.stdout.split("largest move difference ")[1].split()[0])
-    assert worst <= (1e-9 if precision == "double" else SQP_SINGLE_REPLAY_TOL if controller == "c-step-sqp-daqp" else 2e-3)
+    iterative = controller in ("c-step-sqp-daqp", "c-step-dual-fast")
+    assert worst <= (1e-9 if precision == "double" else SQP_SINGLE_REPLAY_TOL if iterative else 2e-3)
 
 
 #: What the firmware build must not contain: an allocator, the heap's system call, stdio, file I/O.
@@ -47,7 +48,7 @@ def test_the_step_runs_on_an_emulated_cortex_m7_with_the_host_moves_and_links_no
     from elftools.elf.elffile import ELFFile
 
     from hcci_mpc.bench import ecu
-    from hcci_mpc.embedded.export import REPLAY_TOL, SQP_SINGLE_REPLAY_TOL, export_c, record_trace
+    from hcci_mpc.embedded.export import ITERATIVE, REPLAY_TOL, SQP_SINGLE_REPLAY_TOL, export_c, record_trace
     from hcci_mpc.model.identify import load_default_model
     from hcci_mpc.problem.cases import get_case
 
@@ -59,7 +60,7 @@ def test_the_step_runs_on_an_emulated_cortex_m7_with_the_host_moves_and_links_no
     export_c(model, cfg, tmp_path / "single", "single", case=2, cycles=8, kind=kind)
     r = ecu.measure(tmp_path / "single", "m7", "-O2", True, expected, 8)
     assert set(r["statuses"]) <= {"0", "1"}  # solved, or (the SQP in float) its iteration budget reached
-    assert r["largest_move_difference_vs_host_double"] <= (SQP_SINGLE_REPLAY_TOL if kind == "sqp" else REPLAY_TOL["single"])
+    assert r["largest_move_difference_vs_host_double"] <= (SQP_SINGLE_REPLAY_TOL if kind in ITERATIVE else REPLAY_TOL["single"])
     assert 1_000 < r["instructions"]["median"] < 1_000_000 and r["stack_bytes"] > 0
     assert np.isfinite(r["est_time_us_480MHz"]).all()
     with open(tmp_path / "single" / "hcci_m7-O2.elf", "rb") as fh:  # nothing allocated: no allocator is linked at all

@@ -34,8 +34,10 @@ PRECISIONS = ("double", "single")
 #: Replay tolerance on the moves against the host's double step: double 1e-9 (round-off of another compiler and
 #: target), single 2e-3 of a move's unit (FM mg/cycle, EVC and SOI deg) - float carries about 7 digits.
 REPLAY_TOL = {"double": 1e-9, "single": 2e-3}
-#: The float SQP stops at its round-off floor (a step that no longer moves J_NL measurably): its moves within 5e-3.
+#: The iterative C steps in float stop at their round-off floor (the SQP at a step that no longer moves J_NL
+#: measurably, the dual method at its float tolerance 1e-4): their moves within 5e-3.
 SQP_SINGLE_REPLAY_TOL = 5e-3
+ITERATIVE = ("sqp", "linear-dual")
 MATH = ("exp", "log", "sqrt", "fabs", "fmax", "fmin", "tanh", "pow")
 
 
@@ -183,7 +185,7 @@ def export_c(
             gen.add(f)
         gen.generate(str(stage) + os.sep)
         (stage / "hcci_model.c").write_text(_model_wrapper(single))
-        tol = f"#define HCCI_REPLAY_TOL {SQP_SINGLE_REPLAY_TOL if single and kind == 'sqp' else REPLAY_TOL[precision]:g}\n"
+        tol = f"#define HCCI_REPLAY_TOL {SQP_SINGLE_REPLAY_TOL if single and kind in ITERATIVE else REPLAY_TOL[precision]:g}\n"
         (stage / "hcci_step_config.h").write_text(config_header(model, config, functions, single, step.KIND, step.SOLVER) + "\n" + tol)
         for name in (*STEP_SOURCES, "hcci_step.h", "replay.c", "hcci_trace.h"):
             shutil.copyfile(HERE / name, stage / name)
