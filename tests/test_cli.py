@@ -105,10 +105,24 @@ def test_qp_export_round_trip(tmp_path):
     assert main(["qp-export", "--case", "2", "--cycles", "40", "--out", str(out)]) == 0
     qps, meta = load_qps(out)
     assert len(qps) == 40 and meta["case"] == 2 and meta["n_y"] == 3
+    assert meta["disturbance"] == meta["config"]["disturbance"] == "none"  # the bench's problem by default
+    assert meta["config"]["backoff_kappa"] == 0.0
     assert [b.name for b in qps[0].blocks][:4] == ["du_max", "du_min", "u_max", "u_min"]
     for qp, x_star in zip(qps[:10], meta["x_star"][:10]):
         sol = solvers.solve(qp, "qpsolvers-quadprog")
         np.testing.assert_allclose(sol.x, x_star, atol=1e-8)
+
+
+def test_qp_export_writes_the_offset_free_problem_when_asked(tmp_path):
+    from hcci_mpc.sim.qp_set import load_qps
+
+    none, output = tmp_path / "none.npz", tmp_path / "output.npz"
+    assert main(["qp-export", "--case", "2", "--cycles", "12", "--out", str(none)]) == 0
+    assert main(["qp-export", "--case", "2", "--cycles", "12", "--disturbance", "output", "--out", str(output)]) == 0
+    (q0, _m0), (q1, m1) = load_qps(none), load_qps(output)
+    assert m1["disturbance"] == m1["config"]["disturbance"] == "output" and m1["config"]["backoff_kappa"] > 0
+    # the observer's offset and the back-off move the QPs' vectors: the two problems differ
+    assert max(float(np.max(np.abs(a.h - b.h))) for a, b in zip(q0, q1)) > 1e-6
 
 
 def test_closed_loop_cli_writes_runs_and_figures(tmp_path):

@@ -121,6 +121,13 @@ def _add_qp_export(sub: Any) -> None:
     x.add_argument("--cycles", type=A.cycles(2), required=True)
     x.add_argument("--out", type=A.out_file, required=True, help="the NPZ file to write")
     x.add_argument("--mode", choices=CONSTRAINT_MODES, default="hard", help="default hard")
+    x.add_argument(
+        "--disturbance",
+        choices=DISTURBANCE_MODELS,
+        default="none",
+        help="none (default): the bench's problem, the paper's (linearized at the measurement, no back-off); "
+        "output: the offset-free controller's (observer and back-off)",
+    )
     x.add_argument("--plant", choices=plant_names(), default="elm", help="default elm")
     x.add_argument("--seed", type=A.seed, default=0, help="default 0")
     x.add_argument("--model", type=A.in_dir, default=None, help="model folder (default: the shipped model)")
@@ -373,7 +380,8 @@ def cmd_qp_export(args: argparse.Namespace) -> int:
 
     model = load_default_model(args.model)
     case = int(args.case)
-    cfg = get_case(case).config(mode=args.mode)
+    problem = {"disturbance": "none", "backoff_kappa": 0.0} if args.disturbance == "none" else {"disturbance": "output"}
+    cfg = get_case(case).config(mode=args.mode, **problem)  # "none": what bench.settings.bench_config compares on
     cases = closed_loop_qps(
         model,
         case,
@@ -387,6 +395,7 @@ def cmd_qp_export(args: argparse.Namespace) -> int:
     meta = {
         "case": case,
         "mode": args.mode,
+        "disturbance": cfg.disturbance,
         "plant": args.plant,
         "seed": args.seed,
         "cycles": args.cycles,
