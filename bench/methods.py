@@ -50,6 +50,14 @@ class StateSolver(Protocol):
         ...
 
 
+def time_at(solver: StateSolver, z: np.ndarray, u_prev: np.ndarray, R: np.ndarray) -> float:
+    """The timed step [us] at one state with only what the method itself does around it (the clean timing pass):
+    a solver's own ``time_at`` if it has one (a controller: its step alone, no QP built for the metrics), else
+    ``solve_at``'s time (a QP solver's solve of the QP it is handed)."""
+    own = getattr(solver, "time_at", None)
+    return float(own(z, u_prev, R)) if own is not None else solver.solve_at(z, u_prev, R)[2]
+
+
 FAMILIES = ("linear-mpc", "rti", "sqp", "nmpc")
 JUDGED_ON = ("paper-qp", "trajectory-qp", "nlp")
 TIMINGS = ("solve", "step", "feedback")
@@ -180,6 +188,11 @@ class ControllerStateSolver:
             extras={"t_prepare_us": info.get("t_prepare_us", 0.0), "verified": bool(info["verified"])},
         )
         return qp, sol, float(info.get("t_feedback_us", info["t_step_us"]))
+
+    def time_at(self, z: np.ndarray, u_prev: np.ndarray, R: np.ndarray) -> float:
+        """The controller's step alone [us] (as ``solve_at`` times it, without the QP built for the metrics)."""
+        info = self.controller.step(z, u_prev, R)[1]
+        return float(info.get("t_feedback_us", info["t_step_us"]))
 
 
 ControllerMaker = Callable[[ELM, MPCConfig, dict[str, Any]], Controller]  # (model, config, settings) -> controller

@@ -53,7 +53,7 @@ def best_qp_method(rows: list[dict]) -> str | None:
         return None
     agg: dict[str, list] = {}
     for r in cands:
-        agg.setdefault(r["method"], []).append(r["step_us"]["p99"])
+        agg.setdefault(r["method"], []).append(clean_p99(r))
     return min(agg, key=lambda m: np.mean(agg[m]))
 
 
@@ -95,6 +95,13 @@ def _intro(hdr: dict[str, Any]) -> list[str]:
     ]
 
 
+def clean_p99(r: dict[str, Any]) -> float:
+    """A summary row's p99 step from the clean timing pass (the headline), or the per-state one where a saved
+    result predates the clean pass."""
+    c = r.get("clean_us") or {}
+    return float(c["p99"]) if c.get("p99") is not None else float(r["step_us"]["p99"])
+
+
 def _us(t: float) -> str:
     """A time in plain units: 87 us, 1.4 ms, 175 ms."""
     return f"{t:.0f} us" if t < 1e3 else (f"{t / 1e3:.1f} ms" if t < 1e4 else f"{t / 1e3:.0f} ms")
@@ -108,7 +115,7 @@ def _verdict_line(method: str, rs: list[dict[str, Any]], budget_ms: float) -> st
         exact = "no (no solution on any cycle)"
     else:
         exact = "yes" if worst <= 1e-4 else f"no (max {worst:.1e})"
-    p99 = max(r["step_us"]["p99"] for r in rs)
+    p99 = max(clean_p99(r) for r in rs)
     loss = [r["closed_loop_loss_vs_nmpc"] for r in rs if r.get("closed_loop_loss_vs_nmpc") is not None]
     failures = sum(n for r in rs for st, n in r["status_counts"].items() if st != "solved")
     cycles = sum(r["n_cycles"] for r in rs)
@@ -126,7 +133,7 @@ def _verdict(rows: list[dict[str, Any]], hdr: dict[str, Any]) -> list[str]:
     lines = [
         "## Verdict (each method at its default settings, all cases and plants)",
         "",
-        f"| method | exact to 1e-4 (QP) | truthful | p99 step | p99 within 48 ms | p99 within {budget:g} ms | "
+        f"| method | exact to 1e-4 (QP) | truthful | p99 step (clean pass) | p99 within 48 ms | p99 within {budget:g} ms | "
         "closed-loop loss vs NMPC | cycles not `solved` | fallbacks |",
         "|---|---|---|---|---|---|---|---|---|",
     ]
@@ -136,6 +143,9 @@ def _verdict(rows: list[dict[str, Any]], hdr: dict[str, Any]) -> list[str]:
     lines += [_verdict_line(m, rs, budget) for m, rs in sorted(by_method.items(), key=lambda kv: kv[0] == NMPC)]
     return lines + [
         "",
+        "p99 step (clean pass): each method's own loop over the states with nothing between the steps (gc off, the "
+        "least disturbed of 3 repeats; worst case and plant); the per-state times of the accuracy pass, with the "
+        "metrics computed between steps, are the summary's 'per-state' column. "
         "Truthful: the share of `solved` claims backed by the exact QP (violation <= 1e-5, "
         "suboptimality <= 1e-4). Loss vs NMPC: the method's own closed-loop cost against NMPC's on "
         "the same noise. Fallbacks: soft re-solves and held inputs of the method's own closed loop.",
@@ -150,6 +160,7 @@ def _misses(r: dict[str, Any], budget_ms: float) -> int:
 def _summary_line(method: str, setting: str, rs: list[dict[str, Any]], hdr: dict[str, Any]) -> str:
     """One row of the summary table: a method x setting aggregated over cases and plants."""
     p99 = shifted_geomean([r["step_us"]["p99"] for r in rs], hdr["shift_us"])
+    clean = shifted_geomean([clean_p99(r) for r in rs], hdr["shift_us"])
     loss = [float(r["closed_loop_loss_vs_nmpc"]) for r in rs if r.get("closed_loop_loss_vs_nmpc") is not None]
     return (
         f"| {method} | {setting} | {_fmt(np.median([_g(r['subopt_qp'], 'median', np.nan) for r in rs]))} | "
@@ -157,7 +168,7 @@ def _summary_line(method: str, setting: str, rs: list[dict[str, Any]], hdr: dict
         f"{_fmt(np.median([_g(r['subopt_nl'], 'median', np.nan) for r in rs]))} | "
         f"{_fmt(max(_g(r['subopt_nl'], 'max', np.nan) for r in rs))} | "
         f"{_fmt(max(r['violation_max'] or 0 for r in rs))} | {np.mean([r['truthful_rate'] for r in rs]):.3f} | "
-        f"{np.median([r['solve_us']['median'] for r in rs]):.1f} | {p99:.1f} | {max(r['step_us']['max'] for r in rs):.0f} | "
+        f"{np.median([r['solve_us']['median'] for r in rs]):.1f} | {clean:.1f} | {p99:.1f} | {max(r['step_us']['max'] for r in rs):.0f} | "
         f"{max(r['budget_share'] for r in rs):.4f} | {sum(r['deadline_misses']['48ms'] for r in rs)} | "
         f"{sum(_misses(r, hdr['budget_ms']) for r in rs)} | {_fmt(np.mean(loss) if loss else None, '+.3f')} |"
     )
@@ -169,9 +180,9 @@ def _summary_table(rows: list[dict[str, Any]], hdr: dict[str, Any]) -> list[str]
         "## Summary over all cases and plants",
         "",
         "| method | setting | subopt_qp med | subopt_qp max | subopt_nl med | subopt_nl max | violation max | truthful | "
-        "solve med [us] | step p99 [us] (sgm) | step max [us] | budget share | misses 48 ms | misses "
-        f"{hdr['budget_ms']:g} ms | loss vs NMPC |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "solve med [us] | clean step p99 [us] (sgm) | per-state step p99 [us] (sgm) | per-state step max [us] | "
+        f"budget share | misses 48 ms | misses {hdr['budget_ms']:g} ms | loss vs NMPC |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     groups: dict[tuple[str, str], list[dict[str, Any]]] = {}
     for r in rows:
@@ -436,7 +447,7 @@ def _ladder_points(method: str, settings: dict[str, list[dict[str, Any]]], key: 
     """(p99 step [us], p95 suboptimality, setting) along the method's ladder, finite points only."""
     pts = []
     for setting, rs in settings.items():
-        t = shifted_geomean([r["step_us"]["p99"] for r in rs], shift_us)
+        t = shifted_geomean([clean_p99(r) for r in rs], shift_us)
         e = max((_g(r[key], "p95", np.nan) for r in rs), default=np.nan)
         pts.append((t, max(abs(e), 1e-16) if np.isfinite(e) else np.nan, setting))
     order = get_method(method).ladder.order() if method in _known() else []

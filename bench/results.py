@@ -76,6 +76,7 @@ ROW_FIELDS = [
     "iterations",
     "solve_us",
     "step_us",
+    "clean_us",  # the step in the clean timing pass (nothing between steps; bench.run.clean_pass)
     "prepare_us",
     "kernel_us",
     "exact_status",
@@ -146,6 +147,7 @@ def summarize(rows: list[dict], budget_ms: float) -> dict:
         "iterations": stats(col("iterations")),
         "solve_us": time_stats(solve),
         "step_us": ts,
+        "clean_us": time_stats(np.array([r.get("clean_us", np.nan) for r in rows], dtype=float)),
         "prepare_us": time_stats(np.array([r.get("prepare_us", 0.0) for r in rows], dtype=float)),
         "budget_share": ts["p99"] / (CYCLE_BUDGET_MS * 1e3),
         "deadline_misses": {"48ms": int(np.sum(step > CYCLE_BUDGET_MS * 1e3)), f"{budget_ms:g}ms": int(np.sum(step > budget_ms * 1e3))},

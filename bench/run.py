@@ -60,9 +60,33 @@ def group_key(ctx: RunContext, key: GroupKey, settings: dict[str, Any], st: Benc
     }
 
 
+CLEAN_REPEATS = 3  # repeats of the clean timing pass (the least disturbed one is kept)
+CLEAN_SLOW_US = 5_000.0  # a method slower than this per state [us] is timed clean once (NMPC)
+
+
+def clean_pass(solver: Any, ref: dict[str, np.ndarray], repeats: int = CLEAN_REPEATS) -> np.ndarray:
+    """The step [us] at every state with nothing between the steps (no metrics, no cache-evicting kernel): the
+    method's own loop over the states, gc off, ``repeats`` times after the timed pass; the repeat with the lowest
+    median (the least disturbed by the machine) is returned."""
+    K, runs = ref["z"].shape[0], []
+    for _ in range(repeats):
+        solver.reset()
+        t = np.empty(K)
+        gc.disable()
+        try:
+            for k in range(K):
+                t[k] = M.time_at(solver, ref["z"][k], ref["u_prev"][k], ref["R"][k])
+        finally:
+            gc.enable()
+        runs.append(t)
+        if np.median(t) > CLEAN_SLOW_US:
+            break
+    return min(runs, key=lambda t: float(np.median(t)))
+
+
 def run_group(model: ELM, key: GroupKey, settings: dict[str, Any], ref: dict[str, np.ndarray]) -> tuple[list[dict[str, Any]], str]:
-    """Per-cycle rows of one method x setting on the reference states (a warm-up pass, then the timed pass), and
-    what executed it (``StateSolver.ran_as``: numpy, generated C, or a numpy twin and why)."""
+    """Per-cycle rows of one method x setting on the reference states (a warm-up pass, the accuracy pass, then the
+    clean timing pass), and what executed it (``StateSolver.ran_as``: numpy, generated C, or a numpy twin and why)."""
     cfg = bench_config(key.case)
     method = M.get_method(key.method)
     nl = NMPCProblem(model, cfg)
@@ -81,6 +105,8 @@ def run_group(model: ELM, key: GroupKey, settings: dict[str, Any], ref: dict[str
                     rows.append(cycle_row(key, k, ref, qp, sol, nl, step_us, kern, method.capabilities.judged_on == "nlp"))
         finally:
             gc.enable()
+    for row, t in zip(rows, clean_pass(solver, ref)):
+        row["clean_us"] = float(t)
     return rows, solver.ran_as
 
 
