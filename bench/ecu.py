@@ -219,6 +219,9 @@ def _fresh_build_s(model: Any, cfg: Any, kind: str) -> float:
 
     from hcci_mpc.codegen import cache_dir
     from hcci_mpc.embedded.build import daqp_sources, step_library
+    from hcci_mpc.embedded.controller import STEPS
+
+    step = STEPS[kind]
 
     src = daqp_sources().parent  # DAQP's sources downloaded once, not timed
     with tempfile.TemporaryDirectory(dir=cache_dir()) as fresh:
@@ -227,7 +230,7 @@ def _fresh_build_s(model: Any, cfg: Any, kind: str) -> float:
         try:
             (Path(fresh) / src.name).symlink_to(src.resolve())
             t0 = time.perf_counter()
-            step_library(model, cfg, kind)
+            step_library(model, cfg, step.KIND, step.SOLVER)
             return time.perf_counter() - t0
         finally:
             os.environ.pop("HCCI_MPC_CACHE") if old is None else os.environ.__setitem__("HCCI_MPC_CACHE", old)

@@ -146,3 +146,19 @@ def test_the_step_library_imports_nothing_beyond_libm_and_the_memory_builtins(mo
     allowed = {"exp", "log", "sqrt", "fmax", "fmin", "fabs", "pow", "tanh", "memcpy", "memmove", "memset"} | loader
     assert imported <= allowed, imported - allowed
     assert not imported & {"malloc", "calloc", "realloc", "free", "printf", "fopen"}
+
+
+@pytest.mark.slow
+def test_the_bench_measures_each_c_step_in_c_from_python_and_on_the_emulated_core(model):
+    from hcci_mpc.bench.c_step_figures import c_step_figures
+    from hcci_mpc.bench.ecu import toolchain
+
+    figs = c_step_figures(model, ["c-step-daqp", "daqp-direct"], cycles=20, seed=0)
+    assert list(figs) == ["c-step-daqp"]  # only the methods that declare a C step
+    f = figs["c-step-daqp"]
+    assert f["in_c_us"]["median_us"] > 0 and f["from_python_us"]["median_us"] > 0 and f["states"] == 20
+    assert f["workspace_bytes"] > 1000 and f["library_bytes"] > 10_000
+    if toolchain() is None:
+        assert f["emulated"]["instructions"]["median"] > 1000 and f["emulated"]["flash_bytes"] > 10_000
+    else:
+        assert f["emulated"]["not_measured"].startswith("not measured")
