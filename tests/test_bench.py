@@ -116,10 +116,14 @@ def test_small_run_writes_summary_with_documented_fields(small_run):
         assert need <= r.keys()
         assert {"median", "p95", "max"} <= r["subopt_qp"].keys() and {"median", "p95", "p99", "max"} <= r["step_us"].keys()
         assert r["n_cycles"] == 70 and sum(r["status_counts"].values()) == 70
+        # the clean timing pass: a time for every state, from a pass with nothing between the steps
+        assert all(r["clean_us"][k] is not None and r["clean_us"][k] > 0 for k in ("median", "p99"))
     daqp = next(r for r in doc["rows"] if r["method"] == "daqp-direct")
     assert daqp["subopt_qp"]["max"] <= 1e-9 and daqp["truthful_rate"] == 1.0
     rows = (out / daqp["files"]["rows"]).read_text().splitlines()
     assert len(rows) == 71 and rows[0].startswith("case,plant,method,setting,cycle,IMEP")
+    col = rows[0].split(",").index("clean_us")
+    assert all(float(line.split(",")[col]) > 0 for line in rows[1:])
 
 
 def test_report_is_built_from_saved_results_only(small_run):
