@@ -107,23 +107,35 @@ def _us(t: float) -> str:
     return f"{t:.0f} us" if t < 1e3 else (f"{t / 1e3:.1f} ms" if t < 1e4 else f"{t / 1e3:.0f} ms")
 
 
-def _verdict_line(method: str, rs: list[dict[str, Any]], budget_ms: float) -> str:
-    worst = max((_g(r["subopt_qp"], "max", np.nan) for r in rs), default=np.nan)
+def _exact(method: str, rs: list[dict[str, Any]]) -> str:
+    """Exact to 1e-4 on the problem the method declares it solves (``Capabilities.judged_on``): the paper's QP against
+    its exact solution, the NLP against IPOPT; a QP along a trajectory is not re-solved here (its J_NL is shown)."""
+    judged = capabilities_of(rs[0]).judged_on
+    key, what = ("subopt_nl", "NLP, vs IPOPT") if judged == "nlp" else ("subopt_qp", "")
+    worst = max((_g(r[key], "max", np.nan) for r in rs), default=np.nan)
     if method == NMPC:
-        exact = "(the reference)"
-    elif not np.isfinite(worst):
-        exact = "no (no solution on any cycle)"
-    else:
-        exact = "yes" if worst <= 1e-4 else f"no (max {worst:.1e})"
+        return "(the reference)"
+    if judged == "trajectory-qp":
+        med = float(np.median([_g(r["subopt_nl"], "median", np.nan) for r in rs]))
+        return f"own QP along the trajectory (J_NL vs IPOPT median {med:.1e})"
+    if not np.isfinite(worst):
+        return "no (no solution on any cycle)"
+    label = f" ({what})" if what else ""
+    return f"yes{label}" if worst <= 1e-4 else f"no (max {worst:.1e}{', ' + what if what else ''})"
+
+
+def _verdict_line(method: str, rs: list[dict[str, Any]], budget_ms: float) -> str:
     p99 = max(clean_p99(r) for r in rs)
     loss = [r["closed_loop_loss_vs_nmpc"] for r in rs if r.get("closed_loop_loss_vs_nmpc") is not None]
-    failures = sum(n for r in rs for st, n in r["status_counts"].items() if st != "solved")
+    budgeted = bool(capabilities_of(rs[0]).budget)  # a budget reached is that method's design, not a failure
+    stops = sum(r["status_counts"].get("max_iterations", 0) for r in rs) if budgeted else 0
+    failures = sum(n for r in rs for st, n in r["status_counts"].items() if st != "solved") - stops
     cycles = sum(r["n_cycles"] for r in rs)
     return (
-        f"| {method} | {exact} | {100 * min(r['truthful_rate'] for r in rs):.1f} % | {_us(p99)} | "
+        f"| {method} | {_exact(method, rs)} | {100 * min(r['truthful_rate'] for r in rs):.1f} % | {_us(p99)} | "
         f"{'yes' if p99 <= CYCLE_BUDGET_MS * 1e3 else 'no'} | {'yes' if p99 <= budget_ms * 1e3 else 'no'} | "
         f"{'-' if not loss else f'{100 * float(np.mean(loss)):+.2f} %'} | {failures} of {cycles} | "
-        f"{sum(r.get('fallbacks') or 0 for r in rs)} |"
+        f"{stops if budgeted else '-'} | {sum(r.get('fallbacks') or 0 for r in rs)} |"
     )
 
 
@@ -133,9 +145,9 @@ def _verdict(rows: list[dict[str, Any]], hdr: dict[str, Any]) -> list[str]:
     lines = [
         "## Verdict (each method at its default settings, all cases and plants)",
         "",
-        f"| method | exact to 1e-4 (QP) | truthful | p99 step (clean pass) | p99 within 48 ms | p99 within {budget:g} ms | "
-        "closed-loop loss vs NMPC | cycles not `solved` | fallbacks |",
-        "|---|---|---|---|---|---|---|---|---|",
+        f"| method | exact to 1e-4 (its problem) | truthful | p99 step (clean pass) | p99 within 48 ms | p99 within {budget:g} ms | "
+        "closed-loop loss vs NMPC | cycles not `solved` (its own failures) | budget reached | fallbacks |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     by_method: dict[str, list[dict[str, Any]]] = {}
     for r in (r for r in rows if r["setting"] == "default"):
@@ -146,6 +158,9 @@ def _verdict(rows: list[dict[str, Any]], hdr: dict[str, Any]) -> list[str]:
         "p99 step (clean pass): each method's own loop over the states with nothing between the steps (gc off, the "
         "least disturbed of 3 repeats; worst case and plant); the per-state times of the accuracy pass, with the "
         "metrics computed between steps, are the summary's 'per-state' column. "
+        "Exact to 1e-4 on its problem: the paper's QP against its exact solution (DAQP), or for a method that solves "
+        "the NLP (SQP) its J_NL against IPOPT's; an RTI's QP along its trajectory is its own and is not re-solved here. "
+        "Budget reached: cycles a budgeted method stopped at its declared budget (not counted as failures). "
         "Truthful: the share of `solved` claims backed by the exact QP (violation <= 1e-5, "
         "suboptimality <= 1e-4). Loss vs NMPC: the method's own closed-loop cost against NMPC's on "
         "the same noise. Fallbacks: soft re-solves and held inputs of the method's own closed loop.",
