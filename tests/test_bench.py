@@ -197,3 +197,30 @@ def test_counter_change_fails_the_check(tmp_path, capsys):
 def test_report_cli_on_a_folder_without_results(tmp_path, capsys):
     assert main(["report", str(tmp_path)]) == 2
     assert "no bench results" in capsys.readouterr().err
+
+
+def test_the_verdict_judges_each_method_on_its_own_problem_and_counts_a_budget_apart():
+    from hcci_mpc.bench.methods import Capabilities
+    from hcci_mpc.bench.report import _verdict_line
+
+    def row(caps, subopt_qp, subopt_nl, counts):
+        t = {"median": 10.0, "p95": 12.0, "p99": 15.0, "max": 20.0}
+        return {
+            "capabilities": caps.to_dict(),
+            "subopt_qp": {"median": subopt_qp, "max": subopt_qp},
+            "subopt_nl": {"median": subopt_nl, "max": subopt_nl},
+            "truthful_rate": 1.0,
+            "step_us": t,
+            "clean_us": t,
+            "status_counts": counts,
+            "n_cycles": sum(counts.values()),
+            "closed_loop_loss_vs_nmpc": 0.0,
+            "fallbacks": 0,
+        }
+
+    sqp = Capabilities(family="sqp", judged_on="nlp", timing="step", budget="1 QP per cycle")
+    line = _verdict_line("an-sqp", [row(sqp, 0.3, 1e-9, {"solved": 30, "max_iterations": 510})], 1.0)
+    assert "| yes (NLP, vs IPOPT) |" in line  # not "no (max 3.0e-01)" against the paper's QP it does not solve
+    assert "| 0 of 540 | 510 |" in line  # the budget reached is its own column, not a failure
+    plain = _verdict_line("a-qp", [row(Capabilities(), 0.3, 1e-9, {"solved": 30, "max_iterations": 10})], 1.0)
+    assert "| no (max 3.0e-01) |" in plain and "| 10 of 40 | - |" in plain
