@@ -71,7 +71,8 @@ def c_step_figures(model: ELM, methods: list[str], cycles: int, seed: int) -> di
     cfg = bench_config(2)
     with tempfile.TemporaryDirectory() as tmp:
         for name in methods:
-            kind = M.get_method(name).capabilities.c_step
+            caps = M.get_method(name).capabilities
+            kind = caps.c_step
             if not kind:
                 continue
             ctrl = M.get_method(name).controller(model, cfg)
@@ -87,6 +88,7 @@ def c_step_figures(model: ELM, methods: list[str], cycles: int, seed: int) -> di
                 emulated[kind] = _emulated(model, kind, Path(tmp))
             out[name] = {
                 "kind": kind,
+                "budgeted": bool(caps.budget),  # its emulated build runs the kind's default budget, not its own
                 "states": cycles,
                 **_timed(ctrl, Z, UP, R),
                 "workspace_bytes": int(h.hcci_workspace_size()),

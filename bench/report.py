@@ -23,6 +23,7 @@ from hcci_mpc.sim.metrics import bench_keys  # noqa: E402
 from hcci_mpc.sim.metrics import labels as metric_labels  # noqa: E402
 from hcci_mpc.sim.plots import Series, method_style, plot_closed_loop  # noqa: E402
 
+from . import frontier  # noqa: E402
 from .methods import NMPC, all_methods, capabilities_of, get_method  # noqa: E402
 from .results import CYCLE_BUDGET_MS, load_summary, shifted_geomean  # noqa: E402
 from .store import DAMAGE  # noqa: E402
@@ -124,7 +125,7 @@ def _exact(method: str, rs: list[dict[str, Any]]) -> str:
     return f"yes{label}" if worst <= 1e-4 else f"no (max {worst:.1e}{', ' + what if what else ''})"
 
 
-def _verdict_line(method: str, rs: list[dict[str, Any]], budget_ms: float) -> str:
+def _verdict_line(method: str, rs: list[dict[str, Any]], budget_ms: float, front: bool = False) -> str:
     p99 = max(clean_p99(r) for r in rs)
     loss = [r["closed_loop_loss_vs_nmpc"] for r in rs if r.get("closed_loop_loss_vs_nmpc") is not None]
     budgeted = bool(capabilities_of(rs[0]).budget)  # a budget reached is that method's design, not a failure
@@ -132,7 +133,8 @@ def _verdict_line(method: str, rs: list[dict[str, Any]], budget_ms: float) -> st
     failures = sum(n for r in rs for st, n in r["status_counts"].items() if st != "solved") - stops
     cycles = sum(r["n_cycles"] for r in rs)
     return (
-        f"| {method} | {_exact(method, rs)} | {100 * min(r['truthful_rate'] for r in rs):.1f} % | {_us(p99)} | "
+        f"| {'**' + method + '**' if front else method} | {capabilities_of(rs[0]).family} | {_exact(method, rs)} | "
+        f"{100 * min(r['truthful_rate'] for r in rs):.1f} % | {_us(p99)} | "
         f"{'yes' if p99 <= CYCLE_BUDGET_MS * 1e3 else 'no'} | {'yes' if p99 <= budget_ms * 1e3 else 'no'} | "
         f"{'-' if not loss else f'{100 * float(np.mean(loss)):+.2f} %'} | {failures} of {cycles} | "
         f"{stops if budgeted else '-'} | {sum(r.get('fallbacks') or 0 for r in rs)} |"
@@ -142,17 +144,28 @@ def _verdict_line(method: str, rs: list[dict[str, Any]], budget_ms: float) -> st
 def _verdict(rows: list[dict[str, Any]], hdr: dict[str, Any]) -> list[str]:
     """One row per method at its default settings, over all cases and plants: the first thing to read."""
     budget = hdr["budget_ms"]
+    pts = frontier.points(rows)
+    front = frontier.pareto(pts)
     lines = [
-        "## Verdict (each method at its default settings, all cases and plants)",
+        "## The answer",
         "",
-        f"| method | exact to 1e-4 (its problem) | truthful | p99 step (clean pass) | p99 within 48 ms | p99 within {budget:g} ms | "
+        "Closed-loop loss vs NMPC against the clean p99 step, each method at its default settings over all cases and "
+        f"plants; on the Pareto frontier (no other method better on both): {', '.join(sorted(front)) or '-'}.",
+        "",
+        *frontier.budget_sentences(pts, hdr.get("c_step")),
+        "",
+        "## Verdict (each method at its default settings, all cases and plants; by family, the frontier first, in bold)",
+        "",
+        "| method | family | exact to 1e-4 (its problem) | truthful | p99 step (clean pass) | p99 within 48 ms | "
+        f"p99 within {budget:g} ms | "
         "closed-loop loss vs NMPC | cycles not `solved` (its own failures) | budget reached | fallbacks |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     by_method: dict[str, list[dict[str, Any]]] = {}
     for r in (r for r in rows if r["setting"] == "default"):
         by_method.setdefault(r["method"], []).append(r)
-    lines += [_verdict_line(m, rs, budget) for m, rs in sorted(by_method.items(), key=lambda kv: kv[0] == NMPC)]
+    order = [p.method for p in frontier.ordered(pts)] + sorted(set(by_method) - {p.method for p in pts})
+    lines += [_verdict_line(m, by_method[m], budget, m in front) for m in order]
     return lines + [
         "",
         "p99 step (clean pass): each method's own loop over the states with nothing between the steps (gc off, the "

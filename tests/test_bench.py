@@ -224,3 +224,21 @@ def test_the_verdict_judges_each_method_on_its_own_problem_and_counts_a_budget_a
     assert "| 0 of 540 | 510 |" in line  # the budget reached is its own column, not a failure
     plain = _verdict_line("a-qp", [row(Capabilities(), 0.3, 1e-9, {"solved": 30, "max_iterations": 10})], 1.0)
     assert "| no (max 3.0e-01) |" in plain and "| 10 of 40 | - |" in plain
+
+
+def test_the_frontier_and_the_best_method_within_each_budget():
+    from hcci_mpc.bench.frontier import Point, budget_sentences, ordered, pareto
+
+    pts = [
+        Point("slow-exact", "nmpc", 0.0, 5_000.0, 0),
+        Point("nmpc-ipopt", "nmpc", 0.0, 6_000.0, 0),
+        Point("fast-good", "linear-mpc", 0.002, 40.0, 0),
+        Point("fast-worse", "linear-mpc", 0.004, 50.0, 0),  # beaten on both by fast-good
+        Point("rti", "rti", 0.001, 300.0, 0),
+        Point("fails-fast", "linear-mpc", 0.0, 1.0, 12, 12),  # fastest and "exact", but it held the input: never the answer
+    ]
+    assert pareto(pts) == {"slow-exact", "fast-good", "rti"}  # NMPC here: as exact as slow-exact, slower
+    assert [p.method for p in ordered(pts)][:2] == ["fast-good", "fast-worse"]  # by family, the frontier first
+    text = "\n".join(budget_sentences(pts))
+    assert "Within 48 ms (one cycle at 2500 rpm): **slow-exact**" in text  # the lowest loss that fits, NMPC aside
+    assert "Within 1 ms: **rti**" in text and "Within 100 us: **fast-good**" in text

@@ -1,0 +1,108 @@
+"""The bench's answer in one look: closed-loop loss vs NMPC against the clean p99 step, the Pareto frontier, and the
+best method within each budget (read only from saved summary rows, by :mod:`hcci_mpc.bench.report`)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from .methods import FAMILIES, NMPC, capabilities_of
+
+#: The budgets the answer names [us]: one engine cycle at 2500 rpm, a 1 ms and a 100 us slot of an ECU's task.
+BUDGETS_US = (("48 ms (one cycle at 2500 rpm)", 48_000.0), ("1 ms", 1_000.0), ("100 us", 100.0))
+
+
+@dataclass(frozen=True)
+class Point:
+    """One method at its default settings over all cases and plants."""
+
+    method: str
+    family: str
+    loss: float  # mean closed-loop loss vs NMPC (fraction)
+    p99_us: float  # worst clean p99 step over the cases and plants
+    holds: int  # fallbacks of its own closed loops (soft re-solves and holds)
+    failures: int = 0  # cycles not solved at the bench's states (a declared budget reached aside)
+
+    @property
+    def eligible(self) -> bool:
+        """On the frontier and in the answer only if it failed no cycle and its own loops never fell back."""
+        return self.holds == 0 and self.failures == 0
+
+
+def _p99(r: dict[str, Any]) -> float:
+    c = r.get("clean_us") or {}
+    return float(c["p99"]) if c.get("p99") is not None else float(r["step_us"]["p99"])
+
+
+def points(rows: list[dict[str, Any]]) -> list[Point]:
+    """Every method with a closed-loop loss at its default settings (NMPC, the reference, included)."""
+    by: dict[str, list[dict[str, Any]]] = {}
+    for r in rows:
+        if r["setting"] == "default":
+            by.setdefault(r["method"], []).append(r)
+    out = []
+    for m, rs in by.items():
+        loss = [float(r["closed_loop_loss_vs_nmpc"]) for r in rs if r.get("closed_loop_loss_vs_nmpc") is not None]
+        if loss:
+            caps = capabilities_of(rs[0])
+            holds = sum(int(r.get("fallbacks") or 0) for r in rs)
+            budget_stop = "max_iterations" if caps.budget else None  # a declared budget reached is no failure
+            bad = sum(n for r in rs for st, n in r["status_counts"].items() if st not in ("solved", budget_stop))
+            out.append(Point(m, caps.family, float(np.mean(loss)), max(_p99(r) for r in rs), holds, bad))
+    return out
+
+
+def pareto(pts: list[Point]) -> set[str]:
+    """The eligible methods no other eligible method beats on both loss and p99 step (lower is better on both)."""
+    ok = [p for p in pts if p.eligible]
+
+    def dominated(p: Point) -> bool:
+        return any(q.loss <= p.loss and q.p99_us <= p.p99_us and (q.loss < p.loss or q.p99_us < p.p99_us) for q in ok)
+
+    return {p.method for p in ok if not dominated(p)}
+
+
+def ordered(pts: list[Point]) -> list[Point]:
+    """By family (linear MPC, RTI, SQP, NMPC): the frontier first, then the other eligible methods, by p99 step."""
+    front = pareto(pts)
+    return sorted(pts, key=lambda p: (FAMILIES.index(p.family), p.method not in front, not p.eligible, p.p99_us))
+
+
+def budget_sentences(pts: list[Point], ecu: dict[str, Any] | None = None) -> list[str]:
+    """One sentence per budget: the eligible method of lowest closed-loop loss whose clean p99 fits it (NMPC aside,
+    the reference), with its figures; and, where the emulated ECU figures exist, the C step that fits 1 ms there."""
+    out = []
+    cands = [p for p in pts if p.method != NMPC and p.eligible]
+    for name, us in BUDGETS_US:
+        fit = [p for p in cands if p.p99_us <= us]
+        if not fit:
+            out.append(f"- Within {name}: no method's p99 step fits.")
+            continue
+        best = min(fit, key=lambda p: (p.loss, p.p99_us))
+        out.append(
+            f"- Within {name}: **{best.method}** ({best.family}), closed-loop loss vs NMPC {100 * best.loss:+.2f} %, "
+            f"p99 step {best.p99_us:,.0f} us on this machine ({len(fit)} of {len(cands)} methods fit)."
+        )
+    emulated = {  # a budgeted method's emulated build runs its default budget: not its own figures
+        m: f["emulated"]
+        for m, f in (ecu or {}).items()
+        if isinstance(f, dict) and not f.get("budgeted") and "instructions" in f.get("emulated", {})
+    }
+    if emulated:
+        by_loss = {p.method: p for p in cands}
+        ecu_fit = [m for m, e in emulated.items() if e["est_time_us_480MHz"][1] <= 1_000.0 and m in by_loss]
+        if ecu_fit:
+            ecu_best = min(ecu_fit, key=lambda m: by_loss[m].loss)
+            e = emulated[ecu_best]
+            out.append(
+                f"- On the emulated Cortex-M7 at 480 MHz (single precision, CPI up to 1.5), within 1 ms: **{ecu_best}**, "
+                f"{e['instructions']['median']:,.0f} instructions median (p99 {e['instructions']['p99']:,.0f}), est. "
+                f"{e['est_time_us_480MHz'][0]:.0f}-{e['est_time_us_480MHz'][1]:.0f} us, {e['flash_bytes'] / 1024:.1f} KB flash, "
+                f"{e['ram_bytes'] / 1024:.1f} KB RAM (emulated, not silicon)."
+            )
+    return out
+
+
+__all__ = ["BUDGETS_US", "Point", "budget_sentences", "ordered", "pareto", "points"]
