@@ -10,6 +10,8 @@ import numpy as np
 
 from .methods import FAMILIES, NMPC, capabilities_of
 
+#: Closed-loop losses closer than this (a fraction, 1e-4 %) are the same loss on the frontier.
+LOSS_TIE = 1e-6
 #: The budgets the answer names [us]: one engine cycle at 2500 rpm, a 1 ms and a 100 us slot of an ECU's task.
 BUDGETS_US = (("48 ms (one cycle at 2500 rpm)", 48_000.0), ("1 ms", 1_000.0), ("100 us", 100.0))
 
@@ -55,11 +57,12 @@ def points(rows: list[dict[str, Any]]) -> list[Point]:
 
 
 def pareto(pts: list[Point]) -> set[str]:
-    """The eligible methods no other eligible method beats on both loss and p99 step (lower is better on both)."""
+    """The eligible methods no other eligible method beats on both loss and p99 step (lower is better on both; losses
+    within ``LOSS_TIE`` are equal: twins of one algorithm differ by round-off only)."""
     ok = [p for p in pts if p.eligible]
 
     def dominated(p: Point) -> bool:
-        return any(q.loss <= p.loss and q.p99_us <= p.p99_us and (q.loss < p.loss or q.p99_us < p.p99_us) for q in ok)
+        return any(q.loss <= p.loss + LOSS_TIE and q.p99_us <= p.p99_us and (q.loss < p.loss - LOSS_TIE or q.p99_us < p.p99_us) for q in ok)
 
     return {p.method for p in ok if not dominated(p)}
 
@@ -80,7 +83,8 @@ def budget_sentences(pts: list[Point], ecu: dict[str, Any] | None = None) -> lis
         if not fit:
             out.append(f"- Within {name}: no method's p99 step fits.")
             continue
-        best = min(fit, key=lambda p: (p.loss, p.p99_us))
+        least = min(p.loss for p in fit)  # the lowest loss, the fastest of the methods tied with it
+        best = min((p for p in fit if p.loss <= least + LOSS_TIE), key=lambda p: p.p99_us)
         out.append(
             f"- Within {name}: **{best.method}** ({best.family}), closed-loop loss vs NMPC {100 * best.loss:+.2f} %, "
             f"p99 step {best.p99_us:,.0f} us on this machine ({len(fit)} of {len(cands)} methods fit)."

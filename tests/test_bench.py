@@ -236,6 +236,7 @@ def test_the_frontier_and_the_best_method_within_each_budget():
         Point("fast-worse", "linear-mpc", 0.004, 50.0, 0),  # beaten on both by fast-good
         Point("rti", "rti", 0.001, 300.0, 0),
         Point("fails-fast", "linear-mpc", 0.0, 1.0, 12, 12),  # fastest and "exact", but it held the input: never the answer
+        Point("rti-twin", "rti", 0.001 - 1e-12, 900.0, 0),  # the same loss to round-off, slower: not on the frontier
     ]
     assert pareto(pts) == {"slow-exact", "fast-good", "rti"}  # NMPC here: as exact as slow-exact, slower
     assert [p.method for p in ordered(pts)][:2] == ["fast-good", "fast-worse"]  # by family, the frontier first
