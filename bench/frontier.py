@@ -33,7 +33,9 @@ class Point:
         return self.holds == 0 and self.failures == 0
 
 
-def _p99(r: dict[str, Any]) -> float:
+def clean_p99(r: dict[str, Any]) -> float:
+    """A summary row's p99 step from the clean timing pass (the headline), or the per-state one where a saved
+    result predates the clean pass."""
     c = r.get("clean_us") or {}
     return float(c["p99"]) if c.get("p99") is not None else float(r["step_us"]["p99"])
 
@@ -52,7 +54,7 @@ def points(rows: list[dict[str, Any]]) -> list[Point]:
             holds = sum(int(r.get("fallbacks") or 0) for r in rs)
             budget_stop = "max_iterations" if caps.budget else None  # a declared budget reached is no failure
             bad = sum(n for r in rs for st, n in r["status_counts"].items() if st not in ("solved", budget_stop))
-            out.append(Point(m, caps.family, float(np.mean(loss)), max(_p99(r) for r in rs), holds, bad))
+            out.append(Point(m, caps.family, float(np.mean(loss)), max(clean_p99(r) for r in rs), holds, bad))
     return out
 
 
@@ -109,4 +111,4 @@ def budget_sentences(pts: list[Point], ecu: dict[str, Any] | None = None) -> lis
     return out
 
 
-__all__ = ["BUDGETS_US", "Point", "budget_sentences", "ordered", "pareto", "points"]
+__all__ = ["BUDGETS_US", "Point", "budget_sentences", "clean_p99", "ordered", "pareto", "points"]

@@ -24,6 +24,7 @@ from hcci_mpc.sim.metrics import labels as metric_labels  # noqa: E402
 from hcci_mpc.sim.plots import Series, method_style, plot_closed_loop  # noqa: E402
 
 from . import frontier  # noqa: E402
+from .frontier import clean_p99  # noqa: E402
 from .methods import NMPC, all_methods, capabilities_of, get_method  # noqa: E402
 from .results import CYCLE_BUDGET_MS, load_summary, shifted_geomean  # noqa: E402
 from .store import DAMAGE  # noqa: E402
@@ -94,13 +95,6 @@ def _intro(hdr: dict[str, Any]) -> list[str]:
         f"{hdr['truthful']['subopt_qp']:g}. Loss vs NMPC: (J_cl - J_cl,NMPC)/J_cl,NMPC of the method's own closed loop.",
         "",
     ]
-
-
-def clean_p99(r: dict[str, Any]) -> float:
-    """A summary row's p99 step from the clean timing pass (the headline), or the per-state one where a saved
-    result predates the clean pass."""
-    c = r.get("clean_us") or {}
-    return float(c["p99"]) if c.get("p99") is not None else float(r["step_us"]["p99"])
 
 
 def _us(t: float) -> str:
