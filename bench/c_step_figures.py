@@ -13,16 +13,21 @@ from __future__ import annotations
 
 import ctypes
 import gc
+import hashlib
+import subprocess
 import tempfile
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from hcci_mpc.codegen import cache_dir
+from hcci_mpc.io import write_json
 from hcci_mpc.model.elm import ELM
 
 from . import methods as M
 from .settings import bench_config
+from .store import load_json, reuse
 
 EMULATED_STATES = 40  # states of the emulated replay (instruction counts do not vary with the machine's load)
 REPEATS = 3
@@ -54,9 +59,28 @@ def _emulated(model: ELM, kind: str, tmp: Path) -> dict[str, Any]:
     cfg = bench_config(2)
     expected = record_trace(model, cfg, 2, EMULATED_STATES, kind=kind)["u"]
     export_c(model, cfg, tmp / kind, "single", case=2, cycles=EMULATED_STATES, kind=kind)
-    r = measure(tmp / kind, "m7", "-O2", True, expected, EMULATED_STATES)
-    keep = ("instructions", "est_time_us_480MHz", "flash_bytes", "ram_bytes", "stack_bytes", "largest_move_difference_vs_host_double")
-    return {"target": "Cortex-M7 -O2 single (unicorn; emulated, not silicon)", "states": EMULATED_STATES, **{k: r[k] for k in keep}}
+    cached = _cached_path(tmp / kind, expected)
+    doc = reuse(cached, load_json, lambda d: isinstance(d, dict) and "instructions" in d)
+    if doc is None:  # instruction counts are deterministic: measured once per firmware source, toolchain, trace
+        r = measure(tmp / kind, "m7", "-O2", True, expected, EMULATED_STATES)
+        keep = ("instructions", "est_time_us_480MHz", "flash_bytes", "ram_bytes", "stack_bytes", "largest_move_difference_vs_host_double")
+        doc = {"target": "Cortex-M7 -O2 single (unicorn; emulated, not silicon)", "states": EMULATED_STATES, **{k: r[k] for k in keep}}
+        write_json(cached, doc)
+    return doc
+
+
+def _cached_path(folder: Path, expected: np.ndarray) -> Path:
+    """Where the emulated figures of this exported firmware are kept in the compile cache: keyed by every file of the
+    export, the host's moves, the toolchain's and the emulator's versions."""
+    from importlib.metadata import version
+
+    h = hashlib.sha256(expected.tobytes())
+    for f in sorted(folder.rglob("*")):
+        if f.is_file():
+            h.update(f.relative_to(folder).as_posix().encode() + f.read_bytes())
+    tools = subprocess.run(["arm-none-eabi-gcc", "--version"], capture_output=True, text=True, check=False).stdout.split("\n")[0]
+    h.update(f"{tools}|unicorn {version('unicorn')}|m7 -O2 single|{EMULATED_STATES}".encode())
+    return cache_dir() / "emulated" / f"{h.hexdigest()[:24]}.json"
 
 
 def c_step_figures(model: ELM, methods: list[str], cycles: int, seed: int) -> dict[str, Any]:

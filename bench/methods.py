@@ -32,7 +32,7 @@ from hcci_mpc.solvers.ladders import EXACT, tolerance_ladder
 
 NMPC = "nmpc-ipopt"
 IPOPT_TOLS = (1e-4, 1e-6, 1e-8)
-QUICK_IPOPT_TOLS = (1e-6,)
+QUICK_IPOPT_TOLS: tuple[float, ...] = ()  # the quick bench runs IPOPT at its reference tolerance only
 
 
 class StateSolver(Protocol):

@@ -32,7 +32,7 @@ from hcci_mpc.solvers.ladders import EXACT, Ladder
 
 from .methods import Capabilities, ControllerMaker, Method, Spec, controller_method, qp_sizes
 
-SQP_LADDER = Ladder(tuple((f"iter{k}", {"max_iter": k}) for k in (1, 2, 3, 5)), ("iter1",))
+SQP_LADDER = Ladder(tuple((f"iter{k}", {"max_iter": k}) for k in (1, 2, 3, 5)), ())  # quick: to convergence only
 
 
 def _daqp_sessions() -> Any:
@@ -150,7 +150,11 @@ MAKERS: dict[str, Entry] = {
         _numpy(SQPController), SQP_LADDER, "Gauss-Newton SQP to convergence, merit line search, DAQP (numpy)", replace(SQP, quick=False)
     ),
     "compiled-daqp": Entry(
-        _daqp(CompiledLinearMPC, LinearMPC), EXACT, f"the paper's QP data in generated C, {ON_BUFFERS}", LINEAR_C, _kind("paper")
+        _daqp(CompiledLinearMPC, LinearMPC),
+        EXACT,
+        f"the paper's QP data in generated C, {ON_BUFFERS}",
+        replace(LINEAR_C, quick=False),
+        _kind("paper"),
     ),
     "c-step-daqp": Entry(
         _compiled_or_twin(lambda mo, c, s: EmbeddedLinearMPC(mo, c, **s), _numpy(LinearMPC)),
@@ -187,7 +191,7 @@ MAKERS: dict[str, Entry] = {
         _daqp(CompiledSQP, SQPController, **ADAPTIVE),
         EXACT,
         "SQP in generated C, one QP per cycle (RTI-like), up to 3 when the reference window changes",
-        replace(SQP, needs_compiler=True, budget="1 QP per cycle, up to 3 when the reference window changes"),
+        replace(SQP, needs_compiler=True, budget="1 QP per cycle, up to 3 when the reference window changes", quick=False),
         _kind("sqp"),
     ),
     "c-step-dual-fast": Entry(
@@ -197,14 +201,14 @@ MAKERS: dict[str, Entry] = {
         DUAL_LADDER,
         "the paper's linear MPC as one C function per step with the improved dual gradient method in C (hcci_dual.c: "
         "GPAD, restart, Jacobi scaling, the certified step) instead of DAQP, one call from Python",
-        replace(LINEAR_C, c_step="linear-dual"),
+        replace(LINEAR_C, c_step="linear-dual", quick=False),
         lambda mo, c: [step_spec(mo, c, "linear", "dual")],
     ),
     "compiled-dual-fast": Entry(
         _dual("fast"),
         DUAL_LADDER,
         "the paper's QP data and the improved dual gradient method, both generated C, on buffers",
-        LINEAR_C,
+        replace(LINEAR_C, quick=False),
         _paper_and_dual,
     ),
     "compiled-dual-paper": Entry(
@@ -218,21 +222,21 @@ MAKERS: dict[str, Entry] = {
         _daqp(CompiledRTI, RTIController),
         EXACT,
         f"SQP-RTI, preparation and feedback in generated C, {ON_BUFFERS}",
-        replace(RTI, needs_compiler=True),
+        replace(RTI, needs_compiler=True, quick=False),
         _kind("ltv"),
     ),
     "compiled-rti-split-daqp": Entry(
         _daqp(CompiledRTI, RTIController, **SPLIT),
         EXACT,
         "SQP-RTI, classic split in generated C: preparation after the step, feedback = q, h and the solve",
-        replace(RTI, needs_compiler=True),
+        replace(RTI, needs_compiler=True, quick=False),
         _kind("ltv"),
     ),
     "compiled-sqp-daqp": Entry(
         _daqp(CompiledSQP, SQPController),
         SQP_LADDER,
         f"Gauss-Newton SQP, every QP and evaluation in generated C, {ON_BUFFERS}",
-        replace(SQP, needs_compiler=True),
+        replace(SQP, needs_compiler=True, quick=False),
         _kind("sqp"),
     ),
 }

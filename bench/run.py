@@ -9,20 +9,26 @@ For each (case, plant):
 3. Every method x setting solves the same states in order (warm-started from its own previous,
    shifted solution, as in the loop): QP suboptimality and violation, J_NL of its moves,
    nonlinear suboptimality split into linearization loss and solver inexactness, first-move error
-   against NMPC, status and whether it was truthful, iterations, solver time, whole-step time
-   (linearize + build + solve) and a calibration kernel timed in the same loop.
-4. Every method at its default setting runs its own closed loop on the same noise sequence.
+   against NMPC, status and whether it was truthful, iterations, the per-state step time (with the
+   metrics and a calibration kernel between the steps) and the kernel's time.
+4. The clean timing pass: every method's own loop over the same states with nothing between the steps,
+   three repeats interleaved across the (case, plant)'s methods, the least disturbed repeat kept
+   (``clean_us``, the report's headline timing; a method above 1 ms per state is timed once).
+5. Every method at its default setting runs its own closed loop on the same noise sequence.
 
 Timing: perf_counter_ns, a warm-up pass, garbage collector off in the timed loops, BLAS threads
 set to 1 by the CLI. Truthful: a cycle is untruthful when the solver says ``solved`` but its
 violation exceeds 1e-5 (constraint units) or its QP suboptimality exceeds 1e-4; reporting a
-failure is never untruthful.
+failure is never untruthful. Resume: a finished group is reused; an interrupted (case, plant) block's
+unfinished groups are computed again (their clean passes are interleaved with each other).
 """
 
 from __future__ import annotations
 
 import gc
+import itertools
 import sys
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -60,36 +66,63 @@ def group_key(ctx: RunContext, key: GroupKey, settings: dict[str, Any], st: Benc
     }
 
 
-CLEAN_REPEATS = 3  # repeats of the clean timing pass (the least disturbed one is kept)
-CLEAN_SLOW_US = 5_000.0  # a method slower than this per state [us] is timed clean once (NMPC)
+CLEAN_REPEATS = 3  # repeats of the clean timing pass, interleaved across the methods of a (case, plant)
+CLEAN_SLOW_US = 1_000.0  # a method slower than this per state [us] is timed clean once (NMPC: a cache refill is small beside it)
 
 
-def clean_pass(solver: Any, ref: dict[str, np.ndarray], repeats: int = CLEAN_REPEATS) -> np.ndarray:
+def clean_once(solver: Any, ref: dict[str, np.ndarray]) -> np.ndarray:
     """The step [us] at every state with nothing between the steps (no metrics, no cache-evicting kernel): the
-    method's own loop over the states, gc off, ``repeats`` times after the timed pass; the repeat with the lowest
-    median (the least disturbed by the machine) is returned."""
-    K, runs = ref["z"].shape[0], []
-    for _ in range(repeats):
-        solver.reset()
-        t = np.empty(K)
-        gc.disable()
-        try:
-            for k in range(K):
-                t[k] = M.time_at(solver, ref["z"][k], ref["u_prev"][k], ref["R"][k])
-        finally:
-            gc.enable()
-        runs.append(t)
-        if np.median(t) > CLEAN_SLOW_US:
-            break
-    return min(runs, key=lambda t: float(np.median(t)))
+    method's own loop over the states from a reset, gc off."""
+    K = ref["z"].shape[0]
+    solver.reset()
+    t = np.empty(K)
+    gc.disable()
+    try:
+        for k in range(K):
+            t[k] = M.time_at(solver, ref["z"][k], ref["u_prev"][k], ref["R"][k])
+    finally:
+        gc.enable()
+    return t
 
 
-def run_group(model: ELM, key: GroupKey, settings: dict[str, Any], ref: dict[str, np.ndarray]) -> tuple[list[dict[str, Any]], str]:
-    """Per-cycle rows of one method x setting on the reference states (a warm-up pass, the accuracy pass, then the
-    clean timing pass), and what executed it (``StateSolver.ran_as``: numpy, generated C, or a numpy twin and why)."""
+@dataclass
+class Pending:
+    """A group whose accuracy pass is done and whose clean timing repeats are being taken."""
+
+    key: GroupKey
+    settings: dict[str, Any]
+    solver: Any
+    rows: list[dict[str, Any]]
+    ran_as: str
+    runs: list[np.ndarray] = field(default_factory=list)
+
+    def wants_repeat(self) -> bool:
+        return not self.runs or (len(self.runs) < CLEAN_REPEATS and float(np.median(self.runs[0])) <= CLEAN_SLOW_US)
+
+    def clean_rows(self) -> list[dict[str, Any]]:
+        """The rows with the least disturbed repeat's step (the lowest median) as ``clean_us``."""
+        best = min(self.runs, key=lambda t: float(np.median(t)))
+        return [{**row, "clean_us": float(t)} for row, t in zip(self.rows, best)]
+
+
+def interleaved_clean(pending: list[Pending], ref: dict[str, np.ndarray]) -> None:
+    """The clean timing pass of every pending group, repeats interleaved (A B C, A B C, ...: a slow stretch of the
+    machine falls on every method, not on one), after all their accuracy passes."""
+    for _ in range(CLEAN_REPEATS):
+        for p in pending:
+            if p.wants_repeat():
+                p.runs.append(clean_once(p.solver, ref))
+
+
+def accuracy_pass(
+    model: ELM, key: GroupKey, settings: dict[str, Any], ref: dict[str, np.ndarray], nl: NMPCProblem | None = None
+) -> Pending:
+    """Per-cycle rows of one method x setting on the reference states (a warm-up pass, then the accuracy pass with
+    the metrics and the kernel between the steps: its step times are the per-state ones), and what executed it
+    (``StateSolver.ran_as``: numpy, generated C, or a numpy twin and why); the clean timing follows apart."""
     cfg = bench_config(key.case)
     method = M.get_method(key.method)
-    nl = NMPCProblem(model, cfg)
+    nl = nl or NMPCProblem(model, cfg)  # J_NL of the moves (one per block: building IPOPT costs some 50 ms)
     solver = method.state_solver(model, cfg, settings)
     Pk, Gk = kernel_setup()
     K = ref["z"].shape[0]
@@ -105,9 +138,7 @@ def run_group(model: ELM, key: GroupKey, settings: dict[str, Any], ref: dict[str
                     rows.append(cycle_row(key, k, ref, qp, sol, nl, step_us, kern, method.capabilities.judged_on == "nlp"))
         finally:
             gc.enable()
-    for row, t in zip(rows, clean_pass(solver, ref)):
-        row["clean_us"] = float(t)
-    return rows, solver.ran_as
+    return Pending(key, settings, solver, rows, solver.ran_as)
 
 
 def own_closed_loop(model: ELM, key: GroupKey, ref: dict[str, np.ndarray], st: BenchSettings, out: Path, name: str) -> dict[str, Any]:
@@ -153,43 +184,81 @@ def _is_group_of(doc: Any, gkey: dict[str, Any], out: Path) -> bool:
     return True
 
 
-def _run_group_files(
-    model: ELM,
-    ctx: RunContext,
-    key: GroupKey,
-    settings: dict[str, Any],
-    st: BenchSettings,
-    out: Path,
-    refs: dict[Path, dict[str, np.ndarray]],
-    bar: Progress,
-) -> Path:
-    """The group's summary file, computed unless a file of the same key exists (resume)."""
+def _group_name(ctx: RunContext, key: GroupKey, settings: dict[str, Any], st: BenchSettings) -> tuple[dict[str, Any], str]:
     gkey = group_key(ctx, key, settings, st)
-    name = f"{group_name(key.case, key.plant, key.method, key.setting)}-{digest(gkey)}"
+    return gkey, f"{group_name(key.case, key.plant, key.method, key.setting)}-{digest(gkey)}"
+
+
+def _finished(ctx: RunContext, key: GroupKey, settings: dict[str, Any], st: BenchSettings, out: Path) -> Path | None:
+    """The group's summary file if an earlier run finished it with exactly these settings and its files are whole."""
+    gkey, name = _group_name(ctx, key, settings, st)
     gpath = out / "groups" / f"{name}.json"
-    if reuse(gpath, load_json, lambda d: _is_group_of(d, gkey, out)):
-        return gpath  # finished in an earlier run with exactly these settings, its files whole
+    return gpath if reuse(gpath, load_json, lambda d: _is_group_of(d, gkey, out)) else None
+
+
+def _write_group(model: ELM, ctx: RunContext, p: Pending, st: BenchSettings, out: Path, ref: dict[str, np.ndarray], rpath: Path) -> Path:
+    """The group's rows, summary and own closed loop, written (the summary last: it marks the group finished)."""
+    key = p.key
+    gkey, name = _group_name(ctx, key, p.settings, st)
+    rows = [{**r, "key_hash": digest(gkey)} for r in p.clean_rows()]
+    write_rows(out / "rows" / f"{name}.csv", rows)
+    summary = summarize(rows, st.budget_ms)
+    summary["settings"] = p.settings
+    summary["capabilities"] = M.get_method(key.method).capabilities.to_dict()  # what the check and report read
+    summary["ran_as"] = p.ran_as  # as it executed, never as it was asked
+    files = {"rows": f"rows/{name}.csv", "reference": str(rpath.relative_to(out))}
+    if key.setting == "default" and st.closed_loop:
+        summary.update(own_closed_loop(model, key, ref, st, out, name))
+        if key.method != M.NMPC:
+            files["closed_loop"] = f"closed_loop/{name}.csv"
+    summary.update({"key": gkey, "key_hash": digest(gkey), "files": files})
+    gpath = out / "groups" / f"{name}.json"
+    write_json(gpath, summary)
+    return gpath
+
+
+def _reference_of(model: ELM, ctx: RunContext, key: GroupKey, st: BenchSettings, out: Path, refs: dict[Path, Any], bar: Progress) -> Path:
+    """The (case, plant)'s NMPC reference and multistart check, computed once (or resumed from disk)."""
     rpath = reference_path(out, ctx, key.case, key.plant, st)
     if rpath not in refs:
         bar.show(f"case{key.case}-{key.plant} NMPC reference closed loop")
         refs[rpath] = reference(model, key.case, key.plant, st, rpath)
         bar.show(f"case{key.case}-{key.plant} NMPC multistart check")
         multistart_sample(model, key.case, key.plant, refs[rpath], st, rpath.with_suffix(".multistart.json"))
-    group_rows, ran_as = run_group(model, key, settings, refs[rpath])
-    rows = [{**r, "key_hash": digest(gkey)} for r in group_rows]
-    write_rows(out / "rows" / f"{name}.csv", rows)
-    summary = summarize(rows, st.budget_ms)
-    summary["settings"] = settings
-    summary["capabilities"] = M.get_method(key.method).capabilities.to_dict()  # what the check and report read
-    summary["ran_as"] = ran_as  # as it executed, never as it was asked
-    files = {"rows": f"rows/{name}.csv", "reference": str(rpath.relative_to(out))}
-    if key.setting == "default" and st.closed_loop:
-        summary.update(own_closed_loop(model, key, refs[rpath], st, out, name))
-        if key.method != M.NMPC:
-            files["closed_loop"] = f"closed_loop/{name}.csv"
-    summary.update({"key": gkey, "key_hash": digest(gkey), "files": files})
-    write_json(gpath, summary)
-    return gpath
+    return rpath
+
+
+def _run_block(
+    model: ELM, ctx: RunContext, block: list[tuple[GroupKey, dict[str, Any]]], st: BenchSettings, out: Path, bar: Progress
+) -> list[Path]:
+    """The groups of one (case, plant): those finished earlier reused; the others' accuracy passes, then their clean
+    timing passes interleaved, then their files (an interrupted block is computed again on resume)."""
+    done: dict[int, Path] = {}
+    pending: list[Pending] = []
+    refs: dict[Path, dict[str, np.ndarray]] = {}
+    nl = NMPCProblem(model, bench_config(block[0][0].case))
+    for i, (key, settings) in enumerate(block):
+        gpath = _finished(ctx, key, settings, st, out)
+        if gpath is not None:
+            done[i] = gpath
+            bar.tick()
+            continue
+        rpath = _reference_of(model, ctx, key, st, out, refs, bar)
+        bar.show(f"case{key.case}-{key.plant} {key.method} {key.setting}: accuracy")
+        pending.append(accuracy_pass(model, key, settings, refs[rpath], nl))
+    if pending:
+        ref = next(iter(refs.values()))
+        bar.show(f"case{block[0][0].case}-{block[0][0].plant}: clean timing of {len(pending)} groups, interleaved")
+        interleaved_clean(pending, ref)
+        rpath = next(iter(refs))
+        todo = iter(pending)
+        for i in range(len(block)):
+            if i not in done:
+                p = next(todo)
+                bar.show(f"case{p.key.case}-{p.key.plant} {p.key.method} {p.key.setting}: own closed loop")
+                done[i] = _write_group(model, ctx, p, st, out, ref, rpath)
+                bar.tick()
+    return [done[i] for i in range(len(block))]
 
 
 def run_bench(model: ELM, out: Path, st: BenchSettings, quiet: bool = False) -> dict[str, Any]:
@@ -208,12 +277,9 @@ def run_bench(model: ELM, out: Path, st: BenchSettings, quiet: bool = False) -> 
         todo, hdr["not_run"] = without_c_only(todo, c_unavailable(ahead))
         for method, why in hdr["not_run"].items():
             print(f"hcci-mpc bench: {method} not run: {why} (it has no numpy twin)", file=sys.stderr)
-        refs: dict[Path, dict[str, np.ndarray]] = {}
         groups = []
-        for key, settings in todo:
-            bar.show(f"case{key.case}-{key.plant} {key.method} {key.setting}")
-            groups.append(_run_group_files(model, ctx, key, settings, st, out, refs, bar))
-            bar.tick()
+        for _, block in itertools.groupby(todo, key=lambda item: (item[0].case, item[0].plant)):
+            groups += _run_block(model, ctx, list(block), st, out, bar)
         bar.show("done")
         bar.close()
         multistarts = sorted({reference_path(out, ctx, k.case, k.plant, st).with_suffix(".multistart.json") for k, _ in todo})
@@ -224,4 +290,4 @@ def run_bench(model: ELM, out: Path, st: BenchSettings, quiet: bool = False) -> 
         return assemble(out, hdr, groups)
 
 
-__all__ = ["BenchSettings", "GroupKey", "bench_config", "plan", "run_bench", "run_group"]
+__all__ = ["BenchSettings", "GroupKey", "accuracy_pass", "bench_config", "plan", "run_bench"]

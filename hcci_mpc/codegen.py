@@ -125,7 +125,7 @@ def _sidecar(lib_path: Path) -> Path:
     return lib_path.with_name(lib_path.name + ".json")
 
 
-def _file_sha256(path: Path) -> str:
+def file_sha256(path: Path) -> str:
     h = hashlib.sha256()
     with open(path, "rb") as fh:
         for chunk in iter(lambda: fh.read(1 << 20), b""):
@@ -140,7 +140,7 @@ def trusted(lib_path: Path, source: str) -> bool:
     try:
         meta = json.loads(_sidecar(lib_path).read_text())
         cc, version = compiler()
-        return bool(meta.get("source_sha256") == _source_key(source, cc, version) and meta.get("so_sha256") == _file_sha256(lib_path))
+        return bool(meta.get("source_sha256") == _source_key(source, cc, version) and meta.get("so_sha256") == file_sha256(lib_path))
     except (OSError, ValueError, AttributeError):
         return False
 
@@ -238,6 +238,13 @@ def _run_compiler(cmd: list[str], what: str) -> tuple[int, str]:
     return proc.returncode, err
 
 
+def run_compiler(cmd: list[str], what: str) -> None:
+    """Run one compiler command (killed past ``COMPILE_TIMEOUT_S``); a failure is :class:`CompilerUnavailable`."""
+    returncode, stderr = _run_compiler(cmd, what)
+    if returncode != 0:
+        raise CompilerUnavailable(f"compiling {what} failed: {stderr.strip()[:500]}")
+
+
 def _compile(cc: str, source: str, lib_path: Path, extra_args: tuple[str, ...] = ()) -> None:
     """Compile into a temporary file in the cache folder, then rename (atomic: no half-written library), and record
     what it was built from and its bytes' hash beside it (what :func:`trusted` checks before any later load)."""
@@ -254,7 +261,7 @@ def _compile(cc: str, source: str, lib_path: Path, extra_args: tuple[str, ...] =
         returncode, stderr = _run_compiler([cc, *FLAGS, tmp_src, *extra_args, "-o", tmp, "-lm"], src.name)
         if returncode != 0:
             raise CompilerUnavailable(f"compiling {src.name} failed: {stderr.strip()[:500]}")
-        meta = {"source_sha256": _source_key(source, cc, compiler()[1]), "so_sha256": _file_sha256(Path(tmp))}
+        meta = {"source_sha256": _source_key(source, cc, compiler()[1]), "so_sha256": file_sha256(Path(tmp))}
         Path(tmp_meta).write_text(json.dumps(meta))
         os.replace(tmp, lib_path)
         os.replace(tmp_meta, _sidecar(lib_path))
@@ -322,5 +329,7 @@ __all__ = [
     "compile_ahead",
     "compiler",
     "compiler_status",
+    "file_sha256",
     "generate",
+    "run_compiler",
 ]

@@ -153,6 +153,7 @@ def register(reg: Registry[Backend]) -> None:
                 make_solve(p),
                 partial(ConicSession, p),
                 distributions=("casadi",),
+                quick=False,
                 description=f"CasADi conic plugin {p}" + (" (hot start)" if p == "qpoases" else ""),
             ),
         )

@@ -346,6 +346,7 @@ def register(reg: Registry[Backend]) -> None:
             buffer_session=FastSession,
             time_limit=lambda t: {"time_limit": t},
             libraries=libraries,
+            quick=False,
             description="the improved dual gradient method generated to C (certified step)",
         ),
     )

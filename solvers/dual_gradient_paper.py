@@ -76,6 +76,7 @@ def register(reg: Registry[Backend]) -> None:
             solve,
             ladder=iteration_ladder(),
             time_limit=lambda t: {"time_limit": t},
+            quick=False,
             description="the paper's projected dual gradient, as published",
         ),
     )

@@ -47,9 +47,10 @@ TIME_LIMIT = {"osqp": "time_limit", "clarabel": "time_limit"}
 
 
 def ladder(solver: str) -> Ladder:
-    """The tolerance ladder of an iterative backend; active-set backends are exact."""
+    """The tolerance ladder of an iterative backend (the quick bench runs its default only: OSQP's own ladder and the
+    dual gradient method's show the trade-off there); active-set backends are exact."""
     fn = TOLERANCE_SETTINGS.get(solver)
-    return EXACT if fn is None else tolerance_ladder(fn)
+    return EXACT if fn is None else tolerance_ladder(fn, quick=())
 
 
 def available() -> list[str]:
@@ -122,6 +123,10 @@ def make_solve(solver: str) -> Callable[..., Solution]:
     return solve
 
 
+#: The qpsolvers backends the quick bench runs (an interior-point method; OSQP and DAQP run there by their own APIs).
+QUICK = ("clarabel",)
+
+
 def register(reg: Registry[Backend]) -> None:
     """One backend per solver qpsolvers can import here, named ``qpsolvers-<solver>``."""
     for s in available():
@@ -133,6 +138,7 @@ def register(reg: Registry[Backend]) -> None:
                 ladder=ladder(s),
                 distributions=("qpsolvers", DISTRIBUTIONS[s]),
                 time_limit=_time_limit(s),
+                quick=s in QUICK,
                 description=f"{s} through qpsolvers",
             ),
         )

@@ -1,6 +1,8 @@
 """Bench: metrics with known answers, a small run with report and resume, the regression check, CLI errors."""
 
 import json
+import tempfile
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -137,24 +139,58 @@ def test_report_is_built_from_saved_results_only(small_run):
 
 def test_interrupted_run_resumes_without_redoing_finished_groups(model, tmp_path, monkeypatch):
     calls = []
-    real = run_mod.run_group
+    real = run_mod.accuracy_pass
+    two_cases = {**SMALL, "cases": (1, 2)}
 
     def flaky(*args, **kw):
-        calls.append(args[1].method)
-        if len(calls) == 2:
-            raise KeyboardInterrupt  # the run is interrupted in its second group
+        calls.append((args[1].case, args[1].method))
+        if len(calls) == 3:
+            raise KeyboardInterrupt  # the run is interrupted in the second (case, plant) block's first group
         return real(*args, **kw)
 
-    monkeypatch.setattr(run_mod, "run_group", flaky)
+    monkeypatch.setattr(run_mod, "accuracy_pass", flaky)
     with pytest.raises(KeyboardInterrupt):
-        run_bench(model, tmp_path, BenchSettings(**SMALL), quiet=True)
-    done = list((tmp_path / "groups").glob("*.json"))
-    assert len(done) == 1  # the finished group is on disk
-    mtime = done[0].stat().st_mtime_ns
+        run_bench(model, tmp_path, BenchSettings(**two_cases), quiet=True)
+    done = sorted((tmp_path / "groups").glob("*.json"))
+    assert len(done) == 2 and all(p.name.startswith("case1-") for p in done)  # the finished block is on disk
+    mtimes = [p.stat().st_mtime_ns for p in done]
     calls.clear()
-    monkeypatch.setattr(run_mod, "run_group", real)
-    summary = run_bench(model, tmp_path, BenchSettings(**SMALL), quiet=True)
-    assert len(summary["rows"]) == 2 and done[0].stat().st_mtime_ns == mtime
+    monkeypatch.setattr(run_mod, "accuracy_pass", real)
+    counted = []
+    monkeypatch.setattr(run_mod, "accuracy_pass", lambda *a, **kw: counted.append(a[1].case) or real(*a, **kw))
+    summary = run_bench(model, tmp_path, BenchSettings(**two_cases), quiet=True)
+    assert len(summary["rows"]) == 4 and [p.stat().st_mtime_ns for p in done] == mtimes
+    assert counted == [2, 2]  # only the interrupted block's groups ran again
+
+
+def test_the_clean_timing_pass_is_apart_from_the_per_state_pass_and_interleaved(model, monkeypatch):
+    """The clean pass is its own loop (no metrics or kernel between its steps) after every accuracy pass of the
+    block, its repeats interleaved across the block's groups, and the rows' ``clean_us`` is one of its repeats."""
+    events = []
+    real_acc, real_clean = run_mod.accuracy_pass, run_mod.clean_once
+    monkeypatch.setattr(run_mod, "accuracy_pass", lambda *a, **kw: events.append(("accuracy", a[1].method)) or real_acc(*a, **kw))
+
+    def clean(solver, ref):
+        t = real_clean(solver, ref)
+        events.append(("clean", type(solver).__name__, t))
+        return t
+
+    monkeypatch.setattr(run_mod, "clean_once", clean)
+    monkeypatch.setattr(run_mod, "kernel", lambda *a: events.append(("kernel",)) or 1.0)
+    settings = BenchSettings(**{**SMALL, "n_cycles": 20})
+    with tempfile.TemporaryDirectory() as tmp:
+        summary = run_bench(model, Path(tmp), settings, quiet=True)
+        kinds = [e[0] for e in events]
+        first_clean = kinds.index("clean")
+        assert "kernel" not in kinds[first_clean:] and kinds[:first_clean].count("accuracy") == 2  # after both accuracy passes
+        cleans = [e for e in events if e[0] == "clean"]
+        assert len(cleans) == 2 * run_mod.CLEAN_REPEATS and cleans[0][1] == cleans[1][1] == "QPStateSolver"
+        rows = {r["method"]: r for r in summary["rows"]}
+        for i, name in enumerate(SMALL["methods"]):
+            repeats = [c[2] for c in cleans[i::2]]  # interleaved: A B, A B, A B
+            best = min(repeats, key=lambda t: float(np.median(t)))
+            assert rows[name]["clean_us"]["median"] == pytest.approx(float(np.median(best)))
+            assert rows[name]["step_us"]["median"] != rows[name]["clean_us"]["median"]  # another pass
 
 
 def _doc(ratio, iterations=10.0):

@@ -450,7 +450,7 @@ def _bench_settings(args: argparse.Namespace) -> Any:
     return BenchSettings(
         cases=cases,
         plants=plants,
-        methods=A.distinct(parse_methods(args.solvers), "--solvers"),
+        methods=A.distinct(parse_methods(args.solvers), "--solvers") if args.solvers is not None else (),  # () = the quick or full set
         quick=quick,
         seed=args.seed,
         budget_ms=args.budget_ms,

@@ -13,20 +13,26 @@ own flags, its allocations drawn from an arena inside the step's workspace.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
+import json
+import os
 import subprocess
 import sys
 import tarfile
 import tempfile
+import urllib.request
 import zlib
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from hcci_mpc.codegen import CompilerUnavailable, Library, build_library, cache_dir
+from hcci_mpc.codegen import CompilerUnavailable, Library, build_library, cache_dir, compiler, file_sha256, run_compiler
 from hcci_mpc.control.contract import COUNTERS, ROUND_OFF
 from hcci_mpc.control.estimation import WARMUP, GateRule
+from hcci_mpc.io import atomic_write_text
 from hcci_mpc.model.elm import ELM
 from hcci_mpc.problem.condense import QPBuilder
 from hcci_mpc.problem.config import HardBounds, MPCConfig
@@ -55,6 +61,37 @@ def arena_reals(n: int, m: int) -> int:
 HERE = Path(__file__).parent
 
 
+def _download_sdist(dest: Path) -> None:
+    """DAQP's source distribution into ``dest``: from PyPI's JSON API directly (well under a second), else by ``pip
+    download`` (slower, but it honours pip's configuration: a mirror, a proxy); the caller checks its SHA-256."""
+    try:
+        with urllib.request.urlopen(f"https://pypi.org/pypi/daqp/{DAQP_VERSION}/json", timeout=20) as resp:
+            files = json.load(resp)["urls"]
+        url = next(f["url"] for f in files if f.get("packagetype") == "sdist")
+        with urllib.request.urlopen(url, timeout=60) as resp:
+            dest.write_bytes(resp.read())
+        return
+    except (OSError, ValueError, KeyError, StopIteration):
+        pass  # no direct route to PyPI here: ask pip
+    cmd = [
+        sys.executable,
+        "-m",
+        "pip",
+        "download",
+        f"daqp=={DAQP_VERSION}",
+        "--no-binary",
+        ":all:",
+        "--no-deps",
+        "-q",
+        "-d",
+        str(dest.parent),
+    ]
+    try:
+        subprocess.run(cmd, check=True, capture_output=True, text=True, timeout=300)
+    except (OSError, subprocess.SubprocessError) as exc:
+        raise CompilerUnavailable(f"cannot download DAQP {DAQP_VERSION}'s sources from the package registry: {exc}") from exc
+
+
 def daqp_sources() -> Path:
     """DAQP's ``csrc`` folder of the pinned release, from the compile cache or downloaded once (SHA-256 checked)."""
     root = cache_dir() / f"daqp-{DAQP_VERSION}-src"
@@ -62,12 +99,8 @@ def daqp_sources() -> Path:
     if done.exists() and (root / "csrc" / "LICENSE").exists():
         return root / "csrc"
     with tempfile.TemporaryDirectory() as tmp:
-        cmd = [sys.executable, "-m", "pip", "download", f"daqp=={DAQP_VERSION}", "--no-binary", ":all:", "--no-deps", "-q", "-d", tmp]
-        try:
-            subprocess.run(cmd, check=True, capture_output=True, text=True, timeout=300)
-        except (OSError, subprocess.SubprocessError) as exc:
-            raise CompilerUnavailable(f"cannot download DAQP {DAQP_VERSION}'s sources from the package registry: {exc}") from exc
         sdist = Path(tmp) / f"daqp-{DAQP_VERSION}.tar.gz"
+        _download_sdist(sdist)
         digest = hashlib.sha256(sdist.read_bytes()).hexdigest() if sdist.exists() else "missing"
         if digest != DAQP_SDIST_SHA256:
             raise CompilerUnavailable(f"DAQP {DAQP_VERSION}'s source distribution has SHA-256 {digest}, not the pinned {DAQP_SDIST_SHA256}")
@@ -233,20 +266,50 @@ def step_source(config_h: str) -> str:
     return header + "\n" + "\n".join(parts)
 
 
+def _daqp_object_path() -> tuple[Path, tuple[str, ...]]:
+    """(where DAQP's relocatable object for this compiler lives in the compile cache, the arguments it is built with)."""
+    cc, version = compiler()
+    args = ("-O3", "-fPIC", *DAQP_FLAGS, *ARENA_DEFINES)
+    key = hashlib.sha256("\n".join([DAQP_SDIST_SHA256, cc, version, *args]).encode()).hexdigest()[:16]
+    return cache_dir() / f"daqp-{DAQP_VERSION}-{key}.o", args
+
+
+def daqp_object() -> tuple[Path, str]:
+    """(DAQP's sources compiled once into one relocatable object, its SHA-256), from the compile cache or built now:
+    its files compiled in parallel with DAQP's own flags and the arena's allocators, linked with ``cc -r``, renamed
+    into place (atomic) with the object's hash beside it; every C step links it, so a step compiles only its own C."""
+    path, args = _daqp_object_path()
+    sidecar = path.with_name(path.name + ".sha256")
+    with contextlib.suppress(OSError):
+        if sidecar.read_text() == file_sha256(path):
+            return path, sidecar.read_text()
+    csrc, cc = daqp_sources(), compiler()[0]
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(dir=path.parent, prefix=".daqp-") as tmp:
+
+        def one(src: str) -> None:
+            cmd = [cc, *args, f"-I{csrc / 'include'}", "-c", str(csrc / "src" / f"{src}.c"), "-o", f"{tmp}/{src}.o"]
+            run_compiler(cmd, f"DAQP's {src}.c")
+
+        with ThreadPoolExecutor(max_workers=os.cpu_count() or 1) as pool:
+            list(pool.map(one, DAQP_SOURCES))
+        run_compiler([cc, "-r", "-nostdlib", *(f"{tmp}/{s}.o" for s in DAQP_SOURCES), "-o", f"{tmp}/daqp-all.o"], "DAQP's object")
+        digest = file_sha256(Path(tmp) / "daqp-all.o")
+        os.replace(f"{tmp}/daqp-all.o", path)
+    atomic_write_text(sidecar, digest)
+    return path, digest
+
+
 def step_spec(model: ELM, config: MPCConfig, kind: str = "linear", solver: str = "daqp") -> tuple[str, list[Any], str, tuple[str, ...]]:
     """(name, functions, extra C, compiler arguments) of the C step's library, for :func:`step_library` and
-    :func:`hcci_mpc.codegen.compile_ahead`."""
+    :func:`hcci_mpc.codegen.compile_ahead`: the step's own C (no fast-math flags: it computes as the Python package
+    does) linked with DAQP's object (its hash in the source, so the library's cache key covers it)."""
     csrc = daqp_sources()
     functions = step_functions(model, config)
     step = step_source(config_header(model, config, functions, kind=kind, solver=solver))
-    args = (
-        f"-I{csrc / 'include'}",
-        "-DHCCI_HOST_TIMER",
-        *DAQP_FLAGS,
-        *ARENA_DEFINES,
-        *(str(csrc / "src" / f"{s}.c") for s in DAQP_SOURCES),
-    )
-    stamp = f"\n/* DAQP {DAQP_VERSION} sdist sha256 {DAQP_SDIST_SHA256}; build args: {' '.join(args)} */\n"
+    obj, obj_sha = daqp_object()
+    args = (f"-I{csrc / 'include'}", "-DHCCI_HOST_TIMER", str(obj))
+    stamp = f"\n/* DAQP {DAQP_VERSION} sdist sha256 {DAQP_SDIST_SHA256}, object sha256 {obj_sha}; build args: {' '.join(args)} */\n"
     key = hashlib.sha256(repr([model.to_dict(), config.to_dict(), kind, solver]).encode()).hexdigest()[:12]
     return f"hcci_step_{kind}_{solver}_{key}", functions, "\n" + step + stamp, args
 
@@ -254,5 +317,11 @@ def step_spec(model: ELM, config: MPCConfig, kind: str = "linear", solver: str =
 def step_library(model: ELM, config: MPCConfig, kind: str = "linear", solver: str = "daqp") -> Library:
     """The compiled C step of ``kind`` with ``solver`` (one shared library: the model's generated functions, the step,
     DAQP), cached."""
-    name, functions, extra_c, args = step_spec(model, config, kind, solver)
-    return build_library(name, functions, extra_c, extra_args=args)
+    key = hashlib.sha256(repr([model.to_dict(), config.to_dict(), kind, solver]).encode()).hexdigest()
+    if key not in _LOADED:  # generating the source (to key the cache) costs some 50 ms: once per process
+        name, functions, extra_c, args = step_spec(model, config, kind, solver)
+        _LOADED[key] = build_library(name, functions, extra_c, extra_args=args)
+    return _LOADED[key]
+
+
+_LOADED: dict[str, Library] = {}  # the step libraries this process built or loaded, by model, configuration, kind, solver

@@ -94,8 +94,10 @@ def _makefile(precision: str) -> str:
 #   make host   the replay program on this machine (./replay runs the recorded trace, exit 0 when the moves match)
 #   make lib    the step as a shared library on this machine (libhcci_step.so)
 #   make m7     Cortex-M7 ELF ({m7_fpu}), make m4: Cortex-M4 ELF (fpv4-sp-d16; double in software), with newlib
-# OPT=-Os for size. Our sources build with -Wall -Wextra -Werror -std=c99; DAQP's with its own flags.
+# OPT=-Os for size; JOBS=n compilers at a time (ELF targets).
+# Our sources build with -Wall -Wextra -Werror -std=c99; DAQP's with its own flags.
 OPT ?= -O2
+JOBS ?= 4
 M7_FPU ?= {m7_fpu}
 DEFS = {"-DDAQP_SINGLE_PRECISION" if single else ""} {" ".join(ARENA_DEFINES[:2])} \
   {" ".join(ARENA_DEFINES[2:])}
@@ -123,9 +125,10 @@ m7: hcci_m7.elf
 m4: hcci_m4.elf
 hcci_%.elf: $(OURS) $(DAQP) *.h link.ld
 \tmkdir -p build_$*
-\tcd build_$* && arm-none-eabi-gcc $(OPT) $(WARN) $(DEFS) $(ARM_FLAGS) $(TARGET_$*) -DHCCI_FIRMWARE -I.. -I../daqp/include \
-\t  -c $(addprefix ../,$(OURS))
-\tcd build_$* && arm-none-eabi-gcc $(OPT) $(DAQP_FLAGS) $(DEFS) $(ARM_FLAGS) $(TARGET_$*) -I.. -I../daqp/include -c $(addprefix ../,$(DAQP))
+\tcd build_$* && printf '%s\\n' $(addprefix ../,$(OURS)) | xargs -P $(JOBS) -n 1 arm-none-eabi-gcc $(OPT) $(WARN) $(DEFS) \
+\t  $(ARM_FLAGS) $(TARGET_$*) -DHCCI_FIRMWARE -I.. -I../daqp/include -c
+\tcd build_$* && printf '%s\\n' $(addprefix ../,$(DAQP)) | xargs -P $(JOBS) -n 1 arm-none-eabi-gcc $(OPT) $(DAQP_FLAGS) \
+\t  $(DEFS) $(ARM_FLAGS) $(TARGET_$*) -I.. -I../daqp/include -c
 \tarm-none-eabi-gcc $(TARGET_$*) $(OPT) -o $@ build_$*/*.o $(ARM_LINK)
 
 TARGET_m7 = {TARGETS["m7"]}

@@ -36,7 +36,7 @@ def _finish(fig: Any, axes: Any, title: str, path: Path, legend: dict[str, Any] 
         axes[0].legend(fontsize=7, loc="upper right", **legend)
     axes[0].set_title(title, fontsize=9)
     axes[-1].set_xlabel("cycle")
-    fig.tight_layout()
+    fig.subplots_adjust(left=0.13, right=0.98, top=0.96, bottom=0.07, hspace=0.12)  # fixed: tight_layout costs ~0.3 s a figure
     _save(fig, path)
     return path
 
