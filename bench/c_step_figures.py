@@ -24,6 +24,7 @@ import numpy as np
 from hcci_mpc.codegen import cache_dir
 from hcci_mpc.io import write_json
 from hcci_mpc.model.elm import ELM
+from hcci_mpc.problem.config import MPCConfig
 
 from . import methods as M
 from .settings import bench_config
@@ -48,7 +49,7 @@ def _timed(ctrl: Any, Z: np.ndarray, UP: np.ndarray, R: np.ndarray) -> dict[str,
     return {k: _best(v) for k, v in runs.items()}
 
 
-def _emulated(model: ELM, kind: str, tmp: Path) -> dict[str, Any]:
+def _emulated(model: ELM, kind: str, tmp: Path, cfg: MPCConfig) -> dict[str, Any]:
     from hcci_mpc.embedded.export import export_c, record_trace
 
     from .ecu import measure, toolchain
@@ -56,7 +57,6 @@ def _emulated(model: ELM, kind: str, tmp: Path) -> dict[str, Any]:
     why = toolchain()
     if why:
         return {"not_measured": why}
-    cfg = bench_config(2)
     expected = record_trace(model, cfg, 2, EMULATED_STATES, kind=kind)["u"]
     export_c(model, cfg, tmp / kind, "single", case=2, cycles=EMULATED_STATES, kind=kind)
     cached = _cached_path(tmp / kind, expected)
@@ -83,7 +83,9 @@ def _cached_path(folder: Path, expected: np.ndarray) -> Path:
     return cache_dir() / "emulated" / f"{h.hexdigest()[:24]}.json"
 
 
-def c_step_figures(model: ELM, methods: list[str], cycles: int, seed: int) -> dict[str, Any]:
+def c_step_figures(
+    model: ELM, methods: list[str], cycles: int, seed: int, cfg: MPCConfig | None = None, emulate: bool = True
+) -> dict[str, Any]:
     """{method: its figures} for the planned methods that are one-call C steps (see the module docstring)."""
     from hcci_mpc.constants import U_NOMINAL
     from hcci_mpc.problem.cases import get_case
@@ -92,7 +94,7 @@ def c_step_figures(model: ELM, methods: list[str], cycles: int, seed: int) -> di
 
     out: dict[str, Any] = {}
     emulated: dict[str, Any] = {}
-    cfg = bench_config(2)
+    cfg = cfg or bench_config(2)
     with tempfile.TemporaryDirectory() as tmp:
         for name in methods:
             caps = M.get_method(name).capabilities
@@ -109,7 +111,7 @@ def c_step_figures(model: ELM, methods: list[str], cycles: int, seed: int) -> di
             h = ctrl.lib.handle
             h.hcci_workspace_size.restype = ctypes.c_size_t
             if kind not in emulated:
-                emulated[kind] = _emulated(model, kind, Path(tmp))
+                emulated[kind] = _emulated(model, kind, Path(tmp), cfg) if emulate else {"not_measured": "not asked for in this run"}
             out[name] = {
                 "kind": kind,
                 "budgeted": bool(caps.budget),  # its emulated build runs the kind's default budget, not its own

@@ -95,6 +95,7 @@ def header(st: BenchSettings) -> dict[str, Any]:
         "cases": list(st.cases),
         "plants": list(st.plants),
         "cycles": st.cycles,
+        "horizons": {"n_y": st.n_y, "n_u": st.n_u},  # None: the case's (the paper's Ny = Nu = 3)
         "truthful": {"violation": TRUTH_VIOLATION, "subopt_qp": TRUTH_SUBOPT},
     }
 
@@ -109,13 +110,13 @@ def plant_info(model: ELM, names: list[str]) -> dict[str, dict[str, Any]]:
     return out
 
 
-def compile_ahead(model: ELM, method_cases: list[tuple[str, int]]) -> dict[str, Any] | None:
+def compile_ahead(model: ELM, method_cases: list[tuple[str, int]], st: BenchSettings | None = None) -> dict[str, Any] | None:
     """Compile every generated library the planned (method, case) pairs need, in parallel, before any timing."""
     specs: dict[str, M.Spec] = {}
     try:
         for method, case in method_cases:
             libs = M.get_method(method).libraries
-            for spec in [] if libs is None else libs(model, bench_config(case)):
+            for spec in [] if libs is None else libs(model, st.config(case) if st else bench_config(case)):
                 specs.setdefault(spec[0], spec)
         return codegen.compile_ahead(list(specs.values())) if specs else None
     except CompilerUnavailable as exc:  # no compiler, a failed or overlong compile, a horizon too long for it

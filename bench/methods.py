@@ -161,15 +161,19 @@ class NMPCStateSolver:
 
 
 class ControllerStateSolver:
-    """A controller stepped on the bench's states; its info becomes the row's solution and timings."""
+    """A controller stepped on the bench's states; its info becomes the row's solution and timings. ``own``: for a
+    method that solves a QP of its own (an RTI's, along its trajectory), a twin stepped in lockstep outside the
+    timed step whose kept QP is that QP: the method's moves are scored against its exact solution
+    (``extras["subopt_own_qp"]``)."""
 
-    def __init__(self, model: ELM, config: MPCConfig, make: Callable[[], Controller]) -> None:
+    def __init__(self, model: ELM, config: MPCConfig, make: Callable[[], Controller], own: Callable[[], Controller] | None = None) -> None:
         self.qp_at = LinearizedQP(model, config)
-        self.make = make
+        self.make, self.make_own = make, own
         self.reset()
 
     def reset(self) -> None:
         self.controller = self.make()
+        self.own = None if self.make_own is None else self.make_own()
 
     @property
     def ran_as(self) -> str:
@@ -187,6 +191,8 @@ class ControllerStateSolver:
             primal_tol=info["primal_tol"],
             extras={"t_prepare_us": info.get("t_prepare_us", 0.0), "verified": bool(info["verified"])},
         )
+        if self.own is not None:  # outside the timed step
+            sol.extras["subopt_own_qp"] = own_qp_subopt(self.own.step(z, u_prev, R)[1], info)
         return qp, sol, float(info.get("t_feedback_us", info["t_step_us"]))
 
     def time_at(self, z: np.ndarray, u_prev: np.ndarray, R: np.ndarray) -> float:
@@ -198,6 +204,26 @@ class ControllerStateSolver:
 ControllerMaker = Callable[[ELM, MPCConfig, dict[str, Any]], Controller]  # (model, config, settings) -> controller
 
 
+def own_qp_subopt(own_info: dict[str, Any], info: dict[str, Any]) -> float:
+    """(J(x) - J*)/max(|J*|, 1e-9) on the QP the twin kept (the method's own QP at this state; constant dropped), x
+    the method's moves with the smallest slacks they need (soft mode); NaN where the method applied no primary-QP
+    solution (a fallback) or the QP has no exact solution."""
+    qp, du = own_info.get("qp"), info.get("du_full")
+    if qp is None or du is None or info.get("fallback") or own_info.get("fallback"):
+        return float("nan")
+    x_star, status = solvers.exact_solve(qp)
+    if x_star is None:
+        return float("nan")
+    x = np.zeros(qp.n)
+    x[: qp.n_du] = du
+    if qp.n > qp.n_du:  # each slack at the largest residual of its rows (the cheapest feasible slack for these moves)
+        slack_cols = qp.G[:, qp.n_du :] < 0
+        resid = qp.G[:, : qp.n_du] @ du - qp.h
+        x[qp.n_du :] = [max(0.0, float(np.max(resid[col]))) if col.any() else 0.0 for col in slack_cols.T]
+    J_star = qp.objective(x_star) - qp.const
+    return (qp.objective(x) - qp.const - J_star) / max(abs(J_star), 1e-9)
+
+
 def controller_method(
     name: str,
     make: ControllerMaker,
@@ -206,13 +232,16 @@ def controller_method(
     description: str = "",
     libraries: Callable[[ELM, MPCConfig], list[Spec]] | None = None,
     distributions: tuple[str, ...] = (),
+    own_qp: ControllerMaker | None = None,
 ) -> Method:
     """The bench method of a controller: stepped on the bench's states by its own ``step`` (plan, warm starts and
     preparation carry over as in its loop), and in its own closed loop with its default settings."""
     return Method(
         name,
         ladder,
-        lambda model, cfg, settings: ControllerStateSolver(model, cfg, lambda: make(model, cfg, settings)),
+        lambda model, cfg, settings: ControllerStateSolver(
+            model, cfg, lambda: make(model, cfg, settings), None if own_qp is None else (lambda: own_qp(model, cfg, settings))
+        ),
         lambda model, cfg: make(model, cfg, {}),
         capabilities,
         distributions=distributions,
@@ -255,7 +284,7 @@ NMPC_METHOD = Method(
 
 
 #: Methods that are not QP solvers (every registered QP solver is a method by itself).
-OTHER_MODULES: tuple[str, ...] = ("hcci_mpc.bench.realtime_methods",)  # modules with register(registry)
+OTHER_MODULES: tuple[str, ...] = ("hcci_mpc.bench.realtime_methods", "hcci_mpc.bench.sparse_methods")  # modules with register(registry)
 OTHER_METHODS: Registry[Method] = Registry("method", modules=OTHER_MODULES)
 OTHER_METHODS.register(NMPC, NMPC_METHOD)
 

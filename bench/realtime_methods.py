@@ -96,6 +96,12 @@ class Entry:
     description: str
     capabilities: Capabilities
     libraries: Callable[[ELM, MPCConfig], list[Spec]] | None = None
+    own_qp: ControllerMaker | None = None  # a trajectory-QP method's numpy twin, whose kept QP is the one it solves
+
+
+def _own(twin: type, **fixed: Any) -> ControllerMaker:
+    """The numpy twin that keeps its QP (``info["qp"]``): the QP a trajectory-QP method solves at the bench's state."""
+    return lambda mo, c, s: twin(mo, c, _daqp_sessions(), keep_qp=True, **{**fixed, **s})
 
 
 def _kind(kind: str) -> Callable[[ELM, MPCConfig], list[Spec]]:
@@ -138,13 +144,18 @@ SPLIT = {"embedding": "prediction"}
 ON_BUFFERS = "DAQP on preallocated buffers"
 MAKERS: dict[str, Entry] = {
     "rti-daqp": Entry(
-        _numpy(RTIController), EXACT, "SQP-RTI along the shifted plan, one DAQP QP per cycle (numpy)", replace(RTI, quick=False)
+        _numpy(RTIController),
+        EXACT,
+        "SQP-RTI along the shifted plan, one DAQP QP per cycle (numpy)",
+        replace(RTI, quick=False),
+        own_qp=_own(RTIController),
     ),
     "rti-split-daqp": Entry(
         _numpy(RTIController, **SPLIT),
         EXACT,
         "SQP-RTI, classic split: prepared at the predicted state, z embedded linearly (numpy)",
         replace(RTI, quick=False),
+        own_qp=_own(RTIController, **SPLIT),
     ),
     "sqp-daqp": Entry(
         _numpy(SQPController), SQP_LADDER, "Gauss-Newton SQP to convergence, merit line search, DAQP (numpy)", replace(SQP, quick=False)
@@ -171,6 +182,7 @@ MAKERS: dict[str, Entry] = {
         "DAQP from its sources, verification, fallbacks), one call from Python",
         replace(RTI, needs_compiler=True, c_step="rti"),
         _step("rti"),
+        own_qp=_own(RTIController),
     ),
     "c-step-sqp-daqp": Entry(
         _compiled_or_twin(lambda mo, c, s: EmbeddedSQP(mo, c, **s), _numpy(SQPController)),
@@ -224,6 +236,7 @@ MAKERS: dict[str, Entry] = {
         f"SQP-RTI, preparation and feedback in generated C, {ON_BUFFERS}",
         replace(RTI, needs_compiler=True, quick=False),
         _kind("ltv"),
+        own_qp=_own(RTIController),
     ),
     "compiled-rti-split-daqp": Entry(
         _daqp(CompiledRTI, RTIController, **SPLIT),
@@ -231,6 +244,7 @@ MAKERS: dict[str, Entry] = {
         "SQP-RTI, classic split in generated C: preparation after the step, feedback = q, h and the solve",
         replace(RTI, needs_compiler=True, quick=False),
         _kind("ltv"),
+        own_qp=_own(RTIController, **SPLIT),
     ),
     "compiled-sqp-daqp": Entry(
         _daqp(CompiledSQP, SQPController),
@@ -243,7 +257,7 @@ MAKERS: dict[str, Entry] = {
 
 
 def _method(name: str, e: Entry) -> Method:
-    return controller_method(name, e.make, e.ladder, e.capabilities, e.description, e.libraries, ("casadi", "daqp"))
+    return controller_method(name, e.make, e.ladder, e.capabilities, e.description, e.libraries, ("casadi", "daqp"), e.own_qp)
 
 
 def built_libraries() -> list[dict[str, Any]]:

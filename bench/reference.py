@@ -14,20 +14,21 @@ from hcci_mpc.io import atomic_write_npz, write_json
 from hcci_mpc.model.elm import ELM
 from hcci_mpc.problem.cases import get_case
 from hcci_mpc.problem.condense import LinearizedQP
+from hcci_mpc.problem.config import MPCConfig
 from hcci_mpc.sim.closed_loop import ClosedLoopResult, horizon_windows, run_closed_loop
 from hcci_mpc.sim.metrics import closed_loop_cost
 from hcci_mpc.sim.plants import make_plant
 from hcci_mpc.solvers import exact_solve
 
-from .settings import BenchSettings, RunContext, bench_config
+from .settings import BenchSettings, RunContext
 from .store import array_digest, digest, load_json, load_npz, reuse
 
 MULTISTART_STARTS = 8  # random starts per sampled cycle of the NMPC local-minimum check
 
 
-def _exact_optima(model: ELM, case: int, prob: NMPCProblem, states: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+def _exact_optima(model: ELM, cfg: MPCConfig, prob: NMPCProblem, states: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
     """The linear MPC's QP at each state: its exact optimum, J_QP* and the J_NL of that optimum."""
-    qp_at = LinearizedQP(model, bench_config(case))
+    qp_at = LinearizedQP(model, cfg)
     du_qp, J_qp, J_nl_qp, status = [], [], [], []
     for z, u_prev, R in zip(states["z"], states["u_prev"], states["R"]):
         qp = qp_at.build(z, u_prev, R)
@@ -53,7 +54,7 @@ def reference_key(ctx: RunContext, case: int, plant: str, st: BenchSettings) -> 
         "cycles": st.cycles,
         "seed": st.seed,
         "reference_sha256": array_digest(c.reference(st.cycles, st.seed)),
-        "config": bench_config(case).to_dict(),
+        "config": st.config(case).to_dict(),
         "model_sha256": ctx.model_sha256,
         "versions": ctx.versions,
         "code": ctx.code,
@@ -78,7 +79,7 @@ def reference(model: ELM, case: int, plant: str, st: BenchSettings, path: Path) 
     done = reuse(path, load_npz, lambda d: all(k in d for k in REFERENCE_KEYS))
     if done is not None:
         return done
-    cfg = bench_config(case)
+    cfg = st.config(case)
     ref = get_case(case).reference(st.cycles, st.seed)
     ctrl = NonlinearMPC(model, cfg)
     res = run_closed_loop(make_plant(plant, model, cfg, st.seed), ctrl, ref)
@@ -92,7 +93,7 @@ def reference(model: ELM, case: int, plant: str, st: BenchSettings, path: Path) 
         **states,
         "du_nl": du_nl,
         "J_nl": J_nl,
-        **_exact_optima(model, case, prob, states),
+        **_exact_optima(model, cfg, prob, states),
         "z_cl": res.z,
         "u_cl": res.u,
         "ref": ref,
@@ -112,7 +113,7 @@ def multistart_sample(model: ELM, case: int, plant: str, ref: dict[str, np.ndarr
     done: dict[str, Any] | None = reuse(path, load_json, lambda d: isinstance(d, dict) and "cycles_with_a_better_start" in d)
     if done is not None:
         return done
-    prob = NMPCProblem(model, bench_config(case))
+    prob = NMPCProblem(model, st.config(case))
     K = ref["z"].shape[0]
     idx = np.unique(np.linspace(0, K - 1, 4 if st.quick else 12).astype(int))
     n_better, gains = 0, []

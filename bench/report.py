@@ -13,7 +13,6 @@ from typing import Any
 import matplotlib
 
 matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from hcci_mpc.constants import INPUT_NAMES, OUTPUT_NAMES, OUTPUT_UNITS, RMAX, RMAX_LIMIT  # noqa: E402
@@ -21,15 +20,24 @@ from hcci_mpc.exceptions import DataFileError  # noqa: E402
 from hcci_mpc.io import atomic_write_text  # noqa: E402
 from hcci_mpc.sim.metrics import bench_keys  # noqa: E402
 from hcci_mpc.sim.metrics import labels as metric_labels  # noqa: E402
-from hcci_mpc.sim.plots import Series, method_style, plot_closed_loop  # noqa: E402
+from hcci_mpc.sim.plots import Series, plot_closed_loop  # noqa: E402
 
 from . import frontier  # noqa: E402
 from .frontier import clean_p99  # noqa: E402
-from .methods import NMPC, all_methods, capabilities_of, get_method  # noqa: E402
+from .methods import NMPC, all_methods, capabilities_of  # noqa: E402
+from .report_plots import plot_accuracy_vs_speed, plot_frontier, plot_time_distributions  # noqa: E402
 from .results import CYCLE_BUDGET_MS, load_summary, shifted_geomean  # noqa: E402
 from .store import DAMAGE  # noqa: E402
 
 PAPER, FAST = "dual-gradient-paper", "dual-gradient-fast"
+#: What a method's step time covers (``Capabilities.timing``): a QP solver is timed on the numpy linearization and QP
+#: build plus its solve, IPOPT on its solve, a controller on its whole step (or its feedback phase).
+TIMED = {"solve": "numpy QP build + solve", "step": "controller step", "feedback": "controller feedback phase"}
+
+
+def _timed(rs: list[dict[str, Any]]) -> str:
+    caps = capabilities_of(rs[0])
+    return "NLP solve" if caps.family == "nmpc" else TIMED[caps.timing]
 
 
 def _g(d, k, default=None):
@@ -104,15 +112,21 @@ def _us(t: float) -> str:
 
 def _exact(method: str, rs: list[dict[str, Any]]) -> str:
     """Exact to 1e-4 on the problem the method declares it solves (``Capabilities.judged_on``): the paper's QP against
-    its exact solution, the NLP against IPOPT; a QP along a trajectory is not re-solved here (its J_NL is shown)."""
+    its exact solution, the NLP against IPOPT, a QP along a trajectory against the exact solution of that QP (kept by
+    the method's numpy twin in lockstep; where none was kept, its J_NL against IPOPT is shown)."""
     judged = capabilities_of(rs[0]).judged_on
     key, what = ("subopt_nl", "NLP, vs IPOPT") if judged == "nlp" else ("subopt_qp", "")
     worst = max((_g(r[key], "max", np.nan) for r in rs), default=np.nan)
     if method == NMPC:
         return "(the reference)"
     if judged == "trajectory-qp":
+        own = [v for r in rs if (v := _g(r.get("subopt_own_qp") or {}, "max")) is not None]
         med = float(np.median([_g(r["subopt_nl"], "median", np.nan) for r in rs]))
-        return f"own QP along the trajectory (J_NL vs IPOPT median {med:.1e})"
+        if not own:
+            return f"own QP along the trajectory, not re-solved (J_NL vs IPOPT median {med:.1e})"
+        return (
+            f"{'yes' if max(own) <= 1e-4 else 'no'} (its own QP along the trajectory, max {max(own):.1e}; J_NL vs IPOPT median {med:.1e})"
+        )
     if not np.isfinite(worst):
         return "no (no solution on any cycle)"
     label = f" ({what})" if what else ""
@@ -127,7 +141,8 @@ def _verdict_line(method: str, rs: list[dict[str, Any]], budget_ms: float, front
     failures = sum(n for r in rs for st, n in r["status_counts"].items() if st != "solved") - stops
     cycles = sum(r["n_cycles"] for r in rs)
     return (
-        f"| {'**' + method + '**' if front else method} | {capabilities_of(rs[0]).family} | {_exact(method, rs)} | "
+        f"| {'**' + method + '**' if front else method} | {capabilities_of(rs[0]).family} | {_timed(rs)} | "
+        f"{_exact(method, rs)} | "
         f"{100 * min(r['truthful_rate'] for r in rs):.1f} % | {_us(p99)} | "
         f"{'yes' if p99 <= CYCLE_BUDGET_MS * 1e3 else 'no'} | {'yes' if p99 <= budget_ms * 1e3 else 'no'} | "
         f"{'-' if not loss else f'{100 * float(np.mean(loss)):+.2f} %'} | {failures} of {cycles} | "
@@ -148,12 +163,14 @@ def _verdict(rows: list[dict[str, Any]], hdr: dict[str, Any]) -> list[str]:
         "",
         *frontier.budget_sentences(pts, hdr.get("c_step")),
         "",
+        "![the frontier](plots/frontier.png)",
+        "",
         "## Verdict (each method at its default settings, all cases and plants; by family, the frontier first, in bold)",
         "",
-        "| method | family | exact to 1e-4 (its problem) | truthful | p99 step (clean pass) | p99 within 48 ms | "
+        "| method | family | timed | exact to 1e-4 (its problem) | truthful | p99 step (clean pass) | p99 within 48 ms | "
         f"p99 within {budget:g} ms | "
         "closed-loop loss vs NMPC | cycles not `solved` (its own failures) | budget reached | fallbacks |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     by_method: dict[str, list[dict[str, Any]]] = {}
     for r in (r for r in rows if r["setting"] == "default"):
@@ -166,8 +183,11 @@ def _verdict(rows: list[dict[str, Any]], hdr: dict[str, Any]) -> list[str]:
         "least disturbed of 3 repeats; worst case and plant); the per-state times of the accuracy pass, with the "
         "metrics computed between steps, are the summary's 'per-state' column. "
         "Exact to 1e-4 on its problem: the paper's QP against its exact solution (DAQP), or for a method that solves "
-        "the NLP (SQP) its J_NL against IPOPT's; an RTI's QP along its trajectory is its own and is not re-solved here. "
+        "the NLP (SQP) its J_NL against IPOPT's, for an RTI its moves on the QP along its own trajectory (that QP kept by "
+        "its numpy twin stepped in lockstep, solved exactly by DAQP). "
         "Budget reached: cycles a budgeted method stopped at its declared budget (not counted as failures). "
+        "Timed: what the step time covers; a QP solver's ('numpy QP build + solve') is the paper's linear MPC step with "
+        "the linearization and condensing in numpy around that solver, a C controller's is its whole step. "
         "Truthful: the share of `solved` claims backed by the exact QP (violation <= 1e-5, "
         "suboptimality <= 1e-4). Loss vs NMPC: the method's own closed-loop cost against NMPC's on "
         "the same noise. Fallbacks: soft re-solves and held inputs of the method's own closed loop.",
@@ -412,6 +432,7 @@ def _plots_section(out: Path, rows: list[dict[str, Any]], hdr: dict[str, Any], b
     p1 = plot_accuracy_vs_speed(rows, plots / "accuracy_vs_speed.png", hdr["budget_ms"], hdr["shift_us"])
     p2 = plot_time_distributions(out, rows, plots / "time_distributions.png", hdr["budget_ms"])
     lines = ["", "## Plots", "", f"![accuracy vs speed]({p1.relative_to(out)})", "", f"![time distributions]({p2.relative_to(out)})", ""]
+    paper = PAPER if any(r["method"] == PAPER for r in rows) else FAST  # the quick bench runs the improved variant
     for case, plant in sorted({(r["case"], r["plant"]) for r in rows}):
         name = f"case{case}-{plant}"
         shown = [
@@ -419,7 +440,7 @@ def _plots_section(out: Path, rows: list[dict[str, Any]], hdr: dict[str, Any], b
             for r in rows
             if (r["case"], r["plant"]) == (case, plant)
             and r["setting"] == "default"
-            and r["method"] in ([PAPER, best] if best else [PAPER])
+            and r["method"] in ([paper, best] if best else [paper])
         ]
         fig_paths = plot_case(out, name, _first(rows, case, plant), shown, plots)
         lines += [f"### {name}: NMPC, the paper's method and the best QP method", ""]
@@ -455,90 +476,14 @@ def _write_report(out: Path) -> Path:
     s = load_summary(out)
     hdr, rows = s["header"], s["rows"]
     best = best_qp_method(rows)
-    lines = _intro(hdr) + _how_they_ran(rows, hdr) + _verdict(rows, hdr) + _summary_table(rows, hdr)
+    plot_frontier(rows, out / "plots" / "frontier.png")
+    lines = _intro(hdr) + _verdict(rows, hdr) + _how_they_ran(rows, hdr) + _summary_table(rows, hdr)
     lines += ["", f"Best QP method (lowest p99 step time among truthful, exact-to-1e-4 defaults): **{best}**.", ""]
     lines += _realtime_section(rows, hdr) + _c_step_section(hdr) + _sqp_cross_check(out, rows) + _multistart_text(hdr) + _plants_table(hdr)
     lines += _defaults_table(rows) + _extension_metrics_table(rows)
     lines += _plots_section(out, rows, hdr, best)
     path = out / "report.md"
     atomic_write_text(path, "\n".join(lines) + "\n")
-    return path
-
-
-def _ladder_points(method: str, settings: dict[str, list[dict[str, Any]]], key: str, shift_us: float) -> list[tuple[float, float, str]]:
-    """(p99 step [us], p95 suboptimality, setting) along the method's ladder, finite points only."""
-    pts = []
-    for setting, rs in settings.items():
-        t = shifted_geomean([clean_p99(r) for r in rs], shift_us)
-        e = max((_g(r[key], "p95", np.nan) for r in rs), default=np.nan)
-        pts.append((t, max(abs(e), 1e-16) if np.isfinite(e) else np.nan, setting))
-    order = get_method(method).ladder.order() if method in _known() else []
-    pts.sort(key=lambda p: order.index(p[2]) if p[2] in order else len(order))  # along the ladder, numerically
-    return [p for p in pts if np.isfinite(p[1])]  # a method that failed on every cycle has no point
-
-
-def plot_accuracy_vs_speed(rows, path: Path, budget_ms: float, shift_us: float) -> Path:
-    """Suboptimality (QP, and nonlinear) against p99 step time, one curve per method along its ladder."""
-    fig, axes = plt.subplots(1, 2, figsize=(13, 5.5), sharex=True)
-    by_method: dict[str, dict] = {}
-    for r in rows:
-        by_method.setdefault(r["method"], {}).setdefault(r["setting"], []).append(r)
-    style = method_style(list(by_method))
-    panels = (
-        ("subopt_qp", "QP suboptimality p95 (against the exact QP optimum), max over cases"),
-        ("subopt_nl", "nonlinear suboptimality p95 (against NMPC), max over cases"),
-    )
-    for ax, (key, ylabel) in zip(axes, panels):
-        for method, settings in by_method.items():
-            if key == "subopt_qp" and method == NMPC:
-                continue  # NMPC does not solve the QP
-            pts = _ladder_points(method, settings, key, shift_us)
-            lad = [p for p in pts if p[2] != "default"] or pts
-            if not lad:
-                continue
-            ax.plot([p[0] for p in lad], [p[1] for p in lad], ms=4, lw=1, label=method, **style[method])
-            for p in (p for p in pts if p[2] == "default"):  # the solver's own defaults: a large open marker
-                ax.plot(p[0], p[1], ms=11, ls="none", mfc="none", mec=style[method]["color"], marker=style[method]["marker"])
-        ax.axvline(CYCLE_BUDGET_MS * 1e3, color="red", ls="--", lw=1, label="48 ms (one cycle, 2500 rpm)")
-        ax.axvline(budget_ms * 1e3, color="orange", ls="--", lw=1, label=f"{budget_ms:g} ms embedded budget")
-        ax.set_xscale("log")
-        ax.set_yscale("log")
-        ax.set_xlabel("p99 whole-step time [us] (shifted geometric mean over cases)")
-        ax.set_ylabel(ylabel, fontsize=8)
-        ax.grid(True, which="both", alpha=0.3)
-    axes[0].set_title("QP accuracy against speed (large open marker: default settings)", fontsize=9)
-    axes[1].set_title("nonlinear accuracy against speed (NMPC included)", fontsize=9)
-    axes[1].legend(fontsize=6, ncol=2, loc="lower left")
-    fig.tight_layout()
-    fig.savefig(path, dpi=90, metadata={"Software": None})
-    plt.close(fig)
-    return path
-
-
-def plot_time_distributions(out: Path, rows, path: Path, budget_ms: float) -> Path:
-    """Whole-step time per method (default settings, all cases) against the budgets."""
-    data, labels = [], []
-    for method in sorted({r["method"] for r in rows}):
-        t = []
-        for row in (r for r in rows if r["method"] == method and r["setting"] == "default"):
-            with open(out / row["files"]["rows"]) as fh:
-                t += [float(r["step_us"]) for r in csv.DictReader(fh)]
-        if t:
-            data.append(t)
-            labels.append(method)
-    fig, ax = plt.subplots(figsize=(8, 0.35 * len(labels) + 2))
-    if data:
-        ax.boxplot(data, orientation="horizontal", whis=(1, 99), showfliers=True, flierprops={"markersize": 2})
-        ax.set_yticks(range(1, len(labels) + 1), labels, fontsize=7)
-    ax.axvline(CYCLE_BUDGET_MS * 1e3, color="red", ls="--", lw=1, label="48 ms")
-    ax.axvline(budget_ms * 1e3, color="orange", ls="--", lw=1, label=f"{budget_ms:g} ms")
-    ax.set_xscale("log")
-    ax.set_xlabel("whole controller step [us] (whiskers 1-99 %)")
-    ax.set_title("step time per method at its default settings, all cases and plants", fontsize=9)
-    ax.legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(path, dpi=90, metadata={"Software": None})
-    plt.close(fig)
     return path
 
 

@@ -64,6 +64,7 @@ ROW_FIELDS = [
     "J_QP_star",
     "subopt_qp",
     "subopt_nl",
+    "subopt_own_qp",  # a method that solves its own QP (an RTI's): against that QP's exact solution (bench.methods)
     "lin_loss",
     "solver_inexactness",
     "violation",
@@ -138,6 +139,7 @@ def summarize(rows: list[dict], budget_ms: float) -> dict:
         "n_cycles": len(rows),
         "subopt_qp": stats(col("subopt_qp")),
         "subopt_nl": stats(col("subopt_nl")),
+        "subopt_own_qp": stats([r.get("subopt_own_qp", np.nan) for r in rows]),
         "lin_loss": stats(col("lin_loss")),
         "solver_inexactness": stats(col("solver_inexactness")),
         "first_move_err": stats([max(r["first_move_err_FM"], r["first_move_err_EVC"], r["first_move_err_SOI"]) for r in rows]),

@@ -38,6 +38,7 @@ from hcci_mpc.control.nmpc import NMPCProblem
 from hcci_mpc.io import write_json
 from hcci_mpc.model.elm import ELM
 from hcci_mpc.problem.cases import get_case
+from hcci_mpc.problem.config import MPCConfig
 from hcci_mpc.sim.closed_loop import run_closed_loop
 from hcci_mpc.sim.metrics import bench_keys, closed_loop_metrics
 from hcci_mpc.sim.plants import make_plant
@@ -115,12 +116,17 @@ def interleaved_clean(pending: list[Pending], ref: dict[str, np.ndarray]) -> Non
 
 
 def accuracy_pass(
-    model: ELM, key: GroupKey, settings: dict[str, Any], ref: dict[str, np.ndarray], nl: NMPCProblem | None = None
+    model: ELM,
+    key: GroupKey,
+    settings: dict[str, Any],
+    ref: dict[str, np.ndarray],
+    nl: NMPCProblem | None = None,
+    cfg: MPCConfig | None = None,
 ) -> Pending:
     """Per-cycle rows of one method x setting on the reference states (a warm-up pass, then the accuracy pass with
     the metrics and the kernel between the steps: its step times are the per-state ones), and what executed it
     (``StateSolver.ran_as``: numpy, generated C, or a numpy twin and why); the clean timing follows apart."""
-    cfg = bench_config(key.case)
+    cfg = cfg or bench_config(key.case)
     method = M.get_method(key.method)
     nl = nl or NMPCProblem(model, cfg)  # J_NL of the moves (one per block: building IPOPT costs some 50 ms)
     solver = method.state_solver(model, cfg, settings)
@@ -144,7 +150,7 @@ def accuracy_pass(
 def own_closed_loop(model: ELM, key: GroupKey, ref: dict[str, np.ndarray], st: BenchSettings, out: Path, name: str) -> dict[str, Any]:
     """The method's own closed loop (default setting) on the same noise sequence, scored against NMPC's."""
     case = get_case(key.case)
-    cfg = bench_config(key.case)
+    cfg = st.config(key.case)
     if key.method == M.NMPC:  # NMPC's own loop is the reference loop
         z, u, r = ref["z_cl"], ref["u_cl"], ref["ref"]
         z_true = ref.get("z_true_cl")
@@ -236,7 +242,8 @@ def _run_block(
     done: dict[int, Path] = {}
     pending: list[Pending] = []
     refs: dict[Path, dict[str, np.ndarray]] = {}
-    nl = NMPCProblem(model, bench_config(block[0][0].case))
+    cfg = st.config(block[0][0].case)
+    nl = NMPCProblem(model, cfg)
     for i, (key, settings) in enumerate(block):
         gpath = _finished(ctx, key, settings, st, out)
         if gpath is not None:
@@ -245,7 +252,7 @@ def _run_block(
             continue
         rpath = _reference_of(model, ctx, key, st, out, refs, bar)
         bar.show(f"case{key.case}-{key.plant} {key.method} {key.setting}: accuracy")
-        pending.append(accuracy_pass(model, key, settings, refs[rpath], nl))
+        pending.append(accuracy_pass(model, key, settings, refs[rpath], nl, cfg))
     if pending:
         ref = next(iter(refs.values()))
         bar.show(f"case{block[0][0].case}-{block[0][0].plant}: clean timing of {len(pending)} groups, interleaved")
@@ -273,7 +280,7 @@ def run_bench(model: ELM, out: Path, st: BenchSettings, quiet: bool = False) -> 
         todo = plan(st)
         bar = Progress(len(todo), quiet)
         bar.show("generating and compiling C (in parallel, before any timing)")
-        ahead = compile_ahead(model, sorted({(k.method, k.case) for k, _ in todo}))
+        ahead = compile_ahead(model, sorted({(k.method, k.case) for k, _ in todo}), st)
         todo, hdr["not_run"] = without_c_only(todo, c_unavailable(ahead))
         for method, why in hdr["not_run"].items():
             print(f"hcci-mpc bench: {method} not run: {why} (it has no numpy twin)", file=sys.stderr)
@@ -286,7 +293,7 @@ def run_bench(model: ELM, out: Path, st: BenchSettings, quiet: bool = False) -> 
         hdr["multistart"] = [doc for p in multistarts if (doc := reuse(p, load_json, lambda d: isinstance(d, dict))) is not None]
         hdr["plant_info"] = plant_info(model, sorted({k.plant for k, _ in todo}))
         hdr["compiled"] = compiled_info(ahead)
-        hdr["c_step"] = c_step_figures(model, sorted({k.method for k, _ in todo}), st.cycles, st.seed)
+        hdr["c_step"] = c_step_figures(model, sorted({k.method for k, _ in todo}), st.cycles, st.seed, st.config(2), st.emulate)
         return assemble(out, hdr, groups)
 
 

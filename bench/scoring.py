@@ -67,6 +67,7 @@ def cycle_row(
         "J_QP_star": J_qp_star,
         "subopt_qp": sub_qp,
         "subopt_nl": sub_nl,
+        "subopt_own_qp": float(sol.extras.get("subopt_own_qp", float("nan"))),  # a trajectory-QP method's, on its own QP
         "lin_loss": (J_nl_qp - J_nl_star) / den_nl,
         "solver_inexactness": (J_nl - J_nl_qp) / den_nl,
         "violation": viol,

@@ -14,10 +14,14 @@ TRUTH_SUBOPT = 1e-4
 SHIFT_US = 0.01 * CYCLE_BUDGET_MS * 1e3  # shifted geometric mean: s = 1 % of the 48 ms budget
 
 
-def bench_config(case: int) -> MPCConfig:
+def bench_config(case: int, n_y: int | None = None, n_u: int | None = None) -> MPCConfig:
     """The MPC problem the bench compares methods on: the paper's (linearized at the measurement, no
-    disturbance estimate), so that every method and NMPC solve the same problem at the same states."""
-    return get_case(case).config(disturbance="none", backoff_kappa=0.0)
+    disturbance estimate), so that every method and NMPC solve the same problem at the same states; ``n_y``,
+    ``n_u``: another prediction and control horizon [cycles] (default: the case's, the paper's 3 and 3)."""
+    cfg = get_case(case).config(disturbance="none", backoff_kappa=0.0)
+    if n_y is None:
+        return cfg
+    return cfg.replace(n_y=n_y, n_u=min(n_u or n_y, n_y))
 
 
 @dataclass
@@ -31,6 +35,13 @@ class BenchSettings:
     n_cycles: int | None = None  # default: 180 quick (3 reference steps), 600 full (10 steps)
     closed_loop: bool = True
     ladder: bool = True
+    n_y: int | None = None  # prediction horizon [cycles] (None: the case's, the paper's 3)
+    n_u: int | None = None  # control horizon [cycles] (None: = n_y)
+    emulate: bool = True  # the C steps' emulated Cortex-M7 figures (where the ECU toolchain is installed)
+
+    def config(self, case: int) -> MPCConfig:
+        """The bench's problem of ``case`` at these settings' horizons."""
+        return bench_config(case, self.n_y, self.n_u)
 
     @property
     def cycles(self) -> int:

@@ -161,6 +161,36 @@ class WarmStart:
     y: np.ndarray | None = None
 
 
+@dataclass(frozen=True, eq=False)
+class SparseQP:
+    """A QP kept sparse: min 1/2 x'Px + q'x + const s.t. A x = b, G x <= h, lb <= x <= ub (P, A, G scipy.sparse
+    CSC). ``n_cond``: the first variables are the condensed QP's (its moves, then its slacks), so that a solution
+    maps to the condensed QP's variables by a slice."""
+
+    P: Any
+    q: np.ndarray
+    A: Any
+    b: np.ndarray
+    G: Any
+    h: np.ndarray
+    lb: np.ndarray
+    ub: np.ndarray
+    n_cond: int
+    const: float = 0.0
+
+    @property
+    def n(self) -> int:
+        return self.q.shape[0]
+
+    def objective(self, x: np.ndarray) -> float:
+        return float(0.5 * x @ (self.P @ x) + self.q @ x + self.const)
+
+    def primal_residual(self, x: np.ndarray) -> float:
+        """The largest violation of its equality rows, inequality rows and bounds at x (constraint units)."""
+        parts = [np.abs(self.A @ x - self.b), self.G @ x - self.h, self.lb - x, x - self.ub]
+        return float(max(0.0, *(float(np.max(v)) for v in parts if v.size)))
+
+
 @dataclass
 class Solution:
     """Result of one QP (or NLP) solve, qpsolvers-like."""

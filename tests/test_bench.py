@@ -279,3 +279,22 @@ def test_the_frontier_and_the_best_method_within_each_budget():
     text = "\n".join(budget_sentences(pts))
     assert "Within 48 ms (one cycle at 2500 rpm): **slow-exact**" in text  # the lowest loss that fits, NMPC aside
     assert "Within 1 ms: **rti**" in text and "Within 100 us: **fast-good**" in text
+
+
+def test_an_rti_is_judged_on_its_own_qp_kept_by_its_twin(model):
+    """The RTI's moves scored on the QP along its own trajectory: its own solution is exact there (to round-off), a
+    perturbed move is not; a cycle it fell back on is not scored."""
+    from hcci_mpc.bench.methods import own_qp_subopt
+    from hcci_mpc.bench.realtime_methods import MAKERS
+    from hcci_mpc.constants import U_NOMINAL
+    from hcci_mpc.sim.closed_loop import horizon_windows
+
+    cfg = settings_mod.bench_config(2)
+    twin = MAKERS["c-step-rti-daqp"].own_qp(model, cfg, {})
+    R = horizon_windows(get_case(2).reference(10, 0), cfg.n_y)
+    z = np.array([2.9, -7.0, 35.0, 2.8, 31.0, 1.2])
+    info = twin.step(z, U_NOMINAL, R[0])[1]
+    assert info["qp"] is not None and abs(own_qp_subopt(info, info)) <= 1e-12
+    worse = {**info, "du_full": info["du_full"] + 0.05}
+    assert own_qp_subopt(info, worse) > 1e-4
+    assert np.isnan(own_qp_subopt(info, {**info, "fallback": "soft"}))

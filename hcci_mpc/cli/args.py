@@ -110,6 +110,21 @@ def on_off(value: str) -> bool:
     raise argparse.ArgumentTypeError(f"expected on or off, got {value!r}")
 
 
+#: The longest horizon the bench accepts [cycles] (the dense condensed QP has Nu m variables and 2 Ny ns rows per bound).
+MAX_HORIZON = 200
+
+
+def horizons(value: str) -> tuple[int, ...]:
+    """``3,6,12``: increasing prediction horizons, each in [1, MAX_HORIZON]."""
+    try:
+        n = tuple(int(p) for p in value.split(","))
+    except ValueError:
+        n = ()
+    if not n or any(not 1 <= k <= MAX_HORIZON for k in n) or list(n) != sorted(set(n)):
+        raise argparse.ArgumentTypeError(f"expected increasing distinct integers in [1, {MAX_HORIZON}] such as 3,6,12,24,48, got {value!r}")
+    return n
+
+
 def sizes(value: str) -> dict[str, int]:
     parts = value.split(",")
     try:

@@ -146,6 +146,10 @@ def _add_bench(sub: Any) -> None:
     b.add_argument("--budget-ms", type=A.budget_ms, default=1.0, help="embedded deadline [ms], besides the 48 ms cycle (default 1)")
     b.add_argument("--cycles", type=A.cycles(10), default=None, help="cycles per case (default 180 quick, 600 full)")
     b.add_argument("--no-ladder", action="store_true", help="default settings only")
+    b.add_argument("--horizon", type=A.horizons, default=None, metavar="N,N,...", help="the bench at each horizon Ny = Nu = N")
+    b.add_argument(
+        "--control-horizon", type=A.int_at_least(1, A.MAX_HORIZON), default=None, metavar="NU", help="with --horizon: Nu = min(NU, N)"
+    )
     b.add_argument("--check", type=A.in_file, default=None, metavar="BASELINE", help="rerun the quick bench and compare")
     b.add_argument("--update-baseline", type=A.out_file, default=None, metavar="BASELINE", help="write a new baseline")
     b.add_argument("--quiet", action="store_true")
@@ -432,6 +436,10 @@ def _bench_settings(args: argparse.Namespace) -> Any:
 
     if args.check is not None and args.update_baseline is not None:
         raise A.UsageError("--check and --update-baseline exclude each other: check against a baseline, or write one")
+    if args.control_horizon is not None and args.horizon is None:
+        raise A.UsageError("--control-horizon needs --horizon (the paper's problem has Ny = Nu = 3)")
+    if args.horizon is not None and (args.check is not None or args.update_baseline is not None):
+        raise A.UsageError("--horizon runs the bench at other horizons; the timing check runs at the paper's (omit one)")
     if args.solvers is not None and not [t for t in args.solvers.split(",") if t.strip()]:
         raise A.UsageError("--solvers must name at least one method (omit it for all)")
     known = case_numbers()
@@ -471,11 +479,25 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
         with from_environment():  # the CI's injected slowdown, if it asks for one
             return run_check(st, baseline=args.check, update=args.update_baseline, out=args.out, quiet=args.quiet)
+    if args.horizon is not None:
+        return _bench_horizons(args, st)
     out = args.out or Path("bench_quick" if st.quick else "bench_results")
     t0 = time.perf_counter()
     summary = run_bench(load_default_model(), out, st, quiet=args.quiet)
     report = write_report(out)
     print(f"{len(summary['rows'])} summary rows in {out / 'summary.json'}; report {report}; wall time {time.perf_counter() - t0:.1f} s")
+    return 0
+
+
+def _bench_horizons(args: argparse.Namespace, st: Any) -> int:
+    from hcci_mpc.bench.horizons import run_horizons
+    from hcci_mpc.model.identify import load_default_model
+
+    out = args.out or Path("bench_horizons")
+    t0 = time.perf_counter()
+    doc = run_horizons(load_default_model(), out, st, args.horizon, args.control_horizon, quiet=args.quiet)
+    where = f"{out / 'horizons.json'}; report {out / 'horizons.md'}"
+    print(f"{len(doc['rows'])} rows at N = {args.horizon} in {where}; wall time {time.perf_counter() - t0:.1f} s")
     return 0
 
 
