@@ -195,6 +195,33 @@ def _verdict(rows: list[dict[str, Any]], hdr: dict[str, Any]) -> list[str]:
     ]
 
 
+def _clean_vs_own(rows: list[dict[str, Any]]) -> list[str]:
+    """The clean pass's median step beside the same method's own closed loop (the plant between its steps, the
+    same part of the step timed): how far the bench's headline is from the method's loop."""
+    by: dict[str, list[tuple[float, float]]] = {}
+    for r in rows:
+        own, clean = (r.get("own_loop_us") or {}).get("median"), (r.get("clean_us") or {}).get("median")
+        if r["setting"] == "default" and own and clean:
+            by.setdefault(r["method"], []).append((float(clean), float(own)))
+    if not by:
+        return []
+    lines = [
+        "## Clean timing against each method's own closed loop",
+        "",
+        "| method | clean median [us] | own loop median [us] | ratio (median over cases) |",
+        "|---|---|---|---|",
+    ]
+    for m, v in sorted(by.items(), key=lambda kv: float(np.median([c for c, _ in kv[1]]))):
+        c, o = np.median([c for c, _ in v]), np.median([o for _, o in v])
+        lines.append(f"| {m} | {c:,.1f} | {o:,.1f} | {float(np.median([c / o for c, o in v])):.2f} |")
+    return lines + [
+        "",
+        "Own loop: the method's step in its closed loop on the plant (the same part timed: a QP solver's "
+        "linearization, build and solve; a controller's step or feedback phase), gc on, nothing repeated.",
+        "",
+    ]
+
+
 def _misses(r: dict[str, Any], budget_ms: float) -> int:
     return int(r["deadline_misses"].get(f"{budget_ms:g}ms", r["deadline_misses"]["48ms"]))
 
@@ -477,7 +504,7 @@ def _write_report(out: Path) -> Path:
     hdr, rows = s["header"], s["rows"]
     best = best_qp_method(rows)
     plot_frontier(rows, out / "plots" / "frontier.png")
-    lines = _intro(hdr) + _verdict(rows, hdr) + _how_they_ran(rows, hdr) + _summary_table(rows, hdr)
+    lines = _intro(hdr) + _verdict(rows, hdr) + _how_they_ran(rows, hdr) + _summary_table(rows, hdr) + ["", *_clean_vs_own(rows)]
     lines += ["", f"Best QP method (lowest p99 step time among truthful, exact-to-1e-4 defaults): **{best}**.", ""]
     lines += _realtime_section(rows, hdr) + _c_step_section(hdr) + _sqp_cross_check(out, rows) + _multistart_text(hdr) + _plants_table(hdr)
     lines += _defaults_table(rows) + _extension_metrics_table(rows)

@@ -49,7 +49,7 @@ from .closed_loop_run import write_run
 from .environment import c_unavailable, compile_ahead, compiled_info, header, kernel, kernel_setup, plant_info, without_c_only
 from .progress import Progress
 from .reference import REFERENCE_KEYS, multistart_sample, reference, reference_key, reference_path
-from .results import SUMMARY_ROW_KEYS, assemble, group_name, summarize, write_rows
+from .results import SUMMARY_ROW_KEYS, assemble, group_name, summarize, time_stats, write_rows
 from .scoring import cycle_row
 from .settings import BenchSettings, GroupKey, RunContext, bench_config
 from .store import claim, digest, load_csv, load_json, load_npz, locked, reuse
@@ -155,17 +155,26 @@ def own_closed_loop(model: ELM, key: GroupKey, ref: dict[str, np.ndarray], st: B
         z, u, r = ref["z_cl"], ref["u_cl"], ref["ref"]
         z_true = ref.get("z_true_cl")
         fallbacks = int(ref["cl_fallbacks"]) if "cl_fallbacks" in ref else 0
-        counters = {k: int(ref[f"cl_{k}"]) for k in ("rejected", "overruns") if f"cl_{k}" in ref}
+        counters: dict[str, Any] = {k: int(ref[f"cl_{k}"]) for k in ("rejected", "overruns") if f"cl_{k}" in ref}
     else:
         ctrl = M.get_method(key.method).controller(model, cfg)
         res = run_closed_loop(make_plant(key.plant, model, cfg, st.seed), ctrl, ref["ref"])
         z, u, r, z_true = res.z, res.u, res.reference, res.z_true
         fallbacks = res.counters["fallback_soft"] + res.counters["fallback_hold"]
         counters = {k: res.counters[k] for k in ("rejected", "overruns")}
+        counters["own_loop_us"] = time_stats(own_loop_times(res.infos, M.get_method(key.method).capabilities.timing))
         write_run(out / "closed_loop", name, res, {"case": key.case, "plant": key.plant, "method": key.method})
     m = closed_loop_metrics(z, u, r, cfg, stepwise=case.stepwise, z_true=z_true)
     J, J_ref = m["closed_loop_cost"], float(ref["cl_cost"])
     return {**{k: m.get(k) for k in bench_keys()}, "closed_loop_loss_vs_nmpc": (J - J_ref) / J_ref, "fallbacks": int(fallbacks), **counters}
+
+
+def own_loop_times(infos: list[dict[str, Any]], timing: str) -> np.ndarray:
+    """The method's step [us] in its own closed loop (the plant between steps), over what the clean pass times: a QP
+    solver's linearization, build and solve; a controller's whole step (or its feedback phase)."""
+    if timing == "solve":
+        return np.array([i["t_linearize_us"] + i["t_build_us"] + i["t_solve_us"] for i in infos])
+    return np.array([i.get("t_feedback_us", i["t_step_us"]) if timing == "feedback" else i["t_step_us"] for i in infos])
 
 
 def plan(st: BenchSettings) -> list[tuple[GroupKey, dict[str, Any]]]:

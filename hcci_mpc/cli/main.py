@@ -116,11 +116,16 @@ def cmd_export_c(args: argparse.Namespace) -> int:
 
 
 def _add_qp_export(sub: Any) -> None:
-    x = sub.add_parser("qp-export", help="write the QPs met along a closed-loop run (NPZ test set)")
-    x.add_argument("--case", choices=[str(c) for c in case_numbers()], required=True)
+    x = sub.add_parser("qp-export", help="write the QPs met along a closed-loop run (NPZ test set, or a qpbenchmark test set)")
+    x.add_argument(
+        "--format", choices=("npz", "qpbenchmark"), default="npz", help="npz (default): one file; qpbenchmark: a test-set folder"
+    )
+    x.add_argument("--case", choices=[str(c) for c in case_numbers()], default=None, help="the case (npz)")
+    x.add_argument("--cases", default=None, help="qpbenchmark: comma-separated cases (default all)")
+    x.add_argument("--modes", default="hard,soft", help="qpbenchmark: comma-separated constraint modes (default hard,soft)")
     x.add_argument("--cycles", type=A.cycles(2), required=True)
-    x.add_argument("--out", type=A.out_file, required=True, help="the NPZ file to write")
-    x.add_argument("--mode", choices=CONSTRAINT_MODES, default="hard", help="default hard")
+    x.add_argument("--out", type=Path, required=True, help="npz: the file to write; qpbenchmark: the folder")
+    x.add_argument("--mode", choices=CONSTRAINT_MODES, default="hard", help="npz: the constraint mode (default hard)")
     x.add_argument(
         "--disturbance",
         choices=DISTURBANCE_MODELS,
@@ -377,15 +382,50 @@ def cmd_closed_loop(args: argparse.Namespace) -> int:
     return 0
 
 
+def _export_config(case: int, mode: str, disturbance: str) -> Any:
+    """The exported problem: ``none`` is what bench.settings.bench_config compares on; ``output`` the offset-free one."""
+    problem = {"disturbance": "none", "backoff_kappa": 0.0} if disturbance == "none" else {"disturbance": "output"}
+    return get_case(case).config(mode=mode, **problem)
+
+
+def _qpbenchmark_export(args: argparse.Namespace) -> int:
+    from hcci_mpc import solvers
+    from hcci_mpc.model.identify import load_default_model
+    from hcci_mpc.sim.qp_set import closed_loop_qps
+    from hcci_mpc.sim.qpbenchmark_set import write_test_set
+
+    cases = _names(args.cases or ",".join(map(str, case_numbers())), [str(c) for c in case_numbers()], "--cases")
+    modes = _names(args.modes, list(CONSTRAINT_MODES), "--modes")
+    A.out_dir(str(args.out))
+    model = load_default_model(args.model)
+    sets, configs = {}, {}
+    for c in map(int, cases):
+        for mode in modes:
+            cfg = _export_config(c, mode, args.disturbance)
+            configs[f"{c}-{mode}"] = cfg.to_dict()
+            session = solvers.get("daqp-direct").session_factory()
+            sets[(c, mode)] = closed_loop_qps(
+                model, c, args.cycles, session=session, exact=solvers.exact_solve, plant=args.plant, seed=args.seed, config=cfg
+            )
+    meta = {"cases": list(map(int, cases)), "modes": list(modes), "plant": args.plant, "seed": args.seed, "cycles": args.cycles}
+    n = write_test_set(sets, args.out, args.plant, {**meta, "disturbance": args.disturbance, "configs": configs})
+    print(f"wrote {n} QPs as a qpbenchmark test set to {args.out} (python {args.out / 'hcci_mpc_qps.py'} run)")
+    return 0
+
+
 def cmd_qp_export(args: argparse.Namespace) -> int:
     from hcci_mpc import solvers
     from hcci_mpc.model.identify import load_default_model
     from hcci_mpc.sim.qp_set import closed_loop_qps, export_qps
 
+    if args.format == "qpbenchmark":
+        return _qpbenchmark_export(args)
+    if args.case is None:
+        raise A.UsageError("qp-export --format npz needs --case")
+    A.out_file(str(args.out))
     model = load_default_model(args.model)
     case = int(args.case)
-    problem = {"disturbance": "none", "backoff_kappa": 0.0} if args.disturbance == "none" else {"disturbance": "output"}
-    cfg = get_case(case).config(mode=args.mode, **problem)  # "none": what bench.settings.bench_config compares on
+    cfg = _export_config(case, args.mode, args.disturbance)
     cases = closed_loop_qps(
         model,
         case,
