@@ -139,6 +139,7 @@ def write_horizon_report(out: Path, doc: dict[str, Any]) -> Path:
 
 def _plot_growth(path: Path, rows: list[dict[str, Any]], fam: dict[str, str]) -> Path:
     import matplotlib
+    import matplotlib.ticker
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -153,6 +154,10 @@ def _plot_growth(path: Path, rows: list[dict[str, Any]], fam: dict[str, str]) ->
         ax.plot(ns, t, marker=MARKERS[i % len(MARKERS)], color=colors.get(fam[m], "k"), lw=1, label=f"{m} ({fam[m]})")
     ax.axhline(CYCLE_BUDGET_MS * 1e3, color="red", ls=":", lw=1, label=f"{CYCLE_BUDGET_MS:g} ms cycle")
     ax.set(xscale="log", yscale="log", xlabel="horizon N = Ny [cycles]", ylabel="clean median step [us]")
+    ns_all = sorted({r["n_y"] for r in rows})
+    ax.set_xticks(ns_all, [str(n) for n in ns_all])
+    ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
+    ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
     fig.subplots_adjust(left=0.1, right=0.62, bottom=0.12, top=0.95)
     path.parent.mkdir(parents=True, exist_ok=True)
