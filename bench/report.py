@@ -180,7 +180,8 @@ def _verdict(rows: list[dict[str, Any]], hdr: dict[str, Any]) -> list[str]:
     return lines + [
         "",
         "p99 step (clean pass): each method's own loop over the states with nothing between the steps (gc off, the "
-        "least disturbed of 3 repeats; worst case and plant); the per-state times of the accuracy pass, with the "
+        "least disturbed of 3 repeats interleaved across the methods, one pass above 0.5 ms a state; worst case and "
+        "plant); the per-state times of the accuracy pass, with the "
         "metrics computed between steps, are the summary's 'per-state' column. "
         "Exact to 1e-4 on its problem: the paper's QP against its exact solution (DAQP), or for a method that solves "
         "the NLP (SQP) its J_NL against IPOPT's, for an RTI its moves on the QP along its own trajectory (that QP kept by "

@@ -13,7 +13,7 @@ For each (case, plant):
    metrics and a calibration kernel between the steps) and the kernel's time.
 4. The clean timing pass: every method's own loop over the same states with nothing between the steps,
    three repeats interleaved across the (case, plant)'s methods, the least disturbed repeat kept
-   (``clean_us``, the report's headline timing; a method above 1 ms per state is timed once).
+   (``clean_us``, the report's headline timing; a method above 0.5 ms per state is timed once).
 5. Every method at its default setting runs its own closed loop on the same noise sequence.
 
 Timing: perf_counter_ns, a warm-up pass, garbage collector off in the timed loops, BLAS threads
@@ -68,7 +68,7 @@ def group_key(ctx: RunContext, key: GroupKey, settings: dict[str, Any], st: Benc
 
 
 CLEAN_REPEATS = 3  # repeats of the clean timing pass, interleaved across the methods of a (case, plant)
-CLEAN_SLOW_US = 1_000.0  # a method slower than this per state [us] is timed clean once (NMPC: a cache refill is small beside it)
+CLEAN_SLOW_US = 500.0  # a method slower than this per state [us] is timed clean once (a cache refill is small beside it)
 
 
 def clean_once(solver: Any, ref: dict[str, np.ndarray]) -> np.ndarray:

@@ -176,6 +176,7 @@ def test_the_clean_timing_pass_is_apart_from_the_per_state_pass_and_interleaved(
         return t
 
     monkeypatch.setattr(run_mod, "clean_once", clean)
+    monkeypatch.setattr(run_mod, "CLEAN_SLOW_US", float("inf"))  # every method repeated, however slow the machine
     monkeypatch.setattr(run_mod, "kernel", lambda *a: events.append(("kernel",)) or 1.0)
     settings = BenchSettings(**{**SMALL, "n_cycles": 20})
     with tempfile.TemporaryDirectory() as tmp:

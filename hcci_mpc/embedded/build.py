@@ -15,12 +15,14 @@ from __future__ import annotations
 
 import contextlib
 import hashlib
-import json
+import html
 import os
+import re
 import subprocess
 import sys
 import tarfile
 import tempfile
+import urllib.parse
 import urllib.request
 import zlib
 from concurrent.futures import ThreadPoolExecutor
@@ -62,17 +64,21 @@ HERE = Path(__file__).parent
 
 
 def _download_sdist(dest: Path) -> None:
-    """DAQP's source distribution into ``dest``: from PyPI's JSON API directly (well under a second), else by ``pip
-    download`` (slower, but it honours pip's configuration: a mirror, a proxy); the caller checks its SHA-256."""
+    """DAQP's source distribution into ``dest``: from the package index's simple API (PEP 503; ``PIP_INDEX_URL`` or
+    PyPI) directly, well under a second, else by ``pip download`` (some 8 s: pip prepares the sdist's metadata in a
+    build environment first; it honours all of pip's configuration). The caller checks the file's SHA-256."""
+    index = os.environ.get("PIP_INDEX_URL", "https://pypi.org/simple").rstrip("/")
     try:
-        with urllib.request.urlopen(f"https://pypi.org/pypi/daqp/{DAQP_VERSION}/json", timeout=20) as resp:
-            files = json.load(resp)["urls"]
-        url = next(f["url"] for f in files if f.get("packagetype") == "sdist")
-        with urllib.request.urlopen(url, timeout=60) as resp:
-            dest.write_bytes(resp.read())
-        return
-    except (OSError, ValueError, KeyError, StopIteration):
-        pass  # no direct route to PyPI here: ask pip
+        with urllib.request.urlopen(f"{index}/daqp/", timeout=20) as resp:
+            page = resp.read().decode("utf-8", "replace")
+        href = re.search(rf'href="([^"]*/{re.escape(dest.name)}[^"]*)"', page)
+        if href is not None:
+            url = urllib.parse.urljoin(f"{index}/daqp/", html.unescape(href.group(1)).split("#", 1)[0])
+            with urllib.request.urlopen(url, timeout=60) as resp:
+                dest.write_bytes(resp.read())
+            return
+    except (OSError, ValueError):
+        pass  # no direct route to the index here: ask pip
     cmd = [
         sys.executable,
         "-m",
