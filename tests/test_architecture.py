@@ -103,7 +103,10 @@ def test_the_report_renders_when_a_method_fails_on_every_cycle(model, tmp_path):
             quiet=True,
         )
         text = write_report(tmp_path).read_text()
-    assert "| always-error | linear-mpc | no (no solution on any cycle) | 100.0 % |" in text and "| 20 of 20 | - | 20 |" in text
+    assert (
+        "| always-error | linear-mpc | numpy QP build + solve | no (no solution on any cycle) | 100.0 % |" in text
+        and "| 20 of 20 | - | 20 |" in text
+    )
 
 
 def _module_graph() -> dict[str, set[str]]:

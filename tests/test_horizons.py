@@ -47,9 +47,7 @@ def test_panels_hold_at_most_ten_methods_family_by_family_and_colours_are_the_fa
 
 @pytest.mark.parametrize("argv", [["--horizon", "6,3"], ["--horizon", "0,3"], ["--horizon", "3,x"], ["--control-horizon", "2"]])
 def test_bad_horizons_are_clear_errors(argv, capsys):
-    with pytest.raises(SystemExit) as exc:
-        main(["bench", "--quick", *argv])
-    assert exc.value.code == 2
+    assert main(["bench", "--quick", *argv]) == 2
     err = capsys.readouterr().err
     assert "horizon" in err and "Traceback" not in err
 

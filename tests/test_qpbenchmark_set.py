@@ -47,9 +47,13 @@ def test_the_box_form_has_the_exact_solution_and_the_conventions_names(exported)
 def test_qpbenchmark_runs_the_exported_folder_alone(exported):
     pytest.importorskip("qpbenchmark", reason="qpbenchmark is not installed (pip install -e '.[qpbenchmark]')")
     env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
-    cmd = [sys.executable, "-I", str(exported / f"{MODULE}.py"), "run", "--solver", "daqp", "--settings", "default"]
+    cmd = [sys.executable, "-I", str(exported / f"{MODULE}.py"), "run", "--solver", "daqp", "--author", "hcci-mpc-tests"]
     done = subprocess.run(cmd, capture_output=True, text=True, cwd=exported, env=env, timeout=300)
     assert done.returncode == 0, done.stderr[-2000:]
     csv = (exported / "results" / f"{MODULE}.csv").read_text().splitlines()
-    assert len(csv) == 1 + 2 * 2 * 12 and all(",daqp,default," in line for line in csv[1:])
-    assert sum(",True," in line for line in csv[1:]) >= 40  # found: a solution on (nearly) every problem
+    header = csv[0].split(",")
+    rows = [dict(zip(header, line.split(","))) for line in csv[1:]]
+    assert len(rows) == 4 * 2 * 2 * 12 and {r["solver"] for r in rows} == {"daqp"}  # its four settings, every problem
+    default = [r for r in rows if r["settings"] == "default"]
+    assert sum(r["found"] == "True" for r in default) >= 44  # found a solution on (nearly) every problem
+    assert (exported / "results" / f"{MODULE}.md").exists()  # qpbenchmark's own report

@@ -13,7 +13,18 @@ import pytest
 from hcci_mpc.bench.run import BenchSettings, run_bench
 from hcci_mpc.bench.store import LOCK_NAME, OutputBusyError, locked
 
-TIMING = {"solve_us", "step_us", "clean_us", "kernel_us", "solve_ratio", "step_ratio", "prepare_us", "budget_share", "deadline_misses"}
+TIMING = {
+    "solve_us",
+    "step_us",
+    "clean_us",
+    "own_loop_us",
+    "kernel_us",
+    "solve_ratio",
+    "step_ratio",
+    "prepare_us",
+    "budget_share",
+    "deadline_misses",
+}
 SMALL = dict(cases=(1,), plants=("elm",), methods=("daqp-direct", "dual-gradient-fast"), quick=True, ladder=False)
 
 

@@ -382,6 +382,14 @@ def cmd_closed_loop(args: argparse.Namespace) -> int:
     return 0
 
 
+def _checked(check: Any, value: Path, flag: str) -> None:
+    """An argument whose check depends on another (``--format``): its error as the parser's would be."""
+    try:
+        check(str(value))
+    except argparse.ArgumentTypeError as exc:
+        raise A.UsageError(f"argument {flag}: {exc}") from None
+
+
 def _export_config(case: int, mode: str, disturbance: str) -> Any:
     """The exported problem: ``none`` is what bench.settings.bench_config compares on; ``output`` the offset-free one."""
     problem = {"disturbance": "none", "backoff_kappa": 0.0} if disturbance == "none" else {"disturbance": "output"}
@@ -396,7 +404,7 @@ def _qpbenchmark_export(args: argparse.Namespace) -> int:
 
     cases = _names(args.cases or ",".join(map(str, case_numbers())), [str(c) for c in case_numbers()], "--cases")
     modes = _names(args.modes, list(CONSTRAINT_MODES), "--modes")
-    A.out_dir(str(args.out))
+    _checked(A.out_dir, args.out, "--out")
     model = load_default_model(args.model)
     sets, configs = {}, {}
     for c in map(int, cases):
@@ -422,7 +430,7 @@ def cmd_qp_export(args: argparse.Namespace) -> int:
         return _qpbenchmark_export(args)
     if args.case is None:
         raise A.UsageError("qp-export --format npz needs --case")
-    A.out_file(str(args.out))
+    _checked(A.out_file, args.out, "--out")
     model = load_default_model(args.model)
     case = int(args.case)
     cfg = _export_config(case, args.mode, args.disturbance)

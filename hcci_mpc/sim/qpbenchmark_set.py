@@ -79,6 +79,7 @@ def write_test_set(sets: dict[tuple[int, str], list[QPCase]], out: Path, plant: 
         atomic_write_npz(out / "problems" / f"{prefix}.npz", _arrays(cases, prefix), compressed=True)
         total += len(cases)
     atomic_write_text(out / f"{MODULE}.py", TEST_SET_MODULE)
+    (out / "results").mkdir(exist_ok=True)  # where qpbenchmark writes its results CSV and report
     write_json(out / "test_set.json", {**meta, "problems": total, "module": f"{MODULE}.py", "class": "HcciMpcQps"})
     return total
 
@@ -96,6 +97,7 @@ import os
 
 import numpy as np
 import qpbenchmark
+from qpbenchmark.benchmark import main
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 
@@ -124,7 +126,7 @@ class HcciMpcQps(qpbenchmark.TestSet):
 
 
 if __name__ == "__main__":
-    qpbenchmark.main(test_set_path=os.path.abspath(__file__), results_path=os.path.join(HERE, "results", "hcci_mpc_qps.csv"))
+    main(test_set_path=os.path.abspath(__file__), results_path=os.path.join(HERE, "results", "hcci_mpc_qps.csv"))
 '''
 
 
