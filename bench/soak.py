@@ -27,7 +27,6 @@ from hcci_mpc.constants import U_NOMINAL
 from hcci_mpc.io import write_json
 from hcci_mpc.model.identify import load_default_model
 from hcci_mpc.problem.cases import case_numbers, get_case
-from hcci_mpc.sim.closed_loop import horizon_windows
 from hcci_mpc.sim.plants import make_plant, plant_names
 
 from . import methods as M
@@ -46,10 +45,14 @@ def rss_bytes() -> int:
 
 
 def reference_windows(case: int, cycles: int, n_y: int, seed: int) -> Any:
-    """The reference windows cycle by cycle, drawn CHUNK cycles at a time (piece i from seed + i)."""
+    """The reference window r(k+1 .. k+Ny) cycle by cycle, the reference drawn CHUNK cycles at a time (piece i from
+    seed + i; the windows are views of one (CHUNK + Ny, p) array, so the stream's memory stays flat)."""
     for i, start in enumerate(range(0, cycles, CHUNK)):
         n = min(CHUNK, cycles - start)
-        yield from horizon_windows(get_case(case).reference(max(n, 2), seed + i), n_y)[:n]
+        ref = get_case(case).reference(max(n, 2), seed + i)
+        padded = np.vstack([ref, np.repeat(ref[-1:], n_y, axis=0)])
+        for k in range(n):
+            yield padded[k + 1 : k + 1 + n_y]
 
 
 def _window_row(t: np.ndarray, start: int, counters: dict[str, int], before: dict[str, int], extra: dict[str, int]) -> dict[str, Any]:
