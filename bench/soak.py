@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import gc
+import itertools
 import os
 import sys
 import time
@@ -46,11 +47,14 @@ def rss_bytes() -> int:
 
 def reference_windows(case: int, cycles: int, n_y: int, seed: int) -> Any:
     """The reference window r(k+1 .. k+Ny) cycle by cycle, the reference drawn CHUNK cycles at a time (piece i from
-    seed + i; the windows are views of one (CHUNK + Ny, p) array, so the stream's memory stays flat)."""
+    seed + i), every piece drawn before the first cycle (16 MB for a million cycles), so that nothing the harness
+    allocates during the loop shows in the controller's resident memory; the windows are views."""
+    pieces = []
     for i, start in enumerate(range(0, cycles, CHUNK)):
         n = min(CHUNK, cycles - start)
         ref = get_case(case).reference(max(n, 2), seed + i)
-        padded = np.vstack([ref, np.repeat(ref[-1:], n_y, axis=0)])
+        pieces.append((n, np.vstack([ref, np.repeat(ref[-1:], n_y, axis=0)])))
+    for n, padded in pieces:
         for k in range(n):
             yield padded[k + 1 : k + 1 + n_y]
 
@@ -77,9 +81,11 @@ def soak(name: str, cycles: int, plant: str, case: int, window: int, seed: int, 
     ctrl.reset()
     rows, t, start, before = [], np.empty(window), 0, dict(ctrl.counters)
     bad = {"non_finite": 0, "outside_bounds": 0, "unverified_applied": 0}
-    t0 = time.perf_counter()
+    windows = reference_windows(case, cycles, cfg.n_y, seed)
+    first = next(windows)  # draws every piece of the reference now, before the loop
     gc.collect()
-    for k, R in enumerate(reference_windows(case, cycles, cfg.n_y, seed)):
+    t0 = time.perf_counter()
+    for k, R in enumerate(itertools.chain([first], windows)):
         u, info = ctrl.step(z, u_prev, R)
         t[k - start] = info["t_step_us"]
         if not (np.all(np.isfinite(u)) and np.all(np.isfinite(z))):
