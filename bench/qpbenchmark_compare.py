@@ -51,7 +51,7 @@ def _problems(folder: Path) -> list[tuple[str, QP, np.ndarray, float]]:
 
 
 def _bench_success(probs: list[tuple[str, QP, np.ndarray, float]], backend: str, warm: bool) -> float:
-    session = solvers.get(backend).session_factory()()
+    session: Any = None
     ok, prev, start = 0, "", None
     for name, qp, _x_star, J_star in probs:
         series = name.rsplit("_", 1)[0]

@@ -24,7 +24,7 @@ from hcci_mpc.sim.plots import Series, plot_closed_loop  # noqa: E402
 
 from . import frontier  # noqa: E402
 from .frontier import clean_p99  # noqa: E402
-from .methods import NMPC, all_methods, capabilities_of  # noqa: E402
+from .methods import NMPC, capabilities_of  # noqa: E402
 from .report_plots import plot_accuracy_vs_speed, plot_frontier, plot_time_distributions  # noqa: E402
 from .results import CYCLE_BUDGET_MS, load_summary, shifted_geomean  # noqa: E402
 from .store import DAMAGE  # noqa: E402
@@ -78,10 +78,6 @@ def _sweep_summary(out: Path) -> dict[str, Any] | None:
     if isinstance(doc, dict) and isinstance(doc.get("header"), dict) and doc["header"].get("kind") == "sweep":
         return doc
     return None
-
-
-def _known() -> set[str]:
-    return set(all_methods())
 
 
 def _intro(hdr: dict[str, Any]) -> list[str]:

@@ -17,8 +17,9 @@ W1 = 2 (U'Q1 U + Q2), W2 = -2 U'Q1 (R - Y_free), c0 = (R - Y_free)'Q1(R - Y_free
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, NamedTuple
+from typing import Any, NamedTuple, TypeVar
 
 import numpy as np
 
@@ -220,10 +221,21 @@ class LinearizedQP:
         self, z: np.ndarray, u_prev: np.ndarray, reference: np.ndarray, d2: np.ndarray | None = None, margin: np.ndarray | None = None
     ) -> tuple[QP, dict[str, float]]:
         """The QP and how long linearizing and building took [us]."""
-        t0 = time.perf_counter_ns()
-        f0, A, B = self.model.linearize(z, u_prev)
-        d1 = f0 - A @ z - B @ u_prev
-        t1 = time.perf_counter_ns()
-        qp = self.builder.build(A, B, d1, z, u_prev, reference, d2, margin)
-        t2 = time.perf_counter_ns()
-        return qp, {"t_linearize_us": (t1 - t0) / 1e3, "t_build_us": (t2 - t1) / 1e3}
+        return linearize_and_build(self.model, self.builder.build, z, u_prev, reference, d2, margin)
+
+
+T = TypeVar("T")
+
+
+def linearize_and_build(
+    model: Any, build: Callable[..., T], z: Arr, u_prev: Arr, reference: Arr, d2: Any, margin: Any
+) -> tuple[T, dict[str, float]]:
+    """``build(A, B, d1, z, u_prev, reference, d2, margin)`` at the model linearized at (z(k), u(k-1)) (the paper's
+    linearization at the measurement, d1 = f(z, u) - A z - B u), and how long each part took [us]."""
+    t0 = time.perf_counter_ns()
+    f0, A, B = model.linearize(z, u_prev)
+    d1 = f0 - A @ z - B @ u_prev
+    t1 = time.perf_counter_ns()
+    qp = build(A, B, d1, z, u_prev, reference, d2, margin)
+    t2 = time.perf_counter_ns()
+    return qp, {"t_linearize_us": (t1 - t0) / 1e3, "t_build_us": (t2 - t1) / 1e3}

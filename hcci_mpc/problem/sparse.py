@@ -20,15 +20,28 @@ Cost: sum_j (r_j - z_trk - d2_trk)' Q1 (...) + dU' Q2 dU + soft_l1 sum eps + sof
 
 from __future__ import annotations
 
-import time
 from typing import Any
 
 import numpy as np
 import scipy.sparse as sp
 
-from hcci_mpc.problem.condense import QPBuilder
+from hcci_mpc.problem.condense import QPBuilder, linearize_and_build
 from hcci_mpc.problem.config import MPCConfig
 from hcci_mpc.qp import SparseQP
+
+
+class _Entries:
+    """(row, column, value) triplets of a sparse matrix, appended one by one."""
+
+    def __init__(self) -> None:
+        self.rows: list[int] = []
+        self.cols: list[int] = []
+        self.vals: list[float] = []
+
+    def put(self, r: int, c: int, v: float) -> None:
+        self.rows.append(r)
+        self.cols.append(c)
+        self.vals.append(v)
 
 
 class SparseQPBuilder:
@@ -55,15 +68,8 @@ class SparseQPBuilder:
     def _equality_pattern(self) -> None:
         """Rows, columns and the constant values of A's entries; A's and B's entries are filled per cycle."""
         m, n, Ny, Nu = self.m, self.n, self.Ny, self.Nu
-        rows: list[int] = []
-        cols: list[int] = []
-        vals: list[float] = []
-
-        def put(r: int, c: int, v: float) -> None:
-            rows.append(r)
-            cols.append(c)
-            vals.append(v)
-
+        e = _Entries()
+        put = e.put
         for j in range(Ny):
             for i in range(m):
                 r = j * m + i
@@ -76,7 +82,6 @@ class SparseQPBuilder:
         for j in range(Ny):
             for i in range(n):
                 put(base + j * n + i, self._z(j) + i, 1.0)
-        self._const = (np.array(rows), np.array(cols), np.array(vals))
         a_r, a_c, b_r, b_c = [], [], [], []
         for j in range(Ny):
             r0 = base + j * n
@@ -85,19 +90,19 @@ class SparseQPBuilder:
                 a_c += [self._z(j - 1) + k for _ in range(n) for k in range(n)]
             b_r += [r0 + i for i in range(n) for _ in range(m)]  # -B u(k+j)
             b_c += [self._u(j) + k for _ in range(n) for k in range(m)]
-        self._a = (np.array(a_r, dtype=int), np.array(a_c, dtype=int))
-        self._b = (np.array(b_r, dtype=int), np.array(b_c, dtype=int))
         self.n_eq = base + Ny * n
+        # the CSC pattern once: per cycle only its values are filled, in CSC order (``_eq_order``), never sorted again
+        rows, cols = np.array(e.rows + a_r + b_r, dtype=int), np.array(e.cols + a_c + b_c, dtype=int)
+        pattern = sp.csc_matrix((np.arange(1.0, len(rows) + 1.0), (rows, cols)), shape=(self.n_eq, self.nx))
+        assert pattern.nnz == len(rows)  # every entry its own (row, column): nothing summed
+        self._eq_order = pattern.data.astype(int) - 1
+        self._eq_indices, self._eq_indptr = pattern.indices, pattern.indptr
+        self._eq_const = np.array(e.vals)
 
     def _inequalities(self) -> None:
         """The signals' bound rows: per row set, stage by stage, as the condensed QP orders them."""
-        b, rows, cols, vals = self.cond, [], [], []
-
-        def put(r: int, c: int, v: float) -> None:
-            rows.append(r)
-            cols.append(c)
-            vals.append(v)
-
+        b, e = self.cond, _Entries()
+        put = e.put
         self._h_parts = []  # (sign, bound per row, z index per row)
         r = 0
         ns = len(b.signals)
@@ -110,7 +115,7 @@ class SparseQPBuilder:
                     put(r, b.n_du + j * len(b.slack_signals) + pos[i], -1.0)
                 r += 1
             self._h_parts.append((br.sign, br.bound, br.z_of_row))
-        self.G = sp.csc_matrix((vals, (rows, cols)), shape=(r, self.nx))
+        self.G = sp.csc_matrix((e.vals, (e.rows, e.cols)), shape=(r, self.nx))
 
     def _cost_and_bounds(self) -> None:
         b, c = self.cond, self.cond.config
@@ -136,9 +141,8 @@ class SparseQPBuilder:
         condensed builder's)."""
         b, c = self.cond, self.cond.config
         Ny = self.Ny
-        (r0, c0, v0), (ar, ac), (br, bc) = self._const, self._a, self._b
-        data = np.concatenate([v0, np.tile(-A.ravel(), Ny - 1), np.tile(-B.ravel(), Ny)])
-        Aeq = sp.csc_matrix((data, (np.concatenate([r0, ar, br]), np.concatenate([c0, ac, bc]))), shape=(self.n_eq, self.nx))
+        data = np.concatenate([self._eq_const, np.tile(-A.ravel(), Ny - 1), np.tile(-B.ravel(), Ny)])
+        Aeq = sp.csc_matrix((data[self._eq_order], self._eq_indices, self._eq_indptr), shape=(self.n_eq, self.nx))
         beq = np.concatenate([u_prev, np.zeros((Ny - 1) * self.m), A @ z + d1, np.tile(d1, Ny - 1)])
         off = np.zeros(self.n) if d2 is None else d2
         h = np.concatenate([sign * (bound - off[zi]) - (0.0 if margin is None else margin[zi]) for sign, bound, zi in self._h_parts])
@@ -159,14 +163,8 @@ class LinearizedSparseQP:
     def build_timed(
         self, z: np.ndarray, u_prev: np.ndarray, reference: np.ndarray, d2: Any = None, margin: Any = None
     ) -> tuple[SparseQP, dict[str, float]]:
-        """The QP and how long linearizing and building took [us]."""
-        t0 = time.perf_counter_ns()
-        f0, A, B = self.model.linearize(z, u_prev)
-        d1 = f0 - A @ z - B @ u_prev
-        t1 = time.perf_counter_ns()
-        qp = self.builder.build(A, B, d1, z, u_prev, reference, d2, margin)
-        t2 = time.perf_counter_ns()
-        return qp, {"t_linearize_us": (t1 - t0) / 1e3, "t_build_us": (t2 - t1) / 1e3}
+        """The QP and how long linearizing and building took [us] (the condensed controller's linearization)."""
+        return linearize_and_build(self.model, self.builder.build, z, u_prev, reference, d2, margin)
 
 
 __all__ = ["LinearizedSparseQP", "SparseQPBuilder"]
