@@ -64,6 +64,9 @@ def _versions(method_names: list[str]) -> dict[str, str]:
     for dist in dists:
         with contextlib.suppress(PackageNotFoundError):
             out[dist] = version(dist)
+    for lib, st in M.optional_status().items():  # an optional library outside the environment (acados' own folder)
+        if st["available"] and any(n in method_names for n in st["methods"]):
+            out[lib] = str(st["version"])
     return out
 
 
@@ -97,6 +100,7 @@ def header(st: BenchSettings) -> dict[str, Any]:
         "cycles": st.cycles,
         "horizons": {"n_y": st.n_y, "n_u": st.n_u},  # None: the case's (the paper's Ny = Nu = 3)
         "truthful": {"violation": TRUTH_VIOLATION, "subopt_qp": TRUTH_SUBOPT},
+        "optional": M.optional_status(),  # optional libraries (acados): what they give here, or why not
     }
 
 

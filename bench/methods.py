@@ -189,7 +189,11 @@ class ControllerStateSolver:
             iterations=int(info["iterations"]),
             solve_time=info["t_solve_us"] / 1e6,
             primal_tol=info["primal_tol"],
-            extras={"t_prepare_us": info.get("t_prepare_us", 0.0), "verified": bool(info["verified"])},
+            extras={
+                "t_prepare_us": info.get("t_prepare_us", 0.0),
+                "t_inner_us": info.get("t_inner_us", float("nan")),
+                "verified": bool(info["verified"]),
+            },
         )
         if self.own is not None:  # outside the timed step
             sol.extras["subopt_own_qp"] = own_qp_subopt(self.own.step(z, u_prev, R)[1], info)
@@ -284,9 +288,22 @@ NMPC_METHOD = Method(
 
 
 #: Methods that are not QP solvers (every registered QP solver is a method by itself).
-OTHER_MODULES: tuple[str, ...] = ("hcci_mpc.bench.realtime_methods", "hcci_mpc.bench.sparse_methods")  # modules with register(registry)
+OTHER_MODULES: tuple[str, ...] = (  # modules with register(registry)
+    "hcci_mpc.bench.realtime_methods",
+    "hcci_mpc.bench.sparse_methods",
+    "hcci_mpc.bench.acados_methods",
+)
 OTHER_METHODS: Registry[Method] = Registry("method", modules=OTHER_MODULES)
 OTHER_METHODS.register(NMPC, NMPC_METHOD)
+#: Optional libraries whose methods register only where they are installed: name -> status() with ``available``,
+#: ``reason`` (where not), ``methods`` (the names they give); filled by their modules' ``register``.
+OPTIONAL: dict[str, Callable[[], dict[str, Any]]] = {}
+
+
+def optional_status() -> dict[str, dict[str, Any]]:
+    """Each optional library's status (the bench header: what it gives here, or why not)."""
+    OTHER_METHODS.names()  # loads the modules, which fill OPTIONAL
+    return {name: status() for name, status in sorted(OPTIONAL.items())}
 
 
 def all_methods(quick: bool = False) -> list[str]:
@@ -322,6 +339,10 @@ def parse_methods(text: str | None) -> list[str]:
         return known
     names = [t.strip() for t in text.split(",") if t.strip()]
     bad = [n for n in names if n not in known]
+    missing = {n: lib for lib, st in optional_status().items() if not st["available"] for n in st["methods"] if n in bad}
+    if missing:
+        why = "; ".join(f"{n} needs {lib}, not available here: {optional_status()[lib]['reason']}" for n, lib in missing.items())
+        raise InputRangeError(why)
     if bad:
         raise InputRangeError(f"unknown method(s) {bad}; allowed: {', '.join(known)}")
     return names

@@ -277,11 +277,13 @@ def _how_they_ran(rows: list[dict[str, Any]], hdr: dict[str, Any]) -> list[str]:
     """Any method that did not run as it is declared: a numpy twin standing in for generated C, or not run at all."""
     twins = sorted({(r["method"], r["ran_as"]) for r in rows if str(r.get("ran_as", "")).startswith("numpy twin")})
     not_run = hdr.get("not_run") or {}
-    if not twins and not not_run:
+    absent = {lib: st for lib, st in (hdr.get("optional") or {}).items() if not st.get("available")}
+    if not twins and not not_run and not absent:
         return []
     lines = ["## Methods that did not run as declared", ""]
     lines += [f"- {m}: ran as its {ran.removeprefix('numpy ')}" for m, ran in twins]
     lines += [f"- {m}: **not run** ({why}; it has no numpy twin)" for m, why in sorted(not_run.items())]
+    lines += [f"- {', '.join(st.get('methods') or [])}: not available here ({st.get('reason')})" for st in absent.values()]
     return lines + [""]
 
 
@@ -294,17 +296,21 @@ def _realtime_section(rows: list[dict[str, Any]], hdr: dict[str, Any]) -> list[s
     lines = [
         "## Real-time controllers",
         "",
-        "Step = `controller.step` (for RTI its feedback phase; the preparation for the next cycle is timed apart).",
+        "Step = `controller.step` (for RTI its feedback phase; the preparation for the next cycle is timed apart). "
+        "Solver's own: the time the solver reports of its solve, where it reports one (acados' `time_tot`), against "
+        "the step from Python around it.",
         "",
-        "| method | case | plant | step median [us] | step p99 [us] | preparation median [us] | J_NL subopt median | p95 | max |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| method | case | plant | step median [us] | step p99 [us] | preparation median [us] | solver's own median [us] "
+        "| J_NL subopt median | p95 | max |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rt:
         sn = r["subopt_nl"]
+        inner = _g(r.get("inner_us") or {}, "median")
         lines.append(
             f"| {r['method']} | {r['case']} | {r['plant']} | {r['step_us']['median']:.1f} | {r['step_us']['p99']:.1f} | "
-            f"{_g(r.get('prepare_us') or {}, 'median', 0.0):.1f} | {_fmt(_g(sn, 'median'))} | {_fmt(_g(sn, 'p95'))} | "
-            f"{_fmt(_g(sn, 'max'))} |"
+            f"{_g(r.get('prepare_us') or {}, 'median', 0.0):.1f} | {'-' if inner is None else f'{inner:.1f}'} | "
+            f"{_fmt(_g(sn, 'median'))} | {_fmt(_g(sn, 'p95'))} | {_fmt(_g(sn, 'max'))} |"
         )
     if comp:
         lines += [

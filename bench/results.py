@@ -79,6 +79,7 @@ ROW_FIELDS = [
     "step_us",
     "clean_us",  # the step in the clean timing pass (nothing between steps; bench.run.clean_pass)
     "prepare_us",
+    "inner_us",  # the solver's own time of its solve, where it reports one (acados' time_tot)
     "kernel_us",
     "exact_status",
     "key_hash",  # the group's settings key (its full text is in the group's summary row, "key")
@@ -151,6 +152,7 @@ def summarize(rows: list[dict], budget_ms: float) -> dict:
         "step_us": ts,
         "clean_us": time_stats(np.array([r.get("clean_us", np.nan) for r in rows], dtype=float)),
         "prepare_us": time_stats(np.array([r.get("prepare_us", 0.0) for r in rows], dtype=float)),
+        "inner_us": time_stats(np.array([r.get("inner_us", np.nan) for r in rows], dtype=float)),
         "budget_share": ts["p99"] / (CYCLE_BUDGET_MS * 1e3),
         "deadline_misses": {"48ms": int(np.sum(step > CYCLE_BUDGET_MS * 1e3)), f"{budget_ms:g}ms": int(np.sum(step > budget_ms * 1e3))},
         "status_counts": status_counts,

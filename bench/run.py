@@ -302,6 +302,7 @@ def run_bench(model: ELM, out: Path, st: BenchSettings, quiet: bool = False) -> 
         hdr["multistart"] = [doc for p in multistarts if (doc := reuse(p, load_json, lambda d: isinstance(d, dict))) is not None]
         hdr["plant_info"] = plant_info(model, sorted({k.plant for k, _ in todo}))
         hdr["compiled"] = compiled_info(ahead)
+        hdr["optional"] = M.optional_status()  # again after the run: the solvers the optional methods generated or loaded
         hdr["c_step"] = c_step_figures(model, sorted({k.method for k, _ in todo}), st.cycles, st.seed, st.config(2), st.emulate)
         return assemble(out, hdr, groups)
 

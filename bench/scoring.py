@@ -79,6 +79,7 @@ def cycle_row(
         "solve_us": sol.solve_time * 1e6,
         "step_us": step_us,
         "prepare_us": float(sol.extras.get("t_prepare_us", 0.0)),
+        "inner_us": float(sol.extras.get("t_inner_us", float("nan"))),
         "kernel_us": kernel_us,
         "exact_status": str(exact),
     }

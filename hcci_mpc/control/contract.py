@@ -408,6 +408,7 @@ class Controller:
             "t_linearize_us": primary.timings_us.get("t_linearize_us", 0.0),
             "t_build_us": primary.timings_us.get("t_build_us", 0.0),
             "t_solve_us": primary.timings_us.get("t_solve_us", sol.solve_time * 1e6),
+            "t_inner_us": primary.timings_us.get("t_inner_us", float("nan")),  # a solver's own time of its solve (acados')
             "t_step_us": t_step_us,
             "overrun": t_step_us > self.budget_us,
             "measurement": self.verdict,

@@ -132,6 +132,7 @@ class EmbeddedLinearMPC(Controller):
             "t_linearize_us": 0.0,
             "t_build_us": 0.0,
             "t_solve_us": t_step_us,
+            "t_inner_us": float("nan"),
             "t_step_us": t_step_us,
             "overrun": t_step_us > self.budget_us,
             "measurement": VERDICTS[ci.measurement],
