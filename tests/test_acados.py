@@ -86,8 +86,7 @@ def test_the_rti_check_recomputes_the_qp_acados_solved_and_catches_a_bad_move(mo
         sol = rti.solve(z, u, R)
         assert sol.status == SOLVED
         X = np.array([rti.solver.get(j, "x") for j in range(1, lay.N + 1)])  # acados' QP solution, its states
-        rti.violation(sol.x, z, u, R)
-        predicted = rti._check.output["signals"].reshape(lay.N, lay.nb)
+        predicted = rti.predicted_signals(sol.x, z, u)
         np.testing.assert_allclose(predicted, X[:, lay.signals], atol=1e-9)
         assert rti.violation(sol.x, z, u, R) <= 1e-8
     bad = sol.x.copy()
@@ -111,7 +110,7 @@ def test_the_acados_controller_keeps_the_contract(model):
     assert np.isfinite(info["t_inner_us"]) and info["t_inner_us"] > 0
 
     good = AcadosMPC(model, bench_config(2), kind="rti")
-    for soft, problem in good.problems.items():
+    for problem in good.problems.values():
         real = problem.solve
 
         def broken(*a, _real=real, **k):

@@ -466,18 +466,24 @@ class AcadosProblem:
         lay = self.lay
         if not lay.nb:
             return 0.0
-        du = chk.input["DU"]  # (m, N) column-major: stage after stage
-        du[:] = 0.0
-        du[: self.n_du] = x[: self.n_du]
-        chk.input["x0"][: lay.n], chk.input["x0"][lay.n :] = z, u_prev
-        chk()
-        val = chk.output["signals"].reshape(lay.N, lay.nb)  # (N, nb); an infinite bound gives -inf, never NaN
+        val = self.predicted_signals(x, z, u_prev)  # an infinite bound gives -inf below, never NaN
         if d is not None:
             val = val + d[lay.signals]
         loose = 0.0 if margin is None else -margin[lay.signals]  # a back-off tightens both sides
         if self.n_slack:
             loose = loose + x[self.n_du :].reshape(lay.N, lay.nb)
         return float(max(0.0, np.max(val - loose - lay.hi), np.max(lay.lo - loose - val)))
+
+    def predicted_signals(self, x: np.ndarray, z: np.ndarray, u_prev: np.ndarray) -> np.ndarray:
+        """The RTI's bounded signals at stages 1..N (N, nb) predicted from the moves in ``x`` through the dynamics
+        linearized at the iterate the last solve started from (generated C; a view of its output buffer)."""
+        chk, lay = self._check, self.lay
+        du = chk.input["DU"]  # (m, N) column-major: stage after stage
+        du[:] = 0.0
+        du[: self.n_du] = x[: self.n_du]
+        chk.input["x0"][: lay.n], chk.input["x0"][lay.n :] = z, u_prev
+        chk()
+        return chk.output["signals"].reshape(lay.N, lay.nb)
 
 
 class AcadosMPC(Controller):
