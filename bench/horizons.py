@@ -28,7 +28,19 @@ from .run import run_bench
 from .settings import BenchSettings
 
 GROWTH_FROM, GROWTH_TO = 6, 48  # the horizons the growth exponent is fitted over [cycles]
-COLUMNS = ("case", "plant", "method", "family", "n_y", "n_u", "clean_median_us", "clean_p99_us", "step_median_us", "loss_vs_nmpc")
+COLUMNS = (
+    "case",
+    "plant",
+    "method",
+    "family",
+    "n_y",
+    "n_u",
+    "clean_median_us",
+    "clean_p99_us",
+    "step_median_us",
+    "inner_median_us",  # the solver's own time of its solve, where it reports one (acados' time_tot)
+    "loss_vs_nmpc",
+)
 
 
 def _row(r: dict[str, Any], n_y: int, n_u: int) -> dict[str, Any]:
@@ -43,6 +55,7 @@ def _row(r: dict[str, Any], n_y: int, n_u: int) -> dict[str, Any]:
         "clean_median_us": clean.get("median"),
         "clean_p99_us": clean_p99(r),
         "step_median_us": r["step_us"]["median"],
+        "inner_median_us": (r.get("inner_us") or {}).get("median"),
         "loss_vs_nmpc": r.get("closed_loop_loss_vs_nmpc"),
     }
 
@@ -110,6 +123,32 @@ def _cell(rows: list[dict[str, Any]], method: str, n: int) -> str:
     return f"{med:,.0f} / {max(float(r['clean_p99_us']) for r in rs):,.0f}"
 
 
+def _inner_table(rows: list[dict[str, Any]], ns: list[int]) -> list[str]:
+    """The solvers' own time of their solve (acados' ``time_tot``) beside their clean step from Python, per N."""
+    own = sorted({r["method"] for r in rows if r.get("inner_median_us")})
+    if not own:
+        return []
+    lines = [
+        "",
+        "Solver's own time of its solve, median [us] (geometric mean over the cases), beside the clean step from Python:",
+        "",
+        "| method | " + " | ".join(f"N = {n}" for n in ns) + " |",
+        "|---|" + "---|" * len(ns),
+    ]
+    for m in own:
+        cells = []
+        for n in ns:
+            rs = [r for r in rows if r["method"] == m and r["n_y"] == n and r.get("inner_median_us")]
+            if not rs:
+                cells.append("-")
+                continue
+            inner = np.exp(np.mean(np.log([float(r["inner_median_us"]) for r in rs])))
+            clean = np.exp(np.mean(np.log([float(r["clean_median_us"]) for r in rs])))
+            cells.append(f"{inner:,.0f} of {clean:,.0f}")
+        lines.append(f"| {m} | " + " | ".join(cells) + " |")
+    return lines
+
+
 def write_horizon_report(out: Path, doc: dict[str, Any]) -> Path:
     """``horizons.md`` and the growth plot, from ``doc`` (what ``horizons.json`` holds) alone."""
     rows, ns = doc["rows"], doc["horizons"]
@@ -129,6 +168,7 @@ def write_horizon_report(out: Path, doc: dict[str, Any]) -> Path:
     for m in by_growth:
         g = doc["growth"][m]
         lines.append(f"| {m} | {fam[m]} | " + " | ".join(_cell(rows, m, n) for n in ns) + f" | {'-' if g is None else f'N^{g:.2f}'} |")
+    lines += _inner_table(rows, ns)
     lines += ["", *(f"- {m}: {why}" for m, why in doc["dropped"].items())]
     plot = _plot_growth(out / "plots" / "horizon_growth.png", rows, fam)
     lines += ["", f"![growth]({plot.relative_to(out).as_posix()})", ""]

@@ -149,14 +149,14 @@ def test_the_solver_io_matches_acados_own_interface(model):
 
 
 @needs_acados
-def test_a_generated_solver_is_loaded_from_the_cache_and_gives_the_same_bits(model):
+def test_a_generated_solver_is_loaded_from_the_cache_and_gives_the_same_bits(model, tmp_path, monkeypatch):
+    """Generated once into the compile cache (a new one here), loaded from it the second time, the same solve's bits."""
     from hcci_mpc.control.acados_mpc import AcadosProblem
 
-    opts = SQP_OPTS
-    first, second = AcadosProblem(model, bench_config(3), "sqp", opts), AcadosProblem(model, bench_config(3), "sqp", opts)
-    from hcci_mpc.control.acados_mpc import solvers_built
-
-    assert solvers_built()[-1]["cached"] is True
+    monkeypatch.setenv("HCCI_MPC_CACHE", str(tmp_path / "cache"))
+    first, second = AcadosProblem(model, bench_config(3), "sqp", SQP_OPTS), AcadosProblem(model, bench_config(3), "sqp", SQP_OPTS)
+    assert first.built["cached"] is False and second.built["cached"] is True
+    assert first.built["dir"] == second.built["dir"] and first.built["dir"].startswith(str(tmp_path / "cache" / "acados_ocp"))
     z, u, R = _states(model, bench_config(3), k=1)[0]
     assert np.array_equal(first.solve(z, u, R).x, second.solve(z, u, R).x)
 

@@ -29,6 +29,17 @@ def test_the_growth_exponent_is_the_log_log_slope_between_6_and_48():
     assert g["one-point"] is None
 
 
+def test_the_report_sets_a_solvers_own_time_beside_its_step(tmp_path):
+    """A method whose solver reports its own time (acados): the report's table gives it beside the clean step."""
+    rows = _rows("own", {6: 100.0, 12: 200.0}, family="rti") + _rows("plain", {6: 10.0, 12: 20.0})
+    for r in rows:
+        r["inner_median_us"] = 0.25 * r["clean_median_us"] if r["method"] == "own" else None
+    doc = {"horizons": [6, 12], "control_horizon": None, "rows": rows, "growth": H.growth(rows), "dropped": {}}
+    text = H.write_horizon_report(tmp_path, doc).read_text()
+    assert "| own | 50 of 200 | 100 of 400 |" in text  # geometric means over the cases (1x and 4x)
+    assert "| plain |" in text.split("Solver's own time")[0] and "| plain |" not in text.split("Solver's own time")[1]
+
+
 def test_a_method_over_the_cycle_budget_at_one_horizon_is_flagged():
     rows = _rows("slow", {12: 30_000.0})  # case 2 at 120 ms
     assert H.over_budget(rows, "slow", 12) == pytest.approx(120_000.0)

@@ -57,7 +57,7 @@ NLP_SOLVERS = {"rti": "SQP_RTI", "sqp": "SQP"}
 STATUS = {0: SOLVED, 2: MAX_ITER}
 DEFAULT_TOL = 1e-6  # the SQP's stationarity and complementarity tolerances (absolute; J_NL then within 2e-10 of IPOPT's)
 FEAS_TOL = 1e-9  # its equality and inequality tolerances (within what the applied move is verified to)
-QP_TOL = 1e-10  # HPIPM's equality and inequality tolerances (its stationarity and complementarity: 1e-8)
+QP_TOL = 1e-10  # HPIPM's stationarity, equality, inequality and complementarity tolerances
 PRIMAL_TOL = 1e-8  # what the applied move is verified to (the NLP's rows, the RTI's QP rows)
 
 
@@ -288,11 +288,18 @@ def _check_options(kind: str, max_iter: int | None, tol: float, qp_iter_max: int
     return {"max_iter": iters, "tol": float(tol), "qp_iter_max": qp_iter_max, "globalization": glob}
 
 
-_BUILT: list[dict[str, Any]] = []  # every acados solver this process generated or loaded (the bench header)
+_BUILT: dict[str, dict[str, Any]] = {}  # each acados solver this process generated or loaded: its first build or load
 
 
 def solvers_built() -> list[dict[str, Any]]:
-    return list(_BUILT)
+    """Each acados solver this process generated or loaded (the bench header): its first build or load, and how many
+    times it was opened."""
+    return list(_BUILT.values())
+
+
+def _record(built: dict[str, Any]) -> None:
+    first = _BUILT.setdefault(built["solver"], {**built, "opened": 0})
+    first["opened"] += 1
 
 
 def _linearized_prediction(model: ELM, lay: OcpLayout) -> Any:
@@ -339,7 +346,8 @@ class AcadosProblem:
         key = solver_key(rt, model, cfg, nlp, options)
         name = f"hcci_{key[:12]}"
         self.solver, built = generated_solver(rt, lambda: _describe(rt, model, cfg, lay, name, nlp, options), key, name)
-        _BUILT.append({**built, "kind": kind, "mode": cfg.mode, "n_y": cfg.n_y, "n_u": cfg.n_u, "acados": rt.origin})
+        self.built = {**built, "kind": kind, "mode": cfg.mode, "n_y": cfg.n_y, "n_u": cfg.n_u}  # generated or loaded
+        _record(self.built)
         self.io = _SolverIO(self.solver)
         n, m, N = lay.n, lay.m, lay.N
         self.n_du, self.n_slack = cfg.n_u * m, (N * lay.nb if lay.soft else 0)
