@@ -339,10 +339,10 @@ def parse_methods(text: str | None) -> list[str]:
         return known
     names = [t.strip() for t in text.split(",") if t.strip()]
     bad = [n for n in names if n not in known]
-    missing = {n: lib for lib, st in optional_status().items() if not st["available"] for n in st["methods"] if n in bad}
+    absent = {lib: st for lib, st in optional_status().items() if not st["available"]}
+    missing = [(n, lib) for lib, st in absent.items() for n in st["methods"] if n in bad]
     if missing:
-        why = "; ".join(f"{n} needs {lib}, not available here: {optional_status()[lib]['reason']}" for n, lib in missing.items())
-        raise InputRangeError(why)
+        raise InputRangeError("; ".join(f"{n} needs {lib}, not available here: {absent[lib]['reason']}" for n, lib in missing))
     if bad:
         raise InputRangeError(f"unknown method(s) {bad}; allowed: {', '.join(known)}")
     return names

@@ -99,18 +99,28 @@ class OcpLayout:
         return np.concatenate([self.u_min, lo]), np.concatenate([self.u_max, hi])
 
 
-def _describe(rt: AcadosRuntime, model: ELM, cfg: MPCConfig, lay: OcpLayout, name: str, nlp: str, opts: dict[str, Any]) -> Any:
-    """The acados OCP (``AcadosOcp``) of the paper's problem (the module docstring)."""
+def augmented_dynamics(model: ELM) -> Any:
+    """CasADi function F(x, du) -> [f(z, u + du); u + du], x = [z; u(k-1)]: the OCP's discrete dynamics (the one
+    description the solver, the cold-start rollout and the RTI's check are built from)."""
+    import casadi as ca
+
+    f, _ = model.to_casadi()
+    n, m = model.n_outputs_, model.n_inputs_
+    x, du = ca.SX.sym("x", n + m), ca.SX.sym("du", m)
+    u = x[n:] + du
+    return ca.Function("augmented_dynamics", [x, du], [ca.vertcat(f(x[:n], u), u)], ["x", "du"], ["x_next"])
+
+
+def _describe(rt: AcadosRuntime, F: Any, cfg: MPCConfig, lay: OcpLayout, name: str, nlp: str, opts: dict[str, Any]) -> Any:
+    """The acados OCP (``AcadosOcp``) of the paper's problem (the module docstring); ``F``: :func:`augmented_dynamics`."""
     import casadi as ca
 
     t = rt.template
-    f, _ = model.to_casadi()
     n, m, p = lay.n, lay.m, lay.p
     x, du = ca.SX.sym("x", n + m), ca.SX.sym("du", m)
-    u = x[n:] + du
     mdl = t.AcadosModel()
     mdl.name, mdl.x, mdl.u = name, x, du
-    mdl.disc_dyn_expr = ca.vertcat(f(x[:n], u), u)
+    mdl.disc_dyn_expr = F(x, du)
     ocp = t.AcadosOcp()
     ocp.model, ocp.dims.N = mdl, lay.N
     Vx, Vu = np.zeros((m + p, n + m)), np.vstack([np.eye(m), np.zeros((p, m))])
@@ -192,23 +202,31 @@ def generated_solver(rt: AcadosRuntime, ocp_of: Any, key: str, name: str) -> tup
         fcntl.flock(lock, fcntl.LOCK_EX)  # one build at a time per cache (another process may build the same)
         cached = (final / "ocp.json").is_file()
         if not cached:
-            tmp = Path(tempfile.mkdtemp(prefix=f"{key[:8]}-", dir=root))
-            ocp = ocp_of()
-            ocp.code_export_directory = str(tmp / "c_generated_code")
-            with _working_directory(tmp):
-                rt.template.AcadosOcpSolver.generate(ocp, json_file=str(tmp / "ocp.json"))
-                rt.template.AcadosOcpSolver.build(ocp.code_export_directory, with_cython=False, verbose=False)
-            doc = json.loads((tmp / "ocp.json").read_text())
-            doc["code_export_directory"] = str(final / "c_generated_code")
-            (tmp / "ocp.json").write_text(json.dumps(doc))
-            if not (tmp / "c_generated_code" / f"libacados_ocp_solver_{name}.so").is_file():
-                shutil.rmtree(tmp, ignore_errors=True)  # the folder this call made
-                raise OSError(f"acados did not build libacados_ocp_solver_{name}.so")
-            os.replace(tmp, final)
+            _build_into(rt, ocp_of, final, name)
         ocp = ocp_of()
         ocp.code_export_directory = str(final / "c_generated_code")
         solver = rt.template.AcadosOcpSolver(ocp, json_file=str(final / "ocp.json"), build=False, generate=False, verbose=False)
     return solver, {"solver": name, "dir": str(final), "cached": cached, "build_s": time.perf_counter() - t0}
+
+
+def _build_into(rt: AcadosRuntime, ocp_of: Any, final: Path, name: str) -> None:
+    """Generate and build the solver in a folder of its own, then move it to ``final`` whole; on any failure the
+    folder this call made is removed (the cache keeps nothing half-built)."""
+    tmp = Path(tempfile.mkdtemp(prefix=f"{final.name[:8]}-", dir=final.parent))
+    try:
+        ocp = ocp_of()
+        ocp.code_export_directory = str(tmp / "c_generated_code")
+        with _working_directory(tmp):
+            rt.template.AcadosOcpSolver.generate(ocp, json_file=str(tmp / "ocp.json"))
+            rt.template.AcadosOcpSolver.build(ocp.code_export_directory, with_cython=False, verbose=False)
+        if not (tmp / "c_generated_code" / f"libacados_ocp_solver_{name}.so").is_file():
+            raise OSError(f"acados did not build libacados_ocp_solver_{name}.so")
+        doc = json.loads((tmp / "ocp.json").read_text())
+        doc["code_export_directory"] = str(final / "c_generated_code")
+        (tmp / "ocp.json").write_text(json.dumps(doc))
+        os.replace(tmp, final)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)  # gone already after the move
 
 
 _P = ctypes.c_void_p
@@ -302,16 +320,15 @@ def _record(built: dict[str, Any]) -> None:
     first["opened"] += 1
 
 
-def _linearized_prediction(model: ELM, lay: OcpLayout) -> Any:
+def _linearized_prediction(F: Any, lay: OcpLayout) -> Any:
     """CasADi function (XL, UL, DU, x0) -> the bounded signals at stages 1..N (nb, N) predicted from the moves DU
-    through the dynamics linearized at the iterate (XL, UL): what the RTI's QP predicts, recomputed."""
+    through the dynamics ``F`` linearized at the iterate (XL, UL): what the RTI's QP predicts, recomputed."""
     import casadi as ca
 
-    f, _ = model.to_casadi()
     n, m, N = lay.n, lay.m, lay.N
     xs, us = ca.SX.sym("x", n + m), ca.SX.sym("du", m)
-    F = ca.vertcat(f(xs[:n], xs[n:] + us), xs[n:] + us)
-    lin = ca.Function("lin", [xs, us], [F, ca.jacobian(F, xs), ca.jacobian(F, us)])
+    Fx = F(xs, us)
+    lin = ca.Function("lin", [xs, us], [Fx, ca.jacobian(Fx, xs), ca.jacobian(Fx, us)])
     XL, UL, DU, x0 = ca.SX.sym("XL", n + m, N + 1), ca.SX.sym("UL", m, N), ca.SX.sym("DU", m, N), ca.SX.sym("x0", n + m)
     x, out = x0, []
     for j in range(N):
@@ -321,16 +338,14 @@ def _linearized_prediction(model: ELM, lay: OcpLayout) -> Any:
     return ca.Function("lin_prediction", [XL, UL, DU, x0], [ca.horzcat(*out)], ["XL", "UL", "DU", "x0"], ["signals"])
 
 
-def _rollout(model: ELM, lay: OcpLayout) -> Any:
-    """CasADi function x0 -> the iterate of zero moves (n + m, N + 1): the cold start."""
+def _rollout(F: Any, lay: OcpLayout) -> Any:
+    """CasADi function x0 -> the iterate of zero moves (n + m, N + 1) through the dynamics ``F``: the cold start."""
     import casadi as ca
 
-    f, _ = model.to_casadi()
-    n = lay.n
-    x0 = ca.SX.sym("x0", n + lay.m)
+    x0 = ca.SX.sym("x0", lay.n + lay.m)
     x, cols = x0, [x0]
     for _ in range(lay.N):
-        x = ca.vertcat(f(x[:n], x[n:]), x[n:])
+        x = F(x, ca.DM.zeros(lay.m))
         cols.append(x)
     return ca.Function("rollout", [x0], [ca.horzcat(*cols)])
 
@@ -343,19 +358,20 @@ class AcadosProblem:
         self.model, self.cfg, self.kind = model, cfg, kind
         self.lay = lay = OcpLayout(model, cfg)
         nlp = NLP_SOLVERS[kind]
+        F = augmented_dynamics(model)
         key = solver_key(rt, model, cfg, nlp, options)
         name = f"hcci_{key[:12]}"
-        self.solver, built = generated_solver(rt, lambda: _describe(rt, model, cfg, lay, name, nlp, options), key, name)
+        self.solver, built = generated_solver(rt, lambda: _describe(rt, F, cfg, lay, name, nlp, options), key, name)
         self.built = {**built, "kind": kind, "mode": cfg.mode, "n_y": cfg.n_y, "n_u": cfg.n_u}  # generated or loaded
         _record(self.built)
         self.io = _SolverIO(self.solver)
         n, m, N = lay.n, lay.m, lay.N
         self.n_du, self.n_slack = cfg.n_u * m, (N * lay.nb if lay.soft else 0)
         self.XL, self.UL = np.zeros((N + 1, n + m)), np.zeros((N, m))  # the iterate a solve starts from
-        self._roll = _rollout(model, lay)
+        self._roll = _rollout(F, lay)
         self.nlp = NMPCProblem(model, cfg) if kind == "sqp" else None  # the SQP is verified on the NLP's own rows
         # the check of the applied move, generated C (the NLP's rows; the RTI's QP rows): a few us, not CasADi's VM
-        check = self.nlp.constraints if self.nlp is not None else _linearized_prediction(model, lay)
+        check = self.nlp.constraints if self.nlp is not None else _linearized_prediction(F, lay)
         given = {} if self.nlp is not None else {"XL": self.XL.reshape(-1), "UL": self.UL.reshape(-1)}
         self._check = build_library(f"acados_check_{key[:16]}", [check]).function(check.name(), inputs=given)
         self.X, self.U = np.zeros((N + 1, n + m)), np.zeros((N, m))  # its solution
