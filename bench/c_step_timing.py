@@ -25,7 +25,8 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
 import numpy as np  # noqa: E402
 
 from hcci_mpc.constants import U_NOMINAL  # noqa: E402
-from hcci_mpc.embedded.controller import EmbeddedDualMPC, EmbeddedLinearMPC, EmbeddedRTI, EmbeddedSQP  # noqa: E402
+from hcci_mpc.embedded.controller import EmbeddedLinearMPC  # noqa: E402
+from hcci_mpc.embedded.steps import STEPS  # noqa: E402
 from hcci_mpc.io import atomic_write_text  # noqa: E402
 from hcci_mpc.model.identify import load_default_model  # noqa: E402
 from hcci_mpc.problem.cases import get_case  # noqa: E402
@@ -44,7 +45,7 @@ def _states(model: Any, cfg: Any, n: int, cls: Any = EmbeddedLinearMPC) -> tuple
     return res.z[:n].copy(), np.vstack([U_NOMINAL, res.u[:-1]]), horizon_windows(ref, cfg.n_y)
 
 
-def _in_c(c: EmbeddedLinearMPC, Z: np.ndarray, UP: np.ndarray, R: np.ndarray) -> np.ndarray:
+def time_in_c(c: EmbeddedLinearMPC, Z: np.ndarray, UP: np.ndarray, R: np.ndarray) -> np.ndarray:
     fn = c.lib.handle.hcci_time_steps
     fn.restype = ctypes.c_int
     n = Z.shape[0]
@@ -55,12 +56,12 @@ def _in_c(c: EmbeddedLinearMPC, Z: np.ndarray, UP: np.ndarray, R: np.ndarray) ->
     return ns / 1e3
 
 
-def _from_python(ctrl: Any, Z: np.ndarray, UP: np.ndarray, R: np.ndarray) -> np.ndarray:
+def time_from_python(ctrl: Any, Z: np.ndarray, UP: np.ndarray, R: np.ndarray) -> np.ndarray:
     ctrl.reset()
     return np.array([ctrl.step(Z[k], UP[k], R[k])[1]["t_step_us"] for k in range(Z.shape[0])])
 
 
-def _best(runs: list[np.ndarray]) -> dict[str, Any]:
+def best_of(runs: list[np.ndarray]) -> dict[str, Any]:
     best = min(runs, key=lambda t: float(np.median(t)))
     return {
         "median_us": float(np.median(best)),
@@ -69,13 +70,8 @@ def _best(runs: list[np.ndarray]) -> dict[str, Any]:
     }
 
 
-#: The one-call C steps and the multi-call compiled controllers they are the twins of.
-PAIRS = {
-    "c-step-daqp": (EmbeddedLinearMPC, "compiled-daqp"),
-    "c-step-rti-daqp": (EmbeddedRTI, "compiled-rti-daqp"),
-    "c-step-sqp-daqp": (EmbeddedSQP, "compiled-sqp-daqp"),
-    "c-step-dual-fast": (EmbeddedDualMPC, "compiled-dual-fast"),
-}
+#: The one-call C steps timed (the table's, each beside the multi-call compiled controller it is the twin of).
+PAIRS = {step.name: (step.controller, step.twin) for _, step in STEPS.items() if not step.settings}
 
 
 def measure(model: Any, name: str, changes: dict[str, Any], n: int, repeats: int, method: str = "c-step-daqp") -> dict[str, Any]:
@@ -87,14 +83,14 @@ def measure(model: Any, name: str, changes: dict[str, Any], n: int, repeats: int
     runs: dict[str, list[np.ndarray]] = {k: [] for k in keys}
     gc.disable()
     try:
-        _in_c(c, Z, UP, R), _from_python(c, Z, UP, R), _from_python(twin, Z, UP, R)  # warm-up
+        time_in_c(c, Z, UP, R), time_from_python(c, Z, UP, R), time_from_python(twin, Z, UP, R)  # warm-up
         for _ in range(repeats):
-            runs[keys[0]].append(_in_c(c, Z, UP, R))
-            runs[keys[1]].append(_from_python(c, Z, UP, R))
-            runs[keys[2]].append(_from_python(twin, Z, UP, R))
+            runs[keys[0]].append(time_in_c(c, Z, UP, R))
+            runs[keys[1]].append(time_from_python(c, Z, UP, R))
+            runs[keys[2]].append(time_from_python(twin, Z, UP, R))
     finally:
         gc.enable()
-    return {"method": method, "configuration": name, "states": n, **{k: _best(v) for k, v in runs.items()}}
+    return {"method": method, "configuration": name, "states": n, **{k: best_of(v) for k, v in runs.items()}}
 
 
 def by_horizon(model: Any, horizons: list[int], n: int, repeats: int) -> list[dict[str, Any]]:
@@ -108,8 +104,8 @@ def by_horizon(model: Any, horizons: list[int], n: int, repeats: int) -> list[di
             Z, UP, R = _states(model, cfg, n, cls)
             gc.disable()
             try:
-                _in_c(c, Z, UP, R)
-                best = _best([_in_c(c, Z, UP, R) for _ in range(repeats)])
+                time_in_c(c, Z, UP, R)
+                best = best_of([time_in_c(c, Z, UP, R) for _ in range(repeats)])
             finally:
                 gc.enable()
             rows.append({"method": method, "N": N, "states": n, "in_c": best})

@@ -1,6 +1,6 @@
 """The C step on an emulated ECU core: instruction counts, flash and RAM (a benchmark, not a unit test).
 
-Run: ``python -m hcci_mpc.bench.ecu [--cycles 300] [--horizons 3,12,48] [--out results/ecu.json]``.
+Run: ``python -m hcci_mpc.bench.ecu [--cycles 300] [--steps c-step-daqp,...] [--horizons 3,12,48] [--out results/ecu.json]``.
 
 Per precision (double, single) the step is exported (``hcci-mpc export-c``, case 2, the default offset-free
 configuration, a recorded closed loop of ``--cycles`` states on the ELM plant), cross-compiled with
@@ -29,21 +29,17 @@ from typing import Any
 
 import numpy as np
 
+from hcci_mpc.embedded.steps import STEPS, c_step
 from hcci_mpc.io import atomic_write_text
 from hcci_mpc.model.identify import load_default_model
 from hcci_mpc.problem.cases import get_case
 
 FLASH, RAM, RAM_SIZE = 0x00000000, 0x20000000, 512 * 1024
 STOP = 0x00F00000  # a mapped address the calls return to (the emulation stops there)
+CLOCK = 0x40000000  # a memory-mapped tick counter: a read returns the instructions run so far in this call (pil.c)
 PAINT = 0xA5
 MHZ, CPI = 480.0, (1.0, 1.5)
 TARGETS = {"m7": "UC_CPU_ARM_CORTEX_M7", "m4": "UC_CPU_ARM_CORTEX_M4"}
-CONTROLLERS = {
-    "linear": "c-step-daqp",
-    "rti": "c-step-rti-daqp",
-    "sqp": "c-step-sqp-daqp",
-    "linear-dual": "c-step-dual-fast",
-}  # the C step of each kind
 
 
 def toolchain() -> str | None:
@@ -80,6 +76,7 @@ class Emulated:
         uc.mem_map(FLASH, 2 * 1024 * 1024)
         uc.mem_map(RAM, RAM_SIZE)
         uc.mem_map(STOP, 0x1000)
+        uc.mem_map(CLOCK, 0x1000)
         for addr, data in loads:
             uc.mem_write(addr, data)
         uc.reg_write(A.UC_ARM_REG_FPEXC, 0x40000000)  # the FPU on
@@ -90,6 +87,15 @@ class Emulated:
         self.count = 0
         self._widths: dict[tuple[int, int], int] = {}
         uc.hook_add(unicorn.UC_HOOK_BLOCK, self._block)
+        uc.hook_add(unicorn.UC_HOOK_MEM_READ, self._clock, begin=CLOCK, end=CLOCK + 3)
+
+    def _clock(self, uc: Any, access: int, address: int, size: int, value: int, _: Any) -> None:
+        """The firmware reads its clock: the instructions counted so far in this call (to the current block's end)."""
+        uc.mem_write(CLOCK, (self.count & 0xFFFFFFFF).to_bytes(4, "little"))
+
+    def write_uint(self, name: str, value: int) -> None:
+        """Write a 32-bit unsigned integer into the firmware's variable ``name``."""
+        self.uc.mem_write(self.symbols[name], int(value).to_bytes(4, "little"))
 
     def _block(self, uc: Any, address: int, size: int, _: Any) -> None:
         n = self._widths.get((address, size))
@@ -117,6 +123,14 @@ class Emulated:
         raw = bytes(self.uc.mem_read(self.symbols[name], n * (4 if single else 8)))
         return np.frombuffer(raw, dtype=np.float32 if single else np.float64).astype(float)
 
+    def write_reals(self, name: str, values: np.ndarray, single: bool) -> None:
+        """Write ``values`` into the firmware's array ``name`` (float32 or float64, as the build's hcci_real)."""
+        self.uc.mem_write(self.symbols[name], np.ascontiguousarray(values, dtype=np.float32 if single else np.float64).tobytes())
+
+    def read_ints(self, name: str, n: int) -> list[int]:
+        """The first ``n`` 32-bit integers at symbol ``name`` (e.g. a struct's int fields)."""
+        return np.frombuffer(bytes(self.uc.mem_read(self.symbols[name], 4 * n)), dtype=np.int32).tolist()
+
     def stack_used(self) -> int:
         """Bytes of stack ever written (the painted region's untouched part is the rest)."""
         top = RAM + RAM_SIZE - 64
@@ -125,12 +139,15 @@ class Emulated:
         return top - (self.stack_floor + untouched)
 
 
-def _build(folder: Path, target: str, opt: str, fpu: str) -> Path:
-    subprocess.run(["make", "-s", target, f"OPT={opt}", f"M7_FPU={fpu}"], cwd=folder, check=True, capture_output=True, text=True)
-    elf = folder / f"hcci_{target}.elf"
-    dest = folder / f"hcci_{target}{opt}.elf"
-    elf.rename(dest)
-    shutil.rmtree(folder / f"build_{target}", ignore_errors=True)
+def build_elf(folder: Path, target: str, opt: str, fpu: str = "fpv5-sp-d16", entry: str = "") -> Path:
+    """Build an exported folder's ELF for ``target`` (m7, m4) at ``opt``: the replay firmware, or with ``entry="pil"``
+    the processor-in-the-loop one (pil.c); returns its path (named by target and optimization)."""
+    name = f"{entry}-{target}" if entry else target
+    subprocess.run(["make", "-s", name, f"OPT={opt}", f"M7_FPU={fpu}"], cwd=folder, check=True, capture_output=True, text=True)
+    stem = f"hcci_{entry}_{target}" if entry else f"hcci_{target}"
+    dest = folder / f"{stem}{opt}.elf"
+    (folder / f"{stem}.elf").rename(dest)
+    shutil.rmtree(folder / f"build_{entry}_{target}" if entry else folder / f"build_{target}", ignore_errors=True)
     return dest
 
 
@@ -147,7 +164,7 @@ def _footprint(em: Emulated, elf: Path) -> dict[str, int]:
 
 def measure(folder: Path, target: str, opt: str, single: bool, expected: np.ndarray, n: int) -> dict[str, Any]:
     """One build's instruction counts per step, footprint and moves against the host's."""
-    elf = _build(folder, target, opt, "fpv5-sp-d16")
+    elf = build_elf(folder, target, opt, "fpv5-sp-d16")
     em = Emulated(elf, target)
     em.call("hcci_replay_init")
     counts, worst, statuses = [], 0.0, []
@@ -184,21 +201,21 @@ def _print_row(r: dict[str, Any]) -> None:
     )
 
 
-def _kind_rows(model: Any, case: int, kind: str, tmp: Path, args: argparse.Namespace) -> list[dict[str, Any]]:
+def _step_rows(model: Any, case: int, step: str, tmp: Path, args: argparse.Namespace) -> list[dict[str, Any]]:
     """Every (precision, target, optimization) of one C step, on the recorded trace of ``case``."""
     from hcci_mpc.embedded.export import export_c, record_trace
 
     cfg = get_case(case).config()
-    expected = record_trace(model, cfg, case, args.cycles, kind=kind)["u"]
+    expected = record_trace(model, cfg, case, args.cycles, step=step)["u"]
     rows = []
     for prec in args.precisions.split(","):
-        folder = tmp / f"{kind}-{prec}-case{case}"
-        export_c(model, cfg, folder, prec, case=case, cycles=args.cycles, kind=kind)
+        folder = tmp / f"{step}-{prec}-case{case}"
+        export_c(model, cfg, folder, prec, case=case, cycles=args.cycles, step=step)
         single = prec == "single"  # double runs in software here: one core and flag set, its own trace length
         n = args.cycles if single else min(args.cycles, args.double_cycles)
         for target in args.targets.split(",") if single else ["m7"]:
             for opt in args.opts.split(",") if single else ["-O2"]:
-                r = {"controller": CONTROLLERS[kind], "case": case}
+                r = {"controller": step, "case": case}
                 r |= measure(folder, target, opt, single, expected, n)
                 _print_row(r)
                 rows.append(r)
@@ -212,17 +229,16 @@ def _sections(elf: Path) -> dict[str, int]:
     return {r[0]: int(r[1]) for r in rows if len(r) >= 2 and r[1].isdigit()}
 
 
-def _fresh_build_s(model: Any, cfg: Any, kind: str) -> float:
+def _fresh_build_s(model: Any, cfg: Any, step: str) -> float:
     """How long the host library of the C step takes to build with nothing cached [s]."""
     import os
     import time
 
     from hcci_mpc.codegen import cache_dir
     from hcci_mpc.embedded.build import daqp_sources, step_library
-    from hcci_mpc.embedded.controller import STEPS
+    from hcci_mpc.embedded.steps import c_step
 
-    step = STEPS[kind]
-
+    row = c_step(step)
     src = daqp_sources().parent  # DAQP's sources downloaded once, not timed
     with tempfile.TemporaryDirectory(dir=cache_dir()) as fresh:
         old = os.environ.get("HCCI_MPC_CACHE")
@@ -230,13 +246,13 @@ def _fresh_build_s(model: Any, cfg: Any, kind: str) -> float:
         try:
             (Path(fresh) / src.name).symlink_to(src.resolve())
             t0 = time.perf_counter()
-            step_library(model, cfg, step.KIND, step.SOLVER)
+            step_library(model, cfg, row.kind, row.solver)
             return time.perf_counter() - t0
         finally:
             os.environ.pop("HCCI_MPC_CACHE") if old is None else os.environ.__setitem__("HCCI_MPC_CACHE", old)
 
 
-def flash_by_horizon(model: Any, kind: str, horizons: list[int], tmp: Path, opt: str = "-O2") -> list[dict[str, Any]]:
+def flash_by_horizon(model: Any, step: str, horizons: list[int], tmp: Path, opt: str = "-O2") -> list[dict[str, Any]]:
     """Flash and static RAM of the single-precision M7 build of the C step at Ny = Nu = N for each N (built, not run:
     past some N its arrays no longer fit the emulator's RAM), and the host library's build time there [s]."""
     from hcci_mpc.embedded.export import export_c
@@ -244,19 +260,21 @@ def flash_by_horizon(model: Any, kind: str, horizons: list[int], tmp: Path, opt:
     rows: list[dict[str, Any]] = []
     for n in horizons:
         cfg = get_case(2).config(n_y=n, n_u=n)
-        folder = tmp / f"{kind}-N{n}"
-        export_c(model, cfg, folder, "single", case=2, cycles=3, kind=kind)
+        folder = tmp / f"{step}-N{n}"
+        export_c(model, cfg, folder, "single", case=2, cycles=3, step=step)
         ld = folder / "link.ld"  # built, not run: a RAM region as large as the horizon's arrays need
         ld.write_text(ld.read_text().replace("LENGTH = 512K", "LENGTH = 64M"))
-        elf = _build(folder, "m7", opt, "fpv5-sp-d16")
+        elf = build_elf(folder, "m7", opt, "fpv5-sp-d16")
         sec = _sections(elf)
         nm = subprocess.run(["arm-none-eabi-nm", "-S", str(elf)], capture_output=True, text=True, check=True).stdout
         trace = sum(int(f[1], 16) for f in (ln.split() for ln in nm.splitlines()) if len(f) == 4 and f[3].startswith("HCCI_TRACE_"))
         flash = sec.get(".text", 0) + sec.get(".ARM.exidx", 0) + sec.get(".data", 0) - trace
         ram = sec.get(".data", 0) + sec.get(".bss", 0)
-        build_s = _fresh_build_s(model, cfg, kind)
-        rows.append({"kind": kind, "N": n, "opt": opt, "flash_bytes": flash, "ram_static_bytes": ram, "host_build_s": build_s})
-        print(f"{kind:<7} N = {n:>2}: flash {flash / 1024:6.1f} KB, static RAM {ram / 1024:8.1f} KB, host library built in {build_s:.1f} s")
+        build_s = _fresh_build_s(model, cfg, step)
+        rows.append({"controller": step, "N": n, "opt": opt, "flash_bytes": flash, "ram_static_bytes": ram, "host_build_s": build_s})
+        print(
+            f"{step:<16} N = {n:>2}: flash {flash / 1024:6.1f} KB, static RAM {ram / 1024:8.1f} KB, host library built in {build_s:.1f} s"
+        )
     return rows
 
 
@@ -266,7 +284,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     ap.add_argument("--out", default=None)
     ap.add_argument("--targets", default="m7,m4")
     ap.add_argument("--opts", default="-O2,-Os")
-    ap.add_argument("--kinds", default="linear,rti,sqp", help=f"the C steps: {CONTROLLERS}")
+    ap.add_argument("--steps", default=",".join(s.name for _, s in STEPS.items() if s.emulated), help=f"the C steps, of {list(STEPS)}")
     ap.add_argument("--precisions", default="single,double")
     ap.add_argument("--double-cycles", type=int, default=60, help="states of the double build (M7 -O2 only; slow in software)")
     ap.add_argument("--cases", default="2", help="the cases whose recorded closed loops are replayed (e.g. 1,2,3)")
@@ -277,13 +295,14 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         print(why)
         return {"not_measured": why}
     model, cases = load_default_model(), [int(c) for c in args.cases.split(",")]
+    steps = [c_step(name).name for name in args.steps.split(",")]
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
-        for kind in args.kinds.split(","):
+        for step in steps:
             for case in cases:
-                rows += _kind_rows(model, case, kind, Path(tmp), args)
+                rows += _step_rows(model, case, step, Path(tmp), args)
         horizons = [int(v) for v in args.horizons.split(",") if v]
-        by_n = [r for kind in args.kinds.split(",") for r in flash_by_horizon(model, kind, horizons, Path(tmp))]
+        by_n = [r for step in steps for r in flash_by_horizon(model, step, horizons, Path(tmp))]
     doc = {
         "what": "emulated instruction counts (unicorn), not measurements on silicon",
         "cases": cases,

@@ -75,9 +75,9 @@ def ordered(pts: list[Point]) -> list[Point]:
     return sorted(pts, key=lambda p: (FAMILIES.index(p.family), p.method not in front, not p.eligible, p.p99_us))
 
 
-def budget_sentences(pts: list[Point], ecu: dict[str, Any] | None = None) -> list[str]:
+def budget_sentences(pts: list[Point]) -> list[str]:
     """One sentence per budget: the eligible method of lowest closed-loop loss whose clean p99 fits it (NMPC aside,
-    the reference), with its figures; and, where the emulated ECU figures exist, the C step that fits 1 ms there."""
+    the reference), with its figures (the ECU profiles' answer is :mod:`hcci_mpc.bench.ecu_fit`'s)."""
     out = []
     cands = [p for p in pts if p.method != NMPC and p.eligible]
     for name, us in BUDGETS_US:
@@ -91,23 +91,6 @@ def budget_sentences(pts: list[Point], ecu: dict[str, Any] | None = None) -> lis
             f"- Within {name}: **{best.method}** ({best.family}), closed-loop loss vs NMPC {100 * best.loss:+.2f} %, "
             f"p99 step {best.p99_us:,.0f} us on this machine ({len(fit)} of {len(cands)} methods fit)."
         )
-    emulated = {  # a budgeted method's emulated build runs its default budget: not its own figures
-        m: f["emulated"]
-        for m, f in (ecu or {}).items()
-        if isinstance(f, dict) and not f.get("budgeted") and "instructions" in f.get("emulated", {})
-    }
-    if emulated:
-        by_loss = {p.method: p for p in cands}
-        ecu_fit = [m for m, e in emulated.items() if e["est_time_us_480MHz"][1] <= 1_000.0 and m in by_loss]
-        if ecu_fit:
-            ecu_best = min(ecu_fit, key=lambda m: by_loss[m].loss)
-            e = emulated[ecu_best]
-            out.append(
-                f"- On the emulated Cortex-M7 at 480 MHz (single precision, CPI up to 1.5), within 1 ms: **{ecu_best}**, "
-                f"{e['instructions']['median']:,.0f} instructions median (p99 {e['instructions']['p99']:,.0f}), est. "
-                f"{e['est_time_us_480MHz'][0]:.0f}-{e['est_time_us_480MHz'][1]:.0f} us, {e['flash_bytes'] / 1024:.1f} KB flash, "
-                f"{e['ram_bytes'] / 1024:.1f} KB RAM (emulated, not silicon)."
-            )
     return out
 
 

@@ -74,7 +74,8 @@ class Capabilities:
     ``feedback``: the step's feedback phase, the preparation for the next cycle timed apart).
     ``needs_compiler``: it runs generated C (its numpy twin where no compiler works). ``quick``: the quick bench
     runs it. ``budget``: a budgeted method's budget, in words ("" = it runs to its own convergence). ``c_step``: the
-    kind of one-call C step it is (the bench measures its C time, footprint and emulated figures)."""
+    one-call C step it runs (a name of ``hcci_mpc.embedded.steps.STEPS``; the bench measures its C time, footprint and
+    emulated figures)."""
 
     family: str = "linear-mpc"
     judged_on: str = "paper-qp"
@@ -83,7 +84,7 @@ class Capabilities:
     quick: bool = True
     budget: str = ""
     numpy_fallback: bool = True  # with needs_compiler: a numpy twin runs where the generated C cannot (else not run)
-    c_step: str = ""  # the one-call C step it runs (a kind of hcci_mpc.embedded.build.KINDS; "" = none)
+    c_step: str = ""  # the one-call C step it runs (a name of hcci_mpc.embedded.steps.STEPS; "" = none)
 
     def __post_init__(self) -> None:
         for name, allowed in (("family", FAMILIES), ("judged_on", JUDGED_ON), ("timing", TIMINGS)):

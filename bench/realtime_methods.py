@@ -22,8 +22,7 @@ from hcci_mpc.control.contract import Controller, solve_budget_s
 from hcci_mpc.control.linear_mpc import LinearMPC
 from hcci_mpc.control.rti import RTIController
 from hcci_mpc.control.sqp import SQPController
-from hcci_mpc.embedded.build import step_spec
-from hcci_mpc.embedded.controller import EmbeddedDualMPC, EmbeddedLinearMPC, EmbeddedRTI, EmbeddedSQP
+from hcci_mpc.embedded.steps import STEPS, CStep
 from hcci_mpc.model.elm import ELM
 from hcci_mpc.problem.config import MPCConfig
 from hcci_mpc.registry import Registry
@@ -44,7 +43,7 @@ def _daqp_buffers() -> Any:
 
 
 SOLVER_SETTINGS = ("fixed_iterations", "max_iter")
-ADAPTIVE = {"max_iter": 1, "change_max_iter": 3}  # measured: +0.63 % closed-loop loss vs NMPC (case 2, no noise)
+ADAPTIVE = STEPS.get("c-step-sqp-adaptive-daqp").settings  # measured: +0.63 % closed-loop loss vs NMPC (case 2, no noise)
 DUAL_LADDER = Ladder(tuple((f"K{k}", {"fixed_iterations": k}) for k in (10, 20, 50, 100, 200, 500, 1000)), ("K100",))
 
 
@@ -108,11 +107,6 @@ def _kind(kind: str) -> Callable[[ELM, MPCConfig], list[Spec]]:
     return lambda mo, c: [library_spec(mo, c, kind)]
 
 
-def _step(kind: str) -> Callable[[ELM, MPCConfig], list[Spec]]:
-    """The one-call C step's library of ``kind`` (compiled ahead with the others)."""
-    return lambda mo, c: [step_spec(mo, c, kind)]
-
-
 def _paper_and_dual(mo: ELM, c: MPCConfig) -> list[Spec]:
     return [library_spec(mo, c, "paper"), *compiled_dual.libraries(qp_sizes(c))]
 
@@ -167,54 +161,12 @@ MAKERS: dict[str, Entry] = {
         replace(LINEAR_C, quick=False),
         _kind("paper"),
     ),
-    "c-step-daqp": Entry(
-        _compiled_or_twin(lambda mo, c, s: EmbeddedLinearMPC(mo, c, **s), _numpy(LinearMPC)),
-        EXACT,
-        "the paper's linear MPC as one C function per step (hcci_step.c: gate, observer, QP, DAQP from its sources, "
-        "verification, fallbacks), one call from Python",
-        replace(LINEAR_C, c_step="linear"),
-        _step("linear"),
-    ),
-    "c-step-rti-daqp": Entry(
-        _compiled_or_twin(lambda mo, c, s: EmbeddedRTI(mo, c, **s), _numpy(RTIController)),
-        EXACT,
-        "SQP-RTI (measurement embedding) as one C function per step (hcci_step.c: the plan, the linearization, QP, "
-        "DAQP from its sources, verification, fallbacks), one call from Python",
-        replace(RTI, needs_compiler=True, c_step="rti"),
-        _step("rti"),
-        own_qp=_own(RTIController),
-    ),
-    "c-step-sqp-daqp": Entry(
-        _compiled_or_twin(lambda mo, c, s: EmbeddedSQP(mo, c, **s), _numpy(SQPController)),
-        SQP_LADDER,
-        "Gauss-Newton SQP to convergence as one C function per step (hcci_step.c: rollouts, QPs along them, DAQP from "
-        "its sources, merit line search, verification on the NLP's rows, fallbacks), one call from Python",
-        replace(SQP, needs_compiler=True, c_step="sqp"),
-        _step("sqp"),
-    ),
-    "c-step-sqp-adaptive-daqp": Entry(
-        _compiled_or_twin(lambda mo, c, s: EmbeddedSQP(mo, c, **{**ADAPTIVE, **s}), _numpy(SQPController, **ADAPTIVE)),
-        EXACT,
-        "SQP as one C function per step, one QP per cycle (RTI-like), up to 3 when the reference window changes",
-        replace(SQP, needs_compiler=True, budget="1 QP per cycle, up to 3 when the reference window changes", c_step="sqp"),
-        _step("sqp"),
-    ),
     "compiled-sqp-adaptive-daqp": Entry(
         _daqp(CompiledSQP, SQPController, **ADAPTIVE),
         EXACT,
         "SQP in generated C, one QP per cycle (RTI-like), up to 3 when the reference window changes",
         replace(SQP, needs_compiler=True, budget="1 QP per cycle, up to 3 when the reference window changes", quick=False),
         _kind("sqp"),
-    ),
-    "c-step-dual-fast": Entry(
-        _compiled_or_twin(
-            lambda mo, c, s: EmbeddedDualMPC(mo, c, **s), lambda mo, c, s: LinearMPC(mo, c, _sessions("dual-gradient-fast", s))
-        ),
-        DUAL_LADDER,
-        "the paper's linear MPC as one C function per step with the improved dual gradient method in C (hcci_dual.c: "
-        "GPAD, restart, Jacobi scaling, the certified step) instead of DAQP, one call from Python",
-        replace(LINEAR_C, c_step="linear-dual", quick=False),
-        lambda mo, c: [step_spec(mo, c, "linear", "dual")],
     ),
     "compiled-dual-fast": Entry(
         _dual("fast"),
@@ -256,8 +208,44 @@ MAKERS: dict[str, Entry] = {
 }
 
 
+#: Per controller kind of a C step: its numpy twin (where no compiler works), its ladder, what it is.
+C_STEP_KINDS: dict[str, tuple[type, Ladder, Capabilities]] = {
+    "linear": (LinearMPC, EXACT, LINEAR_C),
+    "rti": (RTIController, EXACT, replace(RTI, needs_compiler=True)),
+    "sqp": (SQPController, SQP_LADDER, replace(SQP, needs_compiler=True)),
+}
+#: Per C QP solver: the ladder of its own settings (None: the kind's), the numpy twin's QP sessions (None: DAQP's);
+#: a solver not listed has the kind's ladder and DAQP's sessions.
+C_STEP_SOLVERS: dict[str, tuple[Ladder | None, str | None]] = {"daqp": (None, None), "dual": (DUAL_LADDER, "dual-gradient-fast")}
+
+
+def c_step_entry(step: CStep) -> Entry:
+    """A row of the C-step table as a bench method: the step, or its numpy twin where no compiler works."""
+    twin_cls, ladder, caps = C_STEP_KINDS[step.kind]
+    solver_ladder, sessions = C_STEP_SOLVERS.get(step.solver, (None, None))
+    fixed = dict(step.settings)
+    if sessions is None:
+        twin = _numpy(twin_cls, **fixed)
+    else:
+        twin = lambda mo, c, s: twin_cls(mo, c, _sessions(sessions, s), **{**fixed, **_ctrl(s)})  # noqa: E731
+    return Entry(
+        _compiled_or_twin(lambda mo, c, s: step.make(mo, c, **s), twin),
+        EXACT if step.settings else (solver_ladder or ladder),
+        f"{step.description}, as one C function per step ({', '.join(step.sources)}: gate, observer, QP, solve, "
+        "verification, fallbacks), one call from Python",
+        replace(caps, c_step=step.name, budget=step.budget, quick=step.quick),
+        lambda mo, c: [step.spec(mo, c)],
+        own_qp=_own(twin_cls, **fixed) if step.kind == "rti" else None,
+    )
+
+
 def _method(name: str, e: Entry) -> Method:
     return controller_method(name, e.make, e.ladder, e.capabilities, e.description, e.libraries, ("casadi", "daqp"), e.own_qp)
+
+
+def c_step_method(step: CStep) -> Method:
+    """The bench method of a row of the C-step table (every row is registered as one)."""
+    return _method(step.name, c_step_entry(step))
 
 
 def built_libraries() -> list[dict[str, Any]]:
@@ -268,3 +256,5 @@ def built_libraries() -> list[dict[str, Any]]:
 def register(reg: Registry[Method]) -> None:
     for name, entry in MAKERS.items():
         reg.register(name, _method(name, entry))
+    for _, step in STEPS.items():
+        reg.register(step.name, c_step_method(step))

@@ -22,7 +22,7 @@ from hcci_mpc.sim.metrics import bench_keys  # noqa: E402
 from hcci_mpc.sim.metrics import labels as metric_labels  # noqa: E402
 from hcci_mpc.sim.plots import Series, plot_closed_loop  # noqa: E402
 
-from . import frontier  # noqa: E402
+from . import ecu_fit, frontier  # noqa: E402
 from .frontier import clean_p99  # noqa: E402
 from .methods import NMPC, capabilities_of  # noqa: E402
 from .report_plots import plot_accuracy_vs_speed, plot_frontier, plot_time_distributions  # noqa: E402
@@ -157,8 +157,9 @@ def _verdict(rows: list[dict[str, Any]], hdr: dict[str, Any]) -> list[str]:
         "Closed-loop loss vs NMPC against the clean p99 step, each method at its default settings over all cases and "
         f"plants; on the Pareto frontier (no other method better on both): {', '.join(sorted(front)) or '-'}.",
         "",
-        *frontier.budget_sentences(pts, hdr.get("c_step")),
+        *frontier.budget_sentences(pts),
         "",
+        *ecu_fit.fit_section(hdr.get("c_step"), {p.method: p.loss for p in pts}),
         "![the frontier](plots/frontier.png)",
         "",
         "## Verdict (each method at its default settings, all cases and plants; by family, the frontier first, in bold)",
@@ -507,6 +508,7 @@ def _write_report(out: Path) -> Path:
     hdr, rows = s["header"], s["rows"]
     best = best_qp_method(rows)
     plot_frontier(rows, out / "plots" / "frontier.png")
+    ecu_fit.plot_ecu_fit(hdr.get("c_step"), out / "plots" / "ecu_fit.png")
     lines = _intro(hdr) + _verdict(rows, hdr) + _how_they_ran(rows, hdr) + _summary_table(rows, hdr) + ["", *_clean_vs_own(rows)]
     lines += ["", f"Best QP method (lowest p99 step time among truthful, exact-to-1e-4 defaults): **{best}**.", ""]
     lines += _realtime_section(rows, hdr) + _c_step_section(hdr) + _sqp_cross_check(out, rows) + _multistart_text(hdr) + _plants_table(hdr)

@@ -22,8 +22,8 @@ import numpy as np
 
 from hcci_mpc.constants import U_NOMINAL
 from hcci_mpc.control.contract import COUNTERS
-from hcci_mpc.embedded.controller import STEPS
 from hcci_mpc.embedded.export import export_c
+from hcci_mpc.embedded.steps import STEPS, c_step
 from hcci_mpc.io import atomic_write_text
 from hcci_mpc.model.identify import load_default_model
 from hcci_mpc.problem.cases import get_case
@@ -35,9 +35,11 @@ UNCOUNTED = ("overruns", "audit_failed")  # timed in Python / compiled controlle
 
 
 class SingleStep:
-    """The exported single-precision step as a host library: one call per cycle on float32 buffers."""
+    """An exported step as a host library (``make lib``): one call per cycle on float32 buffers (``single``, the
+    default) or float64 ones (a double export)."""
 
-    def __init__(self, folder: Path) -> None:
+    def __init__(self, folder: Path, single: bool = True) -> None:
+        self.dtype = np.float32 if single else np.float64
         subprocess.run(["make", "-s", "lib"], cwd=folder, check=True, capture_output=True, text=True)
         self.lib = ctypes.CDLL(str(folder / "libhcci_step.so"))
         self.lib.hcci_workspace_size.restype = ctypes.c_size_t
@@ -47,8 +49,8 @@ class SingleStep:
         self.lib.hcci_init(self.ws)
 
     def step(self, z: np.ndarray, u_prev: np.ndarray, R: np.ndarray) -> tuple[np.ndarray, int]:
-        zf, uf, rf = (np.ascontiguousarray(a, dtype=np.float32).ravel() for a in (z, u_prev, R))
-        out = np.zeros(3, dtype=np.float32)
+        zf, uf, rf = (np.ascontiguousarray(a, dtype=self.dtype).ravel() for a in (z, u_prev, R))
+        out = np.zeros(3, dtype=self.dtype)
         rc = self.lib.hcci_step(self.ws, *(ctypes.c_void_p(a.ctypes.data) for a in (zf, uf, rf, out)), self.info)
         return out.astype(float), int(rc)
 
@@ -56,13 +58,13 @@ class SingleStep:
         return {k: int(self.lib.hcci_counter(self.ws, i)) for i, k in enumerate(COUNTERS) if k not in UNCOUNTED}
 
 
-def loop(model: Any, case: int, folder: Path, cycles: int, kind: str = "linear") -> dict[str, Any]:
+def loop(model: Any, case: int, folder: Path, cycles: int, step: str = "c-step-daqp") -> dict[str, Any]:
     cfg = get_case(case).config()
     ref = get_case(case).reference(cycles, 0)
     windows = horizon_windows(ref, cfg.n_y)
     runs: dict[str, dict[str, Any]] = {}
     for name in ("double", "single"):
-        plant, double, single = make_plant("elm", model, cfg, 0), STEPS[kind](model, cfg), SingleStep(folder)
+        plant, double, single = make_plant("elm", model, cfg, 0), c_step(step).make(model, cfg), SingleStep(folder)
         z, u_prev = plant.reset(U_NOMINAL), np.asarray(U_NOMINAL, float)
         Z, U, first = [z], [], []
         for k in range(cycles):
@@ -78,7 +80,7 @@ def loop(model: Any, case: int, folder: Path, cycles: int, kind: str = "linear")
         runs[name] = {"cost": closed_loop_cost(np.array(Z), np.array(U), ref, cfg), "first_move": max(first), "counters": counters}
     d, s = runs["double"]["cost"], runs["single"]["cost"]
     return {
-        "kind": kind,
+        "controller": step,
         "case": case,
         "cycles": cycles,
         "cost_double": d,
@@ -93,24 +95,24 @@ def loop(model: Any, case: int, folder: Path, cycles: int, kind: str = "linear")
 def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--cycles", type=int, default=600)
-    ap.add_argument("--kinds", default=",".join(STEPS), help=f"the C steps, of {list(STEPS)}")
+    ap.add_argument("--steps", default=",".join(s.name for _, s in STEPS.items() if s.emulated), help=f"the C steps, of {list(STEPS)}")
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
     model, rows = load_default_model(), []
     with tempfile.TemporaryDirectory() as tmp:
-        for kind in args.kinds.split(","):
+        for step in args.steps.split(","):
             for case in (1, 2, 3):
-                rows.append(_one(model, kind, case, Path(tmp) / f"{kind}-case{case}", args.cycles))
+                rows.append(_one(model, step, case, Path(tmp) / f"{step}-case{case}", args.cycles))
     if args.out:
         atomic_write_text(args.out, json.dumps({"plant": "elm", "seed": 0, "rows": rows}, indent=1) + "\n")
     return rows
 
 
-def _one(model: Any, kind: str, case: int, folder: Path, cycles: int) -> dict[str, Any]:
-    export_c(model, get_case(case).config(), folder, "single", case=case, cycles=2, kind=kind)
-    r = loop(model, case, folder, cycles, kind)
+def _one(model: Any, step: str, case: int, folder: Path, cycles: int) -> dict[str, Any]:
+    export_c(model, get_case(case).config(), folder, "single", case=case, cycles=2, step=step)
+    r = loop(model, case, folder, cycles, step)
     print(
-        f"{kind} case {case}: closed-loop cost double {r['cost_double']:.6g}, single {r['cost_single']:.6g} "
+        f"{step} case {case}: closed-loop cost double {r['cost_double']:.6g}, single {r['cost_single']:.6g} "
         f"({100 * r['cost_change']:+.2e} %), "
         f"first move <= {r['largest_first_move_difference']:.2g}; single counters {r['counters_single']}"
     )

@@ -286,12 +286,14 @@ def test_an_rti_is_judged_on_its_own_qp_kept_by_its_twin(model):
     """The RTI's moves scored on the QP along its own trajectory: its own solution is exact there (to round-off), a
     perturbed move is not; a cycle it fell back on is not scored."""
     from hcci_mpc.bench.methods import own_qp_subopt
-    from hcci_mpc.bench.realtime_methods import MAKERS
+    from hcci_mpc.bench.realtime_methods import c_step_entry
     from hcci_mpc.constants import U_NOMINAL
     from hcci_mpc.sim.closed_loop import horizon_windows
 
     cfg = settings_mod.bench_config(2)
-    twin = MAKERS["c-step-rti-daqp"].own_qp(model, cfg, {})
+    from hcci_mpc.embedded.steps import STEPS
+
+    twin = c_step_entry(STEPS.get("c-step-rti-daqp")).own_qp(model, cfg, {})
     R = horizon_windows(get_case(2).reference(10, 0), cfg.n_y)
     z = np.array([2.9, -7.0, 35.0, 2.8, 31.0, 1.2])
     info = twin.step(z, U_NOMINAL, R[0])[1]

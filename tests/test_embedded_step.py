@@ -11,7 +11,8 @@ import pytest
 from hcci_mpc.bench.glitch import GlitchedPlant
 from hcci_mpc.bench.methods import get_method
 from hcci_mpc.constants import IMEP, U_NOMINAL
-from hcci_mpc.embedded.controller import EmbeddedDualMPC, EmbeddedLinearMPC, EmbeddedRTI, EmbeddedSQP
+from hcci_mpc.embedded.controller import EmbeddedLinearMPC
+from hcci_mpc.embedded.steps import STEPS
 from hcci_mpc.exceptions import InputRangeError
 from hcci_mpc.problem.cases import get_case
 from hcci_mpc.sim.closed_loop import run_closed_loop
@@ -28,30 +29,25 @@ CONFIGS = {
 }
 
 
-#: The one-call C step of each kind and the multi-call compiled controller it is the twin of.
-TWINS = {
-    "linear": (EmbeddedLinearMPC, "compiled-daqp"),
-    "rti": (EmbeddedRTI, "compiled-rti-daqp"),
-    "sqp": (EmbeddedSQP, "compiled-sqp-daqp"),
-    "linear-dual": (EmbeddedDualMPC, "compiled-dual-fast"),
-}
+#: Every C step of the table (each with the multi-call compiled controller it is the twin of: CStep.twin).
+TWINS = list(STEPS)
 
 
 #: The numpy controller each DAQP C step computes (the Python package's own QP and DAQP; the dual method's numpy twin
 #: polishes and steps by the exact Lipschitz constant, so it agrees only to the tolerance: its twin is compiled-dual-fast).
-NUMPY_TWINS = {"linear": "daqp-direct", "rti": "rti-daqp", "sqp": "sqp-daqp"}
+NUMPY_TWINS = {"c-step-daqp": "daqp-direct", "c-step-rti-daqp": "rti-daqp", "c-step-sqp-daqp": "sqp-daqp"}
 
 
-def _pair(model, case, changes, plant=None, n=120, kind="linear"):
-    cls, twin_name = TWINS[kind]
+def _pair(model, case, changes, plant=None, n=120, kind="c-step-daqp"):
+    step = STEPS.get(kind)
     cfg = get_case(case).config(**changes)
     ref = get_case(case).reference(n, 0)
-    twin = run_closed_loop(plant() if plant else make_plant("elm", model, cfg, 0), get_method(twin_name).controller(model, cfg), ref)
-    one = run_closed_loop(plant() if plant else make_plant("elm", model, cfg, 0), cls(model, cfg), ref)
+    twin = run_closed_loop(plant() if plant else make_plant("elm", model, cfg, 0), get_method(step.twin).controller(model, cfg), ref)
+    one = run_closed_loop(plant() if plant else make_plant("elm", model, cfg, 0), step.make(model, cfg), ref)
     return twin, one
 
 
-@pytest.mark.parametrize("kind", list(TWINS))
+@pytest.mark.parametrize("kind", TWINS)
 @pytest.mark.parametrize("name", list(CONFIGS))
 def test_the_c_step_is_the_twin_of_the_compiled_controller(model, name, kind):
     twin, one = _pair(model, *CONFIGS[name], kind=kind)
@@ -82,7 +78,7 @@ def test_the_step_at_other_horizons_equals_the_numpy_controller_and_its_arena_ho
     unreachable Rmax bound every cycle takes the soft re-solve, DAQP's largest allocations (checked in the arena)."""
     cfg = get_case(2).config(n_y=n, n_u=n, **changes)
     ref = get_case(2).reference(60, 0)
-    step = TWINS[kind][0](model, cfg)
+    step = STEPS.get(kind).make(model, cfg)
     one = run_closed_loop(make_plant("elm", model, cfg, 0), step, ref)
     other = run_closed_loop(make_plant("elm", model, cfg, 0), get_method(NUMPY_TWINS[kind]).controller(model, cfg), ref)
     np.testing.assert_allclose(one.u, other.u, rtol=0, atol=1e-9)
@@ -91,7 +87,7 @@ def test_the_step_at_other_horizons_equals_the_numpy_controller_and_its_arena_ho
     assert 0 < peak <= size
 
 
-@pytest.mark.parametrize("kind", list(TWINS))
+@pytest.mark.parametrize("kind", TWINS)
 def test_a_glitched_sample_is_gated_inside_the_c_step(model, kind):
     cfg = get_case(2).config()
 
@@ -103,10 +99,10 @@ def test_a_glitched_sample_is_gated_inside_the_c_step(model, kind):
     np.testing.assert_allclose(one.u, twin.u, rtol=0, atol=1e-10)
 
 
-@pytest.mark.parametrize("kind", list(TWINS))
+@pytest.mark.parametrize("kind", TWINS)
 def test_a_bad_input_is_refused_and_changes_nothing(model, kind):
     cfg = get_case(2).config()
-    c = TWINS[kind][0](model, cfg)
+    c = STEPS.get(kind).make(model, cfg)
     z = model.f(np.asarray((model.z_min_ + model.z_max_) / 2), U_NOMINAL)
     r = np.tile([2.9, -7.0], (cfg.n_y, 1))
     c.step(z, U_NOMINAL, r)
@@ -118,7 +114,7 @@ def test_a_bad_input_is_refused_and_changes_nothing(model, kind):
     with pytest.raises(InputRangeError, match="u_prev"):
         c.step(z, U_NOMINAL + 100.0, r)
     assert c.counters == before
-    other = TWINS[kind][0](model, cfg)
+    other = STEPS.get(kind).make(model, cfg)
     other.step(z, U_NOMINAL, r)
     u1, _ = c.step(z, U_NOMINAL, r)
     u2, _ = other.step(z, U_NOMINAL, r)
@@ -136,9 +132,9 @@ def test_a_workspace_not_initialized_for_this_configuration_is_refused(model):
 
 
 @pytest.mark.skipif(shutil.which("nm") is None, reason="needs nm (binutils) to list the library's imports")
-@pytest.mark.parametrize("kind", list(TWINS))
+@pytest.mark.parametrize("kind", TWINS)
 def test_the_step_library_imports_nothing_beyond_libm_and_the_memory_builtins(model, kind):
-    lib = TWINS[kind][0](model, get_case(2).config()).lib
+    lib = STEPS.get(kind).make(model, get_case(2).config()).lib
     out = subprocess.run(["nm", "-D", "--undefined-only", str(lib.path)], capture_output=True, text=True, check=True).stdout
     imported = {line.split()[-1].split("@")[0] for line in out.splitlines() if line.strip()}
     loader = {"_ITM_deregisterTMCloneTable", "_ITM_registerTMCloneTable", "__cxa_finalize", "__gmon_start__"}
@@ -162,3 +158,21 @@ def test_the_bench_measures_each_c_step_in_c_from_python_and_on_the_emulated_cor
         assert f["emulated"]["instructions"]["median"] > 1000 and f["emulated"]["flash_bytes"] > 10_000
     else:
         assert f["emulated"]["not_measured"].startswith("not measured")
+
+
+@pytest.mark.parametrize("kind", ["c-step-daqp", "c-step-rti-daqp"])
+def test_a_qp_cap_reached_gives_the_contracts_status_and_only_verified_moves(model, kind):
+    """DAQP capped at 2 iterations per QP (issue 27 item 3): cycles that reach the cap say max_iterations, and what
+    is applied is a verified candidate, the verified soft re-solve or the hold; never an unchecked move."""
+    cfg = get_case(2).config()
+    ref = get_case(2).reference(200, 0)
+    capped = run_closed_loop(make_plant("elm", model, cfg, 0), STEPS.get(kind).make(model, cfg, qp_max_iter=2), ref)
+    free = run_closed_loop(make_plant("elm", model, cfg, 0), STEPS.get(kind).make(model, cfg), ref)
+    statuses = [i["status"] for i in capped.infos]
+    assert "max_iterations" in statuses and "max_iterations" not in [i["status"] for i in free.infos]
+    for info in capped.infos:
+        assert info["verified"] or info["fallback"] in ("soft", "hold"), info
+        assert info["iterations"] <= 2 or info["fallback"] is not None
+    assert capped.counters["inexact"] + capped.counters["rejected"] > 0
+    with pytest.raises(InputRangeError, match="qp_max_iter"):
+        STEPS.get(kind).make(model, cfg, qp_max_iter=0)

@@ -9,6 +9,7 @@ import pytest
 
 from hcci_mpc.cli.main import main
 from hcci_mpc.embedded.export import SQP_SINGLE_REPLAY_TOL
+from hcci_mpc.embedded.steps import STEPS
 
 pytestmark = [pytest.mark.needs_compiler, pytest.mark.usefixtures("daqp_csrc")]
 NO_MAKE = shutil.which("make") is None
@@ -24,18 +25,21 @@ def test_export_refuses_a_folder_that_is_not_empty_and_changes_nothing(tmp_path,
 @pytest.mark.slow
 @pytest.mark.skipif(NO_MAKE, reason="needs make to build the exported folder")
 @pytest.mark.parametrize("precision", ["double", "single"])
-@pytest.mark.parametrize("controller", ["c-step-daqp", "c-step-rti-daqp", "c-step-sqp-daqp", "c-step-dual-fast"])
+@pytest.mark.parametrize("controller", [name for name, step in STEPS.items() if step.exported])
 def test_the_exported_folder_builds_warning_free_and_replays_the_recorded_moves(tmp_path, precision, controller):
     out = tmp_path / "step"
     assert main(["export-c", "--controller", controller, "--precision", precision, "--cycles", "40", "--out", str(out)]) == 0
-    for name in ("hcci_step.c", "hcci_step.h", "hcci_step_config.h", "hcci_model.c", "Makefile", "replay.c", "daqp/LICENSE"):
+    step = STEPS.get(controller)
+    vendored = ["daqp/LICENSE"] if step.qp_solver.vendored == "daqp" else []
+    for name in ("hcci_step.c", "hcci_step.h", "hcci_step_config.h", "hcci_model.c", "Makefile", "replay.c", *step.sources, *vendored):
         assert (out / name).exists(), name
-    subprocess.run(["make", "-s", "host"], cwd=out, check=True, capture_output=True, text=True)  # -Werror: no warning
+    assert (out / "daqp").exists() == bool(vendored)  # DAQP's sources only where the step links DAQP
+    for target in ("host", "lib"):  # -Werror on our files in both: no warning
+        subprocess.run(["make", "-s", target], cwd=out, check=True, capture_output=True, text=True)
     run = subprocess.run(["./replay"], cwd=out, capture_output=True, text=True)
     assert run.returncode == 0, run.stdout + run.stderr
     worst = float(run.stdout.split("largest move difference ")[1].split()[0])
-    iterative = controller in ("c-step-sqp-daqp", "c-step-dual-fast")
-    assert worst <= (1e-9 if precision == "double" else SQP_SINGLE_REPLAY_TOL if iterative else 2e-3)
+    assert worst <= (1e-9 if precision == "double" else SQP_SINGLE_REPLAY_TOL if step.iterative else 2e-3)
 
 
 #: What the firmware build must not contain: an allocator, the heap's system call, stdio, file I/O.
@@ -43,12 +47,12 @@ FORBIDDEN = ("malloc", "calloc", "realloc", "free", "_malloc_r", "_free_r", "_sb
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("kind", ["linear", "rti", "sqp", "linear-dual"])
-def test_the_step_runs_on_an_emulated_cortex_m7_with_the_host_moves_and_links_no_allocator(tmp_path, kind):
+@pytest.mark.parametrize("step", [name for name, step in STEPS.items() if step.emulated])
+def test_the_step_runs_on_an_emulated_cortex_m7_with_the_host_moves_and_links_no_allocator(tmp_path, step):
     from elftools.elf.elffile import ELFFile
 
     from hcci_mpc.bench import ecu
-    from hcci_mpc.embedded.export import ITERATIVE, REPLAY_TOL, SQP_SINGLE_REPLAY_TOL, export_c, record_trace
+    from hcci_mpc.embedded.export import REPLAY_TOL, SQP_SINGLE_REPLAY_TOL, export_c, record_trace
     from hcci_mpc.model.identify import load_default_model
     from hcci_mpc.problem.cases import get_case
 
@@ -56,11 +60,11 @@ def test_the_step_runs_on_an_emulated_cortex_m7_with_the_host_moves_and_links_no
     if why:
         pytest.skip(why)
     model, cfg = load_default_model(), get_case(2).config()
-    expected = record_trace(model, cfg, 2, 8, kind=kind)["u"]
-    export_c(model, cfg, tmp_path / "single", "single", case=2, cycles=8, kind=kind)
+    expected = record_trace(model, cfg, 2, 8, step=step)["u"]
+    export_c(model, cfg, tmp_path / "single", "single", case=2, cycles=8, step=step)
     r = ecu.measure(tmp_path / "single", "m7", "-O2", True, expected, 8)
     assert set(r["statuses"]) <= {"0", "1"}  # solved, or (the SQP in float) its iteration budget reached
-    assert r["largest_move_difference_vs_host_double"] <= (SQP_SINGLE_REPLAY_TOL if kind in ITERATIVE else REPLAY_TOL["single"])
+    assert r["largest_move_difference_vs_host_double"] <= (SQP_SINGLE_REPLAY_TOL if STEPS.get(step).iterative else REPLAY_TOL["single"])
     assert 1_000 < r["instructions"]["median"] < 1_000_000 and r["stack_bytes"] > 0
     assert np.isfinite(r["est_time_us_480MHz"]).all()
     with open(tmp_path / "single" / "hcci_m7-O2.elf", "rb") as fh:  # nothing allocated: no allocator is linked at all

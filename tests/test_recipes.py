@@ -5,6 +5,9 @@ through the quick bench, its report, the closed-loop command and a sweep task wi
 import json
 from contextlib import ExitStack
 
+import numpy as np
+import pytest
+
 from hcci_mpc import solvers
 from hcci_mpc.bench.methods import OTHER_METHODS, get_method
 from hcci_mpc.bench.report import write_report
@@ -85,3 +88,36 @@ def test_each_recipe_is_one_file_and_one_registration(model, tmp_path):
     # and nothing stays registered afterwards
     assert "toy-fixed-dual" not in solvers.available() and 9 not in CASES and "toy-noiseless" not in PLANTS
     assert "fm_move" not in METRICS and "toy-first-move" not in OTHER_METHODS
+
+
+@pytest.mark.slow
+@pytest.mark.needs_compiler
+@pytest.mark.usefixtures("daqp_csrc")
+def test_a_c_qp_solver_and_a_c_step_are_one_file_and_one_row_each(model, tmp_path):
+    """The toy C QP solver (its own C file behind hcci_qp_solver.h) and the toy C step that uses it, each one row:
+    the step builds, runs the contract (the moves of c-step-daqp: no QP of this loop needs 200 iterations), is a
+    bench method, and exports a folder that builds warning-free and replays its moves."""
+    import subprocess
+
+    from hcci_mpc.bench.methods import OTHER_METHODS
+    from hcci_mpc.bench.realtime_methods import c_step_method
+    from hcci_mpc.embedded.export import export_c
+    from hcci_mpc.embedded.qp_solvers import QP_SOLVERS
+    from hcci_mpc.embedded.steps import STEPS
+    from hcci_mpc.sim.closed_loop import run_closed_loop
+    from hcci_mpc.sim.plants import make_plant
+
+    cfg, ref = CASES.get(2).config(), CASES.get(2).reference(40, 0)
+    get_method("c-step-daqp")  # the bench's methods loaded before the rows (a row named in C_STEP_MODULES is there first)
+    with QP_SOLVERS.temporary_module("tests.recipes.toy_c_qp_solver"), STEPS.temporary_module("tests.recipes.toy_c_step"):
+        toy = STEPS.get("c-step-toy")
+        one = run_closed_loop(make_plant("elm", model, cfg, 0), toy.make(model, cfg), ref)
+        daqp = run_closed_loop(make_plant("elm", model, cfg, 0), STEPS.get("c-step-daqp").make(model, cfg), ref)
+        with OTHER_METHODS.temporary("c-step-toy", c_step_method(toy)):
+            assert get_method("c-step-toy").capabilities.c_step == "c-step-toy"
+        export_c(model, cfg, tmp_path / "toy", "double", case=2, cycles=20, step="c-step-toy")
+    np.testing.assert_array_equal(one.u, daqp.u)
+    assert "toy_qp_solver.c" in (tmp_path / "toy" / "Makefile").read_text()
+    subprocess.run(["make", "-s", "host"], cwd=tmp_path / "toy", check=True, capture_output=True, text=True)
+    assert subprocess.run(["./replay"], cwd=tmp_path / "toy", capture_output=True).returncode == 0
+    assert "c-step-toy" not in STEPS and "toy" not in QP_SOLVERS

@@ -25,6 +25,7 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
 import numpy as np  # noqa: E402
 
 import hcci_mpc.cli.args as A  # noqa: E402
+from hcci_mpc.cli import ecu_cmds  # noqa: E402
 from hcci_mpc.constants import CA50, EVC, FM, IMEP, INPUT_NAMES, OUTPUT_NAMES, RMAX, RMAX_LIMIT, SOI, U_MAX, U_MIN  # noqa: E402
 from hcci_mpc.exceptions import DataFileError, HcciMpcError, InputRangeError  # noqa: E402
 from hcci_mpc.problem.cases import case_numbers, get_case  # noqa: E402
@@ -88,13 +89,12 @@ def _add_closed_loop(sub: Any) -> None:
     )
 
 
-#: The controllers with a one-call C step, and its kind.
-EXPORTABLE = {"c-step-daqp": "linear", "c-step-rti-daqp": "rti", "c-step-sqp-daqp": "sqp", "c-step-dual-fast": "linear-dual"}
-
-
 def _add_export_c(sub: Any) -> None:
+    from hcci_mpc.embedded.steps import STEPS
+
     e = sub.add_parser("export-c", help="write the one-call C step of a controller for firmware (sources, Makefile, replay test)")
-    e.add_argument("--controller", choices=list(EXPORTABLE), default="c-step-daqp", help="default c-step-daqp")
+    exported = [name for name, step in STEPS.items() if step.exported]
+    e.add_argument("--controller", choices=exported, default="c-step-daqp", help="a C step (hcci_mpc.embedded.steps); default c-step-daqp")
     e.add_argument("--case", choices=[str(c) for c in case_numbers()], default="2", help="its configuration and trace (default 2)")
     e.add_argument("--precision", choices=("double", "single"), default="double", help="default double")
     e.add_argument("--disturbance", choices=DISTURBANCE_MODELS, default=MPCConfig().disturbance, help="default output")
@@ -108,9 +108,8 @@ def cmd_export_c(args: argparse.Namespace) -> int:
     from hcci_mpc.model.identify import load_default_model
 
     cfg = get_case(int(args.case)).config(disturbance=args.disturbance)
-    kind = EXPORTABLE[args.controller]
     model = load_default_model(args.model)
-    done = export_c(model, cfg, args.out, args.precision, case=int(args.case), cycles=args.cycles, kind=kind)
+    done = export_c(model, cfg, args.out, args.precision, case=int(args.case), cycles=args.cycles, step=args.controller)
     print(f"{args.controller}, case {args.case}, {args.precision}: {done['out']} (make host && ./replay; make m7; make m4)")
     return 0
 
@@ -186,6 +185,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_closed_loop(sub)
     _add_qp_export(sub)
     _add_export_c(sub)
+    ecu_cmds.add_pil(sub)
     sub.add_parser("solvers", help="list the QP solvers available here")
     _add_bench(sub)
     _add_sweep(sub)
@@ -601,6 +601,7 @@ COMMANDS = {
     "closed-loop": cmd_closed_loop,
     "qp-export": cmd_qp_export,
     "export-c": cmd_export_c,
+    "pil": ecu_cmds.cmd_pil,
     "solvers": cmd_solvers,
 }
 

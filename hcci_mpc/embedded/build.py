@@ -1,14 +1,15 @@
 """Build the one-call C step (``hcci_step.c``) for one model and configuration, with DAQP from its own sources.
 
-The step is C99 written once: ``hcci_step.c`` (the controller contract) and ``hcci_qp.c`` (the condensed QP, its
-check and warm start, as loops over the horizon). What depends on the model is generated: the CasADi functions of
+The step is C99 written once: ``hcci_step.c`` (the controller contract), ``hcci_qp.c`` (the condensed QP, its
+check and warm start, as loops over the horizon) and one QP solver behind ``hcci_qp_solver.h``
+(:mod:`hcci_mpc.embedded.qp_solvers`), each file its own translation unit. What depends on the model is generated: the CasADi functions of
 the ELM alone (one step and its Jacobians, one step, the observer update), whose size does not depend on the
 horizon; what depends on the configuration is data, ``hcci_step_config.h`` (sizes, the predicted signals, weights,
 bounds, the bound rows of one stage, the gate's numbers, a checksum), written from the Python package's own
 description of the QP (:class:`hcci_mpc.problem.condense.QPBuilder`).
 DAQP is compiled from the source distribution of the pinned release on the package registry (downloaded once
-into the compile cache by ``pip download``, its SHA-256 checked; never copied into this repository), with DAQP's
-own flags, its allocations drawn from an arena inside the step's workspace.
+into the compile cache, its SHA-256 checked; never copied into this repository), with DAQP's own flags, its
+allocations drawn from an arena inside the step's workspace (``hcci_qp_daqp.c``).
 """
 
 from __future__ import annotations
@@ -39,7 +40,8 @@ from hcci_mpc.model.elm import ELM
 from hcci_mpc.problem.condense import QPBuilder
 from hcci_mpc.problem.config import HardBounds, MPCConfig
 from hcci_mpc.problem.symbolic import SymbolicQP
-from hcci_mpc.qp import CERTIFIED_VIOLATION
+
+from .qp_solvers import PRIMAL_TOL, PRIMAL_TOL_SINGLE, QPSolverC, qp_solver
 
 #: The DAQP release the C step is built with, and the SHA-256 of its source distribution on PyPI.
 DAQP_VERSION = "0.11.0"
@@ -48,16 +50,6 @@ DAQP_SDIST_SHA256 = "2f27baf18d2acca14186498e651b34e0bed455627e777d3fd8ba655e7e4
 DAQP_FLAGS = ("-fassociative-math", "-fno-signed-zeros", "-fno-trapping-math")
 ARENA_DEFINES = tuple(f"-D{f}=hcci_daqp_{f}" for f in ("malloc", "calloc", "free", "realloc"))
 DAQP_SOURCES = ("api", "auxiliary", "avi", "bnb", "daqp", "daqp_prox", "eq_elim", "factorization", "hierarchical", "presolve", "utils")
-PRIMAL_TOL = 1e-6  # DAQP's default, what the Python DAQP sessions verify against
-PRIMAL_TOL_SINGLE = 1e-4  # the float build's (about 1e-7 relative on bounds of size 100-400, with margin)
-
-
-def arena_reals(n: int, m: int) -> int:
-    """DAQP's allocations for a QP of n variables with simple bounds and m rows in all (m - n rows of A), in reals:
-    its matrix M (n (m - n)), the factors ((n + 1)(n + 2)), per-row and per-variable vectors (8 m + 12 n) and the
-    alignment of some 30 allocations (512). DAQP does not check its allocations, so the bound must hold: tests check
-    the measured peak against it (``tests/test_embedded_step.py``)."""
-    return n * (m - n) + (n + 1) * (n + 2) + 8 * m + 12 * n + 512
 
 
 HERE = Path(__file__).parent
@@ -148,16 +140,23 @@ def _qp_tables(b: QPBuilder) -> dict[str, Any]:
     return out
 
 
-def _sqp_options(single: bool) -> dict[str, str]:
+def _sqp_options(single: bool, caps: dict[str, int]) -> dict[str, str]:
     """The SQP's stopping rule (:class:`hcci_mpc.control.sqp.SQPOptions`); the float build's is float-sized (its
-    round-off is about 1e-7: a step or a decrease below that, or the rows met to 1e-8, is not measurable there)."""
+    round-off is about 1e-7: a step or a decrease below that, or the rows met to 1e-8, is not measurable there); its
+    budget per cycle from ``caps`` (``sqp_max_iter``, ``sqp_change_max_iter``; default the SQP's own, and 0)."""
     from hcci_mpc.control.sqp import ROUND_OFF as SQP_ROUND_OFF
     from hcci_mpc.control.sqp import SQPOptions
 
     o = SQPOptions()
     step, decrease, violation = (3e-4, 1e-6, PRIMAL_TOL_SINGLE) if single else (o.step_tol, o.decrease_tol, o.violation_tol)
     primal = max(violation, PRIMAL_TOL_SINGLE if single else PRIMAL_TOL)  # the solution's tolerance (sqp._sqp_solution)
-    values = {"MAX_ITER": o.max_iter, "STEP_TOL": step, "DECREASE_TOL": decrease, "VIOLATION_TOL": violation}
+    values = {
+        "MAX_ITER": caps.get("sqp_max_iter", o.max_iter),
+        "CHANGE_MAX_ITER": caps.get("sqp_change_max_iter", 0),
+        "STEP_TOL": step,
+        "DECREASE_TOL": decrease,
+        "VIOLATION_TOL": violation,
+    }
     values |= {"ROUND_OFF": 1e-6 if single else SQP_ROUND_OFF, "PRIMAL_TOL": primal}
     return {f"HCCI_SQP_{k}": f"{v:.17g}" if isinstance(v, float) else str(v) for k, v in values.items()}
 
@@ -175,29 +174,36 @@ def _bound_arrays(model: ELM, config: MPCConfig) -> dict[str, str]:
     return out
 
 
-def _dual_defines(nv: int, nr: int, single: bool) -> dict[str, Any]:
-    """The dual method's build (:mod:`hcci_mpc.embedded.hcci_dual`): its tolerance, budget and scratch size."""
-    reals = 2 * nv * nv + 2 * nv + nv * nr + 9 * nr
+def _solver_defines(qs: QPSolverC, nv: int, na: int, nr: int, single: bool, max_iter: int | None) -> dict[str, Any]:
+    """The QP solver's part of the header: which table the step calls, its iteration cap, its scratch size."""
     return {
-        "HCCI_DUAL_EPS": f"{PRIMAL_TOL_SINGLE if single else PRIMAL_TOL:.17g}",  # eps_primal = eps_gap
-        "HCCI_DUAL_MAX_ITER": 5000,  # dual_gradient_fast's default
-        "HCCI_DUAL_CERTIFIED": f"{CERTIFIED_VIOLATION:.17g}",
-        "HCCI_DUAL_ARENA_BYTES": reals * (4 if single else 8) + 4 * nr + 64,
+        "HCCI_QP_SOLVER": qs.table,
+        "HCCI_QP_MAX_ITER": qs.max_iter if max_iter is None else int(max_iter),
+        "HCCI_ARENA_BYTES": qs.arena_bytes(nv, na, nr, 4 if single else 8),
+        **qs.defines(single),
     }
 
 
 def config_header(
-    model: ELM, config: MPCConfig, functions: list[Any], single: bool = False, kind: str = "linear", solver: str = "daqp"
+    model: ELM,
+    config: MPCConfig,
+    functions: list[Any],
+    single: bool = False,
+    kind: str = "linear",
+    solver: str = "daqp",
+    caps: dict[str, int] | None = None,
 ) -> str:
     """``hcci_step_config.h`` for one model and configuration: sizes, the QP's description, bounds, constants, the
-    checksum; ``single``: the float build (its DAQP tolerance ``PRIMAL_TOL_SINGLE``); ``solver``: "daqp" or "dual"."""
+    checksum; ``single``: the float build (its tolerance ``PRIMAL_TOL_SINGLE``); ``solver``: a row of
+    :data:`~hcci_mpc.embedded.qp_solvers.QP_SOLVERS`; ``caps``: the iteration caps ``hcci_init`` sets
+    (``qp_max_iter``, ``sqp_max_iter``, ``sqp_change_max_iter``; default the solver's and the SQP's own)."""
+    caps = caps or {}
     soft = config.pair(lambda cfg: QPBuilder(cfg, n_states=model.n_outputs_))[True]
     c, nd = config, soft.n_du
     tables = _qp_tables(soft)
     nv = nd + c.n_y * tables["HCCI_NSL"]
     na = nd + c.n_y * tables["HCCI_K"]
     nr = 4 * nd + c.n_y * (tables["HCCI_NSL"] + tables["HCCI_K"])  # one-sided rows: both sides of the moves' and inputs'
-    dual = _dual_defines(nv, nr, single) if solver == "dual" else {}
     slack = ROUND_OFF * max(1.0, float(np.max(np.abs(np.concatenate([config.u_min, config.u_max])))))
     defines = {
         "HCCI_NZ": model.n_outputs_,
@@ -218,21 +224,16 @@ def config_header(
         "HCCI_SINGLE": int(single),
         "HCCI_RTI": int(kind == "rti"),
         "HCCI_SQP": int(kind == "sqp"),
-        "HCCI_DUAL": int(solver == "dual"),
         "HCCI_NR": nr,
-        **dual,
-        **_sqp_options(single),
+        **_solver_defines(qp_solver(solver), nv, na, nr, single, caps.get("qp_max_iter")),
+        **_sqp_options(single, caps),
         "HCCI_NFREE": config.n_y * len(soft.signal_index),
         "HCCI_PRIMAL_TOL": f"{PRIMAL_TOL_SINGLE if single else PRIMAL_TOL:.17g}",
         "HCCI_SLACK": f"{slack:.17g}",
         "HCCI_INF": "1e30",  # DAQP's infinity (a bound at or past it is absent)
         "HCCI_SOFT_L1": f"{c.soft_l1:.17g}",
         "HCCI_SOFT_L2": f"{c.soft_l2:.17g}",
-        "HCCI_SZ_W": max(int(f.sz_w()) for f in functions) + 1,
-        "HCCI_SZ_IW": max(int(f.sz_iw()) for f in functions) + 1,
-        "HCCI_SZ_ARG": max(int(f.sz_arg()) for f in functions),
-        "HCCI_SZ_RES": max(int(f.sz_res()) for f in functions),
-        "HCCI_ARENA_BYTES": dual["HCCI_DUAL_ARENA_BYTES"] if dual else arena_reals(nv, nv + na) * (4 if single else 8),
+        **_work_sizes(functions),
         "HCCI_N_COUNTERS": len(COUNTERS),
         "HCCI_SIG": _c_array(soft.signal_index, ""),
         **_bound_arrays(model, config),
@@ -245,8 +246,14 @@ def config_header(
     )
 
 
-#: The controllers written as one C step: the paper's linear MPC, the SQP-RTI (measurement embedding), the SQP.
-KINDS = ("linear", "rti", "sqp")
+def _work_sizes(functions: list[Any]) -> dict[str, int]:
+    """CasADi's work and argument array sizes of the generated functions (the largest of each)."""
+    return {
+        "HCCI_SZ_W": max(int(f.sz_w()) for f in functions) + 1,
+        "HCCI_SZ_IW": max(int(f.sz_iw()) for f in functions) + 1,
+        "HCCI_SZ_ARG": max(int(f.sz_arg()) for f in functions),
+        "HCCI_SZ_RES": max(int(f.sz_res()) for f in functions),
+    }
 
 
 def step_functions(model: ELM, config: MPCConfig) -> list[Any]:
@@ -259,17 +266,15 @@ def step_functions(model: ELM, config: MPCConfig) -> list[Any]:
     return [S.elm_lin(), S.elm_f(), *observer]
 
 
-#: The C sources of the step, written once (concatenated in this order into the host library).
-STEP_SOURCES = ("hcci_qp.c", "hcci_dual.c", "hcci_step.c")
-#: The QP solvers of the C step: DAQP (from its sources) or the project's dual gradient method (hcci_dual.c).
-SOLVERS = ("daqp", "dual")
+#: The C step's own sources, each compiled on its own (the QP solver's come from its row of QP_SOLVERS).
+STEP_SOURCES = ("hcci_qp.c", "hcci_step.c")
+#: The headers: the public API, the workspace's layout, what the step's files share, the QP-solver interface.
+STEP_HEADERS = ("hcci_step.h", "hcci_workspace.h", "hcci_internal.h", "hcci_qp_solver.h")
 
 
-def step_source(config_h: str) -> str:
-    """The step's C sources as one translation unit, the configuration's header in place of its include."""
-    header = (HERE / "hcci_step.h").read_text().replace('#include "hcci_step_config.h"', config_h)
-    parts = [(HERE / name).read_text().replace('#include "hcci_step.h"', "") for name in STEP_SOURCES]
-    return header + "\n" + "\n".join(parts)
+def step_sources(solver: str) -> list[Path]:
+    """The C files of a step with ``solver``, in compile order: the step's own (this folder), then the solver's."""
+    return [*(HERE / name for name in STEP_SOURCES), *qp_solver(solver).paths()]
 
 
 def _daqp_object_path() -> tuple[Path, tuple[str, ...]]:
@@ -306,23 +311,45 @@ def daqp_object() -> tuple[Path, str]:
     return path, digest
 
 
+def staged_header(config_h: str) -> Path:
+    """The folder in the compile cache that holds this ``hcci_step_config.h`` (named by its hash, written once,
+    atomically): the include folder the step's own files compile against."""
+    folder = cache_dir() / f"hcci-step-config-{hashlib.sha256(config_h.encode()).hexdigest()[:16]}"
+    header = folder / "hcci_step_config.h"
+    with contextlib.suppress(OSError):
+        if header.read_text() == config_h:
+            return folder
+    folder.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(header, config_h)
+    return folder
+
+
 def step_spec(model: ELM, config: MPCConfig, kind: str = "linear", solver: str = "daqp") -> tuple[str, list[Any], str, tuple[str, ...]]:
     """(name, functions, extra C, compiler arguments) of the C step's library, for :func:`step_library` and
-    :func:`hcci_mpc.codegen.compile_ahead`: the step's own C (no fast-math flags: it computes as the Python package
-    does) linked with DAQP's object (its hash in the source, so the library's cache key covers it)."""
-    csrc = daqp_sources()
-    functions = step_functions(model, config)
-    step = step_source(config_header(model, config, functions, kind=kind, solver=solver))
-    obj, obj_sha = daqp_object()
-    args = (f"-I{csrc / 'include'}", "-DHCCI_HOST_TIMER", str(obj))
-    stamp = f"\n/* DAQP {DAQP_VERSION} sdist sha256 {DAQP_SDIST_SHA256}, object sha256 {obj_sha}; build args: {' '.join(args)} */\n"
+    :func:`hcci_mpc.codegen.compile_ahead`: the step's own files and its QP solver's, each its own translation unit
+    against the configuration's header (no fast-math flags: it computes as the Python package does), linked with
+    DAQP's object where the solver is DAQP. The extra C is a stamp naming every input's hash (the sources, the
+    header, DAQP's object), so that the library's cache key covers them."""
+    qs, functions = qp_solver(solver), step_functions(model, config)
+    config_h = config_header(model, config, functions, kind=kind, solver=solver)
+    sources = step_sources(solver)
+    args: list[str] = [f"-I{staged_header(config_h)}", f"-I{HERE}", "-DHCCI_HOST_TIMER"]
+    stamp = [f"config {hashlib.sha256(config_h.encode()).hexdigest()}"]
+    stamp += [f"{src.name} {file_sha256(src)}" for src in [*sources, *(HERE / h for h in STEP_HEADERS)]]
+    if qs.vendored == "daqp":
+        obj, obj_sha = daqp_object()
+        args = [f"-I{daqp_sources() / 'include'}", *args]
+        sources.append(obj)
+        stamp.append(f"DAQP {DAQP_VERSION} sdist sha256 {DAQP_SDIST_SHA256}, object sha256 {obj_sha}")
+    args += [str(src) for src in sources]
     key = hashlib.sha256(repr([model.to_dict(), config.to_dict(), kind, solver]).encode()).hexdigest()[:12]
-    return f"hcci_step_{kind}_{solver}_{key}", functions, "\n" + step + stamp, args
+    extra_c = "\n/* the C step's inputs: " + "; ".join(stamp) + " */\n"
+    return f"hcci_step_{kind}_{solver}_{key}", functions, extra_c, tuple(args)
 
 
 def step_library(model: ELM, config: MPCConfig, kind: str = "linear", solver: str = "daqp") -> Library:
     """The compiled C step of ``kind`` with ``solver`` (one shared library: the model's generated functions, the step,
-    DAQP), cached."""
+    its QP solver), cached."""
     key = hashlib.sha256(repr([model.to_dict(), config.to_dict(), kind, solver]).encode()).hexdigest()
     if key not in _LOADED:  # generating the source (to key the cache) costs some 50 ms: once per process
         name, functions, extra_c, args = step_spec(model, config, kind, solver)

@@ -42,10 +42,15 @@ class EmbeddedLinearMPC(Controller):
     """The paper's linear MPC (and the offset-free observer, the gate, back-off) as one C call per step."""
 
     ran_as = "one C step (hcci_step.c, generated model code, DAQP from source)"
-    KIND = "linear"  # which controller hcci_step.c is built as (hcci_mpc.embedded.build.KINDS)
-    SOLVER = "daqp"  # its QP solver (hcci_mpc.embedded.build.SOLVERS)
+    KIND = "linear"  # which controller hcci_step.c is built as: linear, rti or sqp (hcci_mpc.embedded.steps)
+    SOLVER = "daqp"  # its QP solver (a row of hcci_mpc.embedded.qp_solvers.QP_SOLVERS)
 
-    def __init__(self, model: ELM, config: MPCConfig, solver: Any = None, **settings: Any) -> None:
+    def __init__(self, model: ELM, config: MPCConfig, solver: Any = None, qp_max_iter: int | None = None, **settings: Any) -> None:
+        if qp_max_iter is not None and not (isinstance(qp_max_iter, int) and 1 <= qp_max_iter <= 10**6):
+            raise InputRangeError(
+                f"qp_max_iter (the QP solver's iteration cap per QP) must be an integer in [1, 1000000], got {qp_max_iter!r}"
+            )
+        self.qp_max_iter = qp_max_iter  # None: the build's own cap (HCCI_QP_MAX_ITER)
         super().__init__(model, config, None, **settings)
 
     def _setup(self) -> None:
@@ -72,9 +77,13 @@ class EmbeddedLinearMPC(Controller):
         self._overruns = 0
 
     def reset(self) -> None:
-        """A new closed loop: the workspace zeroed in C (counters, warm starts, estimator)."""
+        """A new closed loop: the workspace zeroed in C (counters, warm starts, estimator), the QP cap set."""
         self.lib.handle.hcci_init(self._ws)
         self._overruns = 0
+        if self.qp_max_iter is not None:
+            self.lib.handle.hcci_set_qp_budget.argtypes = [ctypes.c_void_p, ctypes.c_int, ctypes.c_int]
+            if self.lib.handle.hcci_set_qp_budget(self._ws, self.qp_max_iter, 0) != 0:
+                raise InputRangeError(f"the C step's QP solver refused the cap qp_max_iter={self.qp_max_iter}")
 
     @property
     def counters(self) -> dict[str, int]:
@@ -157,8 +166,8 @@ class EmbeddedSQP(EmbeddedLinearMPC):
         from hcci_mpc.control.contract import SETTINGS
         from hcci_mpc.control.sqp import sqp_options
 
-        self.options = sqp_options(**{k: v for k, v in settings.items() if k not in SETTINGS})
-        super().__init__(model, config, None, **{k: v for k, v in settings.items() if k in SETTINGS})
+        self.options = sqp_options(**{k: v for k, v in settings.items() if k not in (*SETTINGS, "qp_max_iter")})
+        super().__init__(model, config, None, **{k: v for k, v in settings.items() if k in (*SETTINGS, "qp_max_iter")})
 
     def reset(self) -> None:
         super().reset()
@@ -170,7 +179,7 @@ class EmbeddedSQP(EmbeddedLinearMPC):
 
 class EmbeddedDualMPC(EmbeddedLinearMPC):
     """The paper's linear MPC as one C call per step with the project's improved dual gradient method in C
-    (hcci_dual.c) as its QP solver; the twin of ``compiled-dual-fast``. ``max_iter`` iterations to its tolerance, or
+    (hcci_qp_dual.c) as its QP solver; the twin of ``compiled-dual-fast``. ``max_iter`` iterations to its tolerance, or
     exactly ``fixed_iterations`` (the real-time mode)."""
 
     SOLVER = "dual"
@@ -188,15 +197,7 @@ class EmbeddedDualMPC(EmbeddedLinearMPC):
     def reset(self) -> None:
         super().reset()
         h = self.lib.handle
-        h.hcci_set_dual.argtypes = [ctypes.c_void_p, ctypes.c_int, ctypes.c_int]
-        if h.hcci_set_dual(self._ws, self.max_iter, self.fixed_iterations) != 0:
+        h.hcci_set_qp_budget.argtypes = [ctypes.c_void_p, ctypes.c_int, ctypes.c_int]
+        budget = self.fixed_iterations if self.fixed_iterations > 0 else self.max_iter
+        if self.fixed_iterations < 0 or h.hcci_set_qp_budget(self._ws, budget, int(self.fixed_iterations > 0)) != 0:
             raise InputRangeError(f"max_iter must be >= 1 and fixed_iterations >= 0, got {self.max_iter}, {self.fixed_iterations}")
-
-
-def step_name(cls: type[EmbeddedLinearMPC]) -> str:
-    """A C step's name: its kind, and its QP solver when that is not DAQP ("linear-dual")."""
-    return cls.KIND if cls.SOLVER == "daqp" else f"{cls.KIND}-{cls.SOLVER}"
-
-
-#: The C steps by name (what ``export-c`` and the bench's ``Capabilities.c_step`` name).
-STEPS: dict[str, type[EmbeddedLinearMPC]] = {step_name(c): c for c in (EmbeddedLinearMPC, EmbeddedRTI, EmbeddedSQP, EmbeddedDualMPC)}

@@ -2,10 +2,11 @@
 configuration, in double or single precision).
 
 Written: ``hcci_step.c`` / ``hcci_step.h`` (the step and its documented API), ``hcci_qp.c`` (the QP's loops),
+the QP solver's file behind ``hcci_qp_solver.h`` (``hcci_qp_daqp.c`` or ``hcci_qp_dual.c``), the internal headers,
 ``hcci_step_config.h`` (sizes, the QP's description, bounds, constants), ``hcci_model_gen.c`` (CasADi's code for the
 model: the ELM step and its Jacobians, the observer) and ``hcci_model.c``
-(it, with the math functions following the precision), ``daqp/`` (DAQP's C sources of the pinned release and
-its license), ``hcci_trace.c`` (a recorded closed loop: states and the host's moves), ``replay.c`` (runs the
+(it, with the math functions following the precision), ``daqp/`` where the solver is DAQP (DAQP's C sources of
+the pinned release and its license), ``hcci_trace.c`` (a recorded closed loop: states and the host's moves), ``replay.c`` (runs the
 trace and compares the moves), ``link.ld`` and a ``Makefile`` (``make host``, ``make m7``, ``make m4``).
 """
 
@@ -27,18 +28,19 @@ from hcci_mpc.problem.config import MPCConfig
 from hcci_mpc.sim.closed_loop import horizon_windows, run_closed_loop
 from hcci_mpc.sim.plants import make_plant
 
-from .build import ARENA_DEFINES, DAQP_FLAGS, DAQP_SOURCES, DAQP_VERSION, STEP_SOURCES, config_header, daqp_sources, step_functions
+from .build import ARENA_DEFINES, DAQP_FLAGS, DAQP_SOURCES, DAQP_VERSION, STEP_HEADERS, config_header, daqp_sources, step_functions
+from .steps import CStep, c_step
 
 HERE = Path(__file__).parent
 PRECISIONS = ("double", "single")
 #: Replay tolerance on the moves against the host's double step: double 1e-9 (round-off of another compiler and
 #: target), single 2e-3 of a move's unit (FM mg/cycle, EVC and SOI deg) - float carries about 7 digits.
 REPLAY_TOL = {"double": 1e-9, "single": 2e-3}
-#: The iterative C steps in float stop at their round-off floor (the SQP at a step that no longer moves J_NL
-#: measurably, the dual method at its float tolerance 1e-4): their moves within 1e-2 (measured on the emulated M7
-#: over 600 states of each case: up to 5.6e-3 for the SQP, 3.5e-3 for the dual method; results/ecu_cases.json).
+#: The iterative C steps (CStep.iterative) in float stop at their round-off floor (the SQP at a step that no longer
+#: moves J_NL measurably, the dual method at its float tolerance 1e-4): their moves within 1e-2 (measured on the
+#: emulated M7 over 600 states of each case: up to 5.6e-3 for the SQP, 3.5e-3 for the dual method;
+#: results/ecu_cases.json).
 SQP_SINGLE_REPLAY_TOL = 1e-2
-ITERATIVE = ("sqp", "linear-dual")
 MATH = ("exp", "log", "sqrt", "fabs", "fmax", "fmin", "tanh", "pow")
 
 
@@ -67,12 +69,10 @@ def _c_rows(a: np.ndarray) -> str:
     return ",\n".join("  " + ", ".join(f"{v:.17g}" for v in row) for row in np.atleast_2d(a))
 
 
-def record_trace(model: ELM, config: MPCConfig, case: int, cycles: int, seed: int = 0, kind: str = "linear") -> dict[str, np.ndarray]:
-    """A closed loop of the host's double C step of ``kind`` on the ELM plant: states (z, u_prev, R) and moves u."""
-    from .controller import STEPS
-
+def record_trace(model: ELM, config: MPCConfig, case: int, cycles: int, seed: int = 0, step: str = "c-step-daqp") -> dict[str, np.ndarray]:
+    """A closed loop of the host's double C step ``step`` on the ELM plant: states (z, u_prev, R) and moves u."""
     ref = get_case(case).reference(cycles, seed)
-    res = run_closed_loop(make_plant("elm", model, config, seed), STEPS[kind](model, config), ref)
+    res = run_closed_loop(make_plant("elm", model, config, seed), c_step(step).make(model, config), ref)
     u_prev = np.vstack([np.asarray(U_NOMINAL, dtype=float), res.u[:-1]])
     return {"z": res.z[:cycles], "u_prev": u_prev, "R": horizon_windows(ref, config.n_y).reshape(cycles, -1), "u": res.u}
 
@@ -86,16 +86,45 @@ def trace_source(trace: dict[str, np.ndarray]) -> str:
     return "\n".join(parts) + "\n"
 
 
-def _makefile(precision: str) -> str:
-    srcs = " ".join(f"daqp/src/{s}.c" for s in DAQP_SOURCES)
+#: The firmware targets of the export's Makefile: the replay ELF (m7, m4) and the processor-in-the-loop one
+#: (pil-m7, pil-m4), one canned recipe for both.
+ARM_RULES = """# $(call arm_build,FOLDER,FILES,LINK): our FILES (a variable's name) and DAQP's into FOLDER, linked with LINK's flags
+define arm_build
+mkdir -p $(1)
+cd $(1) && printf '%s\\n' $(addprefix ../,$($(2))) | xargs -r -P $(JOBS) -n 1 arm-none-eabi-gcc $(OPT) $(WARN) $(DEFS) \
+  $(ARM_FLAGS) $(TARGET_$*) -DHCCI_FIRMWARE -I.. -I../daqp/include -c
+$(if $(DAQP),cd $(1) && printf '%s\\n' $(addprefix ../,$(DAQP)) | xargs -r -P $(JOBS) -n 1 arm-none-eabi-gcc $(OPT) \
+  $(DAQP_FLAGS) $(DEFS) $(ARM_FLAGS) $(TARGET_$*) -I.. -I../daqp/include -c)
+arm-none-eabi-gcc $(TARGET_$*) $(OPT) -o $@ $(1)/*.o $($(3))
+endef
+
+m7: hcci_m7.elf
+m4: hcci_m4.elf
+hcci_m7.elf hcci_m4.elf: hcci_%.elf: $(OURS) $(DAQP) *.h link.ld
+\t$(call arm_build,build_$*,OURS,ARM_LINK)
+
+pil-m7: hcci_pil_m7.elf
+pil-m4: hcci_pil_m4.elf
+hcci_pil_%.elf: $(PIL) $(DAQP) *.h link.ld
+\t$(call arm_build,build_pil_$*,PIL,PIL_LINK)
+"""
+
+
+def _makefile(precision: str, step: CStep) -> str:
+    """The export's Makefile: our files (the step's, its QP solver's, the model, the trace, the replay) with strict
+    warnings; DAQP's sources, where the solver is DAQP, with DAQP's own flags."""
+    vendored = step.qp_solver.vendored == "daqp"
+    srcs = " ".join(f"daqp/src/{s}.c" for s in DAQP_SOURCES) if vendored else ""
     single = precision == "single"
     m7_fpu = "fpv5-sp-d16" if single else "fpv5-d16"
-    return f"""# Makefile of the exported HCCI MPC step ({precision} precision). Targets:
+    lib = " ".join((*step.sources, "hcci_model.c"))
+    return f"""# Makefile of the exported HCCI MPC step {step.name} ({precision} precision; QP solver {step.solver}). Targets:
 #   make host   the replay program on this machine (./replay runs the recorded trace, exit 0 when the moves match)
 #   make lib    the step as a shared library on this machine (libhcci_step.so)
 #   make m7     Cortex-M7 ELF ({m7_fpu}), make m4: Cortex-M4 ELF (fpv4-sp-d16; double in software), with newlib
+#   make pil-m7, make pil-m4   the step with the processor-in-the-loop entry points (pil.c) instead of the replay
 # OPT=-Os for size; JOBS=n compilers at a time (ELF targets).
-# Our sources build with -Wall -Wextra -Werror -std=c99; DAQP's with its own flags.
+# Our sources build with -Wall -Wextra -Werror -std=c99 (every target); DAQP's with its own flags.
 OPT ?= -O2
 JOBS ?= 4
 M7_FPU ?= {m7_fpu}
@@ -103,37 +132,37 @@ DEFS = {"-DDAQP_SINGLE_PRECISION" if single else ""} {" ".join(ARENA_DEFINES[:2]
   {" ".join(ARENA_DEFINES[2:])}
 WARN = -std=c99 -Wall -Wextra -Werror
 INC = -I. -Idaqp/include
-OURS = hcci_qp.c hcci_dual.c hcci_step.c hcci_model.c hcci_trace.c replay.c
+LIB = {lib}
+OURS = $(LIB) hcci_trace.c replay.c
+PIL = $(LIB) pil.c
 DAQP = {srcs}
 DAQP_FLAGS = {" ".join(DAQP_FLAGS)}{" -fsingle-precision-constant -include daqp_single_math.h" if single else ""} -std=c99 -w
 ARM_FLAGS = -ffunction-sections -fdata-sections -fno-common
 ARM_LINK = --specs=nano.specs -nostartfiles -T link.ld -Wl,--gc-sections -Wl,-e,hcci_replay_entry \
   -Wl,-u,hcci_replay_init -Wl,-u,hcci_replay_one -lm
+PIL_LINK = --specs=nano.specs -nostartfiles -T link.ld -Wl,--gc-sections -Wl,-e,hcci_pil_step \
+  -Wl,-u,hcci_pil_init -Wl,-u,hcci_pil_step -Wl,-u,hcci_pil_counter -lm
 
 host: replay
 replay: $(OURS) $(DAQP) *.h
-\t$(CC) $(OPT) $(WARN) $(DEFS) $(INC) -c $(OURS)
-\t$(CC) $(OPT) $(DAQP_FLAGS) $(DEFS) $(INC) -c $(DAQP)
-\t$(CC) -o $@ *.o -lm
-\trm -f *.o
+\tmkdir -p build_host
+\tcd build_host && $(CC) $(OPT) $(WARN) $(DEFS) -I.. -I../daqp/include -c $(addprefix ../,$(OURS))
+\t$(if $(DAQP),cd build_host && $(CC) $(OPT) $(DAQP_FLAGS) $(DEFS) -I.. -I../daqp/include -c $(addprefix ../,$(DAQP)))
+\t$(CC) -o $@ build_host/*.o -lm
+\trm -rf build_host
 
 lib: libhcci_step.so
-libhcci_step.so: $(OURS) $(DAQP) *.h
-\t$(CC) $(OPT) -fPIC -shared $(DAQP_FLAGS) $(DEFS) $(INC) -o $@ hcci_qp.c hcci_dual.c hcci_step.c hcci_model.c $(DAQP) -lm
+libhcci_step.so: $(LIB) $(DAQP) *.h
+\tmkdir -p build_lib
+\tcd build_lib && $(CC) $(OPT) -fPIC $(WARN) $(DEFS) -I.. -I../daqp/include -c $(addprefix ../,$(LIB))
+\t$(if $(DAQP),cd build_lib && $(CC) $(OPT) -fPIC $(DAQP_FLAGS) $(DEFS) -I.. -I../daqp/include -c $(addprefix ../,$(DAQP)))
+\t$(CC) -shared -o $@ build_lib/*.o -lm
+\trm -rf build_lib
 
-m7: hcci_m7.elf
-m4: hcci_m4.elf
-hcci_%.elf: $(OURS) $(DAQP) *.h link.ld
-\tmkdir -p build_$*
-\tcd build_$* && printf '%s\\n' $(addprefix ../,$(OURS)) | xargs -P $(JOBS) -n 1 arm-none-eabi-gcc $(OPT) $(WARN) $(DEFS) \
-\t  $(ARM_FLAGS) $(TARGET_$*) -DHCCI_FIRMWARE -I.. -I../daqp/include -c
-\tcd build_$* && printf '%s\\n' $(addprefix ../,$(DAQP)) | xargs -P $(JOBS) -n 1 arm-none-eabi-gcc $(OPT) $(DAQP_FLAGS) \
-\t  $(DEFS) $(ARM_FLAGS) $(TARGET_$*) -I.. -I../daqp/include -c
-\tarm-none-eabi-gcc $(TARGET_$*) $(OPT) -o $@ build_$*/*.o $(ARM_LINK)
-
+{ARM_RULES}
 TARGET_m7 = {TARGETS["m7"]}
 TARGET_m4 = {TARGETS["m4"]}
-.PHONY: host lib m7 m4
+.PHONY: host lib m7 m4 pil-m7 pil-m4
 """
 
 
@@ -162,9 +191,10 @@ def export_c(
     precision: str = "double",
     case: int = 2,
     cycles: int = 120,
-    kind: str = "linear",
+    step: str = "c-step-daqp",
 ) -> dict[str, Any]:
-    """Write the folder of the C step of ``kind`` (see the module docstring); ``out`` must be new or empty."""
+    """Write the folder of the C step called ``step`` (a row of :data:`hcci_mpc.embedded.steps.STEPS`; see the module
+    docstring); ``out`` must be new or empty."""
     import casadi as ca
 
     if precision not in PRECISIONS:
@@ -172,13 +202,9 @@ def export_c(
     out = Path(out)
     _check_out(out)
     single = precision == "single"
-    from .controller import STEPS
-
-    if kind not in STEPS:
-        raise InputRangeError(f"the C step must be one of {list(STEPS)}, got {kind!r}")
-    step = STEPS[kind]
+    row = c_step(step)
     functions = step_functions(model, config)
-    trace = record_trace(model, config, case, cycles, kind=kind)
+    trace = record_trace(model, config, case, cycles, step=step)
     with tempfile.TemporaryDirectory(dir=out.parent if out.parent.exists() else None) as tmp:
         stage = Path(tmp) / "export"
         stage.mkdir()
@@ -189,19 +215,30 @@ def export_c(
             gen.add(f)
         gen.generate(str(stage) + os.sep)
         (stage / "hcci_model.c").write_text(_model_wrapper(single))
-        tol = f"#define HCCI_REPLAY_TOL {SQP_SINGLE_REPLAY_TOL if single and kind in ITERATIVE else REPLAY_TOL[precision]:g}\n"
-        (stage / "hcci_step_config.h").write_text(config_header(model, config, functions, single, step.KIND, step.SOLVER) + "\n" + tol)
-        for name in (*STEP_SOURCES, "hcci_step.h", "replay.c", "hcci_trace.h"):
-            shutil.copyfile(HERE / name, stage / name)
+        tol = f"#define HCCI_REPLAY_TOL {SQP_SINGLE_REPLAY_TOL if single and row.iterative else REPLAY_TOL[precision]:g}\n"
+        header = config_header(model, config, functions, single, row.kind, row.solver, row.caps())
+        (stage / "hcci_step_config.h").write_text(header + "\n" + tol)
+        for path in (*row.source_paths(), *(HERE / name for name in (*STEP_HEADERS, "replay.c", "pil.c", "hcci_trace.h"))):
+            shutil.copyfile(path, stage / path.name)
         (stage / "hcci_trace.c").write_text(trace_source(trace))
-        (stage / "Makefile").write_text(_makefile(precision))
+        (stage / "Makefile").write_text(_makefile(precision, row))
         if single:  # DAQP's sqrt, fabs ... in float (on a single-precision FPU a double call is done in software)
             lines = ["/* daqp_single_math.h: DAQP's math in single precision (included first by the Makefile) */", "#include <math.h>"]
             (stage / "daqp_single_math.h").write_text("\n".join([*lines, *_float_math()]) + "\n")
         (stage / "link.ld").write_text(LINK_LD)
-        csrc = daqp_sources()
-        shutil.copytree(csrc, stage / "daqp", ignore=shutil.ignore_patterns(".complete", "CMakeLists.txt"))
+        if row.qp_solver.vendored == "daqp":
+            shutil.copytree(daqp_sources(), stage / "daqp", ignore=shutil.ignore_patterns(".complete", "CMakeLists.txt"))
         out.mkdir(parents=True, exist_ok=True)
         for item in stage.iterdir():
             shutil.move(str(item), out / item.name)
-    return {"out": str(out), "kind": kind, "precision": precision, "case": case, "trace_cycles": cycles, "daqp": DAQP_VERSION}
+    daqp = DAQP_VERSION if row.qp_solver.vendored == "daqp" else None
+    return {
+        "out": str(out),
+        "step": step,
+        "kind": row.kind,
+        "solver": row.solver,
+        "precision": precision,
+        "case": case,
+        "trace_cycles": cycles,
+        "daqp": daqp,
+    }

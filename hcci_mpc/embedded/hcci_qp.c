@@ -10,16 +10,15 @@
  *   prediction  the paper's (one linearization at the state, Gamma_j sums) or along a trajectory (the RTI's);
  *   matrices    P = 2 (Uc' Q1 Uc + Q2) (+ the slacks' l2 term), the rows' sensitivities;
  *   vectors     q = -2 Uc' Q1 e, e = R - y_free (with the output offset), the rows' bounds (with the back-off).
- * The QP is handed to DAQP in its two-sided form (one row per pair of bounds, the moves' and slacks' bounds as
+ * The QP is handed to the solver in its two-sided form (one row per pair of bounds, the moves' and slacks' bounds as
  * simple bounds): the same QP as the Python package's one-sided rows [du_max; du_min; u_max; u_min; signal rows;
  * slack rows], in fewer rows. Matrices are row-major: P (nv x nv), A (na x nv), Su (Ny ns x nd).
  */
 #include <math.h>
 #include <string.h>
 
-#include "hcci_step.h"
+#include "hcci_internal.h"
 
-#define HCCI_GEN(f) int f(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem)
 HCCI_GEN(elm_lin);
 HCCI_GEN(elm_f);
 

@@ -6,11 +6,11 @@
  *
  * Inside one step: the input check; the measurement gate and the output-disturbance observer (generated
  * `observer`, or the gate's model prediction `elm_f` without it); the condensed QP of the cycle (hcci_qp.c's
- * loops over the model's generated linearization `elm_lin`); DAQP on it, warm-started from the previous cycle's
+ * loops over the model's generated linearization `elm_lin`); the linked QP solver on it (hcci_qp_solver.h: DAQP
+ * or the dual gradient method, within its iteration cap), warm-started from the previous cycle's
  * shifted multipliers; the verification of the candidate against the QP's rows and the hard increment and input
  * bounds (hcci_qp.c); the soft re-solve of a failed hard cycle; the hold; the clipped move. Nothing is allocated by the
- * step (DAQP's setup draws from an arena inside the workspace, reset every solve), no file I/O, no printf; one
- * workspace per controller (the arena pointer is process-wide while a solve runs: one step at a time).
+ * step (the solver's scratch lives in the workspace), no file I/O, no printf; one workspace per controller.
  *
  * Sizes and constants come from hcci_step_config.h, written for one model and configuration by
  * hcci_mpc.embedded.build. Units: bar, deg, mg/cycle, bar/deg (as in the Python package).
@@ -19,40 +19,10 @@
 #include <stddef.h>
 #include <string.h>
 
-#include "hcci_step.h"
-#include "api.h"
+#include "hcci_internal.h"
+#include "hcci_qp_solver.h"
 
-/* ------------------------------------------------------------------ the arena DAQP allocates from */
-static unsigned char* hcci_arena_base;
-static size_t hcci_arena_size, hcci_arena_used, hcci_arena_peak;
-static int hcci_arena_failed;
-
-void* hcci_daqp_malloc(size_t n) {
-  size_t at = (hcci_arena_used + 15u) & ~(size_t)15u;
-  if (hcci_arena_base == NULL || at + n > hcci_arena_size) {
-    hcci_arena_failed = 1;
-    return NULL;
-  }
-  hcci_arena_used = at + n;
-  if (hcci_arena_used > hcci_arena_peak) hcci_arena_peak = hcci_arena_used;
-  return hcci_arena_base + at;
-}
-void* hcci_daqp_calloc(size_t count, size_t n) {
-  void* p = hcci_daqp_malloc(count * n);
-  if (p != NULL) memset(p, 0, count * n);
-  return p;
-}
-void hcci_daqp_free(void* p) { (void)p; } /* the arena is reset as a whole after each solve */
-void* hcci_daqp_realloc(void* p, size_t n) {
-  (void)p;
-  (void)n;
-  hcci_arena_failed = 1;
-  return NULL;
-}
-
-/* ------------------------------------------------------------------ generated functions (CasADi: the model only)
- * Their arg / res arrays have CasADi's sizes (sz_arg, sz_res). */
-#define HCCI_GEN(f) int f(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem)
+/* ------------------------------------------------------------------ generated functions (CasADi: the model only) */
 HCCI_GEN(elm_f);
 #if HCCI_OFFSET
 HCCI_GEN(observer);
@@ -70,17 +40,26 @@ static const hcci_real Z_LO[HCCI_NZ] = HCCI_Z_LO, Z_HI[HCCI_NZ] = HCCI_Z_HI;
 void hcci_init(hcci_workspace* ws) {
   memset(ws, 0, sizeof *ws);
   ws->checksum = HCCI_CHECKSUM;
-  ws->verify_tol = (hcci_real)(HCCI_PRIMAL_TOL + HCCI_SLACK);
-#if HCCI_DUAL
-  ws->dual_max_iter = HCCI_DUAL_MAX_ITER;
-#endif
+  ws->qp_budget.max_iter = HCCI_QP_MAX_ITER;
+  ws->verify_tol = (hcci_real)(HCCI_QP_SOLVER.tolerance(&ws->qp_budget) + HCCI_SLACK);
 #if HCCI_SQP
-  ws->max_iter = HCCI_SQP_MAX_ITER;
+  ws->max_iter = HCCI_SQP_MAX_ITER, ws->change_max_iter = HCCI_SQP_CHANGE_MAX_ITER;
 #endif
 }
 
+const char* hcci_qp_solver_name(void) { return HCCI_QP_SOLVER.name; }
+
+int hcci_set_qp_budget(hcci_workspace* ws, int max_iter, int fixed) {
+  hcci_qp_budget b;
+  b.max_iter = max_iter, b.fixed = fixed != 0;
+  if (ws == NULL || ws->checksum != HCCI_CHECKSUM || !HCCI_QP_SOLVER.budget_ok(&b)) return -1;
+  ws->qp_budget = b;
+  ws->verify_tol = (hcci_real)(HCCI_QP_SOLVER.tolerance(&b) + HCCI_SLACK);
+  return 0;
+}
+
 long hcci_counter(const hcci_workspace* ws, int i) { return (i >= 0 && i < HCCI_N_COUNTERS) ? ws->counters[i] : -1; }
-size_t hcci_arena_peak_bytes(const hcci_workspace* ws) { return ws->arena_peak; }
+size_t hcci_arena_peak_bytes(const hcci_workspace* ws) { return ws->qp_mem.peak; }
 size_t hcci_arena_bytes(void) { return HCCI_ARENA_BYTES; }
 
 /* ------------------------------------------------------------------ the cycle */
@@ -234,52 +213,17 @@ static void build_qp(hcci_workspace* ws, int soft, const hcci_real* u_prev, cons
 #endif
 }
 
-/* DAQP on the QP (two-sided rows, the variables' bounds simple), warm-started from multipliers `warm` (NULL:
- * cold), each row's sign its active side. */
+/* The linked QP solver (hcci_qp_solver.h) on this attempt's QP within the workspace's budget, warm-started from
+ * multipliers `warm` (NULL: cold). */
 static int solve_qp(hcci_workspace* ws, const hcci_real* warm, int* iterations) {
-#if HCCI_DUAL
-  return hcci_dual_solve(ws, warm, ws->dual_max_iter, ws->dual_fixed, iterations);
+  return HCCI_QP_SOLVER.solve(&ws->qp, &ws->qp_mem, &ws->qp_budget, warm, iterations);
 }
-
-int hcci_set_dual(hcci_workspace* ws, int max_iter, int fixed_iterations) {
-  if (ws == NULL || ws->checksum != HCCI_CHECKSUM || max_iter < 1 || fixed_iterations < 0) return -1;
-  ws->dual_max_iter = fixed_iterations > 0 ? fixed_iterations : max_iter, ws->dual_fixed = fixed_iterations > 0;
-  ws->verify_tol = (hcci_real)((fixed_iterations > 0 && HCCI_PRIMAL_TOL < HCCI_DUAL_CERTIFIED ? HCCI_DUAL_CERTIFIED : HCCI_PRIMAL_TOL) + HCCI_SLACK);
-  return 0;
-}
-#else
-  hcci_qp* qp = &ws->qp;
-  int i, status;
-  DAQPProblem prob;
-  DAQPSettings settings;
-  DAQPResult res;
-  for (i = 0; i < qp->m; ++i) qp->sense[i] = !warm ? 0 : warm[i] > 0 ? DAQP_ACTIVE : warm[i] < 0 ? DAQP_ACTIVE | DAQP_LOWER : 0;
-  prob.n = qp->n, prob.m = qp->m, prob.ms = qp->n, prob.H = qp->P, prob.f = qp->q, prob.A = qp->A, prob.bupper = qp->bu;
-  prob.blower = qp->bl, prob.sense = qp->sense, prob.break_points = NULL, prob.nh = 0, prob.problem_type = 0;
-  daqp_default_settings(&settings);
-  settings.primal_tol = (c_float)HCCI_PRIMAL_TOL;
-  memset(&res, 0, sizeof res);
-  res.x = qp->x, res.lam = qp->lam;
-  hcci_arena_base = ws->arena, hcci_arena_size = sizeof ws->arena, hcci_arena_used = 0, hcci_arena_failed = 0;
-  hcci_arena_peak = ws->arena_peak;
-  daqp_quadprog(&res, &prob, &settings);
-  ws->arena_peak = hcci_arena_peak;
-  hcci_arena_base = NULL;
-  *iterations = res.iter;
-  if (hcci_arena_failed) return HCCI_ERROR;
-  status = (res.exitflag == 1 || res.exitflag == 2) ? HCCI_SOLVED
-           : (res.exitflag == -1)                    ? HCCI_INFEASIBLE
-           : (res.exitflag == -4 || res.exitflag == -7) ? HCCI_MAX_ITER
-                                                    : HCCI_ERROR;
-  return status;
-}
-#endif
 
 /* A solution the policy may apply (the contract's candidates: a solution, solved or stopped at an iteration limit). */
 static int candidate(int status, const hcci_check* c) { return c->x != NULL && (status == HCCI_SOLVED || status == HCCI_MAX_ITER); }
 
 #if !HCCI_SQP
-/* Attempt `which` (0: the configuration's own problem, soft in soft mode; 1: the soft re-solve): the QP, DAQP,
+/* Attempt `which` (0: the configuration's own problem, soft in soft mode; 1: the soft re-solve): the QP, its solve,
  * the check of its solution. */
 static int attempt(hcci_workspace* ws, int which, const hcci_real* x0, const hcci_real* u_prev, const hcci_real* R, hcci_check* c,
                    int* iterations) {
@@ -348,7 +292,7 @@ static int converged(const hcci_real* p, const hcci_real* x, int n, hcci_real t,
   return dot(p, p, n) <= (hcci_real)(HCCI_SQP_STEP_TOL * HCCI_SQP_STEP_TOL) * (1 + dot(x, x, n));
 }
 
-/* Attempt `which` as Gauss-Newton SQP (sqp.sqp): the QP along the rollout of the iterate, DAQP, the merit line
+/* Attempt `which` as Gauss-Newton SQP (sqp.sqp): the QP along the rollout of the iterate, its solve, the merit line
  * search, up to the cycle's budget; then the check of the iterate on the NLP's rows and the hard bounds. */
 static int attempt(hcci_workspace* ws, int which, const hcci_real* x0, const hcci_real* u_prev, const hcci_real* R, hcci_check* c,
                    int* iterations) {
@@ -440,11 +384,19 @@ static void applied(hcci_workspace* ws, int which, int status, const hcci_check*
 static int step_policy(hcci_workspace* ws, const hcci_real* z, const hcci_real* u_prev, const hcci_real* R, hcci_real* u,
                        hcci_info* info);
 
+int hcci_set_deadline(hcci_workspace* ws, hcci_clock_fn clock, unsigned long budget) {
+  if (ws == NULL || ws->checksum != HCCI_CHECKSUM) return -1;
+  ws->clock = clock, ws->deadline = budget;
+  return 0;
+}
+
 int hcci_step(hcci_workspace* ws, const hcci_real* z, const hcci_real* u_prev, const hcci_real* R, hcci_real* u, hcci_info* info) {
+  const unsigned long t0 = (ws != NULL && ws->checksum == HCCI_CHECKSUM && ws->clock != NULL) ? ws->clock() : 0UL;
   int status = step_policy(ws, z, u_prev, R, u, info);
 #if HCCI_RTI
   if (status >= 0 && status != HCCI_BAD_INPUT) rti_keep_plan(ws, u_prev, info);
 #endif
+  if (status >= 0 && status != HCCI_BAD_INPUT && ws->clock != NULL && ws->clock() - t0 > ws->deadline) ws->counters[HCCI_C_OVERRUNS] += 1;
   return status;
 }
 
@@ -515,7 +467,7 @@ int hcci_time_steps(hcci_workspace* ws, int n, const hcci_real* Z, const hcci_re
   int k, bad = 0;
   for (k = 0; k < n; ++k) {
     clock_gettime(CLOCK_MONOTONIC, &a);
-    bad += hcci_step(ws, Z + k * HCCI_NZ, UP + k * HCCI_NU, R + k * HCCI_N_Y * HCCI_P, U + k * HCCI_NU, &info) == 4;
+    bad += hcci_step(ws, Z + k * HCCI_NZ, UP + k * HCCI_NU, R + k * HCCI_N_Y * HCCI_P, U + k * HCCI_NU, &info) == HCCI_BAD_INPUT;
     clock_gettime(CLOCK_MONOTONIC, &b);
     ns[k] = (long long)(b.tv_sec - a.tv_sec) * 1000000000LL + (b.tv_nsec - a.tv_nsec);
   }

@@ -7,14 +7,30 @@ reference over its horizon r(k+1 .. k+Ny) (the last reference held past the end)
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 
 from hcci_mpc.constants import U_NOMINAL
-from hcci_mpc.control.contract import Controller
 from hcci_mpc.exceptions import InputRangeError
+from hcci_mpc.problem.config import MPCConfig
 from hcci_mpc.sim.plants import Plant
+
+
+class LoopController(Protocol):
+    """What a closed loop needs of a controller (every :class:`~hcci_mpc.control.contract.Controller` is one; so is
+    firmware on an emulated core, ``hcci_mpc.bench.pil``): its configuration, its input check's shapes, a reset
+    and one step per cycle, and its counters."""
+
+    config: MPCConfig
+    check: Any
+
+    def reset(self) -> None: ...
+
+    def step(self, z: Any, u_prev: Any, reference: Any) -> tuple[np.ndarray, dict[str, Any]]: ...
+
+    @property
+    def counters(self) -> dict[str, int]: ...
 
 
 @dataclass
@@ -45,7 +61,7 @@ def horizon_windows(reference: np.ndarray, n_y: int) -> np.ndarray:
     return np.stack([padded[k + 1 : k + 1 + n_y] for k in range(K)])
 
 
-def run_closed_loop(plant: Plant, controller: Controller, reference: np.ndarray, u0: np.ndarray = U_NOMINAL) -> ClosedLoopResult:
+def run_closed_loop(plant: Plant, controller: LoopController, reference: np.ndarray, u0: np.ndarray = U_NOMINAL) -> ClosedLoopResult:
     """Run ``len(reference) - 1`` cycles; at cycle k the controller sees z(k), u(k-1), r(k+1..k+Ny)."""
     reference = np.asarray(reference, dtype=float)
     if reference.ndim != 2 or reference.shape[0] < 2:

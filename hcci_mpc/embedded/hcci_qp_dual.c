@@ -1,19 +1,21 @@
-/* hcci_dual.c: the project's improved dual gradient method (GPAD with adaptive restart and Jacobi scaling) as the
- * C step's QP solver, in place of DAQP (a build with HCCI_DUAL): hcci_mpc.solvers.dual_gradient_fast without
+/* hcci_qp_dual.c: the project's improved dual gradient method (GPAD with adaptive restart and Jacobi scaling) as
+ * a QP solver of the C step (hcci_qp_solver.h): hcci_mpc.solvers.dual_gradient_fast without
  * polishing and without the Farkas test, with the certified step of hcci_mpc.solvers.lipschitz (the trace bound
  * after 4 squarings), as hcci_mpc.solvers.compiled_dual runs it.
  *
- * It works on the QP's one-sided rows g_r' x <= h_r: each finite side of the two-sided rows of ws->qp (the simple
+ * It works on the QP's one-sided rows g_r' x <= h_r: each finite side of the two-sided rows of the QP (the simple
  * bounds of x, then A's rows) is one row, upper sides first. Its multipliers are returned as DAQP's are (signed per
  * two-sided row: > 0 upper side, < 0 lower side), so the check and the warm start are the same for both solvers.
- * Scratch lives in the workspace's arena (the DAQP build's allocation space): nothing is allocated.
+ * Scratch lives in the solver's memory (hcci_qp_memory, sized for this solver by the build): nothing is allocated.
+ * Its budget: up to max_iter iterations to its tolerance, or exactly max_iter (fixed: the real-time mode, whose
+ * candidates are verified to HCCI_DUAL_CERTIFIED, what a certified count guarantees).
  */
 #include <math.h>
 #include <string.h>
 
-#include "hcci_step.h"
+#include "hcci_internal.h"
+#include "hcci_qp_solver.h"
 
-#if HCCI_DUAL
 #define NMAX HCCI_NV
 #define RMAX HCCI_NR /* the one-sided rows of the soft QP (the larger one) */
 
@@ -23,7 +25,7 @@ typedef struct {
   int row[RMAX]; /* the two-sided row of each one-sided row */
 } hcci_dual_ws;
 
-/* The solver's scratch fits the workspace's arena (its size is written for the dual build by build.py). */
+/* The solver's scratch fits its memory (its size is written for this solver by build.py). */
 typedef char hcci_dual_fits_the_arena[(sizeof(hcci_dual_ws) <= HCCI_ARENA_BYTES) ? 1 : -1];
 
 /* One-sided row r's product with x: sg[r] times row row[r] of [I; A]. */
@@ -154,13 +156,14 @@ static int converged(const hcci_qp* qp, const hcci_dual_ws* d, int nr, const hcc
 }
 
 /* GPAD from the warm multipliers `warm` (signed per two-sided row; NULL: cold, a soft QP's slack rows at their l1
- * weight), at most max_iter iterations (fixed: exactly that many). Solution in qp->x and qp->lam. */
-int hcci_dual_solve(hcci_workspace* ws, const hcci_real* warm, int max_iter, int fixed, int* iterations) {
-  hcci_qp* qp = &ws->qp;
-  hcci_dual_ws* d = (hcci_dual_ws*)(void*)ws->arena;
+ * weight), at most b->max_iter iterations (b->fixed: exactly that many). Solution in qp->x and qp->lam. */
+static int dual_solve(hcci_qp* qp, hcci_qp_memory* mem, const hcci_qp_budget* b, const hcci_real* warm, int* iterations) {
+  hcci_dual_ws* d = (hcci_dual_ws*)(void*)mem->arena;
+  const int max_iter = b->max_iter, fixed = b->fixed;
   hcci_real theta = 1, theta_prev = 1, invL;
   int nr = setup(qp, d), r, it, done = 0, c;
   *iterations = 0;
+  if (mem->peak < sizeof *d) mem->peak = sizeof *d;
   if (nr < 0) return HCCI_ERROR;
   for (r = 0; r < nr; ++r) {
     int i = d->row[r];
@@ -203,5 +206,10 @@ int hcci_dual_solve(hcci_workspace* ws, const hcci_real* warm, int max_iter, int
   return done ? HCCI_SOLVED : HCCI_MAX_ITER;
 }
 
-size_t hcci_dual_bytes(void) { return sizeof(hcci_dual_ws); }
-#endif
+static int dual_budget_ok(const hcci_qp_budget* b) { return b->max_iter >= 1; }
+
+static double dual_tolerance(const hcci_qp_budget* b) {
+  return (b->fixed && HCCI_PRIMAL_TOL < HCCI_DUAL_CERTIFIED) ? HCCI_DUAL_CERTIFIED : HCCI_PRIMAL_TOL;
+}
+
+const hcci_qp_solver hcci_qp_solver_dual = {"dual", dual_budget_ok, dual_tolerance, dual_solve};

@@ -1,0 +1,88 @@
+"""Processor in the loop (issue 27 item 1): the exported firmware on the emulated core drives the plant."""
+
+import json
+
+import numpy as np
+import pytest
+
+from hcci_mpc.cli.main import main
+
+pytestmark = [pytest.mark.needs_compiler, pytest.mark.usefixtures("daqp_csrc")]
+
+
+def _toolchain_or_skip():
+    from hcci_mpc.bench.ecu import toolchain
+
+    why = toolchain()
+    if why:
+        pytest.skip(why)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(("step", "precision"), [("c-step-rti-daqp", "single"), ("c-step-daqp", "double")])
+def test_the_firmware_closes_the_loop_and_stays_with_the_host_build(model, step, precision):
+    from hcci_mpc.bench.pil import PilRequest, run_pil
+    from hcci_mpc.embedded.steps import STEPS
+    from hcci_mpc.problem.cases import get_case
+    from hcci_mpc.sim.closed_loop import run_closed_loop
+    from hcci_mpc.sim.plants import make_plant
+
+    _toolchain_or_skip()
+    req = PilRequest(step, 2, "engine", "m7", precision, cycles=12)
+    doc = run_pil(model, req)
+    per = doc["per_cycle"]
+    assert len(per["instructions"]) == 12 and min(per["instructions"]) > 1_000
+    assert set(per["status"]) <= {"solved"} and doc["pil"]["statuses"] == {"solved": 12}
+    # the firmware's moves are the host build's on the same outputs (another compiler, the same precision)
+    assert doc["largest_move_difference_vs_host_build"] <= (1e-3 if precision == "single" else 1e-9)
+    assert doc["loops_stay_together"]
+    # and the loop the firmware closed is the host double C step's closed loop, to the build's precision
+    cfg = get_case(2).config()
+    host = run_closed_loop(make_plant("engine", model, cfg, 0), STEPS.get(step).make(model, cfg), get_case(2).reference(12, 0))
+    assert np.max(np.abs(np.asarray(per["u"]) - host.u)) <= (1e-2 if precision == "single" else 1e-8)
+    assert doc["worst_us_at_worst_cpi"] == pytest.approx(doc["instructions"]["max"] * 1.5 / 480.0)
+    assert doc["deadline_us"] == pytest.approx(0.25 * 120e6 / 1800)
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--rpm", "0"], "--rpm"),
+        (["--profile", "m4-168", "--target", "m7"], "not --target m7"),
+        (["--controller", "c-step-nope"], "--controller"),
+        (["--cycles", "1"], "--cycles"),
+        (["--share", "1.5"], "share must be in (0, 1]"),
+        (["--share", "0"], "share must be in (0, 1]"),
+    ],
+)
+def test_bad_values_exit_2_with_one_line_naming_the_field(args, message, capsys, tmp_path):
+    out = tmp_path / "pil.json"
+    assert main(["pil", *args, "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert message in err[-1] and "Traceback" not in "\n".join(err)
+    assert not out.exists()
+
+
+@pytest.mark.slow
+def test_the_command_prints_the_loop_and_writes_its_cycles(tmp_path, capsys):
+    _toolchain_or_skip()
+    out = tmp_path / "pil.json"
+    assert main(["pil", "--controller", "c-step-daqp", "--cycles", "6", "--rpm", "2500", "--out", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "firmware on the emulated Cortex-M7" in text and "at 2500 rpm" in text and "together" in text
+    doc = json.loads(out.read_text())
+    assert doc["request"]["rpm"] == 2500 and len(doc["per_cycle"]["u"]) == 6
+
+
+@pytest.mark.slow
+def test_the_firmware_counts_its_own_overruns_against_its_clock(model):
+    """A deadline no step can meet (a millionth of the cycle): the step's own counter, read off the firmware's clock,
+    counts every cycle, as the harness does from the instruction counts; at the profile's share, none."""
+    from hcci_mpc.bench.pil import PilRequest, run_pil
+
+    _toolchain_or_skip()
+    tight = run_pil(model, PilRequest("c-step-daqp", 2, "elm", "m7", "single", cycles=5, share=1e-6))
+    assert tight["overruns"] == {"counted_by_the_firmware": 5, "counted_by_the_harness": 5}
+    assert tight["pil"]["statuses"] == {"solved": 5}  # an overrun is counted, not a failure of the step
+    easy = run_pil(model, PilRequest("c-step-daqp", 2, "elm", "m7", "single", cycles=5))
+    assert easy["overruns"] == {"counted_by_the_firmware": 0, "counted_by_the_harness": 0}
