@@ -8,8 +8,10 @@ reference window held at a point drawn over the tracked outputs' bounds (case 2'
 problem). Every state is stepped from a fresh workspace (no warm start, no plan: the cold first cycle, the hardest
 for an active-set method). On the host (the double C step): the QP iterations and statuses per state, and the
 iteration cap chosen from them (twice the largest count, at least 10 above it, rounded up to a multiple of 10). On
-the emulated Cortex-M7 (the PIL firmware, single precision, -O2): the instructions per state over the first
-``--emulated-states``, their median / p99 / max, beside the bench's closed-loop states' (case 2, ``--cycles``).
+the emulated Cortex-M7 (the PIL firmware, single precision, -O2; some 200,000 emulated instructions a second, so not
+all 10,000): the instructions per state over ``--emulated-states`` of them, half the states that took the most
+host iterations and half drawn at random, their median / p99 / max, beside the bench's closed-loop states' (case 2,
+``--cycles``).
 """
 
 from __future__ import annotations
@@ -55,15 +57,17 @@ def closed_loop_states(model: ELM, cfg: MPCConfig, step: str, n: int, seed: int 
     return res.z[:n].copy(), np.vstack([U_NOMINAL, res.u[:-1]]), horizon_windows(ref, cfg.n_y)
 
 
-def host_cold(model: ELM, cfg: MPCConfig, step: str, Z: np.ndarray, U: np.ndarray, R: np.ndarray) -> dict[str, Any]:
-    """Every state from a fresh workspace on the host's double C step: QP iterations, statuses, fallbacks."""
-    ctrl = c_step(step).make(model, cfg)
+def host_cold(model: ELM, cfg: MPCConfig, step: str, Z: np.ndarray, U: np.ndarray, R: np.ndarray, **settings: Any) -> dict[str, Any]:
+    """Every state from a fresh workspace on the host's double C step: iterations, statuses, fallbacks, moves."""
+    ctrl = c_step(step).make(model, cfg, **settings)
+    moves: list[np.ndarray] = []
     iters: list[int] = []
     statuses: dict[str, int] = {}
     fallbacks: dict[str, int] = {}
     for z, u, r in zip(Z, U, R):
         ctrl.reset()
-        info = ctrl.step(z, u, r)[1]
+        u_k, info = ctrl.step(z, u, r)
+        moves.append(u_k)
         iters.append(int(info["iterations"]))
         statuses[info["status"]] = statuses.get(info["status"], 0) + 1
         fallbacks[str(info["fallback"])] = fallbacks.get(str(info["fallback"]), 0) + 1
@@ -71,6 +75,8 @@ def host_cold(model: ELM, cfg: MPCConfig, step: str, Z: np.ndarray, U: np.ndarra
     return {"iterations": {"median": float(np.median(it)), "p99": float(np.percentile(it, 99)), "max": int(it.max())}} | {
         "statuses": statuses,
         "fallbacks": fallbacks,
+        "moves": np.asarray(moves),
+        "per_state": it,
     }
 
 
@@ -95,6 +101,30 @@ def emulated_cold(folder: Path, Z: np.ndarray, U: np.ndarray, R: np.ndarray, fre
     return np.asarray(counts)
 
 
+def emulated_pick(iterations: np.ndarray, k: int, seed: int) -> np.ndarray:
+    """The stress states to emulate: the k/2 that took the most host iterations, and k/2 of the rest at random."""
+    worst = np.argsort(iterations, kind="stable")[::-1][: k // 2]
+    rest = np.setdiff1d(np.arange(len(iterations)), worst)
+    rng = np.random.default_rng(np.random.SeedSequence([seed, 1]))
+    return np.sort(np.concatenate([worst, rng.choice(rest, size=min(k - len(worst), len(rest)), replace=False)]))
+
+
+def _host_rows(model: ELM, cfg: MPCConfig, step: str, Z: np.ndarray, U: np.ndarray, R: np.ndarray) -> tuple[dict[str, Any], np.ndarray]:
+    """The host's cold figures with the row's stated cap, and whether that cap binds: the moves with the solver's
+    own default cap (DAQP's 10,000) against the row's, state by state."""
+    row_cap = c_step(step).qp_max_iter
+    capped = host_cold(model, cfg, step, Z, U, R)
+    out: dict[str, Any] = {"controller": step, "qp_solver": c_step(step).solver, "qp_max_iter": row_cap}
+    if row_cap is not None:
+        free = host_cold(model, cfg, step, Z, U, R, qp_max_iter=10_000)
+        out["states_where_the_cap_binds"] = int(np.sum(np.any(capped["moves"] != free["moves"], axis=1)))
+    out["host_cold"] = {k: v for k, v in capped.items() if k not in ("moves", "per_state")}
+    out["states_at_the_cap"] = int(capped["statuses"].get("max_iterations", 0))  # the QP's, the SQP's or the dual's cap
+    if c_step(step).kind != "sqp" and out["states_at_the_cap"] == 0:  # its QP solver's iterations, none at the cap
+        out["cap_from_measurement"] = chosen_cap(capped["iterations"]["max"])
+    return out, capped["per_state"]
+
+
 def _stats(c: np.ndarray) -> dict[str, float]:
     return {"median": float(np.median(c)), "p99": float(np.percentile(c, 99)), "max": int(c.max()), "states": int(c.size)}
 
@@ -104,14 +134,13 @@ def measure_step(model: ELM, step: str, args: argparse.Namespace, tmp: Path) -> 
     closed loop's states."""
     cfg = get_case(2).config()
     Z, U, R = stress_states(model, cfg, args.states, args.seed)
-    row: dict[str, Any] = {"controller": step, "qp_solver": c_step(step).solver, "host_cold": host_cold(model, cfg, step, Z, U, R)}
-    row["cap_chosen"] = chosen_cap(row["host_cold"]["iterations"]["max"])
-    why = toolchain()
+    row, iterations = _host_rows(model, cfg, step, Z, U, R)
+    why = toolchain() or ("not asked for (--emulated-states 0)" if args.emulated_states == 0 else None)
     if why:
         return row | {"emulated": {"not_measured": why}}
     export_c(model, cfg, tmp / step, "single", case=2, cycles=2, step=step)
-    k = min(args.emulated_states, args.states)
-    stress = emulated_cold(tmp / step, Z[:k], U[:k], R[:k])
+    pick = emulated_pick(iterations, min(args.emulated_states, args.states), args.seed)
+    stress = emulated_cold(tmp / step, Z[pick], U[pick], R[pick])
     loop = emulated_cold(tmp / step, *closed_loop_states(model, cfg, step, args.cycles, args.seed), fresh=False)
     return row | {"emulated_m7_single_O2": {"stress_set_cold": _stats(stress), "closed_loop": _stats(loop)}}
 
@@ -119,7 +148,8 @@ def measure_step(model: ELM, step: str, args: argparse.Namespace, tmp: Path) -> 
 def _print(row: dict[str, Any]) -> None:
     h = row["host_cold"]["iterations"]
     line = f"{row['controller']:<26} host, cold: iterations median {h['median']:.0f} p99 {h['p99']:.0f} max {h['max']}"
-    line += f" -> cap {row['cap_chosen']}"
+    line += f" (QP cap from them {row.get('cap_from_measurement', '-')}, stated {row['qp_max_iter']}, binds on "
+    line += f"{row.get('states_where_the_cap_binds', '-')} states; {row['states_at_the_cap']} states at a cap)"
     e = row.get("emulated_m7_single_O2")
     if e:
         s, c = e["stress_set_cold"], e["closed_loop"]
@@ -130,7 +160,7 @@ def _print(row: dict[str, Any]) -> None:
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--states", type=int, default=10_000)
-    ap.add_argument("--emulated-states", type=int, default=10_000, help="of the stress set, emulated (the slow part)")
+    ap.add_argument("--emulated-states", type=int, default=400, help="of the stress set, emulated (the slow part)")
     ap.add_argument("--cycles", type=int, default=300, help="closed-loop states emulated beside the stress set")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--steps", default=",".join(s.name for _, s in STEPS.items() if s.emulated))
