@@ -14,7 +14,6 @@ from __future__ import annotations
 import ctypes
 import gc
 import hashlib
-import subprocess
 import tempfile
 from pathlib import Path
 from typing import Any
@@ -86,14 +85,13 @@ def _on_target(folder: Path, target: str, expected: np.ndarray) -> dict[str, Any
 def _cached_path(folder: Path, expected: np.ndarray, target: str) -> Path:
     """Where the emulated figures of this exported firmware are kept in the compile cache: keyed by every file of the
     export, the host's moves, the toolchain's and the emulator's versions."""
-    from importlib.metadata import version
+    from .ecu import toolchain_id
 
     h = hashlib.sha256(expected.tobytes())
     for f in sorted(folder.rglob("*")):
         if f.is_file():
             h.update(f.relative_to(folder).as_posix().encode() + f.read_bytes())
-    tools = subprocess.run(["arm-none-eabi-gcc", "--version"], capture_output=True, text=True, check=False).stdout.split("\n")[0]
-    h.update(f"{tools}|unicorn {version('unicorn')}|{target} -O2 single|{EMULATED_STATES}".encode())
+    h.update(f"{toolchain_id()}|{target} -O2 single|{EMULATED_STATES}".encode())
     return cache_dir() / "emulated" / f"{h.hexdigest()[:24]}.json"
 
 

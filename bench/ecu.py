@@ -24,12 +24,15 @@ import json
 import shutil
 import subprocess
 import tempfile
+from functools import lru_cache
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from hcci_mpc.codegen import CompilerUnavailable
 from hcci_mpc.embedded.steps import STEPS, c_step
+from hcci_mpc.embedded.toolchain import ArmToolchain, find_arm_toolchain
 from hcci_mpc.io import atomic_write_text
 from hcci_mpc.model.identify import load_default_model
 from hcci_mpc.problem.cases import get_case
@@ -42,16 +45,32 @@ MHZ, CPI = 480.0, (1.0, 1.5)
 TARGETS = {"m7": "UC_CPU_ARM_CORTEX_M7", "m4": "UC_CPU_ARM_CORTEX_M4"}
 
 
+@lru_cache(maxsize=1)
+def arm_toolchain() -> ArmToolchain | str:
+    """The ARM cross compiler (found, or fetched once from the package index), or why there is none."""
+    try:
+        return find_arm_toolchain()
+    except CompilerUnavailable as exc:
+        return f"not measured: {exc}"
+
+
 def toolchain() -> str | None:
     """Why the emulated figures cannot be measured here, or None."""
-    if shutil.which("arm-none-eabi-gcc") is None:
-        return "not measured: no arm-none-eabi-gcc (Debian: gcc-arm-none-eabi libnewlib-arm-none-eabi)"
     try:
         import elftools  # noqa: F401
         import unicorn  # noqa: F401
     except ImportError:
         return "not measured: unicorn and pyelftools are not installed (pip install unicorn pyelftools)"
-    return None
+    found = arm_toolchain()
+    return found if isinstance(found, str) else None
+
+
+def toolchain_id() -> str:
+    """What the emulated counts depend on: the compiler's version line, its C library, the emulator's version."""
+    from importlib.metadata import version
+
+    found = arm_toolchain()
+    return found if isinstance(found, str) else f"{found.version} | libc {found.libc} | unicorn {version('unicorn')}"
 
 
 class Emulated:
@@ -139,11 +158,19 @@ class Emulated:
         return top - (self.stack_floor + untouched)
 
 
-def build_elf(folder: Path, target: str, opt: str, fpu: str = "fpv5-sp-d16", entry: str = "") -> Path:
+def build_elf(folder: Path, target: str, opt: str, fpu: str = "fpv5-sp-d16", entry: str = "", tc: ArmToolchain | None = None) -> Path:
     """Build an exported folder's ELF for ``target`` (m7, m4) at ``opt``: the replay firmware, or with ``entry="pil"``
-    the processor-in-the-loop one (pil.c); returns its path (named by target and optimization)."""
+    the processor-in-the-loop one (pil.c), with the machine's ARM compiler or ``tc``; returns its path (named by
+    target and optimization)."""
     name = f"{entry}-{target}" if entry else target
-    subprocess.run(["make", "-s", name, f"OPT={opt}", f"M7_FPU={fpu}"], cwd=folder, check=True, capture_output=True, text=True)
+    found = tc or arm_toolchain()
+    if isinstance(found, str):
+        raise CompilerUnavailable(found)
+    tc = found
+    cmd = ["make", "-s", name, f"OPT={opt}", f"M7_FPU={fpu}", *tc.make_args()]
+    done = subprocess.run(cmd, cwd=folder, capture_output=True, text=True)
+    if done.returncode != 0:
+        raise CompilerUnavailable(f"building the firmware ({' '.join(cmd)}) failed: {done.stderr.strip()[-800:]}")
     stem = f"hcci_{entry}_{target}" if entry else f"hcci_{target}"
     dest = folder / f"{stem}{opt}.elf"
     (folder / f"{stem}.elf").rename(dest)
@@ -162,9 +189,11 @@ def _footprint(em: Emulated, elf: Path) -> dict[str, int]:
     }
 
 
-def measure(folder: Path, target: str, opt: str, single: bool, expected: np.ndarray, n: int) -> dict[str, Any]:
+def measure(
+    folder: Path, target: str, opt: str, single: bool, expected: np.ndarray, n: int, tc: ArmToolchain | None = None
+) -> dict[str, Any]:
     """One build's instruction counts per step, footprint and moves against the host's."""
-    elf = build_elf(folder, target, opt, "fpv5-sp-d16")
+    elf = build_elf(folder, target, opt, "fpv5-sp-d16", tc=tc)
     em = Emulated(elf, target)
     em.call("hcci_replay_init")
     counts, worst, statuses = [], 0.0, []
@@ -223,10 +252,20 @@ def _step_rows(model: Any, case: int, step: str, tmp: Path, args: argparse.Names
 
 
 def _sections(elf: Path) -> dict[str, int]:
-    """Section sizes of an ELF [bytes] (arm-none-eabi-size -A)."""
-    out = subprocess.run(["arm-none-eabi-size", "-A", str(elf)], capture_output=True, text=True, check=True).stdout
-    rows = [line.split() for line in out.splitlines()[2:]]
-    return {r[0]: int(r[1]) for r in rows if len(r) >= 2 and r[1].isdigit()}
+    """Section sizes of an ELF [bytes] (its section headers, read with pyelftools)."""
+    from elftools.elf.elffile import ELFFile
+
+    with open(elf, "rb") as fh:
+        return {s.name: int(s["sh_size"]) for s in ELFFile(fh).iter_sections() if s.name}
+
+
+def symbol_sizes(elf: Path) -> dict[str, int]:
+    """Every named symbol's size in an ELF [bytes]."""
+    from elftools.elf.elffile import ELFFile
+
+    with open(elf, "rb") as fh:
+        symtab = ELFFile(fh).get_section_by_name(".symtab")
+        return {s.name: int(s["st_size"]) for s in symtab.iter_symbols() if s.name} if symtab is not None else {}  # type: ignore[attr-defined]
 
 
 def _fresh_build_s(model: Any, cfg: Any, step: str) -> float:
@@ -266,8 +305,7 @@ def flash_by_horizon(model: Any, step: str, horizons: list[int], tmp: Path, opt:
         ld.write_text(ld.read_text().replace("LENGTH = 512K", "LENGTH = 64M"))
         elf = build_elf(folder, "m7", opt, "fpv5-sp-d16")
         sec = _sections(elf)
-        nm = subprocess.run(["arm-none-eabi-nm", "-S", str(elf)], capture_output=True, text=True, check=True).stdout
-        trace = sum(int(f[1], 16) for f in (ln.split() for ln in nm.splitlines()) if len(f) == 4 and f[3].startswith("HCCI_TRACE_"))
+        trace = sum(size for name, size in symbol_sizes(elf).items() if name.startswith("HCCI_TRACE_"))
         flash = sec.get(".text", 0) + sec.get(".ARM.exidx", 0) + sec.get(".data", 0) - trace
         ram = sec.get(".data", 0) + sec.get(".bss", 0)
         build_s = _fresh_build_s(model, cfg, step)

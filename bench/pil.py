@@ -37,7 +37,7 @@ from hcci_mpc.sim.closed_loop import ClosedLoopResult, run_closed_loop
 from hcci_mpc.sim.metrics import closed_loop_cost, closed_loop_metrics
 from hcci_mpc.sim.plants import make_plant
 
-from .ecu import Emulated, build_elf, toolchain
+from .ecu import Emulated, build_elf, toolchain, toolchain_id
 from .single_precision import SingleStep
 
 TARGETS = ("m7", "m4")
@@ -209,6 +209,7 @@ def run_pil(model: ELM, req: PilRequest) -> dict[str, Any]:
         "request": req.to_dict(),
         "precision": req.precision if req.precision == "single" else "double (in software on the single-precision FPU)",
         "profile": prof.to_dict(),
+        "toolchain": toolchain_id(),
         "deadline_us": prof.deadline_us(req.rpm, req.share),
         "instructions": {"median": float(np.median(n)), "p99": float(np.percentile(n, 99)), "max": int(n.max())},
         "worst_us_at_worst_cpi": prof.step_us(int(n.max()))[1],

@@ -58,7 +58,8 @@ def closed_loop_states(model: ELM, cfg: MPCConfig, step: str, n: int, seed: int 
 
 
 def host_cold(model: ELM, cfg: MPCConfig, step: str, Z: np.ndarray, U: np.ndarray, R: np.ndarray, **settings: Any) -> dict[str, Any]:
-    """Every state from a fresh workspace on the host's double C step: iterations, statuses, fallbacks, moves."""
+    """Every state from a fresh workspace on the host's double C step: iterations (the larger of the first attempt's
+    and the soft re-solve's), statuses, fallbacks, moves."""
     ctrl = c_step(step).make(model, cfg, **settings)
     moves: list[np.ndarray] = []
     iters: list[int] = []
@@ -68,7 +69,7 @@ def host_cold(model: ELM, cfg: MPCConfig, step: str, Z: np.ndarray, U: np.ndarra
         ctrl.reset()
         u_k, info = ctrl.step(z, u, r)
         moves.append(u_k)
-        iters.append(int(info["iterations"]))
+        iters.append(max(int(info["iterations"]), int(info.get("soft_iterations", 0))))  # either attempt's
         statuses[info["status"]] = statuses.get(info["status"], 0) + 1
         fallbacks[str(info["fallback"])] = fallbacks.get(str(info["fallback"]), 0) + 1
     it = np.asarray(iters)
@@ -110,12 +111,12 @@ def emulated_pick(iterations: np.ndarray, k: int, seed: int) -> np.ndarray:
 
 
 def _host_rows(model: ELM, cfg: MPCConfig, step: str, Z: np.ndarray, U: np.ndarray, R: np.ndarray) -> tuple[dict[str, Any], np.ndarray]:
-    """The host's cold figures with the row's stated cap, and whether that cap binds: the moves with the solver's
-    own default cap (DAQP's 10,000) against the row's, state by state."""
-    row_cap = c_step(step).qp_max_iter
+    """The host's cold figures with the build's cap (its QP solver's rule), and whether that cap binds: the moves with
+    a cap of 10,000 against the build's, state by state (not for the dual method, whose cap is its own setting)."""
+    row = c_step(step)
     capped = host_cold(model, cfg, step, Z, U, R)
-    out: dict[str, Any] = {"controller": step, "qp_solver": c_step(step).solver, "qp_max_iter": row_cap}
-    if row_cap is not None:
+    out: dict[str, Any] = {"controller": step, "qp_solver": row.solver, "qp_cap": build_cap(model, cfg, row.solver)}
+    if not row.qp_solver.fixed_mode:
         free = host_cold(model, cfg, step, Z, U, R, qp_max_iter=10_000)
         out["states_where_the_cap_binds"] = int(np.sum(np.any(capped["moves"] != free["moves"], axis=1)))
     out["host_cold"] = {k: v for k, v in capped.items() if k not in ("moves", "per_state")}
@@ -123,6 +124,14 @@ def _host_rows(model: ELM, cfg: MPCConfig, step: str, Z: np.ndarray, U: np.ndarr
     if c_step(step).kind != "sqp" and out["states_at_the_cap"] == 0:  # its QP solver's iterations, none at the cap
         out["cap_from_measurement"] = chosen_cap(capped["iterations"]["max"])
     return out, capped["per_state"]
+
+
+def build_cap(model: ELM, cfg: MPCConfig, solver: str) -> int:
+    """The iteration cap per QP the build writes for this configuration (HCCI_QP_MAX_ITER)."""
+    from hcci_mpc.embedded.build import config_header, step_functions
+
+    header = config_header(model, cfg, step_functions(model, cfg), solver=solver)
+    return int(next(line.split()[2] for line in header.splitlines() if line.startswith("#define HCCI_QP_MAX_ITER ")))
 
 
 def _stats(c: np.ndarray) -> dict[str, float]:
@@ -148,7 +157,7 @@ def measure_step(model: ELM, step: str, args: argparse.Namespace, tmp: Path) -> 
 def _print(row: dict[str, Any]) -> None:
     h = row["host_cold"]["iterations"]
     line = f"{row['controller']:<26} host, cold: iterations median {h['median']:.0f} p99 {h['p99']:.0f} max {h['max']}"
-    line += f" (QP cap from them {row.get('cap_from_measurement', '-')}, stated {row['qp_max_iter']}, binds on "
+    line += f" (a cap from them {row.get('cap_from_measurement', '-')}, the build's {row['qp_cap']}, binds on "
     line += f"{row.get('states_where_the_cap_binds', '-')} states; {row['states_at_the_cap']} states at a cap)"
     e = row.get("emulated_m7_single_O2")
     if e:

@@ -178,7 +178,7 @@ def _solver_defines(qs: QPSolverC, nv: int, na: int, nr: int, single: bool, max_
     """The QP solver's part of the header: which table the step calls, its iteration cap, its scratch size."""
     return {
         "HCCI_QP_SOLVER": qs.table,
-        "HCCI_QP_MAX_ITER": qs.max_iter if max_iter is None else int(max_iter),
+        "HCCI_QP_MAX_ITER": qs.cap(nv, na) if max_iter is None else int(max_iter),
         "HCCI_ARENA_BYTES": qs.arena_bytes(nv, na, nr, 4 if single else 8),
         **qs.defines(single),
     }

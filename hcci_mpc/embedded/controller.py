@@ -33,7 +33,7 @@ BAD_INPUT = 4
 
 def _info_struct(n_du: int) -> type[ctypes.Structure]:
     """ctypes layout of ``hcci_info`` (hcci_step.c) for ``n_du`` moves."""
-    ints = [(k, ctypes.c_int) for k in ("status", "fallback", "verified", "measurement", "iterations")]
+    ints = [(k, ctypes.c_int) for k in ("status", "fallback", "verified", "measurement", "iterations", "soft_iterations")]
     reals = [(k, ctypes.c_double) for k in ("violation", "objective", "primal_residual", "duality_gap", "clip")]
     return type("HcciInfo", (ctypes.Structure,), {"_fields_": [*ints, *reals, ("du", ctypes.c_double * n_du)]})
 
@@ -128,6 +128,7 @@ class EmbeddedLinearMPC(Controller):
             "message": "" if ci.status == 0 else f"C step status {STATUSES[ci.status]}",
             "fallback": fallback,
             "iterations": ci.iterations,
+            "soft_iterations": ci.soft_iterations,  # the soft re-solve's (0: none)
             "primal_residual": ci.primal_residual,
             "duality_gap": ci.duality_gap,
             "objective": ci.objective,

@@ -91,11 +91,11 @@ def trace_source(trace: dict[str, np.ndarray]) -> str:
 ARM_RULES = """# $(call arm_build,FOLDER,FILES,LINK): our FILES (a variable's name) and DAQP's into FOLDER, linked with LINK's flags
 define arm_build
 mkdir -p $(1)
-cd $(1) && printf '%s\\n' $(addprefix ../,$($(2))) | xargs -r -P $(JOBS) -n 1 arm-none-eabi-gcc $(OPT) $(WARN) $(DEFS) \
+cd $(1) && printf '%s\\n' $(addprefix ../,$($(2)) $(LIBM)) | xargs -r -P $(JOBS) -n 1 $(ARM_CC) $(OPT) $(WARN) $(DEFS) \
   $(ARM_FLAGS) $(TARGET_$*) -DHCCI_FIRMWARE -I.. -I../daqp/include -c
-$(if $(DAQP),cd $(1) && printf '%s\\n' $(addprefix ../,$(DAQP)) | xargs -r -P $(JOBS) -n 1 arm-none-eabi-gcc $(OPT) \
+$(if $(DAQP),cd $(1) && printf '%s\\n' $(addprefix ../,$(DAQP)) | xargs -r -P $(JOBS) -n 1 $(ARM_CC) $(OPT) \
   $(DAQP_FLAGS) $(DEFS) $(ARM_FLAGS) $(TARGET_$*) -I.. -I../daqp/include -c)
-arm-none-eabi-gcc $(TARGET_$*) $(OPT) -o $@ $(1)/*.o $($(3))
+$(ARM_CC) $(TARGET_$*) $(OPT) -o $@ $(1)/*.o $($(3)) $(LIBC_LINK)
 endef
 
 m7: hcci_m7.elf
@@ -138,10 +138,17 @@ PIL = $(LIB) pil.c
 DAQP = {srcs}
 DAQP_FLAGS = {" ".join(DAQP_FLAGS)}{" -fsingle-precision-constant -include daqp_single_math.h" if single else ""} -std=c99 -w
 ARM_FLAGS = -ffunction-sections -fdata-sections -fno-common
-ARM_LINK = --specs=nano.specs -nostartfiles -T link.ld -Wl,--gc-sections -Wl,-e,hcci_replay_entry \
-  -Wl,-u,hcci_replay_init -Wl,-u,hcci_replay_one -lm
-PIL_LINK = --specs=nano.specs -nostartfiles -T link.ld -Wl,--gc-sections -Wl,-e,hcci_pil_step \
-  -Wl,-u,hcci_pil_init -Wl,-u,hcci_pil_step -Wl,-u,hcci_pil_counter -lm
+# ARM_CC: the cross compiler; LIBC=newlib links newlib-nano's libm and mem* (Debian's gcc-arm-none-eabi with
+# libnewlib-arm-none-eabi), LIBC=none a freestanding build with the firmware's own (hcci_libm.c: a toolchain without
+# a C library, such as the ARM compiler wheel of the package index)
+ARM_CC ?= arm-none-eabi-gcc
+LIBC ?= newlib
+LIBM = $(if $(filter none,$(LIBC)),hcci_libm.c)
+LIBC_LINK = $(if $(filter none,$(LIBC)),-nostdlib,--specs=nano.specs -lm)
+ARM_LINK = -nostartfiles -T link.ld -Wl,--gc-sections -Wl,-e,hcci_replay_entry \
+  -Wl,-u,hcci_replay_init -Wl,-u,hcci_replay_one
+PIL_LINK = -nostartfiles -T link.ld -Wl,--gc-sections -Wl,-e,hcci_pil_step \
+  -Wl,-u,hcci_pil_init -Wl,-u,hcci_pil_step -Wl,-u,hcci_pil_counter
 
 host: replay
 replay: $(OURS) $(DAQP) *.h
@@ -218,7 +225,7 @@ def export_c(
         tol = f"#define HCCI_REPLAY_TOL {SQP_SINGLE_REPLAY_TOL if single and row.iterative else REPLAY_TOL[precision]:g}\n"
         header = config_header(model, config, functions, single, row.kind, row.solver, row.caps())
         (stage / "hcci_step_config.h").write_text(header + "\n" + tol)
-        for path in (*row.source_paths(), *(HERE / name for name in (*STEP_HEADERS, "replay.c", "pil.c", "hcci_trace.h"))):
+        for path in (*row.source_paths(), *(HERE / name for name in (*STEP_HEADERS, "replay.c", "pil.c", "hcci_libm.c", "hcci_trace.h"))):
             shutil.copyfile(path, stage / path.name)
         (stage / "hcci_trace.c").write_text(trace_source(trace))
         (stage / "Makefile").write_text(_makefile(precision, row))

@@ -60,9 +60,9 @@ static int hcci_daqp_status(int exitflag) {
 
 static int hcci_daqp_budget_ok(const hcci_qp_budget* b) { return b->max_iter >= 1 && !b->fixed; }
 
-static double hcci_daqp_tolerance(const hcci_qp_budget* b) {
+static hcci_real hcci_daqp_tolerance(const hcci_qp_budget* b) {
   (void)b;
-  return HCCI_PRIMAL_TOL;
+  return (hcci_real)(HCCI_PRIMAL_TOL + HCCI_SLACK);
 }
 
 /* DAQP on the QP (the variables' bounds simple), each warm multiplier's sign its row's active side. */

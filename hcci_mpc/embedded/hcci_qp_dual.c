@@ -208,8 +208,9 @@ static int dual_solve(hcci_qp* qp, hcci_qp_memory* mem, const hcci_qp_budget* b,
 
 static int dual_budget_ok(const hcci_qp_budget* b) { return b->max_iter >= 1; }
 
-static double dual_tolerance(const hcci_qp_budget* b) {
-  return (b->fixed && HCCI_PRIMAL_TOL < HCCI_DUAL_CERTIFIED) ? HCCI_DUAL_CERTIFIED : HCCI_PRIMAL_TOL;
+static hcci_real dual_tolerance(const hcci_qp_budget* b) {
+  return (b->fixed && HCCI_PRIMAL_TOL < HCCI_DUAL_CERTIFIED) ? (hcci_real)(HCCI_DUAL_CERTIFIED + HCCI_SLACK)
+                                                              : (hcci_real)(HCCI_PRIMAL_TOL + HCCI_SLACK);
 }
 
 const hcci_qp_solver hcci_qp_solver_dual = {"dual", dual_budget_ok, dual_tolerance, dual_solve};

@@ -8,7 +8,8 @@
  * hcci_init gives every solver the cap HCCI_QP_MAX_ITER (hcci_step_config.h: the export's stated worst case).
  *
  *   budget_ok(b)      whether a budget (iteration cap, fixed count) is one this solver can run; 1 or 0
- *   tolerance(b)      the primal feasibility tolerance its candidates are verified to under budget b
+ *   tolerance(b)      what its candidates are verified to under budget b: its primal feasibility tolerance
+ *                     plus the step's round-off slack HCCI_SLACK (folded at compile time: no double arithmetic)
  *   solve(qp, mem, b, warm, iterations)
  *                     solve qp (two-sided rows, hcci_workspace.h) from the warm multipliers `warm` (signed per
  *                     row as qp->lam; NULL: cold) within budget b, its scratch in mem; the solution in qp->x and
@@ -22,7 +23,7 @@
 typedef struct {
   const char* name;
   int (*budget_ok)(const hcci_qp_budget* b);
-  double (*tolerance)(const hcci_qp_budget* b); /* in double: the step adds its slack before rounding */
+  hcci_real (*tolerance)(const hcci_qp_budget* b);
   int (*solve)(hcci_qp* qp, hcci_qp_memory* mem, const hcci_qp_budget* b, const hcci_real* warm, int* iterations);
 } hcci_qp_solver;
 

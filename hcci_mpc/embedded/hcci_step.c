@@ -41,7 +41,7 @@ void hcci_init(hcci_workspace* ws) {
   memset(ws, 0, sizeof *ws);
   ws->checksum = HCCI_CHECKSUM;
   ws->qp_budget.max_iter = HCCI_QP_MAX_ITER;
-  ws->verify_tol = (hcci_real)(HCCI_QP_SOLVER.tolerance(&ws->qp_budget) + HCCI_SLACK);
+  ws->verify_tol = HCCI_QP_SOLVER.tolerance(&ws->qp_budget);
 #if HCCI_SQP
   ws->max_iter = HCCI_SQP_MAX_ITER, ws->change_max_iter = HCCI_SQP_CHANGE_MAX_ITER;
 #endif
@@ -54,7 +54,7 @@ int hcci_set_qp_budget(hcci_workspace* ws, int max_iter, int fixed) {
   b.max_iter = max_iter, b.fixed = fixed != 0;
   if (ws == NULL || ws->checksum != HCCI_CHECKSUM || !HCCI_QP_SOLVER.budget_ok(&b)) return -1;
   ws->qp_budget = b;
-  ws->verify_tol = (hcci_real)(HCCI_QP_SOLVER.tolerance(&b) + HCCI_SLACK);
+  ws->verify_tol = HCCI_QP_SOLVER.tolerance(&b);
   return 0;
 }
 
@@ -445,6 +445,7 @@ static int step_policy(hcci_workspace* ws, const hcci_real* z, const hcci_real* 
   ws->has_warm[0] = 0;
   if (!HCCI_SOFT_MODE) {
     int soft_status = attempt(ws, 1, x, u_prev, R, &fallback, &soft_iters);
+    info->soft_iterations = soft_iters;
     if (fallback.verified) {
       applied(ws, 1, soft_status, &fallback, u, info);
       info->fallback = HCCI_FALLBACK_SOFT;

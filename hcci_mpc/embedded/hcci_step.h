@@ -47,7 +47,8 @@ typedef unsigned long (*hcci_clock_fn)(void); /* a free-running tick counter the
 #include "hcci_workspace.h"
 
 typedef struct {
-  int status, fallback, verified, measurement, iterations;
+  int status, fallback, verified, measurement, iterations; /* iterations: the first attempt's (QP or SQP) */
+  int soft_iterations; /* the soft re-solve's, when there was one (0 otherwise) */
   hcci_real violation, objective, primal_residual, duality_gap, clip;
   hcci_real du[HCCI_ND]; /* the applied solution's moves over the control horizon (0 on a hold) */
 } hcci_info;

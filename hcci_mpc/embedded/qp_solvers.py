@@ -28,6 +28,13 @@ def daqp_arena_reals(n: int, m: int) -> int:
     return n * (m - n) + (n + 1) * (n + 2) + 8 * m + 12 * n + 512
 
 
+def daqp_cap(nv: int, na: int) -> int:
+    """DAQP's iteration cap per QP: twice the QP's two-sided rows (an active-set iteration adds or drops one row),
+    84 at the paper's N = 3, where the most measured is 33 (the soft re-solve with every hard row infeasible; 28
+    over the stress set's 10,000 cold states: ``python -m hcci_mpc.bench.stress``)."""
+    return 2 * (nv + na)
+
+
 def _daqp_arena(nv: int, na: int, nr: int, real_bytes: int) -> int:
     return daqp_arena_reals(nv, nv + na) * real_bytes
 
@@ -52,14 +59,15 @@ def _dual_defines(single: bool) -> dict[str, Any]:
 class QPSolverC:
     """One QP solver of the C step. ``sources``: its C files (in ``hcci_mpc/embedded``); ``table``: the
     ``hcci_qp_solver`` it defines; ``vendored``: "daqp" when it links DAQP's sources (downloaded, compiled once);
-    ``max_iter``: the iteration cap per QP ``hcci_init`` sets; ``fixed_mode``: it can run exactly ``max_iter``
+    ``cap(nv, na)``: the iteration cap per QP ``hcci_init`` sets, for a QP of ``nv`` variables and ``na`` rows of A
+    (the step's worst case is bounded by it); ``fixed_mode``: it can run exactly ``max_iter``
     iterations; ``iterative``: it stops at a tolerance that float round-off reaches (a looser float replay);
     ``folder``: where its C files are (default: this package's)."""
 
     name: str
     sources: tuple[str, ...]
     table: str
-    max_iter: int
+    cap: Callable[[int, int], int]
     arena_bytes: Callable[[int, int, int, int], int]
     defines: Callable[[bool], dict[str, Any]] = _no_defines
     vendored: str = ""
@@ -80,7 +88,7 @@ for _row in (
         "daqp",
         ("hcci_qp_daqp.c",),
         "hcci_qp_solver_daqp",
-        max_iter=10000,  # DAQP's own default (DAQP_DEFAULT_ITER_LIMIT)
+        cap=daqp_cap,
         arena_bytes=_daqp_arena,
         vendored="daqp",
         description="DAQP (dual active set) from the sources of its pinned release, allocating from an arena",
@@ -89,7 +97,7 @@ for _row in (
         "dual",
         ("hcci_qp_dual.c",),
         "hcci_qp_solver_dual",
-        max_iter=5000,  # dual_gradient_fast's default
+        cap=lambda nv, na: 5000,  # dual_gradient_fast's default (the controller's max_iter sets another)
         arena_bytes=_dual_arena,
         defines=_dual_defines,
         fixed_mode=True,

@@ -29,8 +29,8 @@ class CStep:
     """One C step. ``name``: the bench method and ``export-c --controller`` name; ``kind``: the controller
     ``hcci_step.c`` is built as (linear MPC, SQP-RTI, SQP); ``solver``: its C QP solver; ``controller``: the
     Python class that calls it; ``settings``: the settings it runs with (they become the exported firmware's
-    defaults); ``qp_max_iter``: the QP solver's cap per QP, chosen from the stress set's cold states with a
-    margin (``python -m hcci_mpc.bench.stress``); ``exported``: ``export-c`` offers it; ``emulated``: the ECU
+    defaults; the QP solver's cap per QP is its row's rule, :data:`hcci_mpc.embedded.qp_solvers.QP_SOLVERS`);
+    ``exported``: ``export-c`` offers it; ``emulated``: the ECU
     figures measure it by default; ``twin``:
     the bench method it is the twin of (the same controller as several calls into generated C); ``budget``: a
     budgeted step's budget in words ("" = to its own convergence); ``quick``: the quick bench runs it."""
@@ -46,7 +46,6 @@ class CStep:
     emulated: bool = True
     budget: str = ""
     quick: bool = True
-    qp_max_iter: int | None = None  # the stated cap of its QP solver per QP (None: the solver's own default)
 
     def __post_init__(self) -> None:
         if self.kind not in KINDS:
@@ -78,9 +77,8 @@ class CStep:
         return step_sources(self.solver)
 
     def make(self, model: ELM, config: MPCConfig, **settings: Any) -> EmbeddedLinearMPC:
-        """Its controller (the row's settings and QP cap, ``settings`` on top)."""
-        cap = {} if self.qp_max_iter is None else {"qp_max_iter": self.qp_max_iter}
-        return self.controller(model, config, **{**cap, **self.settings, **settings})
+        """Its controller (the row's settings, ``settings`` on top)."""
+        return self.controller(model, config, **{**self.settings, **settings})
 
     def spec(self, model: ELM, config: MPCConfig) -> tuple[Any, ...]:
         """Its library, for :func:`hcci_mpc.codegen.compile_ahead`."""
@@ -90,8 +88,6 @@ class CStep:
         """The iteration caps the exported firmware's ``hcci_init`` sets (from the row's settings)."""
         s = self.settings
         out = {"sqp_max_iter": int(s["max_iter"])} if self.kind == "sqp" and "max_iter" in s else {}
-        if self.qp_max_iter is not None:
-            out["qp_max_iter"] = self.qp_max_iter
         if "change_max_iter" in s:
             out["sqp_change_max_iter"] = int(s["change_max_iter"])
         return out
@@ -102,11 +98,9 @@ ADAPTIVE = {"max_iter": 1, "change_max_iter": 3}  # measured: +0.63 % closed-loo
 C_STEP_MODULES: tuple[str, ...] = ()  # extension modules, each with register(registry)
 STEPS: Registry[CStep] = Registry("C step", C_STEP_MODULES)
 for _row in (
-    # caps: the stress set's cold QP iterations (results/stress.json) at most 11 (linear), 9 (RTI): twice that, at
-    # least 10 more, to a multiple of 10; the SQP's QPs are the linear MPC's kind: 30, checked not to bind there
-    CStep("c-step-daqp", "linear", "daqp", EmbeddedLinearMPC, "compiled-daqp", "the paper's linear MPC, DAQP", qp_max_iter=30),
-    CStep("c-step-rti-daqp", "rti", "daqp", EmbeddedRTI, "compiled-rti-daqp", "SQP-RTI (measurement embedding), DAQP", qp_max_iter=20),
-    CStep("c-step-sqp-daqp", "sqp", "daqp", EmbeddedSQP, "compiled-sqp-daqp", "Gauss-Newton SQP to convergence, DAQP", qp_max_iter=30),
+    CStep("c-step-daqp", "linear", "daqp", EmbeddedLinearMPC, "compiled-daqp", "the paper's linear MPC, DAQP"),
+    CStep("c-step-rti-daqp", "rti", "daqp", EmbeddedRTI, "compiled-rti-daqp", "SQP-RTI (measurement embedding), DAQP"),
+    CStep("c-step-sqp-daqp", "sqp", "daqp", EmbeddedSQP, "compiled-sqp-daqp", "Gauss-Newton SQP to convergence, DAQP"),
     CStep(
         "c-step-sqp-adaptive-daqp",
         "sqp",
@@ -117,7 +111,6 @@ for _row in (
         settings=ADAPTIVE,
         emulated=False,
         budget="1 QP per cycle, up to 3 when the reference window changes",
-        qp_max_iter=30,
     ),
     CStep(
         "c-step-dual-fast",

@@ -17,7 +17,7 @@ def register(reg: Registry[QPSolverC]) -> None:
             "toy",
             ("toy_qp_solver.c", DAQP_FILE),
             "hcci_qp_solver_toy",
-            max_iter=10000,
+            cap=qp_solvers.daqp_cap,
             arena_bytes=qp_solvers.QP_SOLVERS.get("daqp").arena_bytes,
             vendored="daqp",
             description="a toy: DAQP capped at 200 iterations per QP",

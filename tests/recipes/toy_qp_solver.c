@@ -4,7 +4,7 @@
 
 static int toy_budget_ok(const hcci_qp_budget* b) { return hcci_qp_solver_daqp.budget_ok(b); }
 
-static double toy_tolerance(const hcci_qp_budget* b) { return hcci_qp_solver_daqp.tolerance(b); }
+static hcci_real toy_tolerance(const hcci_qp_budget* b) { return hcci_qp_solver_daqp.tolerance(b); }
 
 static int toy_solve(hcci_qp* qp, hcci_qp_memory* mem, const hcci_qp_budget* b, const hcci_real* warm, int* iterations) {
   hcci_qp_budget capped = *b;
