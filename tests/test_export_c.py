@@ -28,7 +28,9 @@ def test_export_refuses_a_folder_that_is_not_empty_and_changes_nothing(tmp_path,
 @pytest.mark.parametrize("controller", [name for name, step in STEPS.items() if step.exported])
 def test_the_exported_folder_builds_warning_free_and_replays_the_recorded_moves(tmp_path, precision, controller):
     out = tmp_path / "step"
-    assert main(["export-c", "--controller", controller, "--precision", precision, "--cycles", "40", "--out", str(out)]) == 0
+    analysed = (controller, precision) == ("c-step-rti-daqp", "single")  # the README's stack and MISRA report: once
+    args = ["export-c", "--controller", controller, "--precision", precision, "--cycles", "40", "--out", str(out)]
+    assert main([*args, *([] if analysed else ["--no-analysis"])]) == 0
     step = STEPS.get(controller)
     vendored = ["daqp/LICENSE"] if step.qp_solver.vendored == "daqp" else []
     for name in ("hcci_step.c", "hcci_step.h", "hcci_step_config.h", "hcci_model.c", "Makefile", "replay.c", *step.sources, *vendored):
@@ -40,6 +42,14 @@ def test_the_exported_folder_builds_warning_free_and_replays_the_recorded_moves(
     assert run.returncode == 0, run.stdout + run.stderr
     worst = float(run.stdout.split("largest move difference ")[1].split()[0])
     assert worst <= (1e-9 if precision == "double" else SQP_SINGLE_REPLAY_TOL if step.iterative else 2e-3)
+    text = (out / "README.md").read_text()
+    assert f"`{controller}`" in text and "HCCI_QP_MAX_ITER" in text and "./replay" in text
+    if analysed and shutil.which("arm-none-eabi-gcc") and shutil.which("cppcheck"):
+        assert "Worst-case stack over the call graph" in text and "MISRA C:2012 (Cppcheck" in text
+    if analysed and shutil.which("cmake"):  # the CMake build beside the Makefile: the same replay
+        subprocess.run(["cmake", "-S", str(out), "-B", str(out / "cb")], check=True, capture_output=True, text=True)
+        subprocess.run(["cmake", "--build", str(out / "cb")], check=True, capture_output=True, text=True)
+        assert subprocess.run([str(out / "cb" / "replay")], cwd=out, capture_output=True).returncode == 0
 
 
 #: What the firmware build must not contain: an allocator, the heap's system call, stdio, file I/O.
@@ -70,6 +80,8 @@ def test_the_step_runs_on_an_emulated_cortex_m7_with_the_host_moves_and_links_no
     with open(tmp_path / "single" / "hcci_m7-O2.elf", "rb") as fh:  # nothing allocated: no allocator is linked at all
         names = {s.name for s in ELFFile(fh).get_section_by_name(".symtab").iter_symbols()}
     assert "hcci_step" in names and not names & set(FORBIDDEN), sorted(names & set(FORBIDDEN))
+    soft_double = {n for n in names if n.startswith("__aeabi_d") or n in ("__aeabi_f2d", "__aeabi_l2d", "__aeabi_i2d")}
+    assert not soft_double, sorted(soft_double)  # the float firmware runs no double arithmetic (no promotion)
 
 
 @pytest.mark.skipif(shutil.which("cc") is None, reason="needs a C compiler for the host build of hcci_libm.c")
@@ -125,3 +137,57 @@ def test_a_freestanding_firmware_has_the_newlib_builds_moves_and_counts_within_2
     ratio = free["instructions"]["median"] / with_newlib["instructions"]["median"]
     assert 0.98 <= ratio <= 1.02, ratio
     assert free["flash_bytes"] < with_newlib["flash_bytes"]  # no newlib: its own few functions only
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(NO_MAKE, reason="needs make to build the exported folder")
+@pytest.mark.parametrize(
+    ("variables", "message"),
+    [
+        ({"DAQP_FLAGS": "-std=c99 -w -include hcci_daqp_build.h"}, "hcci_daqp_single_needs_fsingle_precision_constant"),
+        ({"DEFS": "-DDAQP_SINGLE_PRECISION"}, "compile DAQP's sources with the Makefile's DEFS"),
+        ({"DAQP_FLAGS": "-std=c99 -w -fsingle-precision-constant"}, "hcci_daqp_built_in_single_precision_with_the_makefiles_flags"),
+        (
+            {"DEFS": "-Dmalloc=hcci_daqp_malloc -Dcalloc=hcci_daqp_calloc -Dfree=hcci_daqp_free -Drealloc=hcci_daqp_realloc"},
+            "needs -DDAQP_SINGLE_PRECISION",
+        ),
+    ],
+)
+def test_a_wrong_build_of_the_single_export_is_refused_with_a_message_naming_the_flag(tmp_path, variables, message):
+    """Issue 27 item 6: DAQP without the single-precision flags, without the allocator redirection, without the build
+    header, or the step in single and DAQP in double: a compile or link error that names the fault, never a build
+    that silently runs software double or reaches the heap."""
+    out = tmp_path / "step"
+    assert main(["export-c", "--precision", "single", "--cycles", "5", "--no-analysis", "--out", str(out)]) == 0
+    run = subprocess.run(["make", "-s", "host", *(f"{k}={v}" for k, v in variables.items())], cwd=out, capture_output=True, text=True)
+    assert run.returncode != 0 and message in run.stderr, run.stderr[-2000:]
+    assert not (out / "replay").exists()
+
+
+def test_the_worst_stack_follows_the_deepest_path_resolves_the_solver_table_and_reports_recursion(tmp_path):
+    from hcci_mpc.embedded.analysis import worst_stack
+
+    (tmp_path / "hcci_step.ci").write_text(
+        'graph: { title: "hcci_step.c"\\n'
+        'node: { title: "hcci_step" label: "hcci_step\\\\nhcci_step.c:1:1\\\\n100 bytes (static)" }\\n'
+        'node: { title: "hcci_step.c:attempt" label: "attempt\\\\nhcci_step.c:2:1\\\\n40 bytes (static)" }\\n'
+        'edge: { sourcename: "hcci_step" targetname: "hcci_step.c:attempt" }\\n'
+        'edge: { sourcename: "hcci_step.c:attempt" targetname: "__indirect_call" }\\n'
+        'edge: { sourcename: "hcci_step" targetname: "memcpy" }\\n}\\n'
+    )
+    (tmp_path / "hcci_qp_daqp.ci").write_text(
+        'graph: { title: "hcci_qp_daqp.c"\\n'
+        'node: { title: "hcci_qp_daqp.c:solve" label: "solve\\\\nx.c:1:1\\\\n300 bytes (static)" }\\n'
+        'node: { title: "hcci_qp_daqp.c:tolerance" label: "tolerance\\\\nx.c:2:1\\\\n8 bytes (static)" }\\n'
+        'edge: { sourcename: "hcci_qp_daqp.c:solve" targetname: "pivot" }\\n}\\n'
+    )
+    (tmp_path / "daqp.ci").write_text(
+        'graph: { title: "daqp.c"\\n'
+        'node: { title: "pivot" label: "pivot\\\\nd.c:1:1\\\\n50 bytes (static)" }\\n'
+        'edge: { sourcename: "pivot" targetname: "pivot" }\\n'
+        'edge: { sourcename: "pivot" targetname: "__indirect_call" }\\n}\\n'
+    )
+    r = worst_stack(sorted(tmp_path.glob("*.ci")), "hcci_qp_daqp.c")
+    assert r["bytes"] == 100 + 40 + 300 + 50 and r["path"] == ["hcci_step", "attempt", "solve", "pivot"]
+    assert r["recursion"] == [("pivot", "pivot")] and "memcpy" in r["not_counted"]
+    assert "an indirect call in pivot" in r["not_counted"]  # DAQP's own pointers are not the step's solver table

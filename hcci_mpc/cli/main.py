@@ -101,6 +101,7 @@ def _add_export_c(sub: Any) -> None:
     e.add_argument("--cycles", type=A.int_at_least(2, 5000), default=120, help="cycles of the recorded trace (default 120)")
     e.add_argument("--model", type=A.in_dir, default=None, help="model folder (default: the shipped model)")
     e.add_argument("--out", type=Path, required=True, help="a new or empty folder (never overwritten)")
+    e.add_argument("--no-analysis", action="store_true", help="skip the worst-case stack and MISRA report of its README (some 15 s)")
 
 
 def cmd_export_c(args: argparse.Namespace) -> int:
@@ -109,7 +110,8 @@ def cmd_export_c(args: argparse.Namespace) -> int:
 
     cfg = get_case(int(args.case)).config(disturbance=args.disturbance)
     model = load_default_model(args.model)
-    done = export_c(model, cfg, args.out, args.precision, case=int(args.case), cycles=args.cycles, step=args.controller)
+    analyse = not args.no_analysis
+    done = export_c(model, cfg, args.out, args.precision, case=int(args.case), cycles=args.cycles, step=args.controller, analyse=analyse)
     print(f"{args.controller}, case {args.case}, {args.precision}: {done['out']} (make host && ./replay; make m7; make m4)")
     return 0
 

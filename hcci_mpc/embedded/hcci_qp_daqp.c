@@ -11,6 +11,18 @@
 #include "api.h"
 #include "hcci_qp_solver.h"
 
+/* DAQP's objects carry the marker of the precision they were built in (hcci_daqp_build.h): the step's must match */
+#if HCCI_SINGLE
+#ifndef DAQP_SINGLE_PRECISION
+#error "hcci: a single-precision step (HCCI_SINGLE) needs -DDAQP_SINGLE_PRECISION (the Makefile's DEFS)"
+#endif
+extern const int hcci_daqp_built_in_single_precision_with_the_makefiles_flags;
+#define HCCI_DAQP_MARKER hcci_daqp_built_in_single_precision_with_the_makefiles_flags
+#else
+extern const int hcci_daqp_built_in_double_precision_with_the_makefiles_flags;
+#define HCCI_DAQP_MARKER hcci_daqp_built_in_double_precision_with_the_makefiles_flags
+#endif
+
 static unsigned char* hcci_arena_base;
 static size_t hcci_arena_size, hcci_arena_used, hcci_arena_peak;
 static int hcci_arena_failed;
@@ -79,7 +91,7 @@ static int hcci_daqp_solve(hcci_qp* qp, hcci_qp_memory* mem, const hcci_qp_budge
   settings.iter_limit = b->max_iter;
   memset(&res, 0, sizeof res);
   res.x = qp->x, res.lam = qp->lam;
-  hcci_arena_base = mem->arena, hcci_arena_size = sizeof mem->arena, hcci_arena_used = 0, hcci_arena_failed = 0;
+  hcci_arena_base = mem->arena, hcci_arena_size = sizeof mem->arena, hcci_arena_used = 0, hcci_arena_failed = !HCCI_DAQP_MARKER;
   hcci_arena_peak = mem->peak;
   daqp_quadprog(&res, &prob, &settings);
   mem->peak = hcci_arena_peak;

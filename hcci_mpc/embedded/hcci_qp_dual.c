@@ -16,6 +16,16 @@
 #include "hcci_internal.h"
 #include "hcci_qp_solver.h"
 
+/* The square roots in the build's precision: the float build runs no double arithmetic (trace^(1/16) as four
+ * square roots there; the double build keeps pow, as the Python method it is the twin of). */
+#if HCCI_SINGLE
+#define DUAL_SQRT(x) sqrtf(x)
+#define DUAL_ROOT16(x) sqrtf(sqrtf(sqrtf(sqrtf(x))))
+#else
+#define DUAL_SQRT(x) sqrt(x)
+#define DUAL_ROOT16(x) pow((x), 1.0 / 16.0)
+#endif
+
 #define NMAX HCCI_NV
 #define RMAX HCCI_NR /* the one-sided rows of the soft QP (the larger one) */
 
@@ -46,7 +56,7 @@ static int cholesky(const hcci_real* P, hcci_real* L, int n) {
       for (k = 0; k < j; ++k) v -= L[i * n + k] * L[j * n + k];
       if (i == j) {
         if (!(v > 0)) return 0;
-        L[i * n + i] = (hcci_real)sqrt((double)v);
+        L[i * n + i] = DUAL_SQRT(v);
       } else {
         L[i * n + j] = v / L[j * n + j];
       }
@@ -96,7 +106,7 @@ static hcci_real trace_bound(const hcci_qp* qp, hcci_dual_ws* d, int nr) {
     memcpy(T, d->T2, (size_t)n * n * sizeof(hcci_real));
   }
   for (i = 0; i < n; ++i) tr += T[i * n + i];
-  return t * (hcci_real)pow((double)tr, 1.0 / 16.0);
+  return t * DUAL_ROOT16(tr);
 }
 
 /* The setup: the one-sided rows, P^-1 q, the Jacobi scaling D_r = (g_r' P^-1 g_r)^-1/2, Bs = P^-1 Gs'. */
@@ -123,7 +133,7 @@ static int setup(const hcci_qp* qp, hcci_dual_ws* d) {
       chol_solve(d->L, col, n);
       for (c = 0; c < n; ++c) v += g[c] * col[c];
     }
-    d->D[r] = (hcci_real)(1.0 / sqrt((double)(v > (hcci_real)1e-300 ? v : (hcci_real)1e-300)));
+    d->D[r] = (hcci_real)1 / DUAL_SQRT(v > (hcci_real)1e-300 ? v : (hcci_real)1e-300);
     for (c = 0; c < n; ++c) d->Bs[c * nr + r] = col[c] * d->D[r];
     d->hs[r] *= d->D[r];
   }
@@ -190,7 +200,7 @@ static int dual_solve(hcci_qp* qp, hcci_qp_memory* mem, const hcci_qp_budget* b,
       theta = theta_prev = 1;
     } else {
       theta_prev = theta;
-      theta = (hcci_real)0.5 * ((hcci_real)sqrt((double)(theta * theta * theta * theta + 4 * theta * theta)) - theta * theta);
+      theta = (hcci_real)0.5 * (DUAL_SQRT(theta * theta * theta * theta + 4 * theta * theta) - theta * theta);
     }
     memcpy(d->yp, d->y, (size_t)nr * sizeof(hcci_real));
     memcpy(d->gp, d->g, (size_t)nr * sizeof(hcci_real));
