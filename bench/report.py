@@ -129,6 +129,15 @@ def _exact(method: str, rs: list[dict[str, Any]]) -> str:
     return f"yes{label}" if worst <= 1e-4 else f"no (max {worst:.1e}{', ' + what if what else ''})"
 
 
+def _truthful(rs: list[dict[str, Any]], share: bool = True) -> str:
+    """The truthful column: the worst group's percentage (``share``) or the mean rate, over the groups that made
+    ``solved`` claims; "n/a (0 claims)" where none did (a method that never claimed ``solved`` is not 100 % truthful)."""
+    rates = [float(r["truthful_rate"]) for r in rs if r.get("truthful_rate") is not None]
+    if not rates:
+        return "n/a (0 claims)"
+    return f"{100 * min(rates):.1f} %" if share else f"{float(np.mean(rates)):.3f}"
+
+
 def _verdict_line(method: str, rs: list[dict[str, Any]], budget_ms: float, front: bool = False) -> str:
     p99 = max(clean_p99(r) for r in rs)
     loss = [r["closed_loop_loss_vs_nmpc"] for r in rs if r.get("closed_loop_loss_vs_nmpc") is not None]
@@ -139,7 +148,7 @@ def _verdict_line(method: str, rs: list[dict[str, Any]], budget_ms: float, front
     return (
         f"| {'**' + method + '**' if front else method} | {capabilities_of(rs[0]).family} | {_timed(rs)} | "
         f"{_exact(method, rs)} | "
-        f"{100 * min(r['truthful_rate'] for r in rs):.1f} % | {_us(p99)} | "
+        f"{_truthful(rs)} | {_us(p99)} | "
         f"{'yes' if p99 <= CYCLE_BUDGET_MS * 1e3 else 'no'} | {'yes' if p99 <= budget_ms * 1e3 else 'no'} | "
         f"{'-' if not loss else f'{100 * float(np.mean(loss)):+.2f} %'} | {failures} of {cycles} | "
         f"{stops if budgeted else '-'} | {sum(r.get('fallbacks') or 0 for r in rs)} |"
@@ -233,7 +242,7 @@ def _summary_line(method: str, setting: str, rs: list[dict[str, Any]], hdr: dict
         f"{_fmt(max(_g(r['subopt_qp'], 'max', np.nan) for r in rs))} | "
         f"{_fmt(np.median([_g(r['subopt_nl'], 'median', np.nan) for r in rs]))} | "
         f"{_fmt(max(_g(r['subopt_nl'], 'max', np.nan) for r in rs))} | "
-        f"{_fmt(max(r['violation_max'] or 0 for r in rs))} | {np.mean([r['truthful_rate'] for r in rs]):.3f} | "
+        f"{_fmt(max(r['violation_max'] or 0 for r in rs))} | {_truthful(rs, share=False)} | "
         f"{np.median([r['solve_us']['median'] for r in rs]):.1f} | {clean:.1f} | {p99:.1f} | {max(r['step_us']['max'] for r in rs):.0f} | "
         f"{max(r['budget_share'] for r in rs):.4f} | {sum(r['deadline_misses']['48ms'] for r in rs)} | "
         f"{sum(_misses(r, hdr['budget_ms']) for r in rs)} | {_fmt(np.mean(loss) if loss else None, '+.3f')} |"
@@ -273,15 +282,26 @@ def _plants_table(hdr: dict[str, Any]) -> list[str]:
     return lines + [""]
 
 
+def _failed_everywhere(rows: list[dict[str, Any]]) -> dict[str, int]:
+    """The methods whose every cycle, in every group, ended in ``error`` (a library that never loaded, a solver that
+    cannot run here), with their cycle counts."""
+    by: dict[str, list[dict[str, Any]]] = {}
+    for r in rows:
+        by.setdefault(r["method"], []).append(r)
+    return {m: sum(r["n_cycles"] for r in rs) for m, rs in sorted(by.items()) if all(set(r["status_counts"]) == {"error"} for r in rs)}
+
+
 def _how_they_ran(rows: list[dict[str, Any]], hdr: dict[str, Any]) -> list[str]:
     """Any method that did not run as it is declared: a numpy twin standing in for generated C, or not run at all."""
     twins = sorted({(r["method"], r["ran_as"]) for r in rows if str(r.get("ran_as", "")).startswith("numpy twin")})
     not_run = hdr.get("not_run") or {}
     absent = {lib: st for lib, st in (hdr.get("optional") or {}).items() if not st.get("available")}
-    if not twins and not not_run and not absent:
+    failed = _failed_everywhere(rows)
+    if not twins and not not_run and not absent and not failed:
         return []
     lines = ["## Methods that did not run as declared", ""]
     lines += [f"- {m}: ran as its {ran.removeprefix('numpy ')}" for m, ran in twins]
+    lines += [f"- {m}: **no solution on any cycle** (`error` on {n} of {n} cycles)" for m, n in failed.items()]
     lines += [f"- {m}: **not run** ({why}; it has no numpy twin)" for m, why in sorted(not_run.items())]
     lines += [f"- {', '.join(st.get('methods') or [])}: not available here ({st.get('reason')})" for st in absent.values()]
     return lines + [""]

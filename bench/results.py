@@ -121,6 +121,12 @@ def read_rows(path: Path) -> list[dict]:
         return list(csv.DictReader(fh))
 
 
+def truthful_rate(rows: list[dict], claims: int) -> float | None:
+    """The group's truthful rate (a cycle is untruthful when it claims ``solved`` and the exact QP says otherwise);
+    None when the method made no ``solved`` claim at all: a share of zero claims is no evidence (the report shows n/a)."""
+    return None if claims == 0 else float(np.mean([r["truthful"] for r in rows]))
+
+
 def summarize(rows: list[dict], budget_ms: float) -> dict:
     """The summary row of one (case, plant, method, setting) group from its per-cycle rows."""
     col = lambda k: [r[k] for r in rows]  # noqa: E731
@@ -146,7 +152,8 @@ def summarize(rows: list[dict], budget_ms: float) -> dict:
         "first_move_err": stats([max(r["first_move_err_FM"], r["first_move_err_EVC"], r["first_move_err_SOI"]) for r in rows]),
         "violation_max": stats(col("violation"))["max"],
         "nl_violation_max": stats(col("nl_violation"))["max"],
-        "truthful_rate": float(np.mean(col("truthful"))),
+        "solved_claims": status_counts.get("solved", 0),
+        "truthful_rate": truthful_rate(rows, status_counts.get("solved", 0)),
         "iterations": stats(col("iterations")),
         "solve_us": time_stats(solve),
         "step_us": ts,

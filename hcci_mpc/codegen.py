@@ -167,6 +167,8 @@ def open_library(lib_path: Path, functions: list[Any]) -> Any:
     try:
         handle = _open_private(lib_path)
     except OSError as exc:
+        if _PRIVATE:  # a copy that does not load is not kept: a rebuilt library gets a fresh copy
+            (_PRIVATE[0] / lib_path.name).unlink(missing_ok=True)
         raise CompilerUnavailable(f"cannot load the generated library {lib_path.name}: {exc}") from exc
     missing = [f.name() for f in functions if not hasattr(handle, f.name())]
     if missing:
@@ -198,9 +200,15 @@ def build_library(name: str, functions: list[Any], extra_c: str = "", extra_args
     source, lib_path = generate(name, functions, extra_c)
     clean_stale_temporaries(lib_path.parent)
     t0, cached = time.perf_counter(), lib_path.exists() and trusted(lib_path, source)
-    if not cached:
+    handle = None
+    if cached:
+        try:
+            handle = open_library(lib_path, functions)
+        except CompilerUnavailable:  # a cached file that does not load (an earlier compiler's junk) is rebuilt
+            cached = False
+    if handle is None:
         _compile(compiler()[0], source, lib_path, extra_args)
-    handle = open_library(lib_path, functions)
+        handle = open_library(lib_path, functions)
     return Library(lib_path, {f.name(): f for f in functions}, 0.0 if cached else time.perf_counter() - t0, cached, handle)
 
 
@@ -245,6 +253,14 @@ def run_compiler(cmd: list[str], what: str) -> None:
         raise CompilerUnavailable(f"compiling {what} failed: {stderr.strip()[:500]}")
 
 
+def _check_loadable(cc: str, lib: Path, what: str) -> None:
+    """A compiler that exits 0 must have written a shared library that loads; junk never enters the cache."""
+    try:
+        ctypes.CDLL(str(lib))
+    except OSError as exc:
+        raise CompilerUnavailable(f"compiling {what}: {cc} exited 0 but wrote no loadable shared library ({exc})") from None
+
+
 def _compile(cc: str, source: str, lib_path: Path, extra_args: tuple[str, ...] = ()) -> None:
     """Compile into a temporary file in the cache folder, then rename (atomic: no half-written library), and record
     what it was built from and its bytes' hash beside it (what :func:`trusted` checks before any later load)."""
@@ -261,6 +277,7 @@ def _compile(cc: str, source: str, lib_path: Path, extra_args: tuple[str, ...] =
         returncode, stderr = _run_compiler([cc, *FLAGS, tmp_src, *extra_args, "-o", tmp, "-lm"], src.name)
         if returncode != 0:
             raise CompilerUnavailable(f"compiling {src.name} failed: {stderr.strip()[:500]}")
+        _check_loadable(cc, Path(tmp), src.name)
         meta = {"source_sha256": _source_key(source, cc, compiler()[1]), "so_sha256": file_sha256(Path(tmp))}
         Path(tmp_meta).write_text(json.dumps(meta))
         os.replace(tmp, lib_path)

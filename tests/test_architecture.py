@@ -104,9 +104,10 @@ def test_the_report_renders_when_a_method_fails_on_every_cycle(model, tmp_path):
         )
         text = write_report(tmp_path).read_text()
     assert (
-        "| always-error | linear-mpc | numpy QP build + solve | no (no solution on any cycle) | 100.0 % |" in text
+        "| always-error | linear-mpc | numpy QP build + solve | no (no solution on any cycle) | n/a (0 claims) |" in text
         and "| 20 of 20 | - | 20 |" in text
-    )
+    )  # zero `solved` claims are not "100 % truthful" (issue 26 item 1), and the report lists it as not run as declared
+    assert "- always-error: **no solution on any cycle** (`error` on 20 of 20 cycles)" in text
 
 
 def _module_graph() -> dict[str, set[str]]:

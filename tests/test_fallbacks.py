@@ -13,19 +13,25 @@ from hcci_mpc.bench.run import BenchSettings, run_bench
 from hcci_mpc.cli import main
 
 FAILING_CC = "#!/bin/sh\nif [ \"$1\" = --version ]; then echo 'failcc 1.0'; exit 0; fi\necho 'no space left on device' >&2\nexit 1\n"
+# exits 0 but writes junk to its -o file (issue 26 item 1: the junk must never pass for a library)
+JUNK_CC = (
+    "#!/bin/sh\nif [ \"$1\" = --version ]; then echo 'junkcc 1.0'; exit 0; fi\n"
+    'while [ $# -gt 0 ]; do if [ "$1" = -o ]; then echo garbage > "$2"; fi; shift; done\nexit 0\n'
+)
 
 
-@pytest.fixture(params=["no compiler", "a compiler that fails"])
+@pytest.fixture(params=["no compiler", "a compiler that fails", "a compiler that writes junk"])
 def no_c(request, tmp_path, monkeypatch):
     if request.param == "no compiler":
         monkeypatch.setenv("HCCI_MPC_CC", "no-such-compiler-hcci")
     else:
         cc = tmp_path / "failcc"
-        cc.write_text(FAILING_CC)
+        cc.write_text(FAILING_CC if request.param == "a compiler that fails" else JUNK_CC)
         cc.chmod(cc.stat().st_mode | stat.S_IEXEC)
         monkeypatch.setenv("HCCI_MPC_CC", str(cc))
     monkeypatch.setenv("HCCI_MPC_CACHE", str(tmp_path / "cache"))  # nothing compiled earlier is found
     monkeypatch.setattr("hcci_mpc.control.compiled._LIBRARIES", {})  # nor loaded earlier in this process
+    monkeypatch.setattr("hcci_mpc.solvers.compiled_dual._LIBS", {})
     codegen.compiler.cache_clear()
     yield request.param
     codegen.compiler.cache_clear()
@@ -50,6 +56,9 @@ def test_the_bench_says_what_ran_as_a_twin_and_what_did_not_run(model, tmp_path,
     assert list(hdr["not_run"]) == ["compiled-dual-gradient-fast"] and hdr["compiled"]["available"] is False
     if no_c == "a compiler that fails":
         assert "compiling the generated C failed" in hdr["compiled"]["reason"]
+    if no_c == "a compiler that writes junk":
+        assert "exited 0 but wrote no loadable shared library" in hdr["compiled"]["reason"]
+        assert not list((tmp_path / "cache").glob("*.so"))  # the junk never entered the cache
     text = write_report(tmp_path / "b").read_text()
     assert "## Methods that did not run as declared" in text and "compiled-dual-gradient-fast: **not run**" in text
     assert "- compiled-daqp: ran as its twin (generated C unavailable" in text

@@ -312,27 +312,37 @@ def _print_case2_moves(runs: dict[tuple[int, str], Any], plants: tuple[str, ...]
             )
 
 
-def _closed_loop_changes(args: argparse.Namespace) -> dict[str, Any]:
-    """The configuration changes of a closed-loop run, checked, and its --out claimed (before anything runs)."""
+def _closed_loop_changes(args: argparse.Namespace) -> tuple[dict[str, Any], Any]:
+    """The configuration changes of a closed-loop run and its model, checked, and its --out claimed (before anything
+    runs; nothing is created before the inputs are read)."""
     from hcci_mpc.bench.methods import get_method
     from hcci_mpc.bench.store import claim
+    from hcci_mpc.model.identify import load_default_model
 
     get_method(args.solver)  # unknown names fail first
     changes = {"disturbance": args.disturbance, "backoff_kappa": args.backoff}
     MPCConfig(**changes)  # a bad combination fails before anything runs
+    model = load_default_model(args.model)
     settings = {"solver": args.solver, "cycles": args.cycles, "seed": args.seed, "model": str(args.model), **changes}
     claim(args.out, "closed-loop", settings)  # never replaces another command's files or another run's
-    return changes
+    return changes, model
+
+
+def never_moved(res: Any) -> str | None:
+    """Why a closed loop never applied a computed move (it held the input on every cycle), or None if it did."""
+    held = [str(i.get("message") or i["status"]) for i in res.infos if i["fallback"] == "hold"]
+    if len(held) < len(res.infos):
+        return None
+    return f"held the input on all {len(held)} cycles, never applying a computed move (cycle 0: {' '.join(held[0].split())[:300]})"
 
 
 def cmd_closed_loop(args: argparse.Namespace) -> int:
     from hcci_mpc.bench.closed_loop_run import run_case, write_run
-    from hcci_mpc.model.identify import load_default_model
     from hcci_mpc.sim.metrics import closed_loop_metrics, solver_metrics
     from hcci_mpc.sim.plots import plot_closed_loop
 
-    changes = _closed_loop_changes(args)
-    model = load_default_model(args.model)
+    changes, model = _closed_loop_changes(args)
+    failed: dict[str, str] = {}
     cases = tuple(case_numbers()) if args.case == "all" else (int(args.case),)
     plants = tuple(plant_names(all_only=True)) if args.plant == "all" else (args.plant,)
     print(
@@ -347,6 +357,8 @@ def cmd_closed_loop(args: argparse.Namespace) -> int:
             if ran_as.startswith("numpy twin"):
                 print(f"{args.solver} ran as its {ran_as.removeprefix('numpy ')}", file=sys.stderr)
             runs[(case, plant)] = res
+            if (why := never_moved(res)) is not None:
+                failed[f"case{case}_{plant}"] = why
             m = {**closed_loop_metrics(res.z, res.u, res.reference, cfg, get_case(case).stepwise, res.z_true), **solver_metrics(res)}
             name = f"case{case}_{plant}"
             write_run(
@@ -379,7 +391,9 @@ def cmd_closed_loop(args: argparse.Namespace) -> int:
             )
     _print_case2_moves(runs, plants)
     print(f"trajectories, metrics and figures in {args.out}")
-    return 0
+    for name, why in failed.items():
+        print(f"hcci-mpc closed-loop: error: {name} with {args.solver} {why}", file=sys.stderr)
+    return 1 if failed else 0
 
 
 def _checked(check: Any, value: Path, flag: str) -> None:

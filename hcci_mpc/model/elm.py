@@ -331,9 +331,11 @@ class ELM(_SequenceModel):
             model = cls(**{k: hp[k] for k in ("n_hidden", "ridge", "order", "activation", "random_state")})
             model._validate_params()
             sc, w = d["scaling"], d["weights"]
-            n, m = int(d["n_outputs"]), int(d["n_inputs"])
+            n, m = _count(d, "n_outputs"), _count(d, "n_inputs")
             arrays = {k: np.array(sc[k], dtype=float) for k in ("u_min", "u_max", "z_min", "z_max")}
             Wr, br, W = (np.array(w[k], dtype=float) for k in ("Wr", "br", "W"))
+        except ModelFormatError:
+            raise
         except (KeyError, TypeError, ValueError) as exc:
             raise ModelFormatError(f"ELM model file is incomplete or malformed: {exc!r}") from exc
         nh, o = model.n_hidden, model.order
@@ -350,8 +352,7 @@ class ELM(_SequenceModel):
         for k, shape in expected.items():
             if got[k] != shape:
                 raise ModelFormatError(f"ELM model field {k!r} has shape {got[k]}, expected {shape}")
-        if not all(np.all(np.isfinite(v)) for v in (*arrays.values(), Wr, br, W)):
-            raise ModelFormatError("ELM model contains non-finite numbers")
+        _check_values({**arrays, "Wr": Wr, "br": br, "W": W})
         if np.any(arrays["u_max"] <= arrays["u_min"]) or np.any(arrays["z_max"] <= arrays["z_min"]):
             raise ModelFormatError("ELM model scaling has max <= min")
         model.n_inputs_, model.n_outputs_ = m, n
@@ -370,7 +371,35 @@ class ELM(_SequenceModel):
             d = json.loads(text)
         except json.JSONDecodeError as exc:
             raise ModelFormatError(f"ELM model {path} is not valid JSON: {exc}") from exc
-        return cls.from_dict(d)
+        try:
+            return cls.from_dict(d)
+        except ModelFormatError as exc:
+            raise ModelFormatError(f"{path}: {exc}") from None
+
+
+#: The largest magnitude a model file's weights and scaling bounds may hold: an identified ELM's are O(1) (weights on
+#: scaled signals) to O(100) (bounds in physical units); beyond this the predictions and their Jacobians overflow.
+MAX_MAGNITUDE = 1e6
+
+
+def _count(d: dict, key: str) -> int:
+    """A model file's integer count (``n_inputs``, ``n_outputs``): a JSON integer >= 1, never a string or a float."""
+    v = d[key]
+    if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+        raise ModelFormatError(f"ELM model field {key!r} must be an integer >= 1, got {v!r}")
+    return v
+
+
+def _check_values(arrays: dict[str, np.ndarray]) -> None:
+    """A model file's weights and scaling bounds: finite, and within +-MAX_MAGNITUDE (named where not)."""
+    if not all(np.all(np.isfinite(v)) for v in arrays.values()):
+        raise ModelFormatError("ELM model contains non-finite numbers")
+    for k, v in arrays.items():
+        if v.size and np.max(np.abs(v)) > MAX_MAGNITUDE:
+            raise ModelFormatError(
+                f"ELM model field {k!r} holds {np.max(np.abs(v)):.3g}; every weight and bound must be within "
+                f"+-{MAX_MAGNITUDE:g} (an identified model's are O(1) to O(100))"
+            )
 
 
 class ARX(_SequenceModel):

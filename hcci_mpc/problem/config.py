@@ -23,6 +23,10 @@ from hcci_mpc.io import read_text
 
 T = TypeVar("T")
 
+#: The largest cost weight (q1, q2, soft_l1, soft_l2): the paper's are 1 to 500 and the slack penalty 1e4; past this
+#: the condensed Hessian's products (weights times squared sensitivities) lose all precision or overflow.
+MAX_WEIGHT = 1e8
+
 CONSTRAINT_MODES = ("hard", "soft")
 DISTURBANCE_MODELS = ("none", "output")
 
@@ -103,8 +107,8 @@ class MPCConfig:
     def _validate_weights_and_bounds(self) -> None:
         bad = self._bad
         for name in ("q1", "q2"):
-            if not all(math.isfinite(w) and w > 0 for w in getattr(self, name)):
-                bad(name, "weights must be finite and > 0 (the QP Hessian must be positive definite)")
+            if not all(math.isfinite(w) and 0 < w <= MAX_WEIGHT for w in getattr(self, name)):
+                bad(name, f"weights must be in (0, {MAX_WEIGHT:g}] (the QP Hessian must be positive definite and finite)")
         for name in ("u_min", "u_max", "du_min", "du_max"):
             if not all(math.isfinite(v) for v in getattr(self, name)):
                 bad(name, "must be finite")
@@ -123,8 +127,8 @@ class MPCConfig:
         if self.mode not in CONSTRAINT_MODES:
             bad("mode", f"must be one of {list(CONSTRAINT_MODES)}")
         for name in ("soft_l1", "soft_l2"):
-            if not (math.isfinite(getattr(self, name)) and getattr(self, name) > 0):
-                bad(name, "must be finite and > 0")
+            if not (math.isfinite(getattr(self, name)) and 0 < getattr(self, name) <= MAX_WEIGHT):
+                bad(name, f"must be in (0, {MAX_WEIGHT:g}]")
         if not all(math.isfinite(v) and v >= 0 for v in self.noise_var):
             bad("noise_var", "variances must be finite and >= 0")
         if self.disturbance not in DISTURBANCE_MODELS:
