@@ -135,3 +135,52 @@ def test_a_model_count_that_is_not_an_integer_is_refused(tmp_path, value):
     m = model_dir(tmp_path, "S", lambda d: d.update(n_inputs=value))
     with pytest.raises(ModelFormatError, match=rf"elm.json: ELM model field 'n_inputs' must be an integer >= 1, got {value!r}"):
         ELM.load(m / "elm.json")
+
+
+# ---------------------------------------------------------------- item 9: a loop that built no QP
+
+
+def test_a_closed_loop_that_built_no_qp_is_a_named_error_not_an_attribute_error():
+    from hcci_mpc import solvers
+    from hcci_mpc.sim.qp_set import closed_loop_qps
+
+    model = ELM.load(DEFAULT_MODEL_DIR / "elm.json")
+    model.W_ = model.W_ * 1e300  # past the load check: the problem data overflow
+    with pytest.raises(InputRangeError, match=r"cycle 0 of case 2 built no QP \(.+\); nothing exported"):
+        closed_loop_qps(model, 2, 3, session=solvers.get("daqp-direct").session_factory(), exact=solvers.exact_solve)
+
+
+# ---------------------------------------------------------------- item 2: a Ctrl-C that CasADi's IPOPT swallows
+
+
+def test_a_ctrl_c_during_an_ipopt_solve_interrupts_the_loop(model):
+    """CasADi's IPOPT catches a KeyboardInterrupt raised during its solve and returns a failed solve: the solver
+    here does the same (it calls the real IPOPT, the signal lands inside it); the NMPC step must still interrupt."""
+    import os
+    import signal
+
+    import numpy as np
+
+    from hcci_mpc.constants import U_NOMINAL
+    from hcci_mpc.control.nmpc import NMPCProblem
+    from hcci_mpc.problem.cases import get_case
+
+    prob = NMPCProblem(model, get_case(2).config())
+    ipopt = prob.solver
+
+    def swallowing(**args):
+        try:
+            os.kill(os.getpid(), signal.SIGINT)  # Python's handler runs at the next bytecode: inside this try
+            for _ in range(100):
+                pass
+        except KeyboardInterrupt:
+            pass  # CasADi: "KeyboardInterruptException", NonIpopt_Exception_Thrown
+        return ipopt(**args)
+
+    z, R = np.array([2.9, -7.0, 35.0, 2.8, 31.0, 1.2]), np.tile([3.1, -5.0], (3, 1))
+    prob.solver = swallowing
+    with pytest.raises(KeyboardInterrupt):
+        prob.solve(z, U_NOMINAL, R)
+    prob.solver = ipopt
+    assert prob.solve(z, U_NOMINAL, R).status == "solved"  # the handler is restored: the next solve is untouched
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler

@@ -17,7 +17,10 @@ silenced; its return status maps onto the statuses of :mod:`hcci_mpc.qp`.
 from __future__ import annotations
 
 import math
+import signal
+import threading
 import time
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -36,6 +39,29 @@ IPOPT_STATUS = {
     "Maximum_WallTime_Exceeded": MAX_ITER,
 }
 DEFAULT_TOL = 1e-10
+
+
+def interruptible(call: Callable[..., Any], args: dict[str, Any]) -> Any:
+    """``call(**args)`` of a CasADi solver, with a Ctrl-C during it raised as ``KeyboardInterrupt`` after it returns:
+    CasADi's IPOPT catches the interrupt, ends the solve as failed (``NonIpopt_Exception_Thrown``) and swallows it,
+    so a loop would hold the input and go on. Only the main thread receives signals (elsewhere: the plain call)."""
+    previous = signal.getsignal(signal.SIGINT)
+    if threading.current_thread() is not threading.main_thread() or previous in (signal.SIG_IGN, None):
+        return call(**args)
+    seen: list[int] = []
+
+    def note(signum: int, frame: Any) -> None:
+        seen.append(signum)
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGINT, note)
+    try:
+        out = call(**args)
+    finally:
+        signal.signal(signal.SIGINT, previous)
+    if seen:
+        raise KeyboardInterrupt
+    return out
 
 
 class NMPCProblem:
@@ -169,7 +195,7 @@ class NMPCProblem:
             args["x0"] = np.zeros(self.n_du + self.n_slack)
         t0 = time.perf_counter()
         try:
-            out = self.solver(**args)
+            out = interruptible(self.solver, args)
         except RuntimeError as exc:  # never through the loop
             return Solution(None, ERROR, solve_time=time.perf_counter() - t0, message=str(exc), solver="nmpc-ipopt")
         dt = time.perf_counter() - t0

@@ -78,6 +78,8 @@ def closed_loop_qps(
     out = []
     for k, info in enumerate(res.infos):
         qp = info["qp"]
+        if qp is None:  # the problem data were not finite: there is no QP of this cycle to export
+            raise InputRangeError(f"cycle {k} of case {case} built no QP ({info['message'] or info['status']}); nothing exported")
         x_star, st = exact(qp)
         u_prev = res.u[k - 1] if k else U_NOMINAL
         out.append(QPCase(qp, res.z[k].copy(), np.array(u_prev), windows[k].copy(), x_star, st))
