@@ -329,7 +329,18 @@ def get_method(name: str) -> Method:
         return qp_method(solvers.get(name))
     if name in OTHER_METHODS:
         return OTHER_METHODS.get(name)
+    missing = needs_optional([name])
+    if missing:
+        raise UnknownNameError(missing)
     raise UnknownNameError(f"unknown method {name!r}; available: {', '.join(all_methods())}")
+
+
+def needs_optional(names: list[str]) -> str:
+    """For the names that are methods of an optional library missing here: what each needs and how to add it
+    (one line), else ""."""
+    absent = {lib: st for lib, st in optional_status().items() if not st["available"]}
+    missing = [(n, lib) for lib, st in absent.items() for n in st["methods"] if n in names]
+    return "; ".join(f"{n} needs {lib}, not available here: {absent[lib]['reason']}" for n, lib in missing)
 
 
 def parse_methods(text: str | None) -> list[str]:
@@ -339,10 +350,9 @@ def parse_methods(text: str | None) -> list[str]:
         return known
     names = [t.strip() for t in text.split(",") if t.strip()]
     bad = [n for n in names if n not in known]
-    absent = {lib: st for lib, st in optional_status().items() if not st["available"]}
-    missing = [(n, lib) for lib, st in absent.items() for n in st["methods"] if n in bad]
+    missing = needs_optional(bad)
     if missing:
-        raise InputRangeError("; ".join(f"{n} needs {lib}, not available here: {absent[lib]['reason']}" for n, lib in missing))
+        raise InputRangeError(missing)
     if bad:
         raise InputRangeError(f"unknown method(s) {bad}; allowed: {', '.join(known)}")
     return names

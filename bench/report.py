@@ -7,6 +7,9 @@ its NMPC reference and closed-loop CSVs (closed-loop figures); writes DIR/report
 from __future__ import annotations
 
 import csv
+import os
+import shutil
+import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -476,9 +479,7 @@ def _extension_metrics_table(rows: list[dict[str, Any]]) -> list[str]:
     return lines
 
 
-def _plots_section(out: Path, rows: list[dict[str, Any]], hdr: dict[str, Any], best: str | None) -> list[str]:
-    plots = out / "plots"
-    plots.mkdir(parents=True, exist_ok=True)
+def _plots_section(out: Path, rows: list[dict[str, Any]], hdr: dict[str, Any], best: str | None, plots: Path) -> list[str]:
     p1 = plot_accuracy_vs_speed(rows, plots / "accuracy_vs_speed.png", hdr["budget_ms"], hdr["shift_us"])
     p2 = plot_time_distributions(out, rows, plots / "time_distributions.png", hdr["budget_ms"])
     lines = ["", "## Plots", "", f"![accuracy vs speed]({p1.relative_to(out)})", "", f"![time distributions]({p2.relative_to(out)})", ""]
@@ -524,17 +525,31 @@ def _write_report(out: Path) -> Path:
 
         return write_sweep_report(out, sweep)
     s = load_summary(out)
+    # every figure is drawn into a staging folder first: a damaged file met half-way replaces no earlier figure
+    staging = Path(tempfile.mkdtemp(dir=out, prefix=".plots-"))
+    try:
+        text = _report_text(out, s, staging).replace(f"{staging.name}/", "plots/")
+        (out / "plots").mkdir(exist_ok=True)
+        for p in sorted(staging.iterdir()):
+            os.replace(p, out / "plots" / p.name)
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
+    path = out / "report.md"
+    atomic_write_text(path, text)
+    return path
+
+
+def _report_text(out: Path, s: dict[str, Any], plots: Path) -> str:
+    """The bench report's Markdown, its figures drawn into ``plots``."""
     hdr, rows = s["header"], s["rows"]
     best = best_qp_method(rows)
-    plot_frontier(rows, out / "plots" / "frontier.png")
+    plot_frontier(rows, plots / "frontier.png")
     lines = _intro(hdr) + _verdict(rows, hdr) + _how_they_ran(rows, hdr) + _summary_table(rows, hdr) + ["", *_clean_vs_own(rows)]
     lines += ["", f"Best QP method (lowest p99 step time among truthful, exact-to-1e-4 defaults): **{best}**.", ""]
     lines += _realtime_section(rows, hdr) + _c_step_section(hdr) + _sqp_cross_check(out, rows) + _multistart_text(hdr) + _plants_table(hdr)
     lines += _defaults_table(rows) + _extension_metrics_table(rows)
-    lines += _plots_section(out, rows, hdr, best)
-    path = out / "report.md"
-    atomic_write_text(path, "\n".join(lines) + "\n")
-    return path
+    lines += _plots_section(out, rows, hdr, best, plots)
+    return "\n".join(lines) + "\n"
 
 
 def _read_cl(path: Path) -> tuple[np.ndarray, np.ndarray]:

@@ -52,7 +52,7 @@ from .reference import REFERENCE_KEYS, multistart_sample, reference, reference_k
 from .results import SUMMARY_ROW_KEYS, assemble, group_name, summarize, time_stats, write_rows
 from .scoring import cycle_row
 from .settings import BenchSettings, GroupKey, RunContext, bench_config
-from .store import claim, digest, load_csv, load_json, load_npz, locked, reuse
+from .store import claim, digest, load_csv, load_json, load_npz, load_table, locked, reuse
 
 
 def group_key(ctx: RunContext, key: GroupKey, settings: dict[str, Any], st: BenchSettings) -> dict[str, Any]:
@@ -194,8 +194,11 @@ def _is_group_of(doc: Any, gkey: dict[str, Any], out: Path) -> bool:
         return False
     files = doc["files"]
     ok = reuse(out / files["reference"], load_npz, lambda d: all(k in d for k in REFERENCE_KEYS)) is not None
-    if not (ok and all(reuse(out / files[k], load_csv, bool) is not None for k in ("rows", "closed_loop") if k in files)):
-        raise ValueError("a file it names is damaged or missing")
+    # its rows file must carry its key's hash on every row: another group's rows file put in its place is not its own
+    own = digest(gkey)
+    ok = ok and reuse(out / files["rows"], load_table, lambda t: bool(t) and all(r.get("key_hash") == own for r in t)) is not None
+    if not (ok and all(reuse(out / files[k], load_csv, bool) is not None for k in ("closed_loop",) if k in files)):
+        raise ValueError("a file it names is damaged, missing or another group's")
     return True
 
 

@@ -54,13 +54,18 @@ def _found_command(out: Path) -> str | None:
         return "sweep" if doc["header"].get("kind") == "sweep" else "bench"
     if any(out.glob("case*_*.json")) and not (out / "groups").exists():
         return "closed-loop"
+    if (out / "identification.json").is_file():
+        return "identify"
+    if (out / "test_set.json").is_file() and (out / "problems").is_dir():
+        return "qp-export"
     return None
 
 
-def claim(out: Path, command: str, settings: dict[str, Any] | None = None) -> None:
+def claim(out: Path, command: str, settings: dict[str, Any] | None = None, fresh: bool = False) -> None:
     """Mark ``out`` as ``command``'s results folder (``DIR/.hcci-mpc.json``), or refuse it: it holds another
     command's results, or (with ``settings``: a command whose file names do not carry its settings) a run of other
-    settings, whose files this one would replace. Nothing is written before the check."""
+    settings, whose files this one would replace; with ``fresh``, any folder that is neither new, empty nor marked as
+    this command's (a reader of the folder takes every file in it as its own). Nothing is written before the check."""
     path = out / OWNER_NAME
     owner: dict[str, Any] | None = None
     try:
@@ -77,6 +82,8 @@ def claim(out: Path, command: str, settings: dict[str, Any] | None = None) -> No
         raise OutputOwnedError(
             f"{out} holds a '{command}' run with other settings ({moved}); its files would be replaced: choose another --out"
         )
+    if owner is None and fresh and out.is_dir() and any(out.iterdir()):
+        raise OutputOwnedError(f"{out} is not empty and not marked as an 'hcci-mpc {command}' folder; choose a new or empty folder")
     if owner is None:
         out.mkdir(parents=True, exist_ok=True)
         write_json(path, {"command": command, "settings": settings})
@@ -125,6 +132,14 @@ def load_csv(path: Path) -> list[list[str]]:
     if len(rows) < 2 or any(len(r) != len(rows[0]) for r in rows[1:]):
         raise ValueError(f"{path.name}: not a whole CSV table ({len(rows)} lines)")
     return rows[1:]
+
+
+def load_table(path: Path) -> list[dict[str, str]]:
+    """A result CSV's data rows by column name (whole, as :func:`load_csv` checks)."""
+    rows = load_csv(path)
+    with open(path, newline="") as fh:
+        header = next(csv.reader(fh))
+    return [dict(zip(header, r)) for r in rows]
 
 
 def load_npz(path: Path) -> dict[str, np.ndarray]:

@@ -101,9 +101,11 @@ def plan(
     return [Task(s, c, p, m, d, cycles) for s in range(seeds) for c in cases for p in plants for m in names for d in disturbances]
 
 
-def _probe(address: str) -> None:
+def probe(address: str) -> None:
     """A Dask scheduler answers at ``address`` within CONNECT_TIMEOUT_S (its identity call), or a clear error: a
-    port where something else listens would otherwise hang the client's handshake."""
+    port where something else listens would otherwise hang the client's handshake. Any failure to get a
+    scheduler's answer (no listener, a web server behind ws://, tls:// without certificates, a protocol this
+    Dask cannot speak) is :class:`SchedulerUnreachable`, one line."""
     import asyncio
 
     from distributed.core import rpc
@@ -117,9 +119,10 @@ def _probe(address: str) -> None:
 
     try:
         who = asyncio.run(asyncio.wait_for(identity(), CONNECT_TIMEOUT_S))
-    except (OSError, TimeoutError, ValueError) as exc:
+    except Exception as exc:  # whatever the comm layer raises, the answer is "no scheduler here"
+        why = ": " + " ".join(str(exc).split())[:200] if str(exc).strip() else ""
         raise SchedulerUnreachable(
-            f"--scheduler {address}: no Dask scheduler answered within {CONNECT_TIMEOUT_S} s ({type(exc).__name__})"
+            f"--scheduler {address}: no Dask scheduler answered within {CONNECT_TIMEOUT_S} s ({type(exc).__name__}{why})"
         ) from exc
     if not isinstance(who, dict) or who.get("type") != "Scheduler":
         raise SchedulerUnreachable(f"--scheduler {address}: what answers there is not a Dask scheduler")
@@ -136,8 +139,6 @@ def _execute(todo: list[Task], workers: int, scheduler: str | None) -> Iterator[
     from distributed import Client, LocalCluster, as_completed
 
     cluster = None if scheduler else LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None)
-    if scheduler:
-        _probe(scheduler)
     with Client(scheduler or cluster, timeout=f"{CONNECT_TIMEOUT_S}s") as client:
         futures = {client.submit(run_task, t, pure=False): t for t in todo}
         for fut in as_completed(futures):
@@ -158,12 +159,16 @@ def run_sweep(
     from .environment import commit
 
     out = Path(out)
+    if scheduler:
+        probe(scheduler)  # before --out is created or marked: a scheduler that does not answer leaves nothing
     with locked(out):
         claim(out, "sweep")
         code, model_sha = commit(), digest(_model().to_dict())
         path = {t: out / "sweep" / f"{digest(t.key(code, model_sha))}.json" for t in tasks}
         done: dict[Task, dict[str, Any] | None] = {t: reuse(path[t], load_json, _is_row_of(t.key(code, model_sha))) for t in tasks}
         todo = [t for t in tasks if done[t] is None]
+        if progress and todo:
+            progress(0, len(todo))  # said at once: what is left to run (a long plan is not silence)
         for i, (t, row) in enumerate(_execute(todo, workers, scheduler), start=1):
             done[t] = {**row, "key": t.key(code, model_sha)}
             write_json(path[t], done[t])

@@ -253,6 +253,16 @@ def run_compiler(cmd: list[str], what: str) -> None:
         raise CompilerUnavailable(f"compiling {what} failed: {stderr.strip()[:500]}")
 
 
+def _install(moves: tuple[tuple[str, Path], ...]) -> None:
+    """Rename the compiled files into the cache; an entry in the way that is not a file (a folder where the library
+    belongs) makes it a failed compile, said with the path, not a raw "Is a directory"."""
+    for tmp, final in moves:
+        try:
+            os.replace(tmp, final)
+        except OSError as exc:
+            raise CompilerUnavailable(f"cannot put {final.name} into the compile cache {final.parent}: {exc.strerror} ({final})") from None
+
+
 def _check_loadable(cc: str, lib: Path, what: str) -> None:
     """A compiler that exits 0 must have written a shared library that loads; junk never enters the cache."""
     try:
@@ -280,9 +290,7 @@ def _compile(cc: str, source: str, lib_path: Path, extra_args: tuple[str, ...] =
         _check_loadable(cc, Path(tmp), src.name)
         meta = {"source_sha256": _source_key(source, cc, compiler()[1]), "so_sha256": file_sha256(Path(tmp))}
         Path(tmp_meta).write_text(json.dumps(meta))
-        os.replace(tmp, lib_path)
-        os.replace(tmp_meta, _sidecar(lib_path))
-        os.replace(tmp_src, src)
+        _install(((tmp, lib_path), (tmp_meta, _sidecar(lib_path)), (tmp_src, src)))
     finally:
         for _, path in tmps:
             if os.path.exists(path):

@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import contextlib
 import io
 import json
 import math
 import os
+import shutil
 import tempfile
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -26,8 +29,40 @@ def atomic_write_bytes(path: Path | str, data: bytes) -> None:
             fh.write(data)
         os.chmod(tmp, 0o666 & ~_UMASK)
         os.replace(tmp, path)
+    except OSError as exc:  # a full disk: the error names the file it could not write
+        Path(tmp).unlink(missing_ok=True)
+        if exc.filename is None:
+            raise OSError(exc.errno, f"cannot write {path}: {exc.strerror}") from exc
+        raise
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+@contextlib.contextmanager
+def undone_on_failure(path: Path | str) -> Iterator[None]:
+    """What the block creates at ``path`` (a file or a folder) is removed again if the block raises (a full disk, an
+    interrupt): the folders it created on the way (the topmost one that did not exist, whole), or inside an existing
+    folder the entries that were not there before. What existed before is never touched."""
+    path = Path(path).absolute()
+    top = None
+    while not path.exists() and path != path.parent:
+        top, path = path, path.parent
+    before = None if top is not None or not path.is_dir() else set(path.rglob("*"))
+    try:
+        yield
+    except BaseException:
+        if top is not None and top.is_dir():
+            shutil.rmtree(top, ignore_errors=True)
+        elif top is not None:
+            top.unlink(missing_ok=True)
+        elif before is not None:
+            for p in sorted(set(path.rglob("*")) - before, key=lambda q: len(q.parts), reverse=True):
+                with contextlib.suppress(OSError):
+                    if p.is_dir() and not p.is_symlink():
+                        p.rmdir()
+                    else:
+                        p.unlink()
         raise
 
 

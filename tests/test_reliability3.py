@@ -184,3 +184,218 @@ def test_a_ctrl_c_during_an_ipopt_solve_interrupts_the_loop(model):
     prob.solver = ipopt
     assert prob.solve(z, U_NOMINAL, R).status == "solved"  # the handler is restored: the next solve is untouched
     assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+
+
+# ---------------------------------------------------------------- command-line cases: exit 2, one line, nothing written
+
+FAKE_BENCH = '{"header": {}, "rows": []}'
+
+
+@pytest.fixture()
+def disk(tmp_path):
+    """A user's folder: a bench's results, an identification, a folder of other files, notes."""
+    (tmp_path / "bench").mkdir()
+    (tmp_path / "bench" / "summary.json").write_text(FAKE_BENCH)
+    (tmp_path / "bench" / "report.md").write_text("the bench's report")
+    (tmp_path / "ident").mkdir()
+    (tmp_path / "ident" / "identification.json").write_text("{}")
+    (tmp_path / "ident" / "report.md").write_text("identify's report")
+    (tmp_path / "mine").mkdir()
+    (tmp_path / "mine" / "notes.txt").write_text("do not lose me")
+    return tmp_path
+
+
+def tree(root):
+    """Every file's bytes and every folder: a folder created empty is a change too."""
+    return {p.relative_to(root): (p.read_bytes() if p.is_file() else None) for p in sorted(root.rglob("*"))}
+
+
+QPB = ["qp-export", "--format", "qpbenchmark", "--cases", "1", "--modes", "hard", "--cycles", "3"]
+SW = ["sweep", "--seeds", "1", "--cases", "1", "--plants", "elm", "--cycles", "10", "--out", "{d}/s"]
+CLI_CASES = [
+    # item 6: flags that were ignored or passed the exclusion
+    ([*QPB, "--mode", "soft", "--out", "{d}/q"], "--mode is the npz export's; a qpbenchmark test set takes --modes"),
+    (["qp-export", "--case", "1", "--modes", "soft", "--cycles", "3", "--out", "{d}/q.npz"], "--modes is the qpbenchmark test set's"),
+    ([*SW, "--workers", "2", "--scheduler", "tcp://127.0.0.1:9"], "argument --scheduler: not allowed with argument --workers"),
+    ([*SW, "--scheduler="], "argument --scheduler: expected a Dask scheduler address such as tcp://host:8786, got ''"),
+    # items 7 and 18: schedulers that cannot answer, and nothing created for them
+    ([*SW, "--scheduler", "tls://127.0.0.1:9"], "--scheduler tls://127.0.0.1:9: no Dask scheduler answered"),
+    ([*SW, "--scheduler", "ucx://127.0.0.1:9"], "--scheduler ucx://127.0.0.1:9: no Dask scheduler answered"),
+    # item 12: a seed count that grew memory until it ran out
+    ([*SW[:2], "99999999999", *SW[3:], "--workers", "0"], "argument --seeds: expected an integer in [1, 10,000]"),
+    # item 15: identify and bench in each other's folders
+    (["identify", "--out", "{d}/bench", "--sizes", "600,200,600", "--no-plots"], "holds the results of 'hcci-mpc bench'"),
+    (["bench", "--quick", "--solvers", "daqp-direct", "--cases", "1", "--out", "{d}/ident"], "holds the results of 'hcci-mpc identify'"),
+    # item 16: a test set into a bench's folder or a folder of other files
+    ([*QPB, "--out", "{d}/bench"], "holds the results of 'hcci-mpc bench'"),
+    ([*QPB, "--out", "{d}/mine"], "mine is not empty and not marked as an 'hcci-mpc qp-export' folder; choose a new or empty folder"),
+    # item 18: a bad model folder
+    (["closed-loop", "--case", "1", "--plant", "elm", "--cycles", "3", "--model", "{d}/mine", "--out", "{d}/c"], "cannot read ELM model"),
+    (["closed-loop", "--case", "1", "--plant", "elm", "--cycles", "3", "--model", "{d}/ident", "--out", "{d}/c"], "cannot read ELM model"),
+    # item 19: an empty --out is not the current folder
+    (["bench", "--quick", "--out="], "argument --out: expected a path, got ''"),
+    (["closed-loop", "--out="], "argument --out: expected a path, got ''"),
+    (["identify", "--out="], "argument --out: expected a path, got ''"),
+    (["qp-export", "--case", "1", "--cycles", "3", "--out="], "argument --out: expected a path, got ''"),
+    ([*QPB, "--out="], "argument --out: expected a path, got ''"),
+]
+
+
+@pytest.mark.parametrize("argv, message", CLI_CASES, ids=[f"#{i} {c[0][0]}: {c[1][:48]}" for i, c in enumerate(CLI_CASES)])
+def test_bad_input_exits_2_with_one_named_line_and_creates_nothing(disk, capsys, argv, message, monkeypatch):
+    monkeypatch.chdir(disk)
+    before = tree(disk)
+    assert main([a.format(d=disk) for a in argv]) == 2
+    err = capsys.readouterr().err
+    assert message.format(d=disk) in err and "Traceback" not in err
+    assert tree(disk) == before  # nothing written, nothing created, nothing lost
+
+
+def test_a_ws_scheduler_address_where_a_web_server_listens_is_one_line(tmp_path, capsys):
+    """Item 7: a WebSocket handshake answered by a plain web server raised tornado's WebSocketError."""
+    import http.server
+    import threading
+
+    class Quiet(http.server.SimpleHTTPRequestHandler):
+        def log_message(self, *args):
+            pass
+
+    server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), Quiet)
+    threading.Thread(target=server.serve_forever, daemon=True).start()
+    try:
+        rc = main([a.format(d=tmp_path) for a in SW] + ["--scheduler", f"ws://127.0.0.1:{server.server_address[1]}"])
+    finally:
+        server.shutdown()
+    err = capsys.readouterr().err
+    assert rc == 2 and "no Dask scheduler answered" in err and "Traceback" not in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "s").exists()
+
+
+@pytest.fixture()
+def absent_library(monkeypatch):
+    """An optional library that is not installed here, giving one method (as acados gives acados-rti)."""
+    from hcci_mpc.bench import methods
+
+    methods.optional_status()  # the real optional modules register first
+    status = {"available": False, "reason": "fakelib is not installed; to add it: pip install fakelib", "methods": ["fake-rti"]}
+    monkeypatch.setitem(methods.OPTIONAL, "fakelib", lambda: status)
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["closed-loop", "--solver", "fake-rti", "--case", "1", "--plant", "elm", "--cycles", "3", "--out", "{d}/c"],
+        [*SW, "--solvers", "fake-rti", "--workers", "0"],
+        ["bench", "--quick", "--solvers", "fake-rti", "--out", "{d}/b"],
+    ],
+    ids=["closed-loop", "sweep", "bench"],
+)
+def test_a_method_of_a_missing_optional_library_says_what_it_needs(tmp_path, capsys, absent_library, argv):
+    """Item 21: closed-loop and sweep said "unknown method" where bench says what the method needs and how to add it."""
+    assert main([a.format(d=tmp_path) for a in argv]) == 2
+    err = capsys.readouterr().err
+    assert "fake-rti needs fakelib, not available here: fakelib is not installed; to add it: pip install fakelib" in err
+    assert "unknown method" not in err and list(tmp_path.iterdir()) == []
+
+
+# ---------------------------------------------------------------- items 3, 16, 20: the qpbenchmark test set's folder
+
+
+def test_a_test_set_is_never_mixed_with_an_earlier_one(tmp_path, capsys):
+    """Item 3: a second export of other settings into an earlier set's folder left the old problems beside the new
+    ones (the loader reads them all, test_set.json describes only the new): it is refused, the old set kept."""
+    out = tmp_path / "qb"
+    assert main([*QPB, "--out", str(out)]) == 0
+    before = tree(out)
+    assert main([*QPB[:4], "2", *QPB[5:], "--out", str(out)]) == 2
+    assert "holds a 'qp-export' run with other settings (cases [1] there, [2] here)" in capsys.readouterr().err
+    assert tree(out) == before and [p.name for p in (out / "problems").iterdir()] == ["HCCI_C1_hard_elm.npz"]
+    assert main([*QPB, "--out", str(out)]) == 0  # the same export again: the same files
+    assert sorted(tree(out)) == sorted(before)
+
+
+def test_a_full_disk_leaves_no_part_of_a_test_set(tmp_path, capsys, monkeypatch):
+    """Item 20: the problems written before the disk filled up stayed (and the folder made for them)."""
+    import errno
+
+    def full(*args, **kwargs):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr("hcci_mpc.sim.qpbenchmark_set.atomic_write_text", full)  # after the problem files
+    assert main([*QPB, "--out", str(tmp_path / "qb")]) == 2
+    assert "No space left on device" in capsys.readouterr().err
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_a_full_disk_leaves_no_folder_made_for_an_npz_export(tmp_path, capsys, monkeypatch):
+    import errno
+
+    def full(path, *args, **kwargs):
+        path.parent.mkdir(parents=True, exist_ok=True)  # as the atomic write does, before its first byte
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr("hcci_mpc.sim.qp_set.atomic_write_npz", full)
+    assert main(["qp-export", "--case", "1", "--cycles", "3", "--out", str(tmp_path / "new" / "sub" / "q.npz")]) == 2
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_a_full_disk_during_export_c_is_one_line(tmp_path, capsys, monkeypatch):
+    """Item 20: the copy's collected file errors (shutil.Error) printed as a list of tuples."""
+    import shutil
+
+    why = "[Errno 28] No space left on device"
+    errors = [(f"/src/daqp/{n}.c", f"{tmp_path}/fw/daqp/{n}.c", why) for n in ("api", "daqp", "utils")]
+
+    def full(*args, **kwargs):
+        raise shutil.Error(errors)
+
+    monkeypatch.setattr("hcci_mpc.embedded.export.export_c", full)
+    assert main(["export-c", "--out", str(tmp_path / "fw")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err == f"hcci-mpc export-c: error: cannot copy /src/daqp/api.c to {tmp_path}/fw/daqp/api.c: {why} (and 2 more file(s))"
+
+
+# ---------------------------------------------------------------- items 4 and 17: a bench folder tampered with
+
+
+BENCH2 = ["bench", "--quick", "--solvers", "daqp-direct,osqp-direct", "--cases", "1", "--cycles", "20", "--no-ladder", "--quiet"]
+
+
+@pytest.fixture(scope="module")
+def bench2(tmp_path_factory):
+    out = tmp_path_factory.mktemp("bench2") / "b"
+    assert main([*BENCH2, "--out", str(out)]) == 0
+    return out
+
+
+@pytest.mark.slow
+def test_a_rows_file_swapped_for_another_methods_is_not_resumed(bench2, tmp_path, capsys):
+    """Item 4: a group's rows file replaced by another group's was accepted on resume (its key_hash not checked)."""
+    import shutil
+
+    out = tmp_path / "b"
+    shutil.copytree(bench2, out)
+    daqp, osqp = (next((out / "rows").glob(f"*{m}*.csv")) for m in ("daqp-direct", "osqp-direct"))
+    shutil.copyfile(osqp, daqp)
+    capsys.readouterr()
+    assert main([*BENCH2, "--out", str(out)]) == 0
+    assert "not the result of these settings" in capsys.readouterr().err
+    assert ",daqp-direct," in daqp.read_text().splitlines()[1]  # computed again: its own rows
+    assert (out / "rows" / f"{daqp.name}.damaged").exists()  # the foreign file kept aside, never deleted
+
+
+@pytest.mark.slow
+def test_a_report_on_damaged_results_rewrites_no_figure(bench2, tmp_path, capsys):
+    """Item 17: the report redrew plots/frontier.png and accuracy_vs_speed.png before it met the damaged file."""
+    import shutil
+
+    out = tmp_path / "b"
+    shutil.copytree(bench2, out)
+    for name in ("frontier.png", "accuracy_vs_speed.png"):
+        (out / "plots" / name).write_bytes(b"the user's figure")
+    victim = sorted((out / "closed_loop").glob("*.csv"))[0]  # read by the last figures
+    victim.write_bytes(victim.read_bytes()[:100])
+    before = tree(out)
+    assert main(["report", str(out)]) == 2
+    assert "is damaged" in capsys.readouterr().err
+    assert tree(out) == before  # no figure, no report, no staging folder left

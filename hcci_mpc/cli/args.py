@@ -74,6 +74,17 @@ def workers(value: str) -> int:
     return n
 
 
+#: The most noise seeds one sweep runs (each seed is cases x plants x methods x disturbances closed loops).
+MAX_SEEDS = 10_000
+
+
+def scheduler_address(value: str) -> str:
+    """A Dask scheduler's address such as tcp://host:8786: not empty, no spaces (whether one answers is probed)."""
+    if not value or value != value.strip() or any(c.isspace() for c in value):
+        raise argparse.ArgumentTypeError(f"expected a Dask scheduler address such as tcp://host:8786, got {value!r}")
+    return value
+
+
 def _number(value: str) -> float:
     """The number written, or NaN for text that is none (every caller then refuses it with its own range)."""
     try:
@@ -144,9 +155,16 @@ def _writable_parent(path: Path) -> None:
         raise argparse.ArgumentTypeError(f"{path}: cannot write there ({parent} is not a writable folder)")
 
 
+def given_path(value: str) -> Path:
+    """A path written out: an empty one (``--out=``) would silently mean the current folder."""
+    if not value.strip():
+        raise argparse.ArgumentTypeError(f"expected a path, got {value!r} (an empty path would mean the current folder; write . for it)")
+    return Path(value)
+
+
 def out_dir(value: str) -> Path:
     """A results folder: new, or an existing writable folder (never a file)."""
-    path = Path(value)
+    path = given_path(value)
     if path.exists() and not path.is_dir():
         raise argparse.ArgumentTypeError(f"{value} is a file; expected a folder")
     if path.is_dir():
@@ -159,7 +177,7 @@ def out_dir(value: str) -> Path:
 
 def out_file(value: str) -> Path:
     """An output file: new or an existing file (never a folder), in a writable folder."""
-    path = Path(value)
+    path = given_path(value)
     if path.is_dir() or value.endswith(os.sep):
         raise argparse.ArgumentTypeError(f"{value} is a folder; expected a file name")
     if path.exists() and not os.access(path, os.W_OK):

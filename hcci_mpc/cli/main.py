@@ -122,10 +122,15 @@ def _add_qp_export(sub: Any) -> None:
     )
     x.add_argument("--case", choices=[str(c) for c in case_numbers()], default=None, help="the case (npz)")
     x.add_argument("--cases", default=None, help="qpbenchmark: comma-separated cases (default all)")
-    x.add_argument("--modes", default="hard,soft", help="qpbenchmark: comma-separated constraint modes (default hard,soft)")
+    x.add_argument("--modes", default=None, help="qpbenchmark: comma-separated constraint modes (default hard,soft)")
     x.add_argument("--cycles", type=A.cycles(2), required=True)
-    x.add_argument("--out", type=Path, required=True, help="npz: the file to write; qpbenchmark: the folder")
-    x.add_argument("--mode", choices=CONSTRAINT_MODES, default="hard", help="npz: the constraint mode (default hard)")
+    x.add_argument(
+        "--out",
+        type=A.given_path,
+        required=True,
+        help="npz: the file to write; qpbenchmark: a new or empty folder (or its earlier set)",
+    )
+    x.add_argument("--mode", choices=CONSTRAINT_MODES, default=None, help="npz: the constraint mode (default hard)")
     x.add_argument(
         "--disturbance",
         choices=DISTURBANCE_MODELS,
@@ -162,7 +167,9 @@ def _add_bench(sub: Any) -> None:
 
 def _add_sweep(sub: Any) -> None:
     w = sub.add_parser("sweep", help="Monte Carlo closed loops over seeds x cases x plants x methods, on Dask")
-    w.add_argument("--seeds", type=A.positive_int, default=8, help="noise seeds 0..N-1 (default 8)")
+    w.add_argument(
+        "--seeds", type=A.int_at_least(1, A.MAX_SEEDS), default=8, help=f"noise seeds 0..N-1, at most {A.MAX_SEEDS:,} (default 8)"
+    )
     w.add_argument("--cases", default=",".join(str(c) for c in case_numbers()), help="comma-separated (default all)")
     w.add_argument("--plants", default="elm,engine", help="comma-separated registered plants (default elm,engine)")
     w.add_argument("--solvers", default="daqp-direct", help="comma-separated methods (default daqp-direct; NMPC always)")
@@ -172,8 +179,14 @@ def _add_sweep(sub: Any) -> None:
     w.add_argument("--cycles", type=A.cycles(10), default=600, help="cycles per loop (default 600)")
     w.add_argument("--out", type=A.out_dir, default=Path("sweep_results"), help="default ./sweep_results")
     g = w.add_mutually_exclusive_group()
-    g.add_argument("--workers", type=A.workers, default=2, help=f"LocalCluster processes, 0: serial, at most {A.MAX_WORKERS} (default 2)")
-    g.add_argument("--scheduler", default=None, metavar="ADDRESS", help="an existing Dask scheduler, e.g. tcp://host:8786")
+    # default None (2 when not given): argparse sees a value equal to its default as absent, so "--workers 2
+    # --scheduler X" would pass the exclusion
+    g.add_argument(
+        "--workers", type=A.workers, default=None, help=f"LocalCluster processes, 0: serial, at most {A.MAX_WORKERS} (default 2)"
+    )
+    g.add_argument(
+        "--scheduler", type=A.scheduler_address, default=None, metavar="ADDRESS", help="an existing Dask scheduler, e.g. tcp://host:8786"
+    )
     w.add_argument("--quiet", action="store_true")
 
 
@@ -273,6 +286,7 @@ def cmd_engine(args: argparse.Namespace) -> int:
 
 
 def cmd_identify(args: argparse.Namespace) -> int:
+    from hcci_mpc.bench.store import claim
     from hcci_mpc.model.identify import IdentifySettings, identify, install_default_model
 
     st = IdentifySettings(
@@ -283,6 +297,10 @@ def cmd_identify(args: argparse.Namespace) -> int:
         horizon=args.horizon,
         select=args.select,
     )
+    st.validate()
+    # marked as identify's, as the other commands mark theirs: never into a bench's or a sweep's folder (its
+    # report.md), and a bench never into this one
+    claim(args.out, "identify")
     s = identify(args.out, st, write_data=not args.no_data, plots=not args.no_plots, quiet=args.quiet)
     if args.install_default:
         install_default_model(args.out)
@@ -412,31 +430,42 @@ def _export_config(case: int, mode: str, disturbance: str) -> Any:
 
 def _qpbenchmark_export(args: argparse.Namespace) -> int:
     from hcci_mpc import solvers
+    from hcci_mpc.bench.store import claim
+    from hcci_mpc.io import undone_on_failure
     from hcci_mpc.model.identify import load_default_model
     from hcci_mpc.sim.qp_set import closed_loop_qps
     from hcci_mpc.sim.qpbenchmark_set import write_test_set
 
+    for flag, value, instead in (("--case", args.case, "--cases"), ("--mode", args.mode, "--modes")):
+        if value is not None:  # the npz export's flag would be ignored here: refused, not silently dropped
+            raise A.UsageError(f"{flag} is the npz export's; a qpbenchmark test set takes {instead} (comma-separated)")
     cases = _names(args.cases or ",".join(map(str, case_numbers())), [str(c) for c in case_numbers()], "--cases")
-    modes = _names(args.modes, list(CONSTRAINT_MODES), "--modes")
+    modes = _names(args.modes or ",".join(CONSTRAINT_MODES), list(CONSTRAINT_MODES), "--modes")
     _checked(A.out_dir, args.out, "--out")
     model = load_default_model(args.model)
-    sets, configs = {}, {}
-    for c in map(int, cases):
-        for mode in modes:
-            cfg = _export_config(c, mode, args.disturbance)
-            configs[f"{c}-{mode}"] = cfg.to_dict()
-            session = solvers.get("daqp-direct").session_factory()
-            sets[(c, mode)] = closed_loop_qps(
-                model, c, args.cycles, session=session, exact=solvers.exact_solve, plant=args.plant, seed=args.seed, config=cfg
-            )
     meta = {"cases": list(map(int, cases)), "modes": list(modes), "plant": args.plant, "seed": args.seed, "cycles": args.cycles}
-    n = write_test_set(sets, args.out, args.plant, {**meta, "disturbance": args.disturbance, "configs": configs})
+    meta["disturbance"] = args.disturbance
+    with undone_on_failure(args.out):  # a full disk or an interrupt leaves no part of a test set
+        # a new or empty folder, or this command's earlier set of the same settings (rewritten to the same files):
+        # never a folder of other files, whose problems the generated loader would read as its own
+        claim(args.out, "qp-export", {**meta, "model": str(args.model)}, fresh=True)
+        sets, configs = {}, {}
+        for c in map(int, cases):
+            for mode in modes:
+                cfg = _export_config(c, mode, args.disturbance)
+                configs[f"{c}-{mode}"] = cfg.to_dict()
+                session = solvers.get("daqp-direct").session_factory()
+                sets[(c, mode)] = closed_loop_qps(
+                    model, c, args.cycles, session=session, exact=solvers.exact_solve, plant=args.plant, seed=args.seed, config=cfg
+                )
+        n = write_test_set(sets, args.out, args.plant, {**meta, "configs": configs})
     print(f"wrote {n} QPs as a qpbenchmark test set to {args.out} (python {args.out / 'hcci_mpc_qps.py'} run)")
     return 0
 
 
 def cmd_qp_export(args: argparse.Namespace) -> int:
     from hcci_mpc import solvers
+    from hcci_mpc.io import undone_on_failure
     from hcci_mpc.model.identify import load_default_model
     from hcci_mpc.sim.qp_set import closed_loop_qps, export_qps
 
@@ -444,6 +473,10 @@ def cmd_qp_export(args: argparse.Namespace) -> int:
         return _qpbenchmark_export(args)
     if args.case is None:
         raise A.UsageError("qp-export --format npz needs --case")
+    for flag, value in (("--cases", args.cases), ("--modes", args.modes)):
+        if value is not None:
+            raise A.UsageError(f"{flag} is the qpbenchmark test set's; the npz export takes one --case and --mode")
+    args.mode = args.mode or "hard"
     _checked(A.out_file, args.out, "--out")
     model = load_default_model(args.model)
     case = int(args.case)
@@ -469,7 +502,8 @@ def cmd_qp_export(args: argparse.Namespace) -> int:
         "n_u": cfg.n_u,
         "config": cfg.to_dict(),
     }
-    export_qps(cases, args.out, meta)
+    with undone_on_failure(args.out):  # a full disk leaves neither the file nor a folder made for it
+        export_qps(cases, args.out, meta)
     statuses: dict[str, int] = {}
     for c in cases:
         statuses[c.status_star] = statuses.get(c.status_star, 0) + 1
@@ -572,24 +606,28 @@ def _names(text: str, known: list[str], flag: str) -> tuple[str, ...]:
 
 
 def cmd_sweep(args: argparse.Namespace) -> int:
-    from hcci_mpc.bench.methods import all_methods
+    from hcci_mpc.bench.methods import all_methods, needs_optional
     from hcci_mpc.bench.report import write_report
     from hcci_mpc.bench.sweep import plan, run_sweep
 
     cases = tuple(int(c) for c in _names(args.cases, [str(c) for c in case_numbers()], "--cases"))
     plants = _names(args.plants, plant_names(), "--plants")
+    missing = needs_optional([t.strip() for t in args.solvers.split(",")])
+    if missing:  # a method of an optional library missing here: what it needs and how to add it, as bench says
+        raise A.UsageError(f"--solvers: {missing}")
     methods = _names(args.solvers, all_methods(), "--solvers")
     disturbances = _names(args.disturbance, list(DISTURBANCE_MODELS), "--disturbance")
+    workers = 2 if args.workers is None else args.workers
     if args.scheduler is None:
         try:
             import distributed  # noqa: F401
         except ImportError:
-            if args.workers:
+            if workers:
                 raise A.UsageError("--workers needs Dask: pip install -e '.[sweep]' (or --workers 0)") from None
     tasks = plan(args.seeds, cases, plants, methods, disturbances, args.cycles)
     t0 = time.perf_counter()
     show = None if args.quiet else (lambda i, n: print(f"\rsweep: {i}/{n} closed loops", end="", file=sys.stderr))
-    summary = run_sweep(args.out, tasks, workers=args.workers, scheduler=args.scheduler, progress=show)
+    summary = run_sweep(args.out, tasks, workers=workers, scheduler=args.scheduler, progress=show)
     if not args.quiet:
         print(file=sys.stderr)
     report = write_report(args.out)
@@ -640,8 +678,21 @@ def main(argv: list[str] | None = None) -> int:
     except (HcciMpcError, OSError) as exc:
         if args.debug:
             raise
-        print(f"hcci-mpc {args.command}: error: {exc}", file=sys.stderr)
+        print(f"hcci-mpc {args.command}: error: {one_line(exc)}", file=sys.stderr)
         return 2
+
+
+def one_line(exc: BaseException) -> str:
+    """An error as one line: a copy's collected file errors (``shutil.Error``: a list of (source, target, why)) as
+    its first and their count; any other message with its line breaks folded."""
+    import shutil
+
+    errors = exc.args[0] if isinstance(exc, shutil.Error) and exc.args and isinstance(exc.args[0], list) else None
+    if errors and all(isinstance(e, tuple) and len(e) == 3 for e in errors):
+        src, dst, why = errors[0]
+        more = f" (and {len(errors) - 1} more file(s))" if len(errors) > 1 else ""
+        return f"cannot copy {src} to {dst}: {' '.join(str(why).split())}{more}"
+    return " ".join(str(exc).split())
 
 
 if __name__ == "__main__":  # pragma: no cover
