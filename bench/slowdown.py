@@ -15,10 +15,11 @@ from hcci_mpc import solvers
 from hcci_mpc.exceptions import InputRangeError
 
 VARIABLE = "HCCI_MPC_SLOWDOWN"
+MAX_FACTOR = 100.0  # the CI injects 2; a larger factor only makes the busy-wait longer (inf would never end)
 
 
 def parse(text: str) -> dict[str, float]:
-    """``name=factor[,name=factor]``; a malformed part or a factor below 1 is a clear error."""
+    """``name=factor[,name=factor]`` with each factor in [1, MAX_FACTOR]; a malformed part is a clear error."""
     out = {}
     for part in filter(None, (p.strip() for p in text.split(","))):
         name, _, factor = part.partition("=")
@@ -26,10 +27,19 @@ def parse(text: str) -> dict[str, float]:
             value = float(factor)
         except ValueError:
             value = float("nan")
-        if not value >= 1.0:
-            raise InputRangeError(f"{VARIABLE}: expected name=factor with a factor >= 1, got {part!r}")
+        if not (1.0 <= value <= MAX_FACTOR) or not name.strip():
+            raise InputRangeError(f"{VARIABLE}: expected name=factor with a factor in [1, {MAX_FACTOR:g}], got {part!r}")
         out[name.strip()] = value
     return out
+
+
+def environment_factors() -> dict[str, float]:
+    """``HCCI_MPC_SLOWDOWN`` read and checked (each factor in range, each name a registered QP solver); {} if unset."""
+    factors = parse(os.environ.get(VARIABLE, ""))
+    unknown = sorted(set(factors) - set(solvers.registry().names()))
+    if unknown:
+        raise InputRangeError(f"{VARIABLE}: unknown solver(s) {unknown}; available: {', '.join(solvers.available())}")
+    return factors
 
 
 def _slowed(fn: Callable[..., Any], factor: float) -> Callable[..., Any]:
@@ -57,7 +67,7 @@ def _slowed_session(cls: Callable[..., Any], factor: float) -> Callable[..., Any
 @contextlib.contextmanager
 def from_environment() -> Iterator[dict[str, float]]:
     """For a ``with`` block: the solvers named in ``HCCI_MPC_SLOWDOWN`` replaced by slowed copies (none if unset)."""
-    factors = parse(os.environ.get(VARIABLE, ""))
+    factors = environment_factors()
     reg = solvers.registry()
     with contextlib.ExitStack() as stack:
         for name, factor in factors.items():

@@ -25,13 +25,15 @@ from typing import Any
 import numpy as np
 
 from hcci_mpc.constants import U_NOMINAL
-from hcci_mpc.io import write_json
+from hcci_mpc.io import output_file_problem, write_json
 from hcci_mpc.model.identify import load_default_model
 from hcci_mpc.problem.cases import case_numbers, get_case
 from hcci_mpc.sim.plants import make_plant, plant_names
 
 from . import methods as M
 from .settings import bench_config
+
+SEED_LIMIT = 2**32  # numpy's SeedSequence takes any non-negative int; the results record 32-bit seeds
 
 COUNTED = ("fallback_soft", "fallback_hold", "rejected", "overruns")
 CHUNK = 100_000  # reference cycles drawn at a time (a long reference is drawn in pieces, seeded per piece)
@@ -166,8 +168,13 @@ def main(argv: list[str] | None = None) -> int:
     a = p.parse_args(argv)
     if not (a.cycles >= 2 and 1 <= a.window <= a.cycles):
         p.error(f"--cycles must be >= 2 and --window in [1, cycles]; got {a.cycles}, {a.window}")
-    doc = soak(a.controller, a.cycles, a.plant, a.case, a.window, a.seed, a.quiet)
+    if not 0 <= a.seed < SEED_LIMIT:
+        p.error(f"--seed: expected an integer seed in [0, {SEED_LIMIT - 1}], got {a.seed}")
     out = a.out or Path("results") / f"soak_{a.controller}.json"
+    for path in (out, out.with_suffix(".png")):  # checked before the run: a long soak never loses its results at the end
+        if (problem := output_file_problem(path)) is not None:
+            p.error(f"--out: {problem}")
+    doc = soak(a.controller, a.cycles, a.plant, a.case, a.window, a.seed, a.quiet)
     write_json(out, doc)
     plot(doc, out.with_suffix(".png"))
     print(f"\n{out}: {doc['totals']}, rss growth {doc['rss_growth_after_first_window_bytes'] / 2**20:.2f} MB, "

@@ -19,6 +19,7 @@ import atexit
 import ctypes
 import hashlib
 import json
+import math
 import os
 import shutil
 import signal
@@ -33,10 +34,29 @@ from typing import Any
 
 import numpy as np
 
-from hcci_mpc.exceptions import HcciMpcError
+from hcci_mpc.exceptions import HcciMpcError, InputRangeError
 
 FLAGS = ("-O3", "-fPIC", "-shared")
-COMPILE_TIMEOUT_S = float(os.environ.get("HCCI_MPC_COMPILE_TIMEOUT", "600"))  # one library; then the numpy twin
+TIMEOUT_VARIABLE = "HCCI_MPC_COMPILE_TIMEOUT"
+COMPILE_TIMEOUT_S = 600.0  # one library, where HCCI_MPC_COMPILE_TIMEOUT does not say otherwise; then the numpy twin
+MAX_COMPILE_TIMEOUT_S = 86_400.0
+
+
+def compile_timeout_s() -> float:
+    """The time one compile may take [s]: ``HCCI_MPC_COMPILE_TIMEOUT`` (checked here, where it is read: a number of
+    seconds in (0, 86400]), else COMPILE_TIMEOUT_S."""
+    text = os.environ.get(TIMEOUT_VARIABLE)
+    if text is None or not text.strip():
+        return COMPILE_TIMEOUT_S
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not (math.isfinite(value) and 0 < value <= MAX_COMPILE_TIMEOUT_S):
+        raise InputRangeError(
+            f"{TIMEOUT_VARIABLE}={text!r}: expected a number of seconds in (0, {MAX_COMPILE_TIMEOUT_S:g}] (unset: {COMPILE_TIMEOUT_S:g})"
+        )
+    return value
 
 
 class CompilerUnavailable(HcciMpcError):
@@ -47,6 +67,8 @@ def cache_dir() -> Path:
     """Where compiled libraries are kept (created on first use)."""
     env = os.environ.get("HCCI_MPC_CACHE")
     if env:
+        if Path(env).exists() and not Path(env).is_dir():
+            raise InputRangeError(f"HCCI_MPC_CACHE={env!r}: expected a folder (new or existing), not a file")
         return Path(env)
     base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
     return Path(base) / "hcci-mpc"
@@ -181,7 +203,7 @@ def clean_stale_temporaries(folder: Path) -> int:
     """Remove the temporary files (``*.so.tmp``, ``*.json.tmp``, ``*.tmp.c``) that runs killed while compiling left in the cache
     folder: those older than a compile may take, so a live compile's are kept. Once per folder and process;
     returns how many it removed."""
-    removed, cutoff = 0, time.time() - COMPILE_TIMEOUT_S - 60.0
+    removed, cutoff = 0, time.time() - compile_timeout_s() - 60.0
     for pattern in ("*.so.tmp", "*.json.tmp", "*.tmp.c"):
         for path in folder.glob(pattern):
             try:
@@ -232,13 +254,14 @@ def compile_ahead(specs: list[tuple[Any, ...]], jobs: int | None = None) -> dict
 def _run_compiler(cmd: list[str], what: str) -> tuple[int, str]:
     """(exit code, stderr) of one compile, in its own process group: past ``COMPILE_TIMEOUT_S`` the whole group
     (the driver and the compiler passes it started) is killed and the compile is a clear error."""
+    timeout = compile_timeout_s()
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, start_new_session=True)
     try:
-        _, err = proc.communicate(timeout=COMPILE_TIMEOUT_S)
+        _, err = proc.communicate(timeout=timeout)
     except subprocess.TimeoutExpired:
         os.killpg(proc.pid, signal.SIGKILL)
         proc.communicate()
-        raise CompilerUnavailable(f"compiling {what} took over {COMPILE_TIMEOUT_S:g} s (stopped)") from None
+        raise CompilerUnavailable(f"compiling {what} took over {timeout:g} s (stopped)") from None
     except BaseException:  # an interrupted run takes its compilers with it
         os.killpg(proc.pid, signal.SIGKILL)
         proc.wait()
@@ -352,6 +375,7 @@ __all__ = [
     "build_library",
     "cache_dir",
     "compile_ahead",
+    "compile_timeout_s",
     "compiler",
     "compiler_status",
     "file_sha256",

@@ -39,6 +39,22 @@ def atomic_write_bytes(path: Path | str, data: bytes) -> None:
         raise
 
 
+def output_file_problem(path: Path | str) -> str | None:
+    """Why ``path`` cannot be written as an output file (a folder, an unwritable file, no writable folder to put it
+    in), or None: what every command and benchmark script checks before any work."""
+    path = Path(path)
+    if str(path).strip() in ("", ".") or path.is_dir() or str(path).endswith(os.sep):
+        return f"{path} is a folder; expected a file name"
+    if path.exists() and not os.access(path, os.W_OK):
+        return f"{path}: the file is not writable"
+    parent = path.absolute().parent
+    while not parent.exists():
+        parent = parent.parent
+    if not parent.is_dir() or not os.access(parent, os.W_OK | os.X_OK):
+        return f"{path}: cannot write there ({parent} is not a writable folder)"
+    return None
+
+
 @contextlib.contextmanager
 def undone_on_failure(path: Path | str) -> Iterator[None]:
     """What the block creates at ``path`` (a file or a folder) is removed again if the block raises (a full disk, an

@@ -399,3 +399,80 @@ def test_a_report_on_damaged_results_rewrites_no_figure(bench2, tmp_path, capsys
     assert main(["report", str(out)]) == 2
     assert "is damaged" in capsys.readouterr().err
     assert tree(out) == before  # no figure, no report, no staging folder left
+
+
+# ---------------------------------------------------------------- items 8, 10, 13: the environment, benchmark scripts
+
+
+@pytest.mark.parametrize("value", ["abc", "nan", "inf", "-1", "0", "1e9"])
+def test_a_bad_compile_timeout_is_one_line_naming_the_variable(tmp_path, capsys, monkeypatch, value):
+    """Item 8: HCCI_MPC_COMPILE_TIMEOUT=abc was a ValueError at import, before any command."""
+    import subprocess
+    import sys
+
+    monkeypatch.setenv("HCCI_MPC_COMPILE_TIMEOUT", value)
+    imported = subprocess.run([sys.executable, "-c", "import hcci_mpc.codegen"], capture_output=True, text=True)
+    assert imported.returncode == 0, imported.stderr  # read where it is used, not at import
+    assert main(["solvers"]) == 2
+    err = capsys.readouterr().err
+    assert f"HCCI_MPC_COMPILE_TIMEOUT={value!r}: expected a number of seconds in (0, 86400]" in err and len(err.splitlines()) == 1
+    monkeypatch.setenv("HCCI_MPC_COMPILE_TIMEOUT", "5")
+    assert codegen.compile_timeout_s() == 5.0
+
+
+def test_a_cache_path_that_is_a_file_is_one_line(tmp_path, capsys, monkeypatch):
+    (tmp_path / "f").write_text("x")
+    monkeypatch.setenv("HCCI_MPC_CACHE", str(tmp_path / "f"))
+    assert main(["qp-export", "--case", "1", "--cycles", "3", "--out", str(tmp_path / "q.npz")]) == 2
+    assert f"HCCI_MPC_CACHE='{tmp_path / 'f'}': expected a folder" in capsys.readouterr().err
+    assert not (tmp_path / "q.npz").exists()
+
+
+@pytest.mark.parametrize("value", ["daqp-direct=inf", "daqp-direct=nan", "daqp-direct=1e9", "=2", "nosuch=2"])
+def test_an_injected_slowdown_is_bounded_and_named(tmp_path, capsys, monkeypatch, value):
+    """Item 13: HCCI_MPC_SLOWDOWN=daqp-direct=inf busy-waited forever in bench --check."""
+    monkeypatch.setenv("HCCI_MPC_SLOWDOWN", value)
+    baseline = DEFAULT_MODEL_DIR.parents[2] / "results" / "bench_baseline.json"
+    assert main(["bench", "--check", str(baseline), "--quiet", "--out", str(tmp_path / "chk")]) == 2
+    err = capsys.readouterr().err
+    assert "HCCI_MPC_SLOWDOWN: " in err and len(err.splitlines()) == 1 and list(tmp_path.iterdir()) == []
+
+
+SOAK = ["--controller", "daqp-direct", "--cycles", "450", "--window", "200", "--plant", "elm", "--quiet"]
+
+
+@pytest.mark.parametrize(
+    "extra, message",
+    [
+        (["--seed", "-1"], "--seed: expected an integer seed in [0, 4294967295], got -1"),
+        (["--out", "{d}"], "--out: {d} is a folder; expected a file name"),
+        (["--out", "{d}/file.txt/soak.json"], "is not a writable folder"),
+    ],
+)
+def test_the_soak_checks_its_arguments_before_it_runs(tmp_path, capsys, monkeypatch, extra, message):
+    """Item 10: a bad --seed or --out was a traceback after the whole run (a million-cycle soak lost its results)."""
+    from hcci_mpc.bench import soak
+
+    (tmp_path / "file.txt").write_text("x")
+    ran = []
+    monkeypatch.setattr(soak, "soak", lambda *a, **k: ran.append(a))
+    with pytest.raises(SystemExit) as exit_:
+        soak.main([*SOAK, *[e.format(d=tmp_path) for e in extra]])
+    assert exit_.value.code == 2 and message.format(d=tmp_path) in capsys.readouterr().err
+    assert ran == []  # refused before any work
+
+
+@pytest.mark.needs_compiler
+def test_a_folder_where_a_cached_library_belongs_is_a_failed_compile(tmp_path, monkeypatch):
+    """Item 18: a cached .so replaced by a folder made bench exit 2 with a raw "Is a directory" (after creating its
+    rows/ and groups/); it is a failed compile now, which the compiled methods report and fall back from."""
+    import casadi as ca
+
+    monkeypatch.setenv("HCCI_MPC_CACHE", str(tmp_path / "cache"))
+    x = ca.SX.sym("x")
+    fns = [ca.Function("dir_probe_f", [x], [3 * x])]
+    _, lib_path = codegen.generate("dir_probe", fns)
+    lib_path.mkdir(parents=True)
+    with pytest.raises(CompilerUnavailable, match=r"cannot put dir_probe-\w+\.so into the compile cache .*: Is a directory"):
+        codegen.build_library("dir_probe", fns)
+    assert lib_path.is_dir() and not list(lib_path.iterdir())  # the folder in the way is left as it was

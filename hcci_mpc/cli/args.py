@@ -15,6 +15,7 @@ from typing import Any
 
 from hcci_mpc.constants import CYCLE_BUDGET_MS
 from hcci_mpc.exceptions import HcciMpcError
+from hcci_mpc.io import output_file_problem
 
 SEED_LIMIT = 2**32  # numpy's SeedSequence takes any non-negative int; the bench records 32-bit seeds
 
@@ -178,11 +179,9 @@ def out_dir(value: str) -> Path:
 def out_file(value: str) -> Path:
     """An output file: new or an existing file (never a folder), in a writable folder."""
     path = given_path(value)
-    if path.is_dir() or value.endswith(os.sep):
-        raise argparse.ArgumentTypeError(f"{value} is a folder; expected a file name")
-    if path.exists() and not os.access(path, os.W_OK):
-        raise argparse.ArgumentTypeError(f"{value}: the file is not writable")
-    _writable_parent(path)
+    problem = output_file_problem(path)
+    if problem is not None:
+        raise argparse.ArgumentTypeError(problem)
     return path
 
 

@@ -657,6 +657,19 @@ COMMANDS = {
 }
 
 
+def check_environment() -> None:
+    """Every environment variable the project reads, checked before any command does anything (each is checked again
+    where it is read): a bad value is one line naming the variable and its allowed values."""
+    from hcci_mpc import codegen
+
+    codegen.compile_timeout_s()  # HCCI_MPC_COMPILE_TIMEOUT
+    codegen.cache_dir()  # HCCI_MPC_CACHE
+    if os.environ.get("HCCI_MPC_SLOWDOWN"):
+        from hcci_mpc.bench.slowdown import environment_factors
+
+        environment_factors()
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``hcci-mpc`` console script."""
     try:
@@ -664,6 +677,7 @@ def main(argv: list[str] | None = None) -> int:
     except SystemExit as exc:  # argparse has printed the usage line and the error naming the flag
         return int(exc.code or 0)
     try:
+        check_environment()
         return COMMANDS[args.command](args)
     except KeyboardInterrupt:
         if args.debug:
