@@ -453,6 +453,7 @@ def test_the_soak_checks_its_arguments_before_it_runs(tmp_path, capsys, monkeypa
     """Item 10: a bad --seed or --out was a traceback after the whole run (a million-cycle soak lost its results)."""
     from hcci_mpc.bench import soak
 
+    monkeypatch.chdir(tmp_path)  # its default --out is relative: never the repository's results/
     (tmp_path / "file.txt").write_text("x")
     ran = []
     monkeypatch.setattr(soak, "soak", lambda *a, **k: ran.append(a))
