@@ -25,6 +25,7 @@ import shutil
 import signal
 import subprocess
 import tempfile
+import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
@@ -168,20 +169,28 @@ def trusted(lib_path: Path, source: str) -> bool:
 
 
 _PRIVATE: list[Path] = []  # this process's private copies of the libraries it opened
+_PRIVATE_LOCK = threading.Lock()  # compile_ahead checks its libraries from several threads
 
 
-def _open_private(lib_path: Path) -> Any:
-    """Open a private copy of the library: a cached file replaced or overwritten later cannot touch a loaded one."""
-    if not _PRIVATE:
-        _PRIVATE.append(Path(tempfile.mkdtemp(prefix="hcci_mpc_libs_")))
-        atexit.register(shutil.rmtree, _PRIVATE[0], True)
-    copy = _PRIVATE[0] / lib_path.name
+def _private_copy(src: Path, name: str) -> Path:
+    """This process's private copy of a library file, named ``name`` (made once): a cached file replaced, truncated or
+    overwritten later cannot touch a copy that is loaded (a mapped file changed underneath is a SIGBUS)."""
+    with _PRIVATE_LOCK:
+        if not _PRIVATE:
+            _PRIVATE.append(Path(tempfile.mkdtemp(prefix="hcci_mpc_libs_")))
+            atexit.register(shutil.rmtree, _PRIVATE[0], True)
+    copy = _PRIVATE[0] / name
     if not copy.exists():
         fd, tmp = tempfile.mkstemp(dir=_PRIVATE[0], suffix=".so.tmp")
         os.close(fd)
-        shutil.copyfile(lib_path, tmp)
+        shutil.copyfile(src, tmp)
         os.replace(tmp, copy)
-    return ctypes.CDLL(str(copy))
+    return copy
+
+
+def _open_private(lib_path: Path) -> Any:
+    """Open a private copy of the library (see :func:`_private_copy`)."""
+    return ctypes.CDLL(str(_private_copy(lib_path, lib_path.name)))
 
 
 def open_library(lib_path: Path, functions: list[Any]) -> Any:
@@ -286,11 +295,13 @@ def _install(moves: tuple[tuple[str, Path], ...]) -> None:
             raise CompilerUnavailable(f"cannot put {final.name} into the compile cache {final.parent}: {exc.strerror} ({final})") from None
 
 
-def _check_loadable(cc: str, lib: Path, what: str) -> None:
-    """A compiler that exits 0 must have written a shared library that loads; junk never enters the cache."""
+def _check_loadable(cc: str, lib: Path, final: Path, what: str) -> None:
+    """A compiler that exits 0 must have written a shared library that loads; junk never enters the cache. Loaded as
+    the private copy a later open of ``final`` uses (never the cache's file itself, which others may replace)."""
     try:
-        ctypes.CDLL(str(lib))
+        ctypes.CDLL(str(_private_copy(lib, final.name)))
     except OSError as exc:
+        (_PRIVATE[0] / final.name).unlink(missing_ok=True)
         raise CompilerUnavailable(f"compiling {what}: {cc} exited 0 but wrote no loadable shared library ({exc})") from None
 
 
@@ -310,7 +321,7 @@ def _compile(cc: str, source: str, lib_path: Path, extra_args: tuple[str, ...] =
         returncode, stderr = _run_compiler([cc, *FLAGS, tmp_src, *extra_args, "-o", tmp, "-lm"], src.name)
         if returncode != 0:
             raise CompilerUnavailable(f"compiling {src.name} failed: {stderr.strip()[:500]}")
-        _check_loadable(cc, Path(tmp), src.name)
+        _check_loadable(cc, Path(tmp), lib_path, src.name)
         meta = {"source_sha256": _source_key(source, cc, compiler()[1]), "so_sha256": file_sha256(Path(tmp))}
         Path(tmp_meta).write_text(json.dumps(meta))
         _install(((tmp, lib_path), (tmp_meta, _sidecar(lib_path)), (tmp_src, src)))

@@ -477,3 +477,23 @@ def test_a_folder_where_a_cached_library_belongs_is_a_failed_compile(tmp_path, m
     with pytest.raises(CompilerUnavailable, match=r"cannot put dir_probe-\w+\.so into the compile cache .*: Is a directory"):
         codegen.build_library("dir_probe", fns)
     assert lib_path.is_dir() and not list(lib_path.iterdir())  # the folder in the way is left as it was
+
+
+@pytest.mark.slow
+@pytest.mark.needs_compiler
+def test_checking_a_new_library_never_maps_the_cache_file(tmp_path):
+    """The load check of item 1 loads the private copy a later open uses, not the cache's file: a cached library
+    overwritten in place later (another process, a damaged cache) cannot bring this one down (SIGBUS at exit)."""
+    import os
+    import subprocess
+    import sys
+
+    script = (
+        "import casadi as ca; from hcci_mpc import codegen; x = ca.SX.sym('x'); "
+        "lib = codegen.build_library('map_probe', [ca.Function('map_probe_f', [x], [4 * x])]); "
+        "assert not lib.cached; lib.path.write_bytes(b'\\0' * 64); f = lib.function('map_probe_f'); "
+        "f.inputs[0][0] = 2.0; f(); print(f.outputs[0][0])"
+    )
+    env = {**os.environ, "HCCI_MPC_CACHE": str(tmp_path / "cache")}
+    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, env=env)
+    assert done.returncode == 0 and done.stdout.strip() == "8.0", done.stderr
