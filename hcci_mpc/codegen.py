@@ -19,11 +19,13 @@ import atexit
 import ctypes
 import hashlib
 import json
+import math
 import os
 import shutil
 import signal
 import subprocess
 import tempfile
+import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
@@ -33,10 +35,29 @@ from typing import Any
 
 import numpy as np
 
-from hcci_mpc.exceptions import HcciMpcError
+from hcci_mpc.exceptions import HcciMpcError, InputRangeError
 
 FLAGS = ("-O3", "-fPIC", "-shared")
-COMPILE_TIMEOUT_S = float(os.environ.get("HCCI_MPC_COMPILE_TIMEOUT", "600"))  # one library; then the numpy twin
+TIMEOUT_VARIABLE = "HCCI_MPC_COMPILE_TIMEOUT"
+COMPILE_TIMEOUT_S = 600.0  # one library, where HCCI_MPC_COMPILE_TIMEOUT does not say otherwise; then the numpy twin
+MAX_COMPILE_TIMEOUT_S = 86_400.0
+
+
+def compile_timeout_s() -> float:
+    """The time one compile may take [s]: ``HCCI_MPC_COMPILE_TIMEOUT`` (checked here, where it is read: a number of
+    seconds in (0, 86400]), else COMPILE_TIMEOUT_S."""
+    text = os.environ.get(TIMEOUT_VARIABLE)
+    if text is None or not text.strip():
+        return COMPILE_TIMEOUT_S
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not (math.isfinite(value) and 0 < value <= MAX_COMPILE_TIMEOUT_S):
+        raise InputRangeError(
+            f"{TIMEOUT_VARIABLE}={text!r}: expected a number of seconds in (0, {MAX_COMPILE_TIMEOUT_S:g}] (unset: {COMPILE_TIMEOUT_S:g})"
+        )
+    return value
 
 
 class CompilerUnavailable(HcciMpcError):
@@ -47,6 +68,8 @@ def cache_dir() -> Path:
     """Where compiled libraries are kept (created on first use)."""
     env = os.environ.get("HCCI_MPC_CACHE")
     if env:
+        if Path(env).exists() and not Path(env).is_dir():
+            raise InputRangeError(f"HCCI_MPC_CACHE={env!r}: expected a folder (new or existing), not a file")
         return Path(env)
     base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
     return Path(base) / "hcci-mpc"
@@ -146,20 +169,28 @@ def trusted(lib_path: Path, source: str) -> bool:
 
 
 _PRIVATE: list[Path] = []  # this process's private copies of the libraries it opened
+_PRIVATE_LOCK = threading.Lock()  # compile_ahead checks its libraries from several threads
 
 
-def _open_private(lib_path: Path) -> Any:
-    """Open a private copy of the library: a cached file replaced or overwritten later cannot touch a loaded one."""
-    if not _PRIVATE:
-        _PRIVATE.append(Path(tempfile.mkdtemp(prefix="hcci_mpc_libs_")))
-        atexit.register(shutil.rmtree, _PRIVATE[0], True)
-    copy = _PRIVATE[0] / lib_path.name
+def _private_copy(src: Path, name: str) -> Path:
+    """This process's private copy of a library file, named ``name`` (made once): a cached file replaced, truncated or
+    overwritten later cannot touch a copy that is loaded (a mapped file changed underneath is a SIGBUS)."""
+    with _PRIVATE_LOCK:
+        if not _PRIVATE:
+            _PRIVATE.append(Path(tempfile.mkdtemp(prefix="hcci_mpc_libs_")))
+            atexit.register(shutil.rmtree, _PRIVATE[0], True)
+    copy = _PRIVATE[0] / name
     if not copy.exists():
         fd, tmp = tempfile.mkstemp(dir=_PRIVATE[0], suffix=".so.tmp")
         os.close(fd)
-        shutil.copyfile(lib_path, tmp)
+        shutil.copyfile(src, tmp)
         os.replace(tmp, copy)
-    return ctypes.CDLL(str(copy))
+    return copy
+
+
+def _open_private(lib_path: Path) -> Any:
+    """Open a private copy of the library (see :func:`_private_copy`)."""
+    return ctypes.CDLL(str(_private_copy(lib_path, lib_path.name)))
 
 
 def open_library(lib_path: Path, functions: list[Any]) -> Any:
@@ -167,6 +198,8 @@ def open_library(lib_path: Path, functions: list[Any]) -> Any:
     try:
         handle = _open_private(lib_path)
     except OSError as exc:
+        if _PRIVATE:  # a copy that does not load is not kept: a rebuilt library gets a fresh copy
+            (_PRIVATE[0] / lib_path.name).unlink(missing_ok=True)
         raise CompilerUnavailable(f"cannot load the generated library {lib_path.name}: {exc}") from exc
     missing = [f.name() for f in functions if not hasattr(handle, f.name())]
     if missing:
@@ -179,7 +212,7 @@ def clean_stale_temporaries(folder: Path) -> int:
     """Remove the temporary files (``*.so.tmp``, ``*.json.tmp``, ``*.tmp.c``) that runs killed while compiling left in the cache
     folder: those older than a compile may take, so a live compile's are kept. Once per folder and process;
     returns how many it removed."""
-    removed, cutoff = 0, time.time() - COMPILE_TIMEOUT_S - 60.0
+    removed, cutoff = 0, time.time() - compile_timeout_s() - 60.0
     for pattern in ("*.so.tmp", "*.json.tmp", "*.tmp.c"):
         for path in folder.glob(pattern):
             try:
@@ -198,9 +231,15 @@ def build_library(name: str, functions: list[Any], extra_c: str = "", extra_args
     source, lib_path = generate(name, functions, extra_c)
     clean_stale_temporaries(lib_path.parent)
     t0, cached = time.perf_counter(), lib_path.exists() and trusted(lib_path, source)
-    if not cached:
+    handle = None
+    if cached:
+        try:
+            handle = open_library(lib_path, functions)
+        except CompilerUnavailable:  # a cached file that does not load (an earlier compiler's junk) is rebuilt
+            cached = False
+    if handle is None:
         _compile(compiler()[0], source, lib_path, extra_args)
-    handle = open_library(lib_path, functions)
+        handle = open_library(lib_path, functions)
     return Library(lib_path, {f.name(): f for f in functions}, 0.0 if cached else time.perf_counter() - t0, cached, handle)
 
 
@@ -224,13 +263,14 @@ def compile_ahead(specs: list[tuple[Any, ...]], jobs: int | None = None) -> dict
 def _run_compiler(cmd: list[str], what: str) -> tuple[int, str]:
     """(exit code, stderr) of one compile, in its own process group: past ``COMPILE_TIMEOUT_S`` the whole group
     (the driver and the compiler passes it started) is killed and the compile is a clear error."""
+    timeout = compile_timeout_s()
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, start_new_session=True)
     try:
-        _, err = proc.communicate(timeout=COMPILE_TIMEOUT_S)
+        _, err = proc.communicate(timeout=timeout)
     except subprocess.TimeoutExpired:
         os.killpg(proc.pid, signal.SIGKILL)
         proc.communicate()
-        raise CompilerUnavailable(f"compiling {what} took over {COMPILE_TIMEOUT_S:g} s (stopped)") from None
+        raise CompilerUnavailable(f"compiling {what} took over {timeout:g} s (stopped)") from None
     except BaseException:  # an interrupted run takes its compilers with it
         os.killpg(proc.pid, signal.SIGKILL)
         proc.wait()
@@ -243,6 +283,26 @@ def run_compiler(cmd: list[str], what: str) -> None:
     returncode, stderr = _run_compiler(cmd, what)
     if returncode != 0:
         raise CompilerUnavailable(f"compiling {what} failed: {stderr.strip()[:500]}")
+
+
+def _install(moves: tuple[tuple[str, Path], ...]) -> None:
+    """Rename the compiled files into the cache; an entry in the way that is not a file (a folder where the library
+    belongs) makes it a failed compile, said with the path, not a raw "Is a directory"."""
+    for tmp, final in moves:
+        try:
+            os.replace(tmp, final)
+        except OSError as exc:
+            raise CompilerUnavailable(f"cannot put {final.name} into the compile cache {final.parent}: {exc.strerror} ({final})") from None
+
+
+def _check_loadable(cc: str, lib: Path, final: Path, what: str) -> None:
+    """A compiler that exits 0 must have written a shared library that loads; junk never enters the cache. Loaded as
+    the private copy a later open of ``final`` uses (never the cache's file itself, which others may replace)."""
+    try:
+        ctypes.CDLL(str(_private_copy(lib, final.name)))
+    except OSError as exc:
+        (_PRIVATE[0] / final.name).unlink(missing_ok=True)
+        raise CompilerUnavailable(f"compiling {what}: {cc} exited 0 but wrote no loadable shared library ({exc})") from None
 
 
 def _compile(cc: str, source: str, lib_path: Path, extra_args: tuple[str, ...] = ()) -> None:
@@ -261,11 +321,10 @@ def _compile(cc: str, source: str, lib_path: Path, extra_args: tuple[str, ...] =
         returncode, stderr = _run_compiler([cc, *FLAGS, tmp_src, *extra_args, "-o", tmp, "-lm"], src.name)
         if returncode != 0:
             raise CompilerUnavailable(f"compiling {src.name} failed: {stderr.strip()[:500]}")
+        _check_loadable(cc, Path(tmp), lib_path, src.name)
         meta = {"source_sha256": _source_key(source, cc, compiler()[1]), "so_sha256": file_sha256(Path(tmp))}
         Path(tmp_meta).write_text(json.dumps(meta))
-        os.replace(tmp, lib_path)
-        os.replace(tmp_meta, _sidecar(lib_path))
-        os.replace(tmp_src, src)
+        _install(((tmp, lib_path), (tmp_meta, _sidecar(lib_path)), (tmp_src, src)))
     finally:
         for _, path in tmps:
             if os.path.exists(path):
@@ -327,6 +386,7 @@ __all__ = [
     "build_library",
     "cache_dir",
     "compile_ahead",
+    "compile_timeout_s",
     "compiler",
     "compiler_status",
     "file_sha256",

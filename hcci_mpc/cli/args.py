@@ -15,6 +15,7 @@ from typing import Any
 
 from hcci_mpc.constants import CYCLE_BUDGET_MS
 from hcci_mpc.exceptions import HcciMpcError
+from hcci_mpc.io import output_file_problem
 
 SEED_LIMIT = 2**32  # numpy's SeedSequence takes any non-negative int; the bench records 32-bit seeds
 
@@ -72,6 +73,17 @@ def workers(value: str) -> int:
     if n > MAX_WORKERS:
         raise argparse.ArgumentTypeError(f"expected 0 (serial) to {MAX_WORKERS} (4 x the {os.cpu_count()} cores), got {value!r}")
     return n
+
+
+#: The most noise seeds one sweep runs (each seed is cases x plants x methods x disturbances closed loops).
+MAX_SEEDS = 10_000
+
+
+def scheduler_address(value: str) -> str:
+    """A Dask scheduler's address such as tcp://host:8786: not empty, no spaces (whether one answers is probed)."""
+    if not value or value != value.strip() or any(c.isspace() for c in value):
+        raise argparse.ArgumentTypeError(f"expected a Dask scheduler address such as tcp://host:8786, got {value!r}")
+    return value
 
 
 def _number(value: str) -> float:
@@ -144,9 +156,16 @@ def _writable_parent(path: Path) -> None:
         raise argparse.ArgumentTypeError(f"{path}: cannot write there ({parent} is not a writable folder)")
 
 
+def given_path(value: str) -> Path:
+    """A path written out: an empty one (``--out=``) would silently mean the current folder."""
+    if not value.strip():
+        raise argparse.ArgumentTypeError(f"expected a path, got {value!r} (an empty path would mean the current folder; write . for it)")
+    return Path(value)
+
+
 def out_dir(value: str) -> Path:
     """A results folder: new, or an existing writable folder (never a file)."""
-    path = Path(value)
+    path = given_path(value)
     if path.exists() and not path.is_dir():
         raise argparse.ArgumentTypeError(f"{value} is a file; expected a folder")
     if path.is_dir():
@@ -159,12 +178,10 @@ def out_dir(value: str) -> Path:
 
 def out_file(value: str) -> Path:
     """An output file: new or an existing file (never a folder), in a writable folder."""
-    path = Path(value)
-    if path.is_dir() or value.endswith(os.sep):
-        raise argparse.ArgumentTypeError(f"{value} is a folder; expected a file name")
-    if path.exists() and not os.access(path, os.W_OK):
-        raise argparse.ArgumentTypeError(f"{value}: the file is not writable")
-    _writable_parent(path)
+    path = given_path(value)
+    problem = output_file_problem(path)
+    if problem is not None:
+        raise argparse.ArgumentTypeError(problem)
     return path
 
 
