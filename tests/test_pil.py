@@ -41,6 +41,7 @@ def test_the_firmware_closes_the_loop_and_stays_with_the_host_build(model, step,
     host = run_closed_loop(make_plant("engine", model, cfg, 0), STEPS.get(step).make(model, cfg), get_case(2).reference(12, 0))
     assert np.max(np.abs(np.asarray(per["u"]) - host.u)) <= (1e-2 if precision == "single" else 1e-8)
     assert doc["worst_us_at_worst_cpi"] == pytest.approx(doc["instructions"]["max"] * 1.5 / 480.0)
+    assert doc["overruns"] == {"counted_by_the_firmware": 0, "counted_by_the_harness": 0}  # far within the deadline
     assert doc["deadline_us"] == pytest.approx(0.25 * 120e6 / 1800)
 
 
@@ -77,12 +78,10 @@ def test_the_command_prints_the_loop_and_writes_its_cycles(tmp_path, capsys):
 @pytest.mark.slow
 def test_the_firmware_counts_its_own_overruns_against_its_clock(model):
     """A deadline no step can meet (a millionth of the cycle): the step's own counter, read off the firmware's clock,
-    counts every cycle, as the harness does from the instruction counts; at the profile's share, none."""
+    counts every cycle, as the harness does from the instruction counts (at the profile's share, none: above)."""
     from hcci_mpc.bench.pil import PilRequest, run_pil
 
     _toolchain_or_skip()
     tight = run_pil(model, PilRequest("c-step-daqp", 2, "elm", "m7", "single", cycles=5, share=1e-6))
     assert tight["overruns"] == {"counted_by_the_firmware": 5, "counted_by_the_harness": 5}
     assert tight["pil"]["statuses"] == {"solved": 5}  # an overrun is counted, not a failure of the step
-    easy = run_pil(model, PilRequest("c-step-daqp", 2, "elm", "m7", "single", cycles=5))
-    assert easy["overruns"] == {"counted_by_the_firmware": 0, "counted_by_the_harness": 0}

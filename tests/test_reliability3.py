@@ -393,8 +393,9 @@ def test_a_report_on_damaged_results_rewrites_no_figure(bench2, tmp_path, capsys
     shutil.copytree(bench2, out)
     for name in ("frontier.png", "accuracy_vs_speed.png"):
         (out / "plots" / name).write_bytes(b"the user's figure")
-    victim = sorted((out / "closed_loop").glob("*.csv"))[0]  # read by the last figures
-    victim.write_bytes(victim.read_bytes()[:100])
+    # every method's closed loop damaged: which one the last figures read depends on which method was faster
+    for victim in (out / "closed_loop").glob("*.csv"):
+        victim.write_bytes(victim.read_bytes()[:100])
     before = tree(out)
     assert main(["report", str(out)]) == 2
     assert "is damaged" in capsys.readouterr().err
