@@ -38,9 +38,9 @@ def nmpc_cost(case: int, plant: str, cycles: int, seed: int) -> float:
     return closed_loop_cost(res.z, res.u, ref, cfg)
 
 
-def one(step: str, case: int, precision: str, cycles: int, plant: str, seed: int) -> dict[str, Any]:
+def one(step: str, case: int, precision: str, cycles: int, plant: str, seed: int, target: str = "m7") -> dict[str, Any]:
     """One PIL loop with its loss against NMPC, without its per-cycle records."""
-    doc = run_pil(load_default_model(), PilRequest(step, case, plant, "m7", precision, cycles, seed))
+    doc = run_pil(load_default_model(), PilRequest(step, case, plant, target, precision, cycles, seed))
     if "not_measured" in doc:
         return doc
     j_ref = nmpc_cost(case, plant, cycles, seed)
@@ -58,6 +58,7 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
     ap.add_argument("--plant", default="engine")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--precisions", default="single,double")
+    ap.add_argument("--target", default="m7", choices=("m7", "m4"), help="the emulated core (default m7)")
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
     steps, cases = [c_step(s).name for s in args.steps.split(",")], [get_case(int(c)).number for c in args.cases.split(",")]
@@ -66,7 +67,7 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
         for case in cases:
             for precision in args.precisions.split(","):
                 n = args.cycles if precision == "single" else args.double_cycles
-                rows.append(one(step, case, precision, n, args.plant, args.seed))
+                rows.append(one(step, case, precision, n, args.plant, args.seed, args.target))
                 for line in summary_lines(rows[-1]):
                     print(line, flush=True)
                 if args.out:  # written as it goes: a long run keeps what it finished

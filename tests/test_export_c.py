@@ -22,13 +22,18 @@ def test_export_refuses_a_folder_that_is_not_empty_and_changes_nothing(tmp_path,
     assert [p.name for p in tmp_path.iterdir()] == ["notes.txt"]
 
 
-@pytest.mark.slow
-@pytest.mark.skipif(NO_MAKE, reason="needs make to build the exported folder")
 #: every exported C step in both precisions; a step that is another's code with its own settings (the adaptive SQP)
 #: in single only: what differs from its parent is its settings, the same in both precisions
-EXPORTS = [(c, p) for c in (s.name for _, s in STEPS.items() if s.exported) for p in ("double", "single") if p == "single" or not STEPS.get(c).settings]
+EXPORTS = [
+    (c, p)
+    for c in (s.name for _, s in STEPS.items() if s.exported)
+    for p in ("double", "single")
+    if p == "single" or not STEPS.get(c).settings
+]
 
 
+@pytest.mark.slow
+@pytest.mark.skipif(NO_MAKE, reason="needs make to build the exported folder")
 @pytest.mark.parametrize(("controller", "precision"), EXPORTS)
 def test_the_exported_folder_builds_warning_free_and_replays_the_recorded_moves(tmp_path, precision, controller):
     out = tmp_path / "step"
