@@ -56,3 +56,46 @@ def test_the_fit_table_and_the_report_answer_read_the_emulated_worst_case():
     assert "**m7-480**" in text and "**c-step-small** fits up to >= 6,000 rpm" in text  # the huge one is too slow
     assert "| c-step-huge | < 1,000 | < 1,000 | not emulated |" in text
     assert fit_section({"daqp-direct": {"not_measured": "x"}}, {}) == []
+
+
+def _pil_row(step, target, n_max):
+    stats = {"rmse_imep": 0.04, "rmse_ca50": 1.5, "closed_loop_cost": 10.0, "statuses": {"solved": 5}}
+    return {
+        "request": {"controller": step, "case": 2, "target": target, "precision": "single", "cycles": 5},
+        "instructions": {"median": n_max / 2, "p99": n_max, "max": n_max},
+        "largest_move_difference_vs_host_build": 3e-5,
+        "loops_stay_together": True,
+        "largest_move_difference_pil_loop_vs_host_loop": 3e-5,
+        "pil": stats,
+        "host": stats,
+        "loss_vs_nmpc": {"pil": 0.01, "host": 0.01},
+        "toolchain": "test",
+    }
+
+
+def test_the_ecu_answer_is_built_from_the_saved_runs_alone(tmp_path):
+    """The answer's fit table reads each core's worst case: the M7 rows from the M7 runs and the stress set, the M4
+    profile from the M4 runs; a damaged input is a clear error and nothing is written."""
+    from hcci_mpc.bench.ecu_answer import write_answer
+    from hcci_mpc.bench.ecu_profile import part_of
+    from hcci_mpc.exceptions import DataFileError
+
+    (tmp_path / "pil.json").write_text(json.dumps({"rows": [_pil_row("c-step-a", "m7", 60_000)]}))
+    (tmp_path / "pil_m4.json").write_text(json.dumps({"rows": [_pil_row("c-step-a", "m4", 61_000)]}))
+    stress = {"controller": "c-step-a", "host_cold": {"iterations": {"median": 2, "p99": 5, "max": 9}}, "states_at_the_cap": 0}
+    stress["emulated_m7_single_O2"] = {
+        "stress_set_cold": {"median": 1, "p99": 2, "max": 10_000_000, "states": 4},
+        "closed_loop": {"max": 5},
+    }
+    (tmp_path / "stress.json").write_text(json.dumps({"rows": [stress]}))
+    text = write_answer(tmp_path).read_text()
+    m7_480 = get_profile("m7-480").max_rpm(10_000_000)  # the stress set's worst case: 31 ms, under 1,000 rpm there
+    assert m7_480 < 1000 and "| c-step-a | 60,000; 10,000,000 | 61,000 | >= 6,000; < 1,000 |" in text
+    assert (tmp_path / "ecu_fit.png").stat().st_size > 1000
+    (tmp_path / "stress.json").write_text("{not json")
+    before = (tmp_path / "README.md").read_text()
+    with pytest.raises(DataFileError, match="stress.json"):
+        write_answer(tmp_path)
+    assert (tmp_path / "README.md").read_text() == before
+    assert part_of("hcci_predict_ltv") == "linearization and prediction" and part_of("daqp_ldp") == "QP solver"
+    assert part_of("elm_lin").startswith("model") and part_of("step_policy").startswith("the step's own logic")
