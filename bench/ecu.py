@@ -103,20 +103,31 @@ class Emulated:
         bss_addr, bss_size = sections.get(".bss", (RAM, 0))
         self.stack_floor = (bss_addr + bss_size + 7) & ~7
         uc.mem_write(self.stack_floor, bytes([PAINT]) * (RAM + RAM_SIZE - self.stack_floor))
-        self.count = 0
+        self.count, self._interrupted = 0, False
         self._widths: dict[tuple[int, int], int] = {}
         uc.hook_add(unicorn.UC_HOOK_BLOCK, self._block)
         uc.hook_add(unicorn.UC_HOOK_MEM_READ, self._clock, begin=CLOCK, end=CLOCK + 3)
 
     def _clock(self, uc: Any, access: int, address: int, size: int, value: int, _: Any) -> None:
         """The firmware reads its clock: the instructions counted so far in this call (to the current block's end)."""
-        uc.mem_write(CLOCK, (self.count & 0xFFFFFFFF).to_bytes(4, "little"))
+        try:
+            uc.mem_write(CLOCK, (self.count & 0xFFFFFFFF).to_bytes(4, "little"))
+        except KeyboardInterrupt:
+            self._interrupted = True
+            uc.emu_stop()
 
     def write_uint(self, name: str, value: int) -> None:
         """Write a 32-bit unsigned integer into the firmware's variable ``name``."""
         self.uc.mem_write(self.symbols[name], int(value).to_bytes(4, "little"))
 
     def _block(self, uc: Any, address: int, size: int, _: Any) -> None:
+        try:
+            self._count_block(uc, address, size)
+        except KeyboardInterrupt:  # unicorn's callback would swallow it: stop the emulation, re-raised by call()
+            self._interrupted = True
+            uc.emu_stop()
+
+    def _count_block(self, uc: Any, address: int, size: int) -> None:
         n = self._widths.get((address, size))
         if n is None:
             code, i, n = bytes(uc.mem_read(address, size)), 0, 0
@@ -134,8 +145,10 @@ class Emulated:
             self.uc.reg_write(reg, v)
         self.uc.reg_write(A.UC_ARM_REG_SP, RAM + RAM_SIZE - 64)
         self.uc.reg_write(A.UC_ARM_REG_LR, STOP | 1)
-        self.count = 0
+        self.count, self._interrupted = 0, False
         self.uc.emu_start(self.symbols[name] | 1, STOP, timeout=0, count=0)
+        if self._interrupted:
+            raise KeyboardInterrupt
         return int(self.uc.reg_read(A.UC_ARM_REG_R0))
 
     def read_reals(self, name: str, n: int, single: bool) -> np.ndarray:
@@ -167,11 +180,17 @@ def build_elf(folder: Path, target: str, opt: str, fpu: str = "fpv5-sp-d16", ent
     if isinstance(found, str):
         raise CompilerUnavailable(found)
     tc = found
+    if tc.libc == "none" and "#define HCCI_SINGLE 0" in (folder / "hcci_step_config.h").read_text():
+        raise CompilerUnavailable(
+            f"{tc.origin}'s compiler has no C library: its freestanding firmware is single precision only (a double build "
+            "needs libm and libgcc's soft double: Debian's gcc-arm-none-eabi with libnewlib-arm-none-eabi)"
+        )
     cmd = ["make", "-s", name, f"OPT={opt}", f"M7_FPU={fpu}", *tc.make_args()]
     done = subprocess.run(cmd, cwd=folder, capture_output=True, text=True)
-    if done.returncode != 0:
-        raise CompilerUnavailable(f"building the firmware ({' '.join(cmd)}) failed: {done.stderr.strip()[-800:]}")
     stem = f"hcci_{entry}_{target}" if entry else f"hcci_{target}"
+    if done.returncode != 0 or not (folder / f"{stem}.elf").is_file():
+        why = done.stderr.strip()[-800:] or f"it wrote no {stem}.elf"
+        raise CompilerUnavailable(f"building the firmware ({' '.join(cmd)}) failed: {why}")
     dest = folder / f"{stem}{opt}.elf"
     (folder / f"{stem}.elf").rename(dest)
     shutil.rmtree(folder / f"build_{entry}_{target}" if entry else folder / f"build_{target}", ignore_errors=True)

@@ -108,6 +108,8 @@ class PilStep:
     nz: int = 6
     instructions: list[int] = field(default_factory=list)
     host_diff: list[float] = field(default_factory=list)
+    step_ticks: list[int] = field(default_factory=list)  # hcci_step's own duration on the firmware's clock
+    status_differs: list[int] = field(default_factory=list)  # cycles whose status differs from the host build's
 
     def __post_init__(self) -> None:
         self.check = SimpleNamespace(z_shape=(self.nz,))
@@ -115,14 +117,14 @@ class PilStep:
     @property
     def deadline_instructions(self) -> int:
         """The deadline in the firmware clock's ticks (instructions at the profile's worst CPI)."""
-        return int(self.deadline_us * self.profile.clock_mhz / self.profile.cpi[1])
+        return max(1, int(self.deadline_us * self.profile.clock_mhz / self.profile.cpi[1]))  # 0 would switch it off
 
     def reset(self) -> None:
         self.em.write_uint("hcci_pil_deadline", self.deadline_instructions)  # the step counts its own overruns
         self.em.call("hcci_pil_init")
         self.host.lib.hcci_init(self.host.ws)
-        self.instructions.clear()
-        self.host_diff.clear()
+        for kept in (self.instructions, self.host_diff, self.step_ticks, self.status_differs):
+            kept.clear()
 
     @property
     def counters(self) -> dict[str, int]:
@@ -132,8 +134,9 @@ class PilStep:
         return {k: self.em.call("hcci_pil_counter", i) for i, k in enumerate(COUNTERS) if k != "audit_failed"}
 
     def harness_overruns(self) -> int:
-        """The overruns the harness counts from the instruction counts (the firmware's own count must agree)."""
-        return sum(n > self.deadline_instructions for n in self.instructions)
+        """The overruns the harness counts from the step's own durations on the firmware's clock (read after each
+        step: ``hcci_last_step_ticks``); the firmware's counter must agree."""
+        return sum(t > self.deadline_instructions for t in self.step_ticks)
 
     def step(self, z: np.ndarray, u_prev: np.ndarray, window: np.ndarray) -> tuple[np.ndarray, dict[str, Any]]:
         for name, value in (("hcci_pil_z", z), ("hcci_pil_u_prev", u_prev), ("hcci_pil_R", window)):
@@ -142,11 +145,14 @@ class PilStep:
         n = self.em.count
         u = self.em.read_reals("hcci_pil_u", len(u_prev), self.single)
         status, fallback, verified, measurement, iterations = self.em.read_ints("hcci_pil_info", 5)
+        self.step_ticks.append(self.em.call("hcci_pil_last_ticks"))
         u_host, rc_host = self.host.step(z, u_prev, window)
         self.instructions.append(n)
         self.host_diff.append(float(np.max(np.abs(u - u_host))))
-        if rc not in range(len(STATUSES)) or rc_host != rc:
-            raise InputRangeError(f"the firmware's step returned {rc} (the host build's {rc_host}) at cycle {len(self.instructions) - 1}")
+        if rc not in range(len(STATUSES)):
+            raise InputRangeError(f"the firmware's step returned {rc}, not a status, at cycle {len(self.instructions) - 1}")
+        if rc_host != rc:  # a float decision taken the other way (e.g. the SQP's stop): counted, not fatal
+            self.status_differs.append(len(self.instructions) - 1)
         t_us = self.profile.step_us(n)[1]
         info: dict[str, Any] = {"status": STATUSES[status], "fallback": FALLBACKS[fallback], "verified": bool(verified)}
         info |= {"measurement": VERDICTS[measurement], "iterations": iterations, "instructions": n}
@@ -219,6 +225,7 @@ def run_pil(model: ELM, req: PilRequest) -> dict[str, Any]:
         "loops_stay_together": bool(apart <= TOGETHER),
         "deadline_instructions": pil.deadline_instructions,
         "overruns": {"counted_by_the_firmware": res.counters["overruns"], "counted_by_the_harness": pil.harness_overruns()},
+        "cycles_whose_status_differs_from_the_host_build": pil.status_differs,
         "pil": _summary(res, cfg, stepwise),
         "host": _summary(host, cfg, stepwise),
         "per_cycle": {

@@ -14,17 +14,19 @@ from __future__ import annotations
 import argparse
 import json
 from functools import lru_cache
+from pathlib import Path
 from typing import Any
 
 from hcci_mpc.embedded.steps import STEPS, c_step
-from hcci_mpc.io import atomic_write_text
+from hcci_mpc.exceptions import HcciMpcError
+from hcci_mpc.io import atomic_write_text, output_file_problem
 from hcci_mpc.model.identify import load_default_model
 from hcci_mpc.problem.cases import get_case
 from hcci_mpc.sim.closed_loop import run_closed_loop
 from hcci_mpc.sim.metrics import closed_loop_cost
-from hcci_mpc.sim.plants import make_plant
+from hcci_mpc.sim.plants import make_plant, plant_names
 
-from .pil import PilRequest, run_pil, summary_lines
+from .pil import MAX_CYCLES, PilRequest, run_pil, summary_lines
 
 
 @lru_cache(maxsize=16)
@@ -49,19 +51,35 @@ def one(step: str, case: int, precision: str, cycles: int, plant: str, seed: int
     return doc
 
 
+def _checked(ap: argparse.ArgumentParser, args: argparse.Namespace) -> tuple[list[str], list[int]]:
+    """Every argument checked before any work (a long run never fails at its end): the steps and the cases."""
+    try:
+        steps = [c_step(s).name for s in args.steps.split(",")]
+        cases = [get_case(int(c)).number for c in args.cases.split(",")]
+    except (HcciMpcError, ValueError) as exc:
+        ap.error(f"--steps / --cases: {exc}")
+    if not (2 <= args.cycles <= MAX_CYCLES and 2 <= args.double_cycles <= MAX_CYCLES):
+        ap.error(f"--cycles and --double-cycles must be in [2, {MAX_CYCLES}], got {args.cycles}, {args.double_cycles}")
+    if set(args.precisions.split(",")) - {"single", "double"}:
+        ap.error(f"--precisions: single and/or double, got {args.precisions!r}")
+    if args.out and (problem := output_file_problem(Path(args.out))) is not None:
+        ap.error(f"--out: {problem}")
+    return steps, cases
+
+
 def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--cycles", type=int, default=600)
     ap.add_argument("--double-cycles", type=int, default=120)
     ap.add_argument("--cases", default="1,2,3")
     ap.add_argument("--steps", default=",".join(s.name for _, s in STEPS.items() if s.emulated))
-    ap.add_argument("--plant", default="engine")
+    ap.add_argument("--plant", default="engine", choices=plant_names())
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--precisions", default="single,double")
     ap.add_argument("--target", default="m7", choices=("m7", "m4"), help="the emulated core (default m7)")
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
-    steps, cases = [c_step(s).name for s in args.steps.split(",")], [get_case(int(c)).number for c in args.cases.split(",")]
+    steps, cases = _checked(ap, args)
     rows = []
     for step in steps:
         for case in cases:

@@ -28,7 +28,8 @@ import numpy as np
 from hcci_mpc.constants import U_NOMINAL
 from hcci_mpc.embedded.export import export_c
 from hcci_mpc.embedded.steps import STEPS, c_step
-from hcci_mpc.io import atomic_write_text
+from hcci_mpc.exceptions import HcciMpcError
+from hcci_mpc.io import atomic_write_text, output_file_problem
 from hcci_mpc.model.elm import ELM
 from hcci_mpc.model.identify import load_default_model
 from hcci_mpc.problem.cases import get_case
@@ -175,7 +176,12 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     ap.add_argument("--steps", default=",".join(s.name for _, s in STEPS.items() if s.emulated))
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
-    steps = [c_step(name).name for name in args.steps.split(",")]
+    try:
+        steps = [c_step(name).name for name in args.steps.split(",")]
+    except HcciMpcError as exc:
+        ap.error(f"--steps: {exc}")
+    if args.out and (problem := output_file_problem(Path(args.out))) is not None:
+        ap.error(f"--out: {problem}")
     if not (1 <= args.states <= 1_000_000 and 0 <= args.emulated_states and 2 <= args.cycles <= 100_000 and 0 <= args.seed < 2**32):
         ap.error("--states in [1, 1e6], --emulated-states >= 0, --cycles in [2, 1e5], --seed in [0, 2^32)")
     model = load_default_model()

@@ -99,3 +99,15 @@ def test_the_ecu_answer_is_built_from_the_saved_runs_alone(tmp_path):
     assert (tmp_path / "README.md").read_text() == before
     assert part_of("hcci_predict_ltv") == "linearization and prediction" and part_of("daqp_ldp") == "QP solver"
     assert part_of("elm_lin").startswith("model") and part_of("step_policy").startswith("the step's own logic")
+
+
+def test_the_highest_speed_stated_is_one_the_step_fits_at():
+    """The hostile pass found "fits up to 1,800 rpm" for a step that overran at 1800 (the rpm rounded up) and
+    fits(n, max_rpm(n)) false for a third of n (the division's rounding): neither may happen."""
+    from hcci_mpc.embedded.profiles import speed_text
+
+    for p in load_profiles().values():
+        for n in range(1000, 2_000_000, 997):
+            r = p.max_rpm(n)
+            assert p.fits(n, r) and not p.fits(n, r * (1 + 1e-9))
+    assert speed_text(5999.6) == "5,999" and speed_text(1799.73) == "1,799" and speed_text(6000.0) == ">= 6,000"

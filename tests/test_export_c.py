@@ -108,9 +108,12 @@ def test_the_freestanding_libm_is_within_2_ulp_and_its_mem_functions_are_right(t
     subprocess.run([*cmd, str(export.HERE / "hcci_libm.c"), "-o", str(lib)], check=True, capture_output=True, text=True)
     h = ctypes.CDLL(str(lib))
     h.t_expf.restype, h.t_expf.argtypes = ctypes.c_float, [ctypes.c_float]
-    x = np.arange(-87 * 1024, 88 * 1024 + 1, dtype=np.float64) / 1024
+    x = np.arange(-87 * 1024, 88.72 * 1024, dtype=np.float64) / 1024
+    x = np.concatenate([x, np.nextafter(np.float32(88.72283935546875), np.float32(0)) - np.arange(50, dtype=np.float32) * 1e-5])
+    x = x.astype(np.float32).astype(np.float64)  # float arguments
     ours = np.array([h.t_expf(float(v)) for v in x], dtype=np.float32)
-    exact = np.exp(x).astype(np.float32)  # float64 exp rounded to float: the correctly rounded value (to 1e-16)
+    exact = np.exp(x).astype(np.float32)
+    assert np.isfinite(ours).all()  # up to the last float below the overflow (e^88.7228 = 3.4e38)
     ulps = np.abs(ours.view(np.int32).astype(np.int64) - exact.view(np.int32).astype(np.int64))
     assert ulps.max() <= 2, (x[np.argmax(ulps)], ulps.max())
     assert h.t_expf(float("nan")) != h.t_expf(float("nan")) and h.t_expf(100.0) == float("inf") and h.t_expf(-120.0) == 0.0

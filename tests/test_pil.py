@@ -53,6 +53,7 @@ def test_the_firmware_closes_the_loop_and_stays_with_the_host_build(model, step,
         (["--controller", "c-step-nope"], "--controller"),
         (["--cycles", "1"], "--cycles"),
         (["--share", "1.5"], "share must be in (0, 1]"),
+        (["--rpm", "1"], "--rpm"),  # a deadline past the 32-bit clock's range was an OverflowError
         (["--share", "0"], "share must be in (0, 1]"),
     ],
 )
@@ -85,3 +86,47 @@ def test_the_firmware_counts_its_own_overruns_against_its_clock(model):
     tight = run_pil(model, PilRequest("c-step-daqp", 2, "elm", "m7", "single", cycles=5, share=1e-6))
     assert tight["overruns"] == {"counted_by_the_firmware": 5, "counted_by_the_harness": 5}
     assert tight["pil"]["statuses"] == {"solved": 5}  # an overrun is counted, not a failure of the step
+
+
+def test_without_a_compiler_pil_writes_nothing_over_an_earlier_out(tmp_path, capsys, monkeypatch):
+    """The hostile pass: with no ARM compiler, --out was overwritten with a stub before the exit 2."""
+    from hcci_mpc.bench import ecu
+
+    monkeypatch.setenv("HCCI_MPC_ARM_GCC", str(tmp_path / "no-such-gcc"))
+    ecu.arm_toolchain.cache_clear()
+    out = tmp_path / "kept.json"
+    out.write_text('{"precious": 1}')
+    try:
+        assert main(["pil", "--cycles", "3", "--out", str(out)]) == 2
+    finally:
+        ecu.arm_toolchain.cache_clear()
+    assert out.read_text() == '{"precious": 1}'
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "HCCI_MPC_ARM_GCC" in err[0]
+
+
+@pytest.mark.slow
+def test_ctrl_c_during_the_emulation_interrupts_it(tmp_path, model):
+    """unicorn's callbacks swallowed KeyboardInterrupt: a Ctrl-C in the middle of the emulated step finished the
+    run. Now the emulation stops and the interrupt reaches the caller."""
+    import signal
+
+    from hcci_mpc.bench.ecu import Emulated, build_elf
+    from hcci_mpc.embedded.export import export_c
+    from hcci_mpc.problem.cases import get_case
+
+    _toolchain_or_skip()
+    export_c(model, get_case(2).config(), tmp_path / "fw", "double", case=2, cycles=40, step="c-step-rti-daqp")
+    em = Emulated(build_elf(tmp_path / "fw", "m7", "-O2"), "m7")  # the double replay: 40 x 1.6 M instructions
+
+    def interrupt(signum, frame):
+        raise KeyboardInterrupt
+
+    old = signal.signal(signal.SIGALRM, interrupt)
+    signal.setitimer(signal.ITIMER_REAL, 0.5)
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            em.call("hcci_replay_entry")  # loops forever after the trace: only an interrupt ends it
+    finally:
+        signal.setitimer(signal.ITIMER_REAL, 0)
+        signal.signal(signal.SIGALRM, old)

@@ -13,15 +13,17 @@ from hcci_mpc.exceptions import InputRangeError
 from hcci_mpc.problem.cases import case_numbers
 from hcci_mpc.sim.plants import plant_names
 
+RPM_LIMITS = (100.0, 20_000.0)  # an engine that turns, up to past any road engine's speed [rpm]
+
 
 def _rpm(value: str) -> float:
-    """An engine speed above 0 [rpm]."""
+    """An engine speed in RPM_LIMITS [rpm]."""
     try:
         v = float(value)
     except ValueError:
         v = float("nan")
-    if not (v > 0 and v < 1e6):
-        raise argparse.ArgumentTypeError(f"expected an engine speed in rpm above 0, got {value!r}")
+    if not (RPM_LIMITS[0] <= v <= RPM_LIMITS[1]):
+        raise argparse.ArgumentTypeError(f"expected an engine speed in [{RPM_LIMITS[0]:g}, {RPM_LIMITS[1]:g}] rpm, got {value!r}")
     return v
 
 
@@ -55,10 +57,10 @@ def cmd_pil(args: argparse.Namespace) -> int:
     req = PilRequest(case=int(args.case), **{k: getattr(args, k) for k in fields})
     req.ecu_profile()  # every field checked before the model loads or anything is built
     doc = run_pil(load_default_model(args.model), req)
+    if "not_measured" in doc:  # nothing is written: an earlier --out file stays as it was
+        raise InputRangeError(f"{doc['not_measured']}: the firmware cannot run here")
     for line in summary_lines(doc):
         print(line)
     if args.out is not None:
         atomic_write_text(Path(args.out), json.dumps(doc, indent=1) + "\n")
-    if "not_measured" in doc:
-        raise InputRangeError(f"{doc['not_measured']}: the firmware cannot run here")
     return 0

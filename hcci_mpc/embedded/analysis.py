@@ -90,7 +90,10 @@ def stack_report(folder: Path, arm_gcc: str, flags: list[str], daqp_flags: list[
         info = ["-fstack-usage", "-fcallgraph-info=su", f"-I{folder}", f"-I{folder / 'daqp' / 'include'}", "-c"]
         for src, extra in [*((p, flags) for p in ours), *((p, daqp_flags) for p in daqp)]:
             subprocess.run([arm_gcc, *extra, *info, str(src)], cwd=tmp, check=True, capture_output=True, text=True)
-        return worst_stack(sorted(Path(tmp).glob("*.ci")), solver_file)
+        graphs = sorted(Path(tmp).glob("*.ci"))
+        if len(graphs) < len(ours):
+            raise ValueError(f"the compiler wrote {len(graphs)} call graphs for {len(ours) + len(daqp)} files (no -fcallgraph-info?)")
+        return worst_stack(graphs, solver_file)
 
 
 def misra_report(folder: Path) -> dict[str, Any]:

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import os
 import shutil
+import subprocess
 import tempfile
 from pathlib import Path
 from typing import Any
@@ -141,7 +142,10 @@ def _analyse(stage: Path, row: CStep, precision: str) -> dict[str, Any]:
     flags = ["-O2", "-std=c99", "-mcpu=cortex-m7", "-mthumb", "-mfloat-abi=hard", f"-mfpu={fpu}", "-ffunction-sections", "-DHCCI_FIRMWARE"]
     flags += [*(["-DDAQP_SINGLE_PRECISION"] if precision == "single" else []), *ARENA_DEFINES]
     daqp = [*flags, *DAQP_FLAGS, *(["-fsingle-precision-constant"] if precision == "single" else []), "-w", "-include", "hcci_daqp_build.h"]
-    return out | {"stack": stack_report(stage, tc.gcc, flags, daqp, row.qp_solver.sources[0])}
+    try:
+        return out | {"stack": stack_report(stage, tc.gcc, flags, daqp, row.qp_solver.sources[0])}
+    except (OSError, subprocess.SubprocessError, ValueError) as exc:  # a compiler that fails here: said, not raised
+        return out | {"stack": {"not_run": f"{tc.gcc} could not compile the sources for the analysis: {exc}"}}
 
 
 def export_c(

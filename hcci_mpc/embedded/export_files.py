@@ -86,7 +86,7 @@ LIBC_LINK = $(if $(filter none,$(LIBC)),-nostdlib,--specs=nano.specs -lm)
 ARM_LINK = -nostartfiles -T link.ld -Wl,--gc-sections -Wl,-e,hcci_replay_entry \
   -Wl,-u,hcci_replay_init -Wl,-u,hcci_replay_one
 PIL_LINK = -nostartfiles -T link.ld -Wl,--gc-sections -Wl,-e,hcci_pil_step \
-  -Wl,-u,hcci_pil_init -Wl,-u,hcci_pil_step -Wl,-u,hcci_pil_counter
+  -Wl,-u,hcci_pil_init -Wl,-u,hcci_pil_step -Wl,-u,hcci_pil_counter -Wl,-u,hcci_pil_last_ticks
 
 host: replay
 replay: $(OURS) $(DAQP) *.h
@@ -161,7 +161,10 @@ target_link_libraries(replay hcci_step)
 
 def _analysis_lines(analysis: dict[str, Any] | None) -> list[str]:
     if not analysis:
-        return ["Not analysed at export (`hcci-mpc export-c` analyses where an ARM compiler and cppcheck are installed).", ""]
+        return [
+            "Not analysed at this export (`hcci-mpc export-c` without `--no-analysis` adds the worst-case stack and a MISRA report).",
+            "",
+        ]
     st, mi = analysis.get("stack", {}), analysis.get("misra", {})
     lines = []
     if "bytes" in st:
@@ -205,7 +208,11 @@ def _api_lines(step: CStep, d: dict[str, str]) -> list[str]:
         "`info.fallback`: 0 applied, 1 the verified soft re-solve, 2 the previous input held. Every applied move is "
         "verified against the QP's rows and the hard bounds first.",
         f"- Worst case: every QP is capped at `HCCI_QP_MAX_ITER` = {d['HCCI_QP_MAX_ITER']} iterations of {step.solver}"
-        + (f", the SQP at {d['HCCI_SQP_MAX_ITER']} QPs per cycle" if step.kind == "sqp" else "")
+        + (
+            f", the SQP at {max(int(d['HCCI_SQP_MAX_ITER']), int(d['HCCI_SQP_CHANGE_MAX_ITER']))} QPs per cycle"
+            if step.kind == "sqp"
+            else ""
+        )
         + "; `hcci_set_qp_budget(&ws, n, 0)` sets another cap. `hcci_set_deadline(&ws, clock, ticks)` gives the step "
         "your clock (e.g. a read of the DWT cycle counter): a step over `ticks` counts an overrun (`HCCI_C_OVERRUNS`).",
         "- One solve at a time: DAQP's memory pool is the workspace's, but it is reached through file statics while a solve "

@@ -5,7 +5,8 @@
  * expf: x = k ln2 + r with |r| <= ln2 / 2 (ln2 split in two, so the reduction is exact to float), e^r by its Taylor
  * polynomial of degree 7 (truncation below 2^-26 relative), scaled by 2^k through the exponent bits; within 2 ulp
  * of the correctly rounded value over the range where the result is normal (checked against the host's expf on
- * every float in [-87, 88] that is a multiple of 2^-10: tests/test_export_c.py). Outside: +inf above 88.72,
+ * every float in [-87, 88.72] that is a multiple of 2^-10, and the last floats below the overflow:
+ * tests/test_export_c.py). Outside: +inf above 88.72,
  * subnormals by a second scaling, 0 below -103.97, NaN for NaN. sqrtf is the FPU's square root (VSQRT.F32).
  */
 #include <stddef.h>
@@ -52,6 +53,7 @@ float expf(float x) {
   k = (int)(x * inv_ln2 + (x < 0.0f ? -0.5f : 0.5f));
   r = (x - (float)k * ln2_hi) - (float)k * ln2_lo;
   p = 1.0f + r * (1.0f + r * (0.5f + r * (1.0f / 6 + r * (1.0f / 24 + r * (1.0f / 120 + r * (1.0f / 720 + r * (1.0f / 5040)))))));
+  if (k > 127) return p * from_bits(0x7F000000u) * 2.0f; /* 2^128 is not a float: 2^127 2 (x up to 88.72) */
   if (k >= -126) return p * from_bits((uint32_t)(k + 127) << 23);
   return p * from_bits((uint32_t)(k + 126 + 127) << 23) * from_bits(1u << 23); /* 2^(k+126) 2^-126: subnormal */
 }

@@ -396,9 +396,14 @@ int hcci_step(hcci_workspace* ws, const hcci_real* z, const hcci_real* u_prev, c
 #if HCCI_RTI
   if (status >= 0 && status != HCCI_BAD_INPUT) rti_keep_plan(ws, u_prev, info);
 #endif
-  if (status >= 0 && status != HCCI_BAD_INPUT && ws->clock != NULL && ws->clock() - t0 > ws->deadline) ws->counters[HCCI_C_OVERRUNS] += 1;
+  if (status >= 0 && status != HCCI_BAD_INPUT && ws->clock != NULL) {
+    ws->last_ticks = ws->clock() - t0;
+    if (ws->last_ticks > ws->deadline) ws->counters[HCCI_C_OVERRUNS] += 1;
+  }
   return status;
 }
+
+unsigned long hcci_last_step_ticks(const hcci_workspace* ws) { return ws->last_ticks; }
 
 static int step_policy(hcci_workspace* ws, const hcci_real* z, const hcci_real* u_prev, const hcci_real* R, hcci_real* u,
                        hcci_info* info) {

@@ -60,6 +60,7 @@ void hcci_init(hcci_workspace* ws);
 int hcci_step(hcci_workspace* ws, const hcci_real* z, const hcci_real* u_prev, const hcci_real* R, hcci_real* u, hcci_info* info);
 int hcci_set_qp_budget(hcci_workspace* ws, int max_iter, int fixed);
 int hcci_set_deadline(hcci_workspace* ws, hcci_clock_fn clock, unsigned long budget);
+unsigned long hcci_last_step_ticks(const hcci_workspace* ws); /* the last step's duration on that clock */
 const char* hcci_qp_solver_name(void);
 long hcci_counter(const hcci_workspace* ws, int i);
 size_t hcci_arena_peak_bytes(const hcci_workspace* ws);

@@ -50,7 +50,7 @@ typedef struct {
 #endif
   hcci_qp_budget qp_budget; /* the QP solver's (hcci_set_qp_budget) */
   hcci_clock_fn clock;      /* the firmware's clock and the step's budget in its ticks (hcci_set_deadline) */
-  unsigned long deadline;
+  unsigned long deadline, last_ticks; /* the budget; the last step's duration in ticks (0 without a clock) */
   hcci_real verify_tol;     /* the tolerance a candidate is verified to (the solver's, with HCCI_SLACK) */
   hcci_real w[HCCI_SZ_W];
   casadi_int iw[HCCI_SZ_IW];

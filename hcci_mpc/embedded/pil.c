@@ -19,6 +19,7 @@ static unsigned long pil_clock(void) { return HCCI_PIL_CLOCK; }
 void hcci_pil_init(void);
 int hcci_pil_step(void);
 long hcci_pil_counter(int i);
+unsigned long hcci_pil_last_ticks(void);
 
 void hcci_pil_init(void) {
   hcci_init(&ws);
@@ -28,3 +29,5 @@ void hcci_pil_init(void) {
 int hcci_pil_step(void) { return hcci_step(&ws, hcci_pil_z, hcci_pil_u_prev, hcci_pil_R, hcci_pil_u, &hcci_pil_info); }
 
 long hcci_pil_counter(int i) { return hcci_counter(&ws, i); }
+
+unsigned long hcci_pil_last_ticks(void) { return hcci_last_step_ticks(&ws); }

@@ -10,6 +10,7 @@ highest CPI) is within the share of the cycle.
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
@@ -32,9 +33,10 @@ def cycle_ms(rpm: float) -> float:
 
 
 def speed_text(rpm: float) -> str:
-    """A highest fitting speed as the answer states it: past the range ">= 6,000", below it "< 1,000" [rpm]."""
+    """A highest fitting speed as the answer states it, rounded down (a speed it states, it fits): past the range
+    ">= 6,000", below it "< 1,000" [rpm]."""
     lo, hi = RPM_RANGE
-    return f">= {hi:,.0f}" if rpm >= hi else f"< {lo:,.0f}" if rpm < lo else f"{rpm:,.0f}"
+    return f">= {hi:,.0f}" if rpm >= hi else f"< {lo:,.0f}" if rpm < lo else f"{math.floor(rpm):,}"
 
 
 def check_share(share: float) -> float:
@@ -75,7 +77,12 @@ class EcuProfile:
         """The highest speed at which the worst case fits [rpm] (inf for a step of no instructions)."""
         t_s = self.step_us(worst_instructions)[1] * 1e-6
         s = check_share(self.mpc_share if share is None else share)
-        return float("inf") if t_s <= 0 else 120.0 * s / t_s
+        if t_s <= 0:
+            return float("inf")
+        rpm = 120.0 * s / t_s
+        while not self.fits(worst_instructions, rpm, share):  # the float rounding of the division: step down to a fit
+            rpm = float(np.nextafter(rpm, 0.0))
+        return rpm
 
     def to_dict(self) -> dict[str, Any]:
         return {k: getattr(self, k) for k in self.__dataclass_fields__}

@@ -65,6 +65,13 @@ def _has_newlib(gcc: str) -> bool:
 
 
 def _of(gcc: str, origin: str) -> ArmToolchain:
+    """The toolchain of ``gcc``, once it says it targets arm-none-eabi (``-dumpmachine``)."""
+    try:
+        machine = subprocess.run([gcc, "-dumpmachine"], capture_output=True, text=True, timeout=30).stdout.strip()
+    except (OSError, subprocess.SubprocessError) as exc:
+        raise CompilerUnavailable(f"{gcc} ({origin}) does not run: {exc}") from exc
+    if not machine.startswith("arm-none-eabi"):
+        raise CompilerUnavailable(f"{gcc} ({origin}) is not an ARM bare-metal compiler: its -dumpmachine says {machine or 'nothing'!r}")
     return ArmToolchain(gcc, "newlib" if _has_newlib(gcc) else "none", origin, _version(gcc))
 
 
