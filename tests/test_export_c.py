@@ -151,6 +151,14 @@ def test_a_freestanding_firmware_has_the_newlib_builds_moves_and_counts_within_2
     assert free["flash_bytes"] < with_newlib["flash_bytes"]  # no newlib: its own few functions only
 
 
+@pytest.fixture(scope="module")
+def single_export(tmp_path_factory):
+    """One single-precision export of the default step, shared by the wrong-build cases (each builds it anew)."""
+    out = tmp_path_factory.mktemp("wrong") / "step"
+    assert main(["export-c", "--precision", "single", "--cycles", "5", "--no-analysis", "--out", str(out)]) == 0
+    return out
+
+
 @pytest.mark.slow
 @pytest.mark.skipif(NO_MAKE, reason="needs make to build the exported folder")
 @pytest.mark.parametrize(
@@ -165,13 +173,12 @@ def test_a_freestanding_firmware_has_the_newlib_builds_moves_and_counts_within_2
         ),
     ],
 )
-def test_a_wrong_build_of_the_single_export_is_refused_with_a_message_naming_the_flag(tmp_path, variables, message):
+def test_a_wrong_build_of_the_single_export_is_refused_with_a_message_naming_the_flag(single_export, variables, message):
     """Issue 27 item 6: DAQP without the single-precision flags, without the allocator redirection, without the build
     header, or the step in single and DAQP in double: a compile or link error that names the fault, never a build
     that silently runs software double or reaches the heap."""
-    out = tmp_path / "step"
-    assert main(["export-c", "--precision", "single", "--cycles", "5", "--no-analysis", "--out", str(out)]) == 0
-    run = subprocess.run(["make", "-s", "host", *(f"{k}={v}" for k, v in variables.items())], cwd=out, capture_output=True, text=True)
+    out = single_export
+    run = subprocess.run(["make", "-s", "-B", "host", *(f"{k}={v}" for k, v in variables.items())], cwd=out, capture_output=True, text=True)
     assert run.returncode != 0 and message in run.stderr, run.stderr[-2000:]
     assert not (out / "replay").exists()
 

@@ -28,17 +28,18 @@ def test_the_firmware_closes_the_loop_and_stays_with_the_host_build(model, step,
     from hcci_mpc.sim.plants import make_plant
 
     _toolchain_or_skip()
-    req = PilRequest(step, 2, "engine", "m7", precision, cycles=12)
+    n = 12 if precision == "single" else 6  # software double: 20x the instructions to emulate
+    req = PilRequest(step, 2, "engine", "m7", precision, cycles=n)
     doc = run_pil(model, req)
     per = doc["per_cycle"]
-    assert len(per["instructions"]) == 12 and min(per["instructions"]) > 1_000
-    assert set(per["status"]) <= {"solved"} and doc["pil"]["statuses"] == {"solved": 12}
+    assert len(per["instructions"]) == n and min(per["instructions"]) > 1_000
+    assert set(per["status"]) <= {"solved"} and doc["pil"]["statuses"] == {"solved": n}
     # the firmware's moves are the host build's on the same outputs (another compiler, the same precision)
     assert doc["largest_move_difference_vs_host_build"] <= (1e-3 if precision == "single" else 1e-9)
     assert doc["loops_stay_together"]
     # and the loop the firmware closed is the host double C step's closed loop, to the build's precision
     cfg = get_case(2).config()
-    host = run_closed_loop(make_plant("engine", model, cfg, 0), STEPS.get(step).make(model, cfg), get_case(2).reference(12, 0))
+    host = run_closed_loop(make_plant("engine", model, cfg, 0), STEPS.get(step).make(model, cfg), get_case(2).reference(n, 0))
     assert np.max(np.abs(np.asarray(per["u"]) - host.u)) <= (1e-2 if precision == "single" else 1e-8)
     assert doc["worst_us_at_worst_cpi"] == pytest.approx(doc["instructions"]["max"] * 1.5 / 480.0)
     assert doc["overruns"] == {"counted_by_the_firmware": 0, "counted_by_the_harness": 0}  # far within the deadline
