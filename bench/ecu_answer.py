@@ -94,6 +94,7 @@ def write_answer(folder: Path) -> Path:
     pil, stress = _load(folder, "pil.json"), _load(folder, "stress.json")
     pil_m4 = _load(folder, "pil_m4.json", required=False)
     profile = _load(folder, "profile.json", required=False)
+    provenance = _load(folder, "provenance.json", required=False)
     assert pil is not None and stress is not None
     pil = {"rows": [*pil["rows"], *(pil_m4 or {"rows": []})["rows"]]}
     worst = worst_cases(pil, stress)
@@ -123,6 +124,7 @@ def write_answer(folder: Path) -> Path:
         *_stress_lines(stress),
         "",
         *_profile_lines(profile),
+        *_provenance_lines(provenance),
     ]
     plot_ecu_fit(figs, folder / "ecu_fit.png")
     path = folder / "README.md"
@@ -145,6 +147,14 @@ def _stress_lines(stress: dict[str, Any]) -> list[str]:
             f"{s.get('median', 0):,.0f} / {s.get('p99', 0):,.0f} / {s.get('max', 0):,} ({s.get('states', 0)}) | {c.get('max', 0):,} |"
         )
     return lines
+
+
+def _provenance_lines(provenance: dict[str, Any] | None) -> list[str]:
+    if not provenance:
+        return []
+    lines = ["## Where these files come from", ""]
+    lines += [f"- `{name}`: commit {f['commit']}, `{f['command']}`" for name, f in provenance["files"].items()]
+    return [*lines, *([f"- Since: {provenance['since']}"] if provenance.get("since") else []), ""]
 
 
 def _profile_lines(profile: dict[str, Any] | None) -> list[str]:
