@@ -22,8 +22,10 @@ from __future__ import annotations
 import argparse
 import json
 import shutil
+import signal
 import subprocess
 import tempfile
+import threading
 from functools import lru_cache
 from pathlib import Path
 from typing import Any
@@ -146,10 +148,22 @@ class Emulated:
         self.uc.reg_write(A.UC_ARM_REG_SP, RAM + RAM_SIZE - 64)
         self.uc.reg_write(A.UC_ARM_REG_LR, STOP | 1)
         self.count, self._interrupted = 0, False
-        self.uc.emu_start(self.symbols[name] | 1, STOP, timeout=0, count=0)
+        old = None
+        if threading.current_thread() is threading.main_thread():  # a Ctrl-C stops the emulation, then is raised
+            old = signal.signal(signal.SIGINT, self._on_sigint)
+        try:
+            self.uc.emu_start(self.symbols[name] | 1, STOP, timeout=0, count=0)
+        finally:
+            if old is not None:
+                signal.signal(signal.SIGINT, old)
         if self._interrupted:
             raise KeyboardInterrupt
         return int(self.uc.reg_read(A.UC_ARM_REG_R0))
+
+    def _on_sigint(self, signum: int, frame: Any) -> None:
+        """SIGINT while emulating: unicorn's callbacks would swallow a KeyboardInterrupt, so stop and raise after."""
+        self._interrupted = True
+        self.uc.emu_stop()
 
     def read_reals(self, name: str, n: int, single: bool) -> np.ndarray:
         raw = bytes(self.uc.mem_read(self.symbols[name], n * (4 if single else 8)))

@@ -121,13 +121,14 @@ def test_ctrl_c_during_the_emulation_interrupts_it(tmp_path, model):
     em = Emulated(build_elf(tmp_path / "fw", "m7", "-O2"), "m7")  # the double replay: 40 x 1.6 M instructions
 
     def interrupt(signum, frame):
-        raise KeyboardInterrupt
+        signal.raise_signal(signal.SIGINT)  # as a Ctrl-C arrives: a SIGINT while the emulator runs
 
     old = signal.signal(signal.SIGALRM, interrupt)
     signal.setitimer(signal.ITIMER_REAL, 0.5)
     try:
         with pytest.raises(KeyboardInterrupt):
-            em.call("hcci_replay_entry")  # loops forever after the trace: only an interrupt ends it
+            em.call("hcci_replay", 40)  # 40 x 1.6 M instructions (a minute): interrupted after 0.5 s, or it fails
     finally:
         signal.setitimer(signal.ITIMER_REAL, 0)
         signal.signal(signal.SIGALRM, old)
+    assert em.count < 40 * 1_600_000  # it stopped early
