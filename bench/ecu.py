@@ -140,6 +140,16 @@ class Emulated:
             self._widths[(address, size)] = n
         self.count += n
 
+    def block_instructions(self, address: int, size: int) -> int:
+        """The instructions of an executed basic block (counted when the block first ran; 0 if it never did)."""
+        return self._widths.get((address, size), 0)
+
+    def pil_step(self, z: np.ndarray, u_prev: np.ndarray, window: np.ndarray, single: bool) -> int:
+        """One cycle of the PIL firmware (pil.c): its inputs written, ``hcci_pil_step`` run; returns its status."""
+        for name, value in (("hcci_pil_z", z), ("hcci_pil_u_prev", u_prev), ("hcci_pil_R", window)):
+            self.write_reals(name, np.ravel(value), single)
+        return self.call("hcci_pil_step")
+
     def call(self, name: str, *args: int) -> int:
         """Call a function (integer arguments), return r0; ``self.count`` = its instructions."""
         A = self.A

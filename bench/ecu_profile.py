@@ -64,7 +64,7 @@ def profile_elf(elf: Path, target: str, calls: list[tuple[str, tuple[int, ...]]]
 
     def charge(uc: Any, address: int, size: int, _: Any) -> None:
         i = bisect.bisect_right(starts, address) - 1
-        per[funcs[i][1] if i >= 0 else "?"] += em._widths.get((address, size), 0)  # noqa: SLF001 - the same emulator's cache
+        per[funcs[i][1] if i >= 0 else "?"] += em.block_instructions(address, size)
 
     em.uc.hook_add(unicorn.UC_HOOK_BLOCK, charge)  # after the counting hook: its block widths are cached first
     steps, total = 0, 0

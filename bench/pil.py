@@ -139,9 +139,7 @@ class PilStep:
         return sum(t > self.deadline_instructions for t in self.step_ticks)
 
     def step(self, z: np.ndarray, u_prev: np.ndarray, window: np.ndarray) -> tuple[np.ndarray, dict[str, Any]]:
-        for name, value in (("hcci_pil_z", z), ("hcci_pil_u_prev", u_prev), ("hcci_pil_R", window)):
-            self.em.write_reals(name, np.ravel(value), self.single)
-        rc = self.em.call("hcci_pil_step")
+        rc = self.em.pil_step(z, u_prev, window, self.single)
         n = self.em.count
         u = self.em.read_reals("hcci_pil_u", len(u_prev), self.single)
         status, fallback, verified, measurement, iterations = self.em.read_ints("hcci_pil_info", 5)

@@ -96,9 +96,7 @@ def emulated_cold(folder: Path, Z: np.ndarray, U: np.ndarray, R: np.ndarray, fre
     for z, u, r in zip(Z, U, R):
         if fresh:
             em.call("hcci_pil_init")
-        for name, value in (("hcci_pil_z", z), ("hcci_pil_u_prev", u), ("hcci_pil_R", r)):
-            em.write_reals(name, np.ravel(value), True)
-        em.call("hcci_pil_step")
+        em.pil_step(z, u, r, True)
         counts.append(em.count)
     return np.asarray(counts)
 

@@ -117,18 +117,18 @@ def daqp_sources() -> Path:
 FLOAT = "float"  # the real format of a single-precision build: float literals, each the double's float rounding
 
 
-def _c_real(v: float, fmt: str) -> str:
+def c_real(v: float, fmt: str) -> str:
     """A real as C: "{:.17g}" (double), or FLOAT: a float literal of the same value the cast would give."""
     return f"{float(np.float32(v))!r}f" if fmt == FLOAT else fmt.format(float(v))
 
 
 def _c_array(values: Any, fmt: str = "{:.17g}") -> str:
-    vals = [_c_real(v, fmt) if fmt else str(int(v)) for v in np.ravel(values)]
+    vals = [c_real(v, fmt) if fmt else str(int(v)) for v in np.ravel(values)]
     return "{" + ", ".join(vals) + "}"
 
 
 def _c_bound(v: float, fmt: str = "{:.17g}") -> str:
-    return "INFINITY" if v == np.inf else "-INFINITY" if v == -np.inf else _c_real(v, fmt)
+    return "INFINITY" if v == np.inf else "-INFINITY" if v == -np.inf else c_real(v, fmt)
 
 
 def _qp_tables(b: QPBuilder, real: str = "{:.17g}") -> dict[str, Any]:

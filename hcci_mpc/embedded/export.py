@@ -30,7 +30,7 @@ from hcci_mpc.problem.config import MPCConfig
 from hcci_mpc.sim.closed_loop import horizon_windows, run_closed_loop
 from hcci_mpc.sim.plants import make_plant
 
-from .build import ARENA_DEFINES, DAQP_FLAGS, DAQP_VERSION, STEP_HEADERS, config_header, daqp_sources, step_functions
+from .build import ARENA_DEFINES, DAQP_FLAGS, DAQP_VERSION, FLOAT, STEP_HEADERS, c_real, config_header, daqp_sources, step_functions
 from .export_files import LINK_LD, cmakelists, makefile, readme
 from .steps import CStep, c_step
 
@@ -69,8 +69,8 @@ def _model_wrapper(single: bool) -> str:
 
 def _c_rows(a: np.ndarray, single: bool = False) -> str:
     """Rows of C reals: double literals, or float literals of the same values the casts would give (single)."""
-    fmt = (lambda v: f"{float(np.float32(v))!r}f") if single else (lambda v: f"{v:.17g}")
-    return ",\n".join("  " + ", ".join(fmt(v) for v in row) for row in np.atleast_2d(a))
+    fmt = FLOAT if single else "{:.17g}"
+    return ",\n".join("  " + ", ".join(c_real(v, fmt) for v in row) for row in np.atleast_2d(a))
 
 
 def record_trace(model: ELM, config: MPCConfig, case: int, cycles: int, seed: int = 0, step: str = "c-step-daqp") -> dict[str, np.ndarray]:

@@ -25,20 +25,19 @@ void* memmove(void* dst, const void* src, size_t n);
 void* memset(void* dst, int c, size_t n);
 int memcmp(const void* a, const void* b, size_t n);
 
+typedef union {
+  uint32_t u;
+  float f;
+} hcci_bits; /* a float's bits (type punning through a union: defined in C99) */
+
 static float from_bits(uint32_t u) {
-  union {
-    uint32_t u;
-    float f;
-  } v;
+  hcci_bits v;
   v.u = u;
   return v.f;
 }
 
 static uint32_t to_bits(float f) {
-  union {
-    uint32_t u;
-    float f;
-  } v;
+  hcci_bits v;
   v.f = f;
   return v.u;
 }
